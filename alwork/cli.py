@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import sys
 
-import click
 import typer
 
 from alwork import __version__
@@ -35,25 +34,21 @@ def _root(
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Console-script entry point; returns the exit status."""
+    """Run the CLI on ``argv`` (default: ``sys.argv[1:]``) and return the exit status."""
     try:
-        result = app(args=argv, standalone_mode=False)
+        app(args=argv, prog_name="alwork")
+    except SystemExit as exc:  # Typer ends every run with SystemExit
+        code = exc.code
+        return code if isinstance(code, int) else (0 if code is None else 1)
     except AlworkError as exc:
         typer.echo(f"error: {exc}", err=True)
         return 1
-    except click.exceptions.Exit as exc:
-        return exc.exit_code
-    except click.ClickException as exc:
-        exc.show()
-        return exc.exit_code
-    except click.exceptions.Abort:
-        typer.echo("aborted", err=True)
-        return 130
     except KeyboardInterrupt:
         typer.echo("interrupted", err=True)
         return 130
-    return result if isinstance(result, int) else 0
+    return 0
 
 
 def entry() -> None:
+    """Console-script entry point."""
     sys.exit(main())

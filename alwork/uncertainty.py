@@ -257,7 +257,9 @@ def frame_score(
     prob, _ = _as_tensor(det_prob)
     scores, prob = scores.reshape(-1), prob.reshape(-1)
     if scores.shape != prob.shape:
-        raise ValueError(f"det_scores {tuple(scores.shape)} and det_prob {tuple(prob.shape)} differ")
+        raise ValueError(
+            f"det_scores {tuple(scores.shape)} and det_prob {tuple(prob.shape)} differ"
+        )
     keep = prob >= prob_floor
     n = int(keep.sum())
     if n > 0:

@@ -1,0 +1,164 @@
+"""Write a simulated data set to disk in the KITTI object layout, atomically.
+
+::
+
+    OUT/manifest.json
+    OUT/training/velodyne/NNNNNN.bin   float32 x, y, z, intensity
+    OUT/training/label_2/NNNNNN.txt    KITTI labels (camera frame, default calib)
+    OUT/training/calib/NNNNNN.txt      the default KITTI calibration
+    OUT/training/sim_gt/NNNNNN.json    [{name, box, num_points, distance, occlusion, in_fov}]
+
+Every labeled object of the scene is written, also those with no points or outside the
+camera image (KITTI's own labels stop at the image border; sim_gt's ``in_fov`` tells
+which). KITTI's ``occluded`` level comes from the simulated occlusion fraction: below
+the first threshold 0 (visible), below the second 1 (partly occluded), else 2 (largely
+occluded); an object no ray can reach is 3 (unknown). ``truncated`` is the share of the
+projected box outside the image.
+
+The whole set is built in a sibling folder ``OUT.tmp-XXXX`` and renamed to ``OUT`` at
+the end, so a crash or an exception leaves either no ``OUT`` or the previous one.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import tempfile
+from collections import Counter
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+import alwork
+from alwork import kitti
+from alwork.config import to_dict
+from alwork.errors import AlworkError, ConfigError
+from alwork.sim.classes import VEHICLE_CLASSES
+from alwork.sim.scene import DomainConfig, domain_config
+from alwork.sim.sensor import LidarConfig
+from alwork.sim.world import SimFrame, simulate_frame
+
+SPLIT = "training"
+FOLDERS = ("velodyne", "label_2", "calib", "sim_gt")
+
+
+def occlusion_level(occlusion: np.ndarray, unobstructed_rays: np.ndarray,
+                    thresholds: tuple[float, float]) -> np.ndarray:
+    """KITTI ``occluded`` [K] int (0, 1, 2; 3 where the sensor cannot see the object)."""
+    level = np.digitize(np.asarray(occlusion, dtype=np.float64), thresholds)
+    return np.where(np.asarray(unobstructed_rays) > 0, level, 3).astype(np.int64)
+
+
+def write_frame(split_dir: Path, frame_id: str, frame: SimFrame, calib: kitti.Calib,
+                thresholds: tuple[float, float]) -> None:
+    """The four files of one frame under ``split_dir``."""
+    kitti.write_points(split_dir / "velodyne" / f"{frame_id}.bin", frame.points)
+    kitti.write_calib(split_dir / "calib" / f"{frame_id}.txt", calib)
+    extras = kitti.derive_extras(frame.boxes, calib)
+    extras.occluded = occlusion_level(frame.occlusion, frame.unobstructed_rays, thresholds)
+    kitti.write_labels(split_dir / "label_2" / f"{frame_id}.txt", frame.boxes,
+                       list(frame.names), calib, extras)
+    # One object a line: readable, and diffs line up with objects.
+    rows = ",\n".join(" " + json.dumps(obj) for obj in frame.ground_truth())
+    (split_dir / "sim_gt" / f"{frame_id}.json").write_text(f"[\n{rows}\n]\n" if rows else "[]\n")
+
+
+def _check_target(out: Path, overwrite: bool) -> None:
+    if out.exists() and not out.is_dir():
+        raise AlworkError(f"{out}: exists and is not a folder")
+    if out.is_dir() and any(out.iterdir()) and not overwrite:
+        raise AlworkError(f"{out}: folder exists and is not empty (use overwrite to replace it)")
+
+
+def _publish(tmp: Path, out: Path) -> None:
+    """Move the finished ``tmp`` to ``out``, replacing what is there."""
+    if not out.exists():
+        os.rename(tmp, out)
+        return
+    old = Path(tempfile.mkdtemp(prefix=f"{out.name}.old-", dir=out.parent))
+    os.rename(out, old / out.name)
+    try:
+        os.rename(tmp, out)
+    except BaseException:
+        os.rename(old / out.name, out)  # put the previous data set back
+        raise
+    shutil.rmtree(old, ignore_errors=True)
+
+
+def write_dataset(
+    out: str | Path,
+    domain: str,
+    frames: int,
+    seed: int,
+    domain_cfg: DomainConfig | None = None,
+    lidar_cfg: LidarConfig | None = None,
+    progress: Callable[[int], None] | None = None,
+    *,
+    overwrite: bool = False,
+    occlusion_thresholds: tuple[float, float] = (0.25, 0.6),
+) -> dict[str, Any]:
+    """Simulate frames ``0 .. frames-1`` of ``domain`` and write them to ``out``.
+
+    ``domain_cfg`` defaults to the domain's defaults and must belong to ``domain``;
+    ``progress(n)`` is called after each frame with the number of frames written.
+    A non-empty ``out`` raises :class:`AlworkError` unless ``overwrite``. Returns the
+    manifest (also written to ``out/manifest.json``).
+    """
+    out = Path(out)
+    cfg = domain_config(domain, {}) if domain_cfg is None else domain_cfg
+    if cfg.domain != domain:
+        raise ConfigError(f"sim.domain: {domain!r} but the config is for {cfg.domain!r}")
+    lidar = LidarConfig() if lidar_cfg is None else lidar_cfg
+    if frames < 0:
+        raise ConfigError(f"sim.frames: must be non-negative, got {frames}")
+    lo, hi = occlusion_thresholds
+    if not 0 <= lo <= hi <= 1:
+        raise ConfigError(f"sim.occlusion_thresholds: ({lo}, {hi}) must rise within [0, 1]")
+    _check_target(out, overwrite)
+
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f"{out.name}.tmp-", dir=out.parent))
+    try:
+        split_dir = tmp / SPLIT
+        for folder in FOLDERS:
+            (split_dir / folder).mkdir(parents=True)
+        calib = kitti.default_calib()
+        per_class: Counter[str] = Counter()
+        vehicle_points: list[int] = []
+        total_points = 0
+        for i in range(frames):
+            frame = simulate_frame(cfg, lidar, seed, i)
+            write_frame(split_dir, f"{i:06d}", frame, calib, (lo, hi))
+            per_class.update(frame.names)
+            vehicle_points += [int(n) for name, n in zip(frame.names, frame.num_points)
+                               if name in VEHICLE_CLASSES]
+            total_points += len(frame.points)
+            if progress is not None:
+                progress(i + 1)
+        manifest = {
+            "alwork_version": alwork.__version__,
+            "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+            "layout": "kitti_object",
+            "split": SPLIT,
+            "domain": domain,
+            "seed": seed,
+            "frames": frames,
+            "domain_config": to_dict(cfg),
+            "lidar_config": to_dict(lidar),
+            "occlusion_thresholds": [lo, hi],
+            "boxes_per_class": dict(sorted(per_class.items())),
+            "mean_points_per_vehicle": float(np.mean(vehicle_points)) if vehicle_points else 0.0,
+            "mean_points_per_frame": total_points / frames if frames else 0.0,
+        }
+        text = json.dumps(manifest, indent=2) + "\n"
+        manifest = json.loads(text)  # return exactly what the file says (lists, not tuples)
+        (tmp / "manifest.json").write_text(text)
+        _check_target(out, overwrite)  # someone may have filled it meanwhile
+        _publish(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return manifest

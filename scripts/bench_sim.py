@@ -1,0 +1,69 @@
+"""Speed and point statistics of the simulator, per domain, at the default sensor.
+
+    python scripts/bench_sim.py [--frames 40]
+
+Prints frames per second, rays per second, points per frame, and the mean points per
+car in 10 m bands around 10, 30 and 50 m (all cars, and cars less than 10% occluded).
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+from alwork.sim import LidarConfig, domain_config, sample_scene, simulate_frame, trace
+from alwork.seeding import numpy_rng
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--frames", type=int, default=40)
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args()
+    lidar = LidarConfig()
+    bands = (10.0, 30.0, 50.0)
+    print(f"sensor: {lidar.beams} beams x {lidar.columns} columns = {lidar.rays} rays")
+    for domain in ("highway", "urban"):
+        cfg = domain_config(domain, {})
+        simulate_frame(cfg, lidar, args.seed, 0)  # warm caches
+        start = time.perf_counter()
+        frames = [simulate_frame(cfg, lidar, args.seed, i) for i in range(args.frames)]
+        elapsed = time.perf_counter() - start
+        scene_start = time.perf_counter()
+        for i in range(args.frames):
+            sample_scene(cfg, numpy_rng(args.seed, "scene", domain, i))
+        scene_time = (time.perf_counter() - scene_start) / args.frames
+        dense_scene = frames[0].scene
+        dense_start = time.perf_counter()
+        trace(dense_scene, lidar, wedges=False)
+        dense_time = time.perf_counter() - dense_start
+        wedge_start = time.perf_counter()
+        trace(dense_scene, lidar)
+        wedge_time = time.perf_counter() - wedge_start
+
+        points = np.array([len(f.points) for f in frames])
+        objects = np.array([len(f.scene.names) for f in frames])
+        names = np.concatenate([np.array(f.names, dtype=object) for f in frames])
+        dist = np.concatenate([f.distance for f in frames])
+        npts = np.concatenate([f.num_points for f in frames])
+        occ = np.concatenate([f.occlusion for f in frames])
+        per_frame = elapsed / args.frames
+        print(f"\n{domain}: {1 / per_frame:.1f} frames/s ({per_frame * 1e3:.1f} ms/frame, "
+              f"scene sampling {scene_time * 1e3:.1f} ms), "
+              f"{lidar.rays / per_frame / 1e6:.2f} M rays/s")
+        print(f"  points/frame {points.mean():.0f} (min {points.min()}, max {points.max()}), "
+              f"boxes/frame {objects.mean():.0f}, labeled/frame {len(names) / args.frames:.1f}")
+        print(f"  trace of frame 0: wedges {wedge_time * 1e3:.1f} ms, "
+              f"dense {dense_time * 1e3:.1f} ms ({dense_time / wedge_time:.1f}x)")
+        for d in bands:
+            cars = (names == "Car") & (np.abs(dist - d) < 5.0)
+            clear = cars & (occ < 0.1)
+            print(f"  cars at {d:.0f}+-5 m: n={cars.sum():3d} mean pts {npts[cars].mean():7.1f}"
+                  f" | <10% occluded n={clear.sum():3d} mean pts "
+                  f"{npts[clear].mean() if clear.any() else float('nan'):7.1f}")
+
+
+if __name__ == "__main__":
+    main()
