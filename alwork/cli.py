@@ -12,6 +12,7 @@ import typer
 
 from alwork import __version__
 from alwork.commands import sim as sim_cmd
+from alwork.commands import train as train_cmd
 from alwork.errors import AlworkError
 
 app = typer.Typer(
@@ -22,6 +23,8 @@ app = typer.Typer(
     add_completion=False,
 )
 app.command("sim")(sim_cmd.sim)
+app.command("train")(train_cmd.train)
+app.command("eval")(train_cmd.evaluate)
 
 
 @app.callback()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import sys
+import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 
@@ -31,12 +32,31 @@ def progress_bar(total: int, description: str) -> Iterator[Callable[..., None]]:
         TimeRemainingColumn(),
         TextColumn("{task.fields[info]}"),
     ]
-    # On a pipe (CI, logs) a live bar would only print its final frame; keep it quiet there.
-    disable = not sys.stderr.isatty()
-    with Progress(*columns, console=_console, disable=disable, transient=False) as prog:
+    if not sys.stderr.isatty():
+        # On a pipe (CI, logs) a live bar would only print its final frame: print a plain
+        # line at every tenth of the work instead.
+        yield _plain_lines(total, description)
+        return
+    with Progress(*columns, console=_console, transient=False) as prog:
         task = prog.add_task(description, total=total, info="")
 
         def advance(n: int = 1, info: str = "") -> None:
             prog.update(task, advance=n, info=info)
 
         yield advance
+
+
+def _plain_lines(total: int, description: str) -> Callable[..., None]:
+    done = 0
+    step = max(1, total // 10)
+    start = time.perf_counter()
+
+    def advance(n: int = 1, info: str = "") -> None:
+        nonlocal done
+        before, done = done, done + n
+        if done // step > before // step or done == total:
+            elapsed = time.perf_counter() - start
+            print(f"{description}: {done}/{total} ({elapsed:.0f} s) {info}".rstrip(),
+                  file=sys.stderr, flush=True)
+
+    return advance

@@ -3,7 +3,9 @@
     python scripts/bench_sim.py [--frames 40]
 
 Prints frames per second, rays per second, points per frame, and the mean points per
-car in 10 m bands around 10, 30 and 50 m (all cars, and cars less than 10% occluded).
+car in 10 m bands around 10, 30 and 50 m (all cars, and cars less than 10% occluded);
+then a table of BEV encoding time on the default and the paper grid and of rotated BEV
+IoU pairs per second.
 """
 
 from __future__ import annotations
@@ -13,6 +15,8 @@ import time
 
 import numpy as np
 
+from alwork.bev import BevGrid, encode_bev
+from alwork.geometry import iou_bev
 from alwork.sim import LidarConfig, domain_config, sample_scene, simulate_frame, trace
 from alwork.seeding import numpy_rng
 
@@ -63,6 +67,42 @@ def main() -> None:
             print(f"  cars at {d:.0f}+-5 m: n={cars.sum():3d} mean pts {npts[cars].mean():7.1f}"
                   f" | <10% occluded n={clear.sum():3d} mean pts "
                   f"{npts[clear].mean() if clear.any() else float('nan'):7.1f}")
+
+    print_encoder_and_iou_table(frames[0].points, args.seed)
+
+
+def _best_of(fn, repeats: int = 20) -> float:
+    """Best wall time of ``repeats`` calls, seconds (the least disturbed by other load)."""
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
+def print_encoder_and_iou_table(points: np.ndarray, seed: int) -> None:
+    grids = {
+        "default 240x192 @0.25 m": BevGrid(),
+        "paper 1000x600 @0.1 m": BevGrid(x_range=(0.0, 100.0), y_range=(-30.0, 30.0), resolution=0.1),
+    }
+    rng = numpy_rng(seed, "bench", "iou")
+    n = 1000
+    boxes = np.column_stack([
+        rng.uniform(0, 60, n), rng.uniform(-24, 24, n), np.full(n, -0.9),
+        rng.uniform(3.5, 5.0, n), rng.uniform(1.5, 2.0, n), np.full(n, 1.5),
+        rng.uniform(-np.pi, np.pi, n),
+    ])
+    print(f"\n| measure | value |\n| --- | --- |")
+    for name, grid in grids.items():
+        ms = _best_of(lambda: encode_bev(points, grid)) * 1e3
+        print(f"| encode_bev, {name}, {len(points)} points | {ms:.2f} ms/frame |")
+    t = _best_of(lambda: iou_bev(boxes, boxes), repeats=5)
+    print(f"| iou_bev {n}x{n} boxes spread over 60x48 m | {n * n / t / 1e6:.1f} M pairs/s |")
+    dense = boxes.copy()
+    dense[:, :2] = rng.uniform(0, 8, (n, 2))
+    t = _best_of(lambda: iou_bev(dense[:300], dense[:300]), repeats=3)
+    print(f"| iou_bev 300x300 boxes all within 8x8 m (every pair overlaps) | {300 * 300 / t / 1e6:.2f} M pairs/s |")
 
 
 if __name__ == "__main__":

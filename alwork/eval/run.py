@@ -1,0 +1,106 @@
+"""Run a detector over samples and score it (Table I layout plus AP).
+
+Detections down to ``ap_floor`` are kept so that AP sees the whole precision-recall curve;
+P/R/F1 use only detections with probability >= the model's score threshold (0.5, the
+paper's rule for a detection).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+
+import numpy as np
+import pandas as pd
+import torch
+
+from alwork.eval.metrics import FrameResult, pairwise_iou, table_i
+from alwork.model import Detector
+from alwork.samples import Sample
+
+
+@torch.no_grad()
+def predict(
+    model: Detector,
+    samples: Sequence[Sample],
+    batch_size: int = 4,
+    score_floor: float | None = None,
+    progress: Callable[..., None] | None = None,
+) -> list[dict[str, np.ndarray]]:
+    """One deterministic pass per frame; detections as numpy (``boxes [D,7]``, ``scores [D]``)."""
+    was_training = model.training
+    model.eval()
+    out: list[dict[str, np.ndarray]] = []
+    try:
+        for start in range(0, len(samples), batch_size):
+            chunk = samples[start : start + batch_size]
+            bev = torch.from_numpy(np.stack([s.bev for s in chunk]))
+            f = model.features(bev)
+            cls, offsets, log_var = model.head(f.h1)
+            probs = torch.softmax(cls, dim=-1)[:, 1]
+            counts = f.counts
+            lv = log_var.split(counts) if log_var is not None else [None] * len(counts)
+            for props, p, o, v in zip(f.proposals, probs.split(counts), offsets.split(counts), lv):
+                det = model.postprocess(props, p, o, v, score_threshold=score_floor)
+                out.append({k: t.numpy() for k, t in det.items()})
+            if progress is not None:
+                progress(len(chunk))
+    finally:
+        model.train(was_training)
+    return out
+
+
+def in_dontcare(sample: Sample, boxes: np.ndarray, min_share: float = 0.5) -> np.ndarray:
+    """``[D] bool``: the detection's image box lies at least ``min_share`` inside a
+    DontCare rectangle of the frame (KITTI's rule for unlabeled regions)."""
+    if sample.dontcare_bbox is None or len(sample.dontcare_bbox) == 0 or len(boxes) == 0:
+        return np.zeros(len(boxes), dtype=bool)
+    from alwork.kitti import project_to_image
+
+    det = project_to_image(boxes, sample.calib)  # [D, 4] left, top, right, bottom
+    dc = sample.dontcare_bbox  # [Q, 4]
+    w = np.clip(np.minimum(det[:, None, 2], dc[None, :, 2]) - np.maximum(det[:, None, 0], dc[None, :, 0]), 0, None)
+    h = np.clip(np.minimum(det[:, None, 3], dc[None, :, 3]) - np.maximum(det[:, None, 1], dc[None, :, 1]), 0, None)
+    area = np.clip((det[:, 2] - det[:, 0]) * (det[:, 3] - det[:, 1]), 1e-9, None)
+    return ((w * h) / area[:, None] >= min_share).any(axis=1)
+
+
+def frame_results(samples: Sequence[Sample], detections: Sequence[dict]) -> list[FrameResult]:
+    """Pair each frame's detections with its ground truth (ignored boxes flagged).
+
+    Detections inside a DontCare region that overlap no scored vehicle are dropped, so
+    they count neither as true nor as false positives.
+    """
+    out = []
+    for s, d in zip(samples, detections):
+        boxes, scores = d["boxes"], d["scores"]
+        drop = in_dontcare(s, boxes)
+        if drop.any():
+            valid = s.boxes[~s.ignore]
+            if len(valid):
+                drop &= pairwise_iou(boxes, valid, "bev").max(axis=1) <= 0.0
+            boxes, scores = boxes[~drop], scores[~drop]
+        out.append(FrameResult(boxes, scores, s.boxes, s.ignore, s.frame_id))
+    return out
+
+
+def evaluate_detections(
+    samples: Sequence[Sample], detections: Sequence[dict], score_threshold: float = 0.5
+) -> pd.DataFrame:
+    """The paper's Table I (P/R/F1 at 3D and BEV IoU 0.1..0.8) with AP_R40 at 0.5 and 0.7."""
+    return table_i(frame_results(samples, detections), score_threshold=score_threshold)
+
+
+def headline(table: pd.DataFrame) -> dict[str, float]:
+    """The few numbers a round logs: F1 at 3D IoU 0.5 / 0.7 and AP_R40 (3D) at 0.5 / 0.7."""
+    def pick(kind: str, t: float, col: str) -> float:
+        row = table[(table.iou_kind == kind) & np.isclose(table.threshold, t)]
+        return float(row[col].iloc[0]) if len(row) else float("nan")
+
+    return {
+        "f1_3d_0.5": pick("3d", 0.5, "f1"),
+        "f1_3d_0.7": pick("3d", 0.7, "f1"),
+        "ap_3d_0.5": pick("3d", 0.5, "ap_r40"),
+        "ap_3d_0.7": pick("3d", 0.7, "ap_r40"),
+        "f1_bev_0.5": pick("bev", 0.5, "f1"),
+        "ap_bev_0.7": pick("bev", 0.7, "ap_r40"),
+    }

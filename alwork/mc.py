@@ -1,0 +1,162 @@
+"""Head-only MC-dropout: the paper's N stochastic passes at about the cost of one.
+
+Only the ROI head holds dropout, so everything up to the first FC layer's pre-dropout
+output ``h1`` is identical in every pass. :func:`mc_predict` computes it once per frame,
+then draws N dropout masks per frame and runs the rest of the head for all N passes in
+batched matmuls. BatchNorm stays in eval mode throughout; the model's mode is restored.
+
+Axis conventions follow :mod:`alwork.uncertainty`: MC samples on the last axis of the
+scores (``[R, N]``) and just before the vector axes of corners (``[R, N, 8, 3]``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from alwork.model import Detector
+from alwork.model.targets import proposal_diagonal
+from alwork.seeding import torch_generator
+from alwork.uncertainty import (
+    aleatoric_total,
+    aleatoric_variance,
+    axis_total_variance,
+    binary_entropy,
+    classification_uncertainty,
+    total_variance,
+)
+
+
+@dataclass
+class McFrame:
+    """One frame's MC-dropout result. R proposals, N passes, D fused detections.
+
+    Per proposal: ``proposals [R, 4]`` (axis-aligned BEV, metres), ``probs [R, N]`` per-pass
+    vehicle probability, ``corners [R, N, 8, 3]`` (metres, LiDAR frame), ``p``, ``se``,
+    ``mi``, ``tv`` ``[R]``, ``tv_axis [R, 3]`` (m^2), ``ale [R]`` (aleatoric total variance,
+    m^2, NaN without a log-variance head), ``det_p [R]`` and ``det_se [R]`` of one
+    deterministic pass (no dropout; the non-Bayesian softmax-entropy baseline).
+
+    Detections (mean probability, mean corners, rotated NMS): ``boxes [D, 7]``,
+    ``scores [D]``, ``det_corners [D, 8, 3]``, ``index [D]`` (rows of the proposal arrays).
+    ``pooled [Cf]``: the frame's average-pooled backbone features (for core-set selection).
+    """
+
+    proposals: Tensor
+    probs: Tensor
+    corners: Tensor
+    p: Tensor
+    se: Tensor
+    mi: Tensor
+    tv: Tensor
+    tv_axis: Tensor
+    ale: Tensor
+    sigma2: Tensor | None
+    det_p: Tensor
+    det_se: Tensor
+    boxes: Tensor
+    scores: Tensor
+    det_corners: Tensor
+    index: Tensor
+    pooled: Tensor
+
+    def detection(self, name: str) -> Tensor:
+        """A per-proposal quantity (``se``, ``mi``, ``tv``, ...) at the detections, ``[D, ...]``."""
+        return getattr(self, name)[self.index]
+
+    def numpy(self) -> dict[str, np.ndarray]:
+        """All fields as numpy arrays."""
+        return {
+            k: (v.detach().cpu().numpy() if isinstance(v, Tensor) else v)
+            for k, v in self.__dict__.items()
+        }
+
+
+def _frame_generators(seed: int, keys: Sequence[str | int]) -> list[torch.Generator]:
+    return [torch_generator(seed, "mc", k) for k in keys]
+
+
+@torch.no_grad()
+def mc_predict(
+    model: Detector,
+    bev: Tensor,
+    n_samples: int,
+    seed: int,
+    frame_keys: Sequence[str | int] | None = None,
+    score_threshold: float | None = None,
+    masks: tuple[Tensor, Tensor, Tensor] | None = None,
+) -> list[McFrame]:
+    """MC-dropout predictions for ``bev [B, C, H, W]``, one :class:`McFrame` per frame.
+
+    Frame ``b``'s masks come from ``(seed, "mc", frame_keys[b])``, so a frame's result does
+    not depend on which frames share its batch. ``masks`` (three ``[N, R_total, F]``) replaces
+    the drawn ones (for tests). ``score_threshold`` overrides the model's detection floor.
+    """
+    if n_samples < 1:
+        raise ValueError(f"mc_predict: n_samples must be >= 1, got {n_samples}")
+    keys = list(range(bev.shape[0])) if frame_keys is None else list(frame_keys)
+    was_training = model.training
+    model.eval()
+    try:
+        f = model.features(bev)
+        counts = f.counts
+        head = model.head
+        if masks is None:
+            per_frame = [
+                head.draw_masks((n_samples, r, f.h1.shape[1]), g, f.h1.device)
+                for r, g in zip(counts, _frame_generators(seed, keys))
+            ]
+            masks = tuple(torch.cat([m[i] for m in per_frame], dim=1) for i in range(3))
+        cls, offsets, log_var = head.sample(f.h1, masks=masks)  # [N, R, 2], [N, R, 24], ...
+        det_cls, _, _ = head(f.h1)  # eval mode: no dropout
+        probs = torch.softmax(cls, dim=-1)[..., 1].transpose(0, 1)  # [R, N]
+        det_p = torch.softmax(det_cls, dim=-1)[:, 1]
+        pooled = f.feature_map.mean(dim=(2, 3))
+        out = []
+        start = 0
+        for b, (props, r) in enumerate(zip(f.proposals, counts)):
+            sl = slice(start, start + r)
+            start += r
+            out.append(
+                _fuse(model, props, probs[sl], offsets[:, sl], None if log_var is None else log_var[:, sl],
+                      det_p[sl], pooled[b], score_threshold)
+            )
+        return out
+    finally:
+        model.train(was_training)
+
+
+def _fuse(
+    model: Detector,
+    proposals: Tensor,
+    probs: Tensor,
+    offsets: Tensor,
+    log_var: Tensor | None,
+    det_p: Tensor,
+    pooled: Tensor,
+    score_threshold: float | None,
+) -> McFrame:
+    """Scores per proposal, then detections from the mean probability and mean corners."""
+    corners = model.decode_corners(offsets, proposals).transpose(0, 1)  # [R, N, 8, 3]
+    p, se, mi = classification_uncertainty(probs)
+    r = corners.shape[0]
+    tv_axis = axis_total_variance(corners)
+    tv = tv_axis.sum(dim=-1)
+    if log_var is not None:
+        lv = log_var.transpose(0, 1)  # [R, N, 24]
+        sigma2 = aleatoric_variance(lv, proposal_diagonal(proposals), mean_over_samples=True)
+        ale = aleatoric_total(sigma2)
+    else:
+        sigma2, ale = None, torch.full((r,), float("nan"), dtype=probs.dtype)
+    det = model.postprocess(proposals, p, offsets.mean(dim=0), score_threshold=score_threshold)
+    index = det["proposal_index"]
+    return McFrame(
+        proposals=proposals, probs=probs, corners=corners, p=p, se=se, mi=mi, tv=tv,
+        tv_axis=tv_axis, ale=ale, sigma2=sigma2, det_p=det_p, det_se=binary_entropy(det_p),
+        boxes=det["boxes"], scores=det["scores"], det_corners=det["corners"], index=index,
+        pooled=pooled,
+    )

@@ -1,0 +1,119 @@
+"""The ROI head (paper Sec. III-B / IV): three FC layers, each followed by dropout, then
+a 2-way class score, 24 corner offsets and, for the aleatoric variants, 24 log variances.
+
+    roi features [R, C, S, S] -> flatten -> fc1 -> ReLU        = h1 [R, F]   (embed)
+    h1 -> dropout -> fc2 -> ReLU -> dropout -> fc3 -> ReLU -> dropout -> cls [R, 2]
+                                                                        offsets [R, 24]
+                                                                        log_var [R, 24]
+
+The head holds the model's only dropout, so everything up to ``h1`` is the same in every
+MC-dropout pass: :meth:`Head.embed` runs once, :meth:`Head.sample` applies N sets of masks
+to that one ``h1`` in batched matmuls. Dropout is inverted (kept units scaled by
+``1 / (1 - p)``), so the deterministic eval pass is the masks' expectation.
+Masks are 0/1 keep-masks; they are drawn from a caller's ``torch.Generator``, never from
+the global random state.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+HeadOutput = tuple[Tensor, Tensor, Tensor | None]  # cls logits, offsets, log_var
+
+
+class Head(nn.Module):
+    """ROI head over ``in_features = C * S * S`` pooled values."""
+
+    def __init__(
+        self,
+        in_features: int,
+        width: int,
+        dropout: float,
+        aleatoric: bool,
+        log_var_clamp: tuple[float, float],
+    ) -> None:
+        super().__init__()
+        self.fc1 = nn.Linear(in_features, width)
+        self.fc2 = nn.Linear(width, width)
+        self.fc3 = nn.Linear(width, width)
+        self.cls = nn.Linear(width, 2)
+        self.reg = nn.Linear(width, 24)
+        self.log_var = nn.Linear(width, 24) if aleatoric else None
+        self.p = dropout
+        self.log_var_clamp = log_var_clamp
+
+    @property
+    def width(self) -> int:
+        return self.fc1.out_features
+
+    def embed(self, roi_features: Tensor) -> Tensor:
+        """``[R, C, S, S]`` -> ``h1 [R, F]``: ReLU(fc1), the last value before any dropout."""
+        return F.relu(self.fc1(roi_features.flatten(1)))
+
+    def draw_masks(
+        self, shape: tuple[int, ...], generator: torch.Generator, device: torch.device
+    ) -> tuple[Tensor, Tensor, Tensor]:
+        """Three keep-masks of ``shape`` (last dim F), 1 with probability ``1 - p``.
+
+        Drawn on the generator's device and then moved, so a CPU generator serves any device.
+        """
+        masks = []
+        for _ in range(3):
+            u = torch.rand(shape, generator=generator, device=generator.device)
+            masks.append((u >= self.p).to(device=device, dtype=torch.float32))
+        return masks[0], masks[1], masks[2]
+
+    def _tail(self, h1: Tensor, masks: tuple[Tensor, Tensor, Tensor] | None) -> HeadOutput:
+        """The layers after ``h1``; ``masks`` broadcast against ``h1`` (None: no dropout)."""
+        scale = 1.0 / (1.0 - self.p)
+
+        def drop(x: Tensor, i: int) -> Tensor:
+            return x if masks is None else x * (masks[i].to(x.dtype) * scale)
+
+        x = drop(h1, 0)
+        x = drop(F.relu(self.fc2(x)), 1)
+        x = drop(F.relu(self.fc3(x)), 2)
+        log_var = None
+        if self.log_var is not None:
+            log_var = self.log_var(x).clamp(*self.log_var_clamp)
+        return self.cls(x), self.reg(x), log_var
+
+    def forward(
+        self,
+        h1: Tensor,
+        masks: tuple[Tensor, Tensor, Tensor] | None = None,
+        generator: torch.Generator | None = None,
+    ) -> HeadOutput:
+        """One pass on ``h1 [R, F]`` -> ``(cls [R, 2], offsets [R, 24], log_var [R, 24] | None)``.
+
+        Eval mode: deterministic, unless ``masks`` (three ``[R, F]`` keep-masks) are given.
+        Train mode: standard dropout with masks from ``generator`` (or the given ``masks``).
+        """
+        if masks is None and self.training and self.p > 0:
+            if generator is None:
+                raise ValueError("Head.forward: training with dropout needs a torch.Generator")
+            masks = self.draw_masks(tuple(h1.shape), generator, h1.device)
+        return self._tail(h1, masks)
+
+    def sample(
+        self,
+        h1: Tensor,
+        n: int | None = None,
+        generator: torch.Generator | None = None,
+        masks: tuple[Tensor, Tensor, Tensor] | None = None,
+    ) -> HeadOutput:
+        """N MC-dropout passes on one ``h1 [R, F]``, batched, whatever the module's mode.
+
+        Give either ``masks`` (three ``[N, R, F]`` keep-masks) or ``n`` and a ``generator``.
+        Returns ``(cls [N, R, 2], offsets [N, R, 24], log_var [N, R, 24] | None)``.
+        """
+        if masks is None:
+            if n is None or generator is None:
+                raise ValueError("Head.sample: give masks, or n and a generator")
+            masks = self.draw_masks((n, *h1.shape), generator, h1.device)
+        else:
+            if len(masks) != 3 or any(m.dim() != 3 or m.shape[1:] != h1.shape for m in masks):
+                raise ValueError(f"Head.sample: masks must be three [N, {h1.shape[0]}, {h1.shape[1]}] tensors")
+        return self._tail(h1, masks)

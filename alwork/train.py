@@ -1,0 +1,189 @@
+"""Training loop: seeded, resumable, stops cleanly on a NaN loss.
+
+Every random choice of step ``s`` (batch order, flips, anchor and ROI sampling, dropout)
+comes from streams derived from ``(seed, "train", ...)``, so the same config and seed give
+the same weights on the same machine, and a resumed run continues exactly where the
+interrupted one would have gone.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from alwork.bev import BevGrid
+from alwork.checkpoint import first_difference, load_checkpoint, save_checkpoint
+from alwork.errors import AlworkError
+from alwork.model import Detector, ModelConfig
+from alwork.samples import LabelRules, Sample
+from alwork.seeding import derive_seed, numpy_rng, torch_generator
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Optimiser and schedule. Adam with L2 weight decay, as in the paper (Sec. IV-D)."""
+
+    steps: int = 2000
+    batch_size: int = 2
+    lr: float = 1e-4
+    weight_decay: float = 1e-4
+    grad_clip: float = 10.0
+    flip_y: bool = True  # mirror y -> -y; only used on grids symmetric about y = 0
+    checkpoint_every: int = 250
+
+
+class TrainingDiverged(AlworkError):
+    """A non-finite loss; the last good checkpoint is kept."""
+
+
+def build_detector(model_cfg: ModelConfig, grid: BevGrid, seed: int) -> Detector:
+    """A detector whose initial weights depend only on ``seed``.
+
+    ``fork_rng`` keeps torch's global generator untouched for the caller.
+    """
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(derive_seed(seed, "init"))
+        return Detector(model_cfg, grid)
+
+
+def resolved_config(
+    grid: BevGrid, model: ModelConfig, train: TrainConfig, labels: LabelRules, seed: int
+) -> dict[str, Any]:
+    """The part of an experiment config that determines the trained weights."""
+    return {
+        "seed": seed,
+        "grid": asdict(grid),
+        "model": asdict(model),
+        "train": asdict(train),
+        "labels": asdict(labels),
+    }
+
+
+def batch_indices(n_samples: int, batch_size: int, step: int, seed: int) -> np.ndarray:
+    """Indices of step ``step``'s batch: epochs are fresh seeded permutations, concatenated."""
+    start = step * batch_size
+    out = []
+    for pos in range(start, start + batch_size):
+        epoch, offset = divmod(pos, n_samples)
+        out.append(numpy_rng(seed, "train", "epoch", epoch).permutation(n_samples)[offset])
+    return np.asarray(out)
+
+
+def make_batch(
+    samples: Sequence[Sample], idx: np.ndarray, flips: np.ndarray
+) -> tuple[torch.Tensor, list[torch.Tensor]]:
+    """Stack BEVs ``[B, C, H, W]`` and target boxes; flipped frames mirror y (W axis)."""
+    bevs, targets = [], []
+    for i, flip in zip(idx, flips):
+        s = samples[int(i)]
+        bev, boxes = s.bev, s.targets.copy()
+        if flip:
+            bev = bev[:, :, ::-1]
+            boxes[:, 1] *= -1.0
+            boxes[:, 6] *= -1.0
+        bevs.append(np.ascontiguousarray(bev))
+        targets.append(torch.from_numpy(boxes))
+    return torch.from_numpy(np.stack(bevs)), targets
+
+
+def train(
+    samples: Sequence[Sample],
+    grid: BevGrid,
+    model_cfg: ModelConfig,
+    train_cfg: TrainConfig,
+    labels: LabelRules,
+    seed: int,
+    checkpoint: Path,
+    init_from: Path | None = None,
+    progress: Callable[..., None] | None = None,
+) -> dict[str, Any]:
+    """Train (or resume training) and write ``checkpoint``; returns the final payload.
+
+    If ``checkpoint`` exists it is resumed, provided its config matches; otherwise the
+    weights start from ``init_from`` (fine-tuning) or from the seeded initialisation.
+    ``progress(n, info)`` is called once per step.
+    """
+    if not samples:
+        raise AlworkError("no training frames: the labeled set is empty")
+    config = resolved_config(grid, model_cfg, train_cfg, labels, seed)
+    model = build_detector(model_cfg, grid, seed)
+    optim = torch.optim.Adam(model.parameters(), lr=train_cfg.lr, weight_decay=train_cfg.weight_decay)
+    start, history = 0, []
+    if checkpoint.exists():
+        payload = load_checkpoint(checkpoint)
+        if payload["config"] != config:
+            where = first_difference(payload["config"], config)
+            raise AlworkError(
+                f"{checkpoint}: trained with a different config (first difference: {where}); "
+                "use another output path or the original config"
+            )
+        model.load_state_dict(payload["model_state"])
+        optim.load_state_dict(payload["optimizer_state"])
+        start, history = payload["step"], payload["history"]
+    elif init_from is not None:
+        model.load_state_dict(load_checkpoint(init_from)["model_state"])
+
+    can_flip = train_cfg.flip_y and math.isclose(grid.y_range[0], -grid.y_range[1])
+
+    def payload_at(step: int) -> dict[str, Any]:
+        return {
+            "config": config,
+            "variant": model_cfg.variant,
+            "step": step,
+            "model_state": model.state_dict(),
+            "optimizer_state": optim.state_dict(),
+            "history": history,
+            "n_train_frames": len(samples),
+        }
+
+    model.train()
+    t0 = time.perf_counter()
+    for step in range(start, train_cfg.steps):
+        idx = batch_indices(len(samples), train_cfg.batch_size, step, seed)
+        flips = numpy_rng(seed, "train", "flip", step).random(len(idx)) < 0.5
+        flips &= can_flip
+        bev, targets = make_batch(samples, idx, flips)
+        losses = model(bev, targets, torch_generator(seed, "train", "step", step))
+        total = losses["total"]
+        if not torch.isfinite(total):
+            raise TrainingDiverged(
+                f"non-finite loss at step {step} "
+                f"({', '.join(f'{k}={v.item():.4g}' for k, v in losses.items())}); "
+                f"last good checkpoint kept at {checkpoint}"
+            )
+        optim.zero_grad(set_to_none=True)
+        total.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), train_cfg.grad_clip)
+        optim.step()
+        history.append({k: round(v.item(), 6) for k, v in losses.items()} | {"step": step})
+        done = step + 1
+        if done % train_cfg.checkpoint_every == 0 or done == train_cfg.steps:
+            save_checkpoint(checkpoint, payload_at(done))
+        if progress is not None:
+            progress(1, f"loss {total.item():.3f} (cls {losses['head_cls'].item():.3f})")
+    if start >= train_cfg.steps and not checkpoint.exists():
+        save_checkpoint(checkpoint, payload_at(train_cfg.steps))
+    payload = payload_at(max(start, train_cfg.steps))
+    payload["train_seconds"] = time.perf_counter() - t0
+    return payload
+
+
+def load_detector(path: Path) -> tuple[Detector, dict[str, Any]]:
+    """Rebuild the detector a checkpoint describes, in eval mode."""
+    from alwork.config import from_dict
+
+    payload = load_checkpoint(path)
+    cfg = payload["config"]
+    grid = from_dict(BevGrid, cfg["grid"], "grid")
+    model_cfg = from_dict(ModelConfig, cfg["model"], "model")
+    model = Detector(model_cfg, grid)
+    model.load_state_dict(payload["model_state"])
+    model.eval()
+    return model, payload

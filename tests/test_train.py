@@ -1,0 +1,112 @@
+"""Training: seeded, resumable, refuses a foreign checkpoint, stops on NaN keeping the last good one."""
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+
+from alwork.bev import BevGrid
+from alwork.checkpoint import load_checkpoint, weights_hash
+from alwork.errors import AlworkError
+from alwork.model import ModelConfig
+from alwork.samples import LabelRules, make_sample
+from alwork.train import TrainConfig, TrainingDiverged, batch_indices, train
+
+GRID = BevGrid(x_range=(0.0, 32.0), y_range=(-16.0, 16.0), resolution=0.25)
+RULES = LabelRules()
+
+
+def _car_points(box, rng, n=300):
+    """Points on the four side faces and the roof of a yaw-0 box."""
+    x, y, z, l, w, h, _ = box
+    u = rng.uniform(-0.5, 0.5, (n, 3)) * [l, w, h]
+    face = rng.integers(0, 3, n)
+    u[face == 0, 0] = -l / 2  # rear
+    u[face == 1, 1] = np.sign(u[face == 1, 1]) * w / 2  # sides
+    u[face == 2, 2] = h / 2  # roof
+    return np.column_stack([u + [x, y, z], np.full(n, 0.5)])
+
+
+def _samples(n_frames=3, seed=0):
+    rng = np.random.default_rng(seed)
+    out = []
+    for i in range(n_frames):
+        boxes = np.array([[8.0 + 6 * i, -3.0, -0.98, 4.0, 1.7, 1.5, 0.0], [20.0, 5.0, -0.98, 4.2, 1.8, 1.5, 0.0]])
+        ground = np.column_stack([rng.uniform(0, 32, (2000, 2)) - [0, 16], np.full(2000, -1.73), np.full(2000, 0.2)])
+        pts = np.vstack([ground] + [_car_points(b, rng) for b in boxes]).astype(np.float32)
+        out.append(make_sample(pts, boxes, ["Car", "Car"], GRID, RULES, f"{i:06d}"))
+    return out
+
+
+MODEL = ModelConfig(variant="baseline", dropout=0.0)
+FAST = TrainConfig(steps=6, batch_size=2, lr=1e-3, checkpoint_every=3)
+
+
+def test_batches_cover_each_epoch_once_and_are_seeded():
+    steps = [batch_indices(5, 2, s, seed=1) for s in range(5)]  # 10 picks = 2 epochs of 5
+    flat = np.concatenate(steps)
+    assert sorted(flat[:5]) == list(range(5)) and sorted(flat[5:]) == list(range(5))
+    assert np.array_equal(batch_indices(5, 2, 3, seed=1), steps[3])
+    assert not all(np.array_equal(a, b) for a, b in zip(steps, [batch_indices(5, 2, s, 2) for s in range(5)]))
+
+
+def test_same_seed_same_weights_and_resume_equals_uninterrupted(tmp_path):
+    samples = _samples()
+    full = train(samples, GRID, MODEL, FAST, RULES, 0, tmp_path / "a.pt")
+    again = train(samples, GRID, MODEL, FAST, RULES, 0, tmp_path / "b.pt")
+    assert weights_hash(full["model_state"]) == weights_hash(again["model_state"])
+
+    # Stop after 3 steps, then resume with the full schedule into the same file.
+    half = replace(FAST, steps=3)
+    train(samples, GRID, MODEL, half, RULES, 0, tmp_path / "c.pt")
+    payload = torch.load(tmp_path / "c.pt", weights_only=False)
+    payload["config"]["train"] = dict(payload["config"]["train"], steps=FAST.steps)
+    from alwork.checkpoint import save_checkpoint
+
+    save_checkpoint(tmp_path / "c.pt", payload)  # as if the 6-step run had been killed at step 3
+    resumed = train(samples, GRID, MODEL, FAST, RULES, 0, tmp_path / "c.pt")
+    assert resumed["step"] == 6
+    assert weights_hash(resumed["model_state"]) == weights_hash(full["model_state"])
+    assert load_checkpoint(tmp_path / "c.pt")["variant"] == "baseline"
+
+
+def test_checkpoint_with_another_config_is_refused(tmp_path):
+    samples = _samples(2)
+    train(samples, GRID, MODEL, FAST, RULES, 0, tmp_path / "a.pt")
+    with pytest.raises(AlworkError, match=r"different config \(first difference: model.dropout\)"):
+        train(samples, GRID, replace(MODEL, dropout=0.5), FAST, RULES, 0, tmp_path / "a.pt")
+
+
+def test_nan_loss_stops_naming_the_step_and_keeps_last_good_checkpoint(tmp_path, monkeypatch):
+    samples = _samples(2)
+    ckpt = tmp_path / "a.pt"
+    import alwork.model.detector as detector
+
+    real = detector.Detector.losses
+    calls = {"n": 0}
+
+    def poisoned(self, *args, **kwargs):
+        out = real(self, *args, **kwargs)
+        calls["n"] += 1
+        if calls["n"] == 5:  # step index 4, after the checkpoint at step 3
+            out["total"] = out["total"] * float("nan")
+        return out
+
+    monkeypatch.setattr(detector.Detector, "losses", poisoned)
+    with pytest.raises(TrainingDiverged, match="step 4"):
+        train(samples, GRID, MODEL, FAST, RULES, 0, ckpt)
+    kept = load_checkpoint(ckpt)
+    assert kept["step"] == 3 and all(np.isfinite(h["total"]) for h in kept["history"])
+
+
+def test_empty_labeled_set_is_refused(tmp_path):
+    with pytest.raises(AlworkError, match="empty"):
+        train([], GRID, MODEL, FAST, RULES, 0, tmp_path / "a.pt")
+
+
+def test_frames_without_vehicles_train_as_background(tmp_path):
+    s = _samples(2)
+    empty = [replace(x, boxes=x.boxes[:0], ignore=x.ignore[:0], num_points=x.num_points[:0]) for x in s]
+    out = train(empty, GRID, MODEL, replace(FAST, steps=2), RULES, 0, tmp_path / "a.pt")
+    assert all(np.isfinite(h["total"]) for h in out["history"])
