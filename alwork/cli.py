@@ -11,7 +11,9 @@ import sys
 import typer
 
 from alwork import __version__
+from alwork.commands import pool as pool_cmd
 from alwork.commands import sim as sim_cmd
+from alwork.commands import study as study_cmd
 from alwork.commands import train as train_cmd
 from alwork.errors import AlworkError
 
@@ -25,6 +27,14 @@ app = typer.Typer(
 app.command("sim")(sim_cmd.sim)
 app.command("train")(train_cmd.train)
 app.command("eval")(train_cmd.evaluate)
+app.command("init")(pool_cmd.init)
+app.command("round")(pool_cmd.round_)
+app.command("run")(pool_cmd.run)
+app.command("status")(pool_cmd.status)
+app.command("export")(pool_cmd.export)
+app.command("import-labels")(pool_cmd.import_labels)
+app.command("study")(study_cmd.study)
+app.command("report")(study_cmd.report)
 
 
 @app.callback()

@@ -160,3 +160,31 @@ def _fuse(
         boxes=det["boxes"], scores=det["scores"], det_corners=det["corners"], index=index,
         pooled=pooled,
     )
+
+
+def mc_over_samples(
+    model: Detector,
+    samples: Sequence,
+    n_samples: int,
+    seed: int,
+    batch_size: int = 4,
+    score_threshold: float | None = None,
+    progress=None,
+) -> list[McFrame]:
+    """:func:`mc_predict` over many :class:`alwork.samples.Sample` in fixed-size batches.
+
+    Each frame's masks derive from ``(seed, "mc", frame_id)``.
+    """
+    out: list[McFrame] = []
+    for start in range(0, len(samples), batch_size):
+        chunk = samples[start : start + batch_size]
+        bev = torch.from_numpy(np.stack([s.bev for s in chunk]))
+        out += mc_predict(model, bev, n_samples, seed, [s.frame_id for s in chunk], score_threshold)
+        if progress is not None:
+            progress(len(chunk))
+    return out
+
+
+def as_detections(frames: Sequence[McFrame]) -> list[dict[str, np.ndarray]]:
+    """The fused MC detections in the format of :func:`alwork.eval.run.predict`."""
+    return [{"boxes": f.boxes.numpy(), "scores": f.scores.numpy()} for f in frames]

@@ -60,3 +60,40 @@ def _plain_lines(total: int, description: str) -> Callable[..., None]:
                   file=sys.stderr, flush=True)
 
     return advance
+
+
+class StageProgress:
+    """One bar per stage of a long command (simulate, train, score, evaluate).
+
+    ``stages(name, total)`` returns an ``advance(n=1, info="")`` for a new bar. Use as a
+    context manager around the whole command.
+    """
+
+    def __init__(self) -> None:
+        self._live = sys.stderr.isatty()
+        self._prog: Progress | None = None
+
+    def __enter__(self) -> StageProgress:
+        if self._live:
+            self._prog = Progress(
+                TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
+                TimeElapsedColumn(), TimeRemainingColumn(), TextColumn("{task.fields[info]}"),
+                console=_console,
+            )
+            self._prog.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self._prog is not None:
+            self._prog.stop()
+
+    def __call__(self, stage: str, total: int) -> Callable[..., None]:
+        if self._prog is None:
+            return _plain_lines(total, stage)
+        task = self._prog.add_task(stage, total=total, info="")
+        prog = self._prog
+
+        def advance(n: int = 1, info: str = "") -> None:
+            prog.update(task, advance=n, info=info)
+
+        return advance

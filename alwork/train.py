@@ -35,6 +35,10 @@ class TrainConfig:
     lr: float = 1e-4
     weight_decay: float = 1e-4
     grad_clip: float = 10.0
+    # Step decay: after lr_drop_at x steps the rate is multiplied by lr_drop_factor, which
+    # tightens box regression at the end of a short CPU schedule.
+    lr_drop_at: float = 0.75
+    lr_drop_factor: float = 0.1
     flip_y: bool = True  # mirror y -> -y; only used on grids symmetric about y = 0
     checkpoint_every: int = 250
 
@@ -91,6 +95,11 @@ def make_batch(
         bevs.append(np.ascontiguousarray(bev))
         targets.append(torch.from_numpy(boxes))
     return torch.from_numpy(np.stack(bevs)), targets
+
+
+def learning_rate(cfg: TrainConfig, step: int) -> float:
+    """The step-decayed learning rate at ``step`` (a pure function of the step: resumable)."""
+    return cfg.lr * (cfg.lr_drop_factor if step >= cfg.lr_drop_at * cfg.steps else 1.0)
 
 
 def train(
@@ -150,6 +159,8 @@ def train(
         flips = numpy_rng(seed, "train", "flip", step).random(len(idx)) < 0.5
         flips &= can_flip
         bev, targets = make_batch(samples, idx, flips)
+        for group in optim.param_groups:
+            group["lr"] = learning_rate(train_cfg, step)
         losses = model(bev, targets, torch_generator(seed, "train", "step", step))
         total = losses["total"]
         if not torch.isfinite(total):

@@ -1,0 +1,5 @@
+"""``python -m alwork`` runs the CLI."""
+
+from alwork.cli import entry
+
+entry()

@@ -1,0 +1,189 @@
+"""``alwork init / round / run / status / export / import-labels``: acquisition rounds.
+
+The round is the one place where database, model and disk meet: this module builds the
+:class:`alwork.backend.DetectorBackend` from the experiment's stored config and hands it
+to the round engine of :mod:`alwork.pool`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+
+from alwork.errors import AlworkError
+
+DbOption = Annotated[
+    Optional[str],
+    typer.Option("--db", help="SQLAlchemy URL (default: $ALWORK_DB, else sqlite db/alwork.sqlite)."),
+]
+
+
+def _engine(db: str | None, create: bool = False):
+    from alwork.pool import open_db
+
+    return open_db(db, create=create)
+
+
+def _plan(settings, strategy: str | None, batch: int | None, boxes: int | None):
+    from alwork.pool import Budget, RoundPlan
+
+    if batch is not None and boxes is not None:
+        raise AlworkError("give either --batch (frames) or --boxes, not both")
+    al = settings.al
+    if boxes is not None:
+        budget = Budget("boxes", boxes)
+    elif batch is not None:
+        budget = Budget("frames", batch)
+    elif al.batch_boxes > 0:
+        budget = Budget("boxes", al.batch_boxes)
+    else:
+        budget = Budget("frames", al.batch_frames)
+    return RoundPlan(
+        strategy=strategy or al.strategy, budget=budget, label_source=al.label_source,
+        finetune=al.finetune, strategy_options=dict(al.strategy_options),
+    )
+
+
+def _summary(result) -> None:
+    r = result
+    head = f"{r.experiment} round {r.round_index} [{r.strategy}] {r.status}"
+    if r.resumed_from:
+        head += f" (resumed from {r.resumed_from})"
+    typer.echo(head)
+    for note in r.notes:
+        typer.echo(f"  note: {note}")
+    if r.budget is not None:
+        typer.echo(f"  budget {r.budget}; acquired {r.frames_acquired} frames / {r.boxes_acquired} boxes"
+                   + (f" from a pool of {r.pool_size}" if r.pool_size is not None else "")
+                   + (f", pool mean MI {r.pool_mi_mean:.4f}" if r.pool_mi_mean is not None else ""))
+    typer.echo(f"  labeled so far: {r.frames_labeled} frames, {r.boxes_labeled} boxes")
+    for split, metrics in sorted(r.metrics.items()):
+        shown = ", ".join(f"{k} {v:.3f}" for k, v in sorted(metrics.items()))
+        typer.echo(f"  {split}: {shown}")
+    if r.timings:
+        typer.echo("  time: " + ", ".join(f"{k} {v:.1f} s" for k, v in r.timings.items()))
+    if r.waiting_for:
+        typer.echo(f"  waiting for labels of {r.waiting_for} frames: alwork export / alwork import-labels")
+
+
+def _backend(engine, name: str, progress):
+    from alwork.backend import DetectorBackend
+    from alwork.experiment import experiment_settings, runs_dir
+
+    settings = experiment_settings(engine, name)
+    return settings, DetectorBackend(settings, runs_dir(name), progress=progress)
+
+
+def init(
+    name: Annotated[str, typer.Argument(help="Experiment name (unique in the database).")],
+    config: Annotated[Path, typer.Option(help="Experiment TOML, e.g. configs/highway_to_urban.toml.")],
+    seed: Annotated[Optional[int], typer.Option(help="Override the config's seed.")] = None,
+    db: DbOption = None,
+) -> None:
+    """Create an experiment: its data (simulated or KITTI), labeled set, pool and test
+    splits; then train and evaluate round 0 on the initial (highway) labeled set."""
+    from alwork.experiment import init_experiment
+    from alwork.pool import run_round
+    from alwork.progress import StageProgress
+    from alwork.settings import load_settings
+
+    settings = load_settings(config)
+    if seed is not None:
+        settings = replace(settings, seed=seed)
+    engine = _engine(db, create=True)
+    with StageProgress() as progress:
+        counts = init_experiment(engine, name, settings, progress)
+        typer.echo(f"{name}: " + ", ".join(f"{k} {v}" for k, v in sorted(counts.items())))
+        _, backend = _backend(engine, name, progress)
+        result = run_round(engine, name, backend, _plan(settings, None, None, None))
+    _summary(result)
+
+
+def round_(
+    name: Annotated[str, typer.Argument(help="Experiment name.")],
+    strategy: Annotated[Optional[str], typer.Option(help="random, entropy, mi, tv, aleatoric, mi_tv, softmax_entropy, coreset, mi_diverse.")] = None,
+    batch: Annotated[Optional[int], typer.Option(min=1, help="Frames to label this round.")] = None,
+    boxes: Annotated[Optional[int], typer.Option(min=1, help="Boxes to label this round (instead of --batch).")] = None,
+    db: DbOption = None,
+) -> None:
+    """Run exactly one round: MC-score the pool, store every heuristic, select within the
+    budget, label, retrain, evaluate every test split. An interrupted round is finished."""
+    from alwork.pool import run_round
+    from alwork.progress import StageProgress
+
+    engine = _engine(db)
+    with StageProgress() as progress:
+        settings, backend = _backend(engine, name, progress)
+        result = run_round(engine, name, backend, _plan(settings, strategy, batch, boxes))
+    _summary(result)
+
+
+def run(
+    name: Annotated[str, typer.Argument(help="Experiment name.")],
+    rounds: Annotated[int, typer.Option(min=1, help="Rounds to run.")] = 1,
+    strategy: Annotated[Optional[str], typer.Option(help="Acquisition strategy (default: the config's).")] = None,
+    batch: Annotated[Optional[int], typer.Option(min=1, help="Frames per round.")] = None,
+    boxes: Annotated[Optional[int], typer.Option(min=1, help="Boxes per round.")] = None,
+    db: DbOption = None,
+) -> None:
+    """Run several rounds in a row (stops early at a round waiting for human labels)."""
+    from alwork.pool import run_round
+    from alwork.progress import StageProgress
+
+    engine = _engine(db)
+    with StageProgress() as progress:
+        settings, backend = _backend(engine, name, progress)
+        plan = _plan(settings, strategy, batch, boxes)
+        for _ in range(rounds):
+            result = run_round(engine, name, backend, plan)
+            _summary(result)
+            if result.status != "done":
+                break
+
+
+def status(
+    name: Annotated[str, typer.Argument(help="Experiment name.")],
+    db: DbOption = None,
+) -> None:
+    """Table of rounds: labeled frames and boxes, F1 at IoU 0.5 / 0.7 and AP per test
+    split, mean MI of the pool."""
+    from alwork.pool import split_counts, status_table
+
+    engine = _engine(db)
+    table = status_table(engine, name)
+    counts = split_counts(engine, name)
+    typer.echo(counts.to_string(index=False))
+    typer.echo("")
+    typer.echo(table.to_string(index=False, float_format=lambda v: f"{v:.3f}") if len(table) else "no rounds yet")
+
+
+def export(
+    name: Annotated[str, typer.Argument(help="Experiment name.")],
+    round_index: Annotated[Optional[int], typer.Option("--round", help="Round (default: the latest with queries).")] = None,
+    out: Annotated[Optional[Path], typer.Option(help="CSV to write (default: stdout).")] = None,
+    db: DbOption = None,
+) -> None:
+    """The round's queries (frames to label) as CSV with frame paths, for human labeling."""
+    from alwork.pool import export_queries
+
+    table = export_queries(_engine(db), name, round_index, out)
+    if out is None:
+        typer.echo(table.to_csv(index=False), nl=False)
+    else:
+        typer.echo(f"wrote {len(table)} queries to {out}")
+
+
+def import_labels(
+    name: Annotated[str, typer.Argument(help="Experiment name.")],
+    label_dir: Annotated[Path, typer.Argument(help="Folder of KITTI label files for the exported frames.")],
+    db: DbOption = None,
+) -> None:
+    """Import people's KITTI labels for the exported frames; the waiting round can then
+    be finished with alwork round."""
+    from alwork.pool import import_labels as run_import
+
+    result = run_import(_engine(db), name, label_dir)
+    typer.echo(str(result))

@@ -1,0 +1,106 @@
+"""MC-dropout cost: head-only sampling versus one deterministic pass and versus naive MC.
+
+    python scripts/bench_mc.py [--checkpoint runs/x.pt] [--frames 4] [--repeats 3] [--skip-paper]
+
+Prints, for the default CPU configuration and for the paper grid (1000 x 600, widths
+64-512), ms per frame of: one deterministic pass, head-only MC at N = 10, 20, 40, and naive
+MC at N = 40 (N complete forward passes); the ratios MC40 / deterministic and naive /
+head-only; and the proposals the head sees. With ``--profile`` it also prints where the
+head-only MC time goes. Weights are untrained unless a checkpoint is given (the cost does
+not depend on the weights, only on the number of proposals, which is fixed by top-k).
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+import torch
+
+from alwork.bev import BevGrid, encode_bev
+from alwork.mc import mc_predict
+from alwork.model import ModelConfig
+from alwork.sim import LidarConfig, domain_config, simulate_frame
+from alwork.train import build_detector, load_detector
+
+
+def best_ms(fn, repeats: int) -> float:
+    """Best of ``repeats`` wall times in ms: the run least disturbed by other load."""
+    fn()  # warm-up
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        best = min(best, time.perf_counter() - t0)
+    return best * 1e3
+
+
+@torch.no_grad()
+def naive_mc(model, bev: torch.Tensor, n: int, g: torch.Generator) -> None:
+    """N complete passes: backbone, RPN, ROI features and head, every time."""
+    for _ in range(n):
+        f = model.features(bev)
+        masks = model.head.draw_masks(tuple(f.h1.shape), g, f.h1.device)
+        model.head(f.h1, masks=masks)
+
+
+def bench(name: str, model, grid: BevGrid, frames: int, repeats: int, profile: bool) -> dict:
+    model.eval()
+    cfg = domain_config("highway", {})
+    bev = torch.from_numpy(np.stack([
+        encode_bev(simulate_frame(cfg, LidarConfig(), 0, i).points, grid) for i in range(frames)
+    ]))
+    one = bev[:1]
+    with torch.no_grad():
+        proposals = model.features(one).counts[0]
+    row = {"config": name, "proposals": proposals}
+    with torch.no_grad():
+        row["det"] = best_ms(lambda: model(one), repeats)
+    for n in (10, 20, 40):
+        row[f"mc{n}"] = best_ms(lambda: mc_predict(model, one, n, seed=0), repeats)
+    g = torch.Generator().manual_seed(0)
+    row["naive40"] = best_ms(lambda: naive_mc(model, one, 40, g), max(1, repeats // 2))
+    row["mc40/det"] = row["mc40"] / row["det"]
+    row["naive40/mc40"] = row["naive40"] / row["mc40"]
+    if profile:
+        from torch.profiler import ProfilerActivity, profile as prof
+
+        with prof(activities=[ProfilerActivity.CPU]) as p:
+            mc_predict(model, one, 40, seed=0)
+        print(f"\n{name}: where head-only MC40 spends its time")
+        print(p.key_averages().table(sort_by="self_cpu_time_total", row_limit=12))
+    return row
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--checkpoint", default=None, help="default-config checkpoint (else untrained)")
+    ap.add_argument("--frames", type=int, default=2)
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--skip-paper", action="store_true")
+    ap.add_argument("--profile", action="store_true")
+    args = ap.parse_args()
+    rows = []
+    if args.checkpoint:
+        model, _ = load_detector(args.checkpoint)
+        grid = model.grid
+    else:
+        grid = BevGrid()
+        model = build_detector(ModelConfig(variant="epistemic"), grid, seed=0)
+    rows.append(bench(f"default {grid.height}x{grid.width} x{model.config.width_multiplier}",
+                      model, grid, args.frames, args.repeats, args.profile))
+    if not args.skip_paper:
+        paper = BevGrid(x_range=(0.0, 100.0), y_range=(-30.0, 30.0), resolution=0.1)
+        pmodel = build_detector(ModelConfig(variant="epistemic", width_multiplier=1.0), paper, seed=0)
+        rows.append(bench("paper 1000x600 x1.0", pmodel, paper, 1, 1, args.profile))
+    cols = ["config", "proposals", "det", "mc10", "mc20", "mc40", "naive40", "mc40/det", "naive40/mc40"]
+    print(f"\ntorch {torch.__version__}, {torch.get_num_threads()} threads; ms per frame (best of repeats)\n")
+    print("| " + " | ".join(cols) + " |")
+    print("|" + "---|" * len(cols))
+    for r in rows:
+        print("| " + " | ".join(f"{r[c]:.1f}" if isinstance(r[c], float) else str(r[c]) for c in cols) + " |")
+
+
+if __name__ == "__main__":
+    main()
