@@ -27,24 +27,27 @@ def _engine(db: str | None, create: bool = False):
     return open_db(db, create=create)
 
 
-def _plan(settings, strategy: str | None, batch: int | None, boxes: int | None):
+def _defaults(settings):
+    """The config's round plan: fills what the command line leaves open, for new rounds
+    only (an interrupted round is always finished as it was started)."""
+    from alwork.pool import Budget, RoundPlan
+
+    al = settings.al
+    budget = Budget("boxes", al.batch_boxes) if al.batch_boxes > 0 else Budget("frames", al.batch_frames)
+    return RoundPlan(
+        strategy=al.strategy, budget=budget, label_source=al.label_source,
+        finetune=al.finetune, strategy_options=dict(al.strategy_options),
+    )
+
+
+def _plan(strategy: str | None, batch: int | None, boxes: int | None):
+    """Only what the user typed."""
     from alwork.pool import Budget, RoundPlan
 
     if batch is not None and boxes is not None:
         raise AlworkError("give either --batch (frames) or --boxes, not both")
-    al = settings.al
-    if boxes is not None:
-        budget = Budget("boxes", boxes)
-    elif batch is not None:
-        budget = Budget("frames", batch)
-    elif al.batch_boxes > 0:
-        budget = Budget("boxes", al.batch_boxes)
-    else:
-        budget = Budget("frames", al.batch_frames)
-    return RoundPlan(
-        strategy=strategy or al.strategy, budget=budget, label_source=al.label_source,
-        finetune=al.finetune, strategy_options=dict(al.strategy_options),
-    )
+    budget = Budget("boxes", boxes) if boxes is not None else Budget("frames", batch) if batch is not None else None
+    return RoundPlan(strategy=strategy, budget=budget)
 
 
 def _summary(result) -> None:
@@ -98,7 +101,7 @@ def init(
         counts = init_experiment(engine, name, settings, progress)
         typer.echo(f"{name}: " + ", ".join(f"{k} {v}" for k, v in sorted(counts.items())))
         _, backend = _backend(engine, name, progress)
-        result = run_round(engine, name, backend, _plan(settings, None, None, None))
+        result = run_round(engine, name, backend, _plan(None, None, None), defaults=_defaults(settings))
     _summary(result)
 
 
@@ -117,7 +120,7 @@ def round_(
     engine = _engine(db)
     with StageProgress() as progress:
         settings, backend = _backend(engine, name, progress)
-        result = run_round(engine, name, backend, _plan(settings, strategy, batch, boxes))
+        result = run_round(engine, name, backend, _plan(strategy, batch, boxes), defaults=_defaults(settings))
     _summary(result)
 
 
@@ -136,9 +139,9 @@ def run(
     engine = _engine(db)
     with StageProgress() as progress:
         settings, backend = _backend(engine, name, progress)
-        plan = _plan(settings, strategy, batch, boxes)
+        plan, defaults = _plan(strategy, batch, boxes), _defaults(settings)
         for _ in range(rounds):
-            result = run_round(engine, name, backend, plan)
+            result = run_round(engine, name, backend, plan, defaults=defaults)
             _summary(result)
             if result.status != "done":
                 break

@@ -1,0 +1,120 @@
+"""The detector side of a round: train, MC-score and evaluate frames named by the pool.
+
+:class:`DetectorBackend` implements :class:`alwork.pool.Backend` with the real model. A
+frame's ``path`` is the KITTI split folder that holds it and its ``key`` ends in the frame
+id (``"pool_urban/000012"``). Encoded frames are cached in memory for the life of the
+backend, since a study scores the same pool every round.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import torch
+
+from alwork.dataset import KittiDataset
+from alwork.eval.run import evaluate_detections, headline, predict
+from alwork.mc import as_detections, mc_over_samples
+from alwork.pool.store import FrameRef
+from alwork.samples import Sample, load_sample
+from alwork.scoring import frame_scores
+from alwork.seeding import derive_seed
+from alwork.settings import Settings
+from alwork.train import load_detector, train
+
+
+def frame_id_of(ref: FrameRef) -> str:
+    """The data-set frame id inside a pool key (``"pool_urban/000012"`` -> ``"000012"``)."""
+    return ref.key.rsplit("/", 1)[-1]
+
+
+class DetectorBackend:
+    """Train / score / evaluate with the detector of ``settings``; checkpoints under ``run_dir``."""
+
+    def __init__(self, settings: Settings, run_dir: Path, progress=None) -> None:
+        self.settings = settings
+        self.run_dir = Path(run_dir)
+        self.progress = progress  # progress(stage, total) -> advance callable, or None
+        self._datasets: dict[str, KittiDataset] = {}
+        self._samples: dict[tuple[str, str], Sample] = {}
+        self._model: tuple[str, object] | None = None
+
+    # ---- frames ---------------------------------------------------------------------
+
+    def samples(self, frames: list[FrameRef]) -> list[Sample]:
+        """Encoded frames in the order given (cached)."""
+        s = self.settings
+        out = []
+        for ref in frames:
+            k = (ref.path, frame_id_of(ref))
+            if k not in self._samples:
+                ds = self._datasets.get(ref.path)
+                if ds is None:
+                    ds = self._datasets[ref.path] = KittiDataset(ref.path, require_labels=False)
+                self._samples[k] = load_sample(ds, k[1], s.grid, s.labels)
+            out.append(self._samples[k])
+        return out
+
+    def _detector(self, checkpoint: Path):
+        key = str(Path(checkpoint).resolve())
+        if self._model is None or self._model[0] != key:
+            model, _ = load_detector(Path(checkpoint))
+            self._model = (key, model)
+        return self._model[1]
+
+    def _advance(self, stage: str, total: int):
+        if self.progress is None:
+            return None
+        return self.progress(stage, total)
+
+    # ---- the Backend protocol -------------------------------------------------------
+
+    def train(self, labeled: list[FrameRef], init_checkpoint: Path | None, round_index: int) -> Path:
+        """Round 0 trains from scratch for ``train.steps``; later rounds fine-tune from
+        ``init_checkpoint`` for ``al.finetune_steps`` (or retrain from scratch when None)."""
+        s = self.settings
+        ckpt = self.run_dir / f"round_{round_index:03d}.pt"
+        cfg = s.train
+        if init_checkpoint is not None:
+            cfg = replace(cfg, steps=s.al.finetune_steps, lr=s.al.finetune_lr)
+        samples = self.samples(labeled)
+        seed = derive_seed(s.seed, "round", round_index)
+        train(samples, s.grid, s.model, cfg, s.labels, seed, ckpt, init_from=init_checkpoint,
+              progress=self._advance("train", cfg.steps))
+        return ckpt
+
+    def score(self, checkpoint: Path, frames: list[FrameRef]) -> pd.DataFrame:
+        """MC-dropout scores of every heuristic per frame, plus pooled backbone features."""
+        s = self.settings.scoring
+        model = self._detector(checkpoint)
+        samples = self.samples(frames)
+        mc = mc_over_samples(model, samples, s.mc_samples, self.settings.seed, s.batch_size,
+                             progress=self._advance("score", len(samples)))
+        rows = []
+        for ref, f in zip(frames, mc):
+            row = frame_scores(f, s)
+            row["frame_id"] = ref.id
+            row["feature"] = f.pooled.numpy().astype(np.float32)
+            rows.append(row)
+        return pd.DataFrame(rows)
+
+    def evaluate(self, checkpoint: Path, split: str, frames: list[FrameRef]) -> dict[str, float]:
+        """Headline metrics on a test split; epistemic variants use fused MC detections."""
+        model = self._detector(checkpoint)
+        samples = self.samples(frames)
+        adv = self._advance(f"eval {split}", len(samples))
+        if model.config.epistemic:
+            mc = mc_over_samples(model, samples, self.settings.scoring.mc_samples, self.settings.seed,
+                                 self.settings.scoring.batch_size, score_threshold=0.05, progress=adv)
+            dets = as_detections(mc)
+        else:
+            dets = predict(model, samples, score_floor=0.05, progress=adv)
+        table = evaluate_detections(samples, dets, model.config.score_threshold)
+        m = headline(table)
+        return {"f1@0.5": m["f1_3d_0.5"], "f1@0.7": m["f1_3d_0.7"], "ap": m["ap_3d_0.5"], "ap@0.7": m["ap_3d_0.7"],
+                "f1_bev@0.5": m["f1_bev_0.5"], "ap_bev@0.7": m["ap_bev_0.7"]}
+
+

@@ -1,0 +1,61 @@
+"""The pool database and the acquisition round engine.
+
+- ``db``: open the database (``open_db``), URL resolution, SQLite settings, schema checks.
+- ``schema``: the tables.
+- ``store``: experiments and frames (``create_experiment``, ``add_frames``, ``FrameRef``).
+- ``lock``: the experiment lock with its stale-lock rule.
+- ``strategies``: pure selection functions and their registry.
+- ``selection``: the SQL side of selection (indexed top-k, loading candidates).
+- ``backend``: the ``Backend`` protocol the detector implements, and its output checks.
+- ``acquire``: labeling frames (acquisitions + split change in one transaction).
+- ``rounds``: the round state machine (``run_round``).
+- ``crash``: ``ALWORK_CRASH_AT`` kill points for crash tests.
+- ``labels``: export queries / import KITTI labels from people.
+- ``report``: the ``alwork status`` table.
+
+The package never imports the model: everything model-side goes through ``Backend``.
+"""
+
+from alwork.pool.backend import Backend
+from alwork.pool.db import open_db, resolve_url, transaction
+from alwork.pool.labels import ImportResult, count_kitti_boxes, export_queries, import_labels
+from alwork.pool.lock import ExperimentLock, acquire_lock
+from alwork.pool.report import STATUS_METRICS, status_table
+from alwork.pool.rounds import RoundPlan, RoundResult, run_round, run_rounds, verify_checkpoint
+from alwork.pool.schema import ROUND_STATUSES, SCHEMA_VERSION, SCORE_COLUMNS
+from alwork.pool.store import FrameRef, add_frames, create_experiment, get_experiment, split_counts
+from alwork.pool.strategies import STRATEGIES, Budget, Candidates, Selection, get_strategy, select
+
+__all__ = [
+    "Backend",
+    "Budget",
+    "Candidates",
+    "ExperimentLock",
+    "FrameRef",
+    "ImportResult",
+    "ROUND_STATUSES",
+    "RoundPlan",
+    "RoundResult",
+    "SCHEMA_VERSION",
+    "SCORE_COLUMNS",
+    "STATUS_METRICS",
+    "STRATEGIES",
+    "Selection",
+    "acquire_lock",
+    "add_frames",
+    "count_kitti_boxes",
+    "create_experiment",
+    "export_queries",
+    "get_experiment",
+    "get_strategy",
+    "import_labels",
+    "open_db",
+    "resolve_url",
+    "run_round",
+    "run_rounds",
+    "select",
+    "split_counts",
+    "status_table",
+    "transaction",
+    "verify_checkpoint",
+]

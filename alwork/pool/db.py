@@ -1,0 +1,279 @@
+"""Opening the pool database: URL resolution, SQLite settings, schema checks.
+
+Where the database is, first match wins: an explicit URL (``--db``), the ``ALWORK_DB``
+environment variable, then ``sqlite:///db/alwork.sqlite`` relative to the working
+directory. Any SQLAlchemy URL works; the queries in this package avoid SQLite-only SQL.
+
+On SQLite every connection turns foreign keys on and waits for a busy database instead
+of failing; the file is switched to WAL once it is known to be alwork's, so readers
+(``alwork status``) never block the round that writes. Transactions start with ``BEGIN
+IMMEDIATE``: a transaction that reads and then writes takes the write lock up front, so
+two processes (or the lock's heartbeat thread) never fail each other mid-transaction.
+
+Everything that can be refused is refused before anything is written: a file that is not
+SQLite, a SQLite file with someone else's tables, a read-only file, a database written by
+a newer alwork.
+"""
+
+from __future__ import annotations
+
+import os
+import stat
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+from sqlalchemy import Engine, create_engine, event, inspect, select
+from sqlalchemy.engine import URL, make_url
+from sqlalchemy.exc import ArgumentError, DBAPIError, OperationalError
+from sqlalchemy.orm import Session
+from sqlalchemy.pool import StaticPool
+
+from alwork import __version__
+from alwork.errors import AlworkError
+from alwork.pool.schema import ALL_TABLES, SCHEMA_VERSION, Base, SchemaInfo, utcnow
+
+ENV_VAR = "ALWORK_DB"
+DEFAULT_PATH = Path("db") / "alwork.sqlite"
+SQLITE_MAGIC = b"SQLite format 3\x00"
+BUSY_TIMEOUT_MS = 30_000
+READ_ONLY_OPTION = "alwork_read_only"
+
+
+def resolve_url(url: str | None = None) -> str:
+    """The database URL: ``url``, else ``$ALWORK_DB``, else the default SQLite file.
+
+    The default is made absolute against the current working directory, so a process
+    that changes directory later keeps using the same file.
+    """
+    if url:
+        return url
+    env = os.environ.get(ENV_VAR)
+    if env:
+        return env
+    return f"sqlite:///{(Path.cwd() / DEFAULT_PATH).as_posix()}"
+
+
+def _parse(url: str) -> URL:
+    try:
+        return make_url(url)
+    except ArgumentError:
+        raise AlworkError(f"{url!r} is not a database URL (e.g. sqlite:///db/alwork.sqlite)") from None
+
+
+def is_memory_sqlite(engine: Engine) -> bool:
+    """An in-memory SQLite database: one shared connection, no other process can see it."""
+    return engine.dialect.name == "sqlite" and sqlite_file(engine.url) is None
+
+
+def sqlite_file(url: URL) -> Path | None:
+    """The file of a file-backed SQLite URL, None for other databases and ``:memory:``."""
+    if url.get_backend_name() != "sqlite":
+        return None
+    database = url.database or ""
+    if database in ("", ":memory:") or database.startswith("file::memory:"):
+        return None
+    if database.startswith("file:"):
+        database = database[len("file:"):].split("?", 1)[0]
+    return Path(database).expanduser().absolute()
+
+
+def _where(url: URL) -> str:
+    path = sqlite_file(url)
+    return str(path) if path is not None else url.render_as_string(hide_password=True)
+
+
+def _is_read_only(path: Path) -> bool:
+    # root passes os.access on a chmod 444 file; a file without any write bit is meant
+    # to be read-only, so honour the mode bits as well.
+    mode = path.stat().st_mode
+    no_write_bits = not mode & (stat.S_IWUSR | stat.S_IWGRP | stat.S_IWOTH)
+    return no_write_bits or not os.access(path, os.W_OK)
+
+
+def _check_sqlite_file(path: Path, create: bool) -> None:
+    """Refuse, before connecting, a path SQLite would fail on or silently create."""
+    if path.is_dir():
+        raise AlworkError(f"{path} is a directory, not an alwork database file")
+    if not path.exists():
+        if not create:
+            raise AlworkError(
+                f"no alwork database at {path} (run `alwork init` first, or point --db / "
+                f"{ENV_VAR} at one)"
+            )
+        parent = path.parent
+        parent.mkdir(parents=True, exist_ok=True)
+        if not os.access(parent, os.W_OK):
+            raise AlworkError(f"cannot create {path}: directory {parent} is read-only")
+        return
+    with path.open("rb") as fh:
+        head = fh.read(len(SQLITE_MAGIC))
+    if head and head != SQLITE_MAGIC:
+        raise AlworkError(f"{path} is not an alwork database (not an SQLite file)")
+    if _is_read_only(path):
+        raise AlworkError(
+            f"database file {path} is read-only; alwork writes to its database "
+            "(make it writable or copy it)"
+        )
+    # WAL keeps -wal and -shm files beside the database.
+    if not os.access(path.parent, os.W_OK):
+        raise AlworkError(
+            f"database directory {path.parent} is read-only; SQLite needs to create its "
+            "journal there"
+        )
+
+
+def _install_sqlite_hooks(engine: Engine) -> None:
+    @event.listens_for(engine, "connect")
+    def _on_connect(dbapi_connection, _record) -> None:  # type: ignore[no-untyped-def]
+        # Take transaction control from the sqlite3 module (it would BEGIN lazily, only
+        # before the first write) so that BEGIN IMMEDIATE below applies.
+        dbapi_connection.isolation_level = None
+        cur = dbapi_connection.cursor()
+        cur.execute("PRAGMA foreign_keys = ON")
+        cur.execute(f"PRAGMA busy_timeout = {BUSY_TIMEOUT_MS}")
+        cur.close()
+
+    @event.listens_for(engine, "begin")
+    def _on_begin(conn) -> None:  # type: ignore[no-untyped-def]
+        # Readers (status, export) take no write lock: in WAL they see a snapshot and
+        # never wait for, or hold up, a round that is writing.
+        read_only = conn.get_execution_options().get(READ_ONLY_OPTION, False)
+        conn.exec_driver_sql("BEGIN" if read_only else "BEGIN IMMEDIATE")
+
+
+def make_engine(url: str) -> Engine:
+    """An engine for ``url`` with the SQLite hooks; does not check the schema."""
+    parsed = _parse(url)
+    if parsed.get_backend_name() == "sqlite":
+        kwargs = {}
+        if sqlite_file(parsed) is None:
+            # One shared connection, or every checkout would see a new empty database.
+            kwargs = {"poolclass": StaticPool, "connect_args": {"check_same_thread": False}}
+        engine = create_engine(parsed, **kwargs)
+        _install_sqlite_hooks(engine)
+        return engine
+    return create_engine(parsed, pool_pre_ping=True)
+
+
+def _check_schema(engine: Engine, where: str, create: bool) -> None:
+    try:
+        with engine.connect() as conn:
+            names = set(inspect(conn).get_table_names())
+            if SchemaInfo.__tablename__ not in names:
+                if names:
+                    shown = ", ".join(sorted(names)[:5]) + (", ..." if len(names) > 5 else "")
+                    raise AlworkError(
+                        f"{where} is not an alwork database (it has tables {shown} but no "
+                        f"{SchemaInfo.__tablename__} table)"
+                    )
+                if not create:
+                    raise AlworkError(
+                        f"{where} is not an alwork database (it is empty; run `alwork init` "
+                        "to create one)"
+                    )
+                version = None
+            else:
+                version = conn.execute(select(SchemaInfo.version)).scalars().first()
+    except DBAPIError as exc:
+        reason = str(exc.orig).splitlines()[0] if exc.orig else str(exc)
+        raise AlworkError(f"{where} cannot be opened as an alwork database: {reason}") from None
+
+    if version is None and SchemaInfo.__tablename__ in names:
+        raise AlworkError(f"{where} is damaged: its {SchemaInfo.__tablename__} table is empty")
+    if version is not None:
+        if version > SCHEMA_VERSION:
+            raise AlworkError(
+                f"database was written by a newer alwork (schema {version} > {SCHEMA_VERSION}); "
+                "upgrade alwork to open it"
+            )
+        if version < SCHEMA_VERSION:
+            # No migrations exist yet: schema 1 is the first.
+            raise AlworkError(
+                f"{where} has schema {version}, older than {SCHEMA_VERSION}, and no migration "
+                "exists for it"
+            )
+        missing = sorted({t.name for t in ALL_TABLES} - names)
+        if missing:
+            raise AlworkError(f"{where} is damaged: tables {', '.join(missing)} are missing")
+        return
+
+    with engine.begin() as conn:
+        Base.metadata.create_all(conn)
+        conn.execute(
+            SchemaInfo.__table__.insert().values(
+                id=1, version=SCHEMA_VERSION, alwork_version=__version__, created=utcnow()
+            )
+        )
+
+
+def _ensure_wal(engine: Engine) -> None:
+    # journal_mode cannot change inside a transaction, so use a driver-level connection.
+    with engine.connect() as conn:
+        raw = conn.connection.dbapi_connection
+        cur = raw.cursor()
+        mode = cur.execute("PRAGMA journal_mode").fetchone()[0]
+        if str(mode).lower() != "wal":
+            cur.execute("PRAGMA journal_mode = WAL")
+        cur.close()
+
+
+def open_db(url: str | None = None, *, create: bool = False) -> Engine:
+    """Open (and with ``create``, make) the alwork database at ``url``.
+
+    Args:
+        url: a SQLAlchemy URL; None resolves through :func:`resolve_url`.
+        create: create the file and the schema when the database does not exist or is
+            empty (``alwork init``); otherwise a missing database is an error.
+
+    Returns:
+        An engine whose database holds alwork's current schema.
+
+    Raises:
+        AlworkError: not an alwork database, not SQLite, read-only, from a newer alwork;
+            nothing is written in any of these cases.
+    """
+    parsed = _parse(resolve_url(url))
+    path = sqlite_file(parsed)
+    if path is not None:
+        _check_sqlite_file(path, create)
+    engine = make_engine(parsed.render_as_string(hide_password=False))
+    try:
+        _check_schema(engine, _where(parsed), create)
+        if path is not None:
+            _ensure_wal(engine)
+    except BaseException:
+        engine.dispose()
+        raise
+    return engine
+
+
+def _operational_error(exc: OperationalError) -> AlworkError | None:
+    text = str(exc.orig).lower() if exc.orig is not None else str(exc).lower()
+    if "locked" in text or "busy" in text:
+        return AlworkError(
+            f"the database stayed locked by another process for {BUSY_TIMEOUT_MS // 1000} s; "
+            "try again when it is done"
+        )
+    if "readonly" in text or "read-only" in text:
+        return AlworkError("the database is read-only; alwork needs to write to it")
+    return None
+
+
+@contextmanager
+def transaction(engine: Engine, *, read_only: bool = False) -> Iterator[Session]:
+    """One short transaction: commits on success, rolls back on any exception.
+
+    ``read_only`` starts a plain snapshot transaction on SQLite instead of taking the write
+    lock up front (for queries that only read). A database that stays locked, or turns
+    out read-only, becomes a one-line :class:`AlworkError`.
+    """
+    bind = engine.execution_options(**{READ_ONLY_OPTION: True}) if read_only else engine
+    try:
+        with Session(bind, expire_on_commit=False) as session, session.begin():
+            yield session
+    except OperationalError as exc:
+        mapped = _operational_error(exc)
+        if mapped is None:
+            raise
+        raise mapped from None

@@ -1,0 +1,172 @@
+"""Experiments and their frames: creating them, bulk-adding frames, reading them back."""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Mapping, Sequence
+from typing import Any, NamedTuple
+
+import pandas as pd
+from sqlalchemy import Engine, func, insert, select
+from sqlalchemy.exc import IntegrityError
+from sqlalchemy.orm import Session
+
+from alwork.errors import AlworkError
+from alwork.pool.db import transaction
+from alwork.pool.schema import TRAIN_SPLITS, Experiment, Frame, Round, is_test_split, utcnow
+
+FRAME_FIELDS = ("key", "path", "source", "domain", "split", "n_boxes", "label_path")
+
+
+class FrameRef(NamedTuple):
+    """What a backend needs to know about a frame (read from the ``frames`` table).
+
+    A named tuple rather than a dataclass: a pool of a million frames is built from rows
+    in well under a second.
+    """
+
+    id: int
+    key: str
+    path: str
+    source: str
+    domain: str
+    split: str
+    n_boxes: int | None
+    label_path: str | None
+
+    @classmethod
+    def from_row(cls, row: Any) -> FrameRef:
+        """From a row of :data:`FRAME_REF_COLUMNS` (or anything with those attributes)."""
+        return cls(row.id, row.key, row.path, row.source, row.domain, row.split, row.n_boxes, row.label_path)
+
+
+def check_split(split: str) -> str:
+    if split in TRAIN_SPLITS or is_test_split(split):
+        return split
+    raise AlworkError(f"split {split!r} is not 'labeled', 'pool' or a test split ('test_<name>')")
+
+
+def create_experiment(engine: Engine, name: str, seed: int, config: Mapping[str, Any]) -> int:
+    """Insert a new experiment; returns its id. A taken name is an error."""
+    if not name or len(name) > 200:
+        raise AlworkError(f"experiment name must be 1 to 200 characters, got {name!r}")
+    try:
+        with transaction(engine) as s:
+            exp = Experiment(name=name, seed=int(seed), config=dict(config), created=utcnow())
+            s.add(exp)
+            s.flush()
+            return exp.id
+    except IntegrityError:
+        raise AlworkError(f"experiment {name!r} already exists") from None
+
+
+def get_experiment(session: Session, name: str) -> Experiment:
+    """The experiment called ``name``; an unknown name lists the known ones."""
+    exp = session.execute(select(Experiment).where(Experiment.name == name)).scalar_one_or_none()
+    if exp is None:
+        known = session.execute(select(Experiment.name).order_by(Experiment.name)).scalars().all()
+        listing = ", ".join(known) if known else "none yet; run `alwork init`"
+        raise AlworkError(f"unknown experiment {name!r} (known: {listing})")
+    return exp
+
+
+def add_frames(
+    engine: Engine,
+    experiment: str,
+    frames: pd.DataFrame | Iterable[Mapping[str, Any]],
+    chunk_size: int = 20_000,
+) -> int:
+    """Bulk-insert frames (Core executemany); returns how many were added.
+
+    Each frame is a mapping (or DataFrame row) with ``key``, ``path``, ``source``,
+    ``domain``, ``split`` and optionally ``n_boxes`` and ``label_path``. Frames in split
+    'labeled' form the initial labeled set and may only be added before round 0; pool and
+    test frames may be added at any time. All frames are added in one transaction, or none.
+    """
+    rows = frames.to_dict("records") if isinstance(frames, pd.DataFrame) else list(frames)
+    with transaction(engine) as s:
+        exp = get_experiment(s, experiment)
+        has_rounds = s.execute(
+            select(func.count()).select_from(Round).where(Round.experiment_id == exp.id)
+        ).scalar_one()
+        batch: list[dict[str, Any]] = []
+        keys: set[str] = set()
+        for i, row in enumerate(rows):
+            unknown = sorted(set(row) - set(FRAME_FIELDS))
+            if unknown:
+                raise AlworkError(f"frame {i}: unknown field {unknown[0]!r} (known: {', '.join(FRAME_FIELDS)})")
+            missing = [k for k in ("key", "path", "source", "domain", "split") if row.get(k) is None]
+            if missing:
+                raise AlworkError(f"frame {i}: missing field {missing[0]!r}")
+            split = check_split(str(row["split"]))
+            key = str(row["key"])
+            if key in keys:
+                raise AlworkError(f"frame key {key!r} appears twice")
+            keys.add(key)
+            if split == "labeled" and has_rounds:
+                raise AlworkError(
+                    f"frame {key!r}: labeled frames can only be added before round 0 "
+                    "(later frames join the pool and are labeled by rounds)"
+                )
+            n_boxes = row.get("n_boxes")
+            if n_boxes is not None and pd.isna(n_boxes):
+                n_boxes = None
+            if n_boxes is not None and int(n_boxes) < 0:
+                raise AlworkError(f"frame {key!r}: n_boxes must be >= 0, got {n_boxes}")
+            label_path = row.get("label_path")
+            batch.append(
+                {
+                    "experiment_id": exp.id,
+                    "key": key,
+                    "path": str(row["path"]),
+                    "label_path": None if label_path is None or pd.isna(label_path) else str(label_path),
+                    "source": str(row["source"]),
+                    "domain": str(row["domain"]),
+                    "split": split,
+                    "n_boxes": None if n_boxes is None else int(n_boxes),
+                    "labeled_round": 0 if split == "labeled" else None,
+                }
+            )
+        try:
+            for start in range(0, len(batch), chunk_size):
+                s.execute(insert(Frame.__table__), batch[start : start + chunk_size])
+        except IntegrityError:
+            raise AlworkError(
+                f"experiment {experiment!r} already has a frame with one of these keys"
+            ) from None
+    return len(batch)
+
+
+# Plain columns, not ORM entities: building a million Frame objects would cost seconds.
+FRAME_REF_COLUMNS = (
+    Frame.id, Frame.key, Frame.path, Frame.source, Frame.domain, Frame.split, Frame.n_boxes,
+    Frame.label_path,
+)
+
+
+def frame_refs(session: Session, experiment_id: int, split: str, ids: Sequence[int] | None = None) -> list[FrameRef]:
+    """Frames of one split, ordered by id (optionally only ``ids``)."""
+    q = select(*FRAME_REF_COLUMNS).where(Frame.experiment_id == experiment_id, Frame.split == split)
+    if ids is not None:
+        q = q.where(Frame.id.in_(list(ids)))
+    return [FrameRef.from_row(f) for f in session.execute(q.order_by(Frame.id))]
+
+
+def eval_splits(session: Session, experiment_id: int) -> list[str]:
+    """The experiment's test splits, sorted ('test_highway', 'test_urban', ...)."""
+    splits = session.execute(
+        select(Frame.split).where(Frame.experiment_id == experiment_id).distinct()
+    ).scalars()
+    return sorted(s for s in splits if is_test_split(s))
+
+
+def split_counts(engine: Engine, experiment: str) -> pd.DataFrame:
+    """Frames and known boxes per split: columns ``split, frames, boxes``."""
+    with transaction(engine, read_only=True) as s:
+        exp = get_experiment(s, experiment)
+        rows = s.execute(
+            select(Frame.split, func.count(), func.coalesce(func.sum(Frame.n_boxes), 0))
+            .where(Frame.experiment_id == exp.id)
+            .group_by(Frame.split)
+            .order_by(Frame.split)
+        ).all()
+    return pd.DataFrame(rows, columns=["split", "frames", "boxes"])

@@ -1,0 +1,229 @@
+"""``alwork study``: strategies x seeds x rounds, each (strategy, seed) its own experiment.
+
+A study config is an experiment config plus a ``[study]`` section. Every run is an
+experiment named ``<study>-<strategy>-s<seed>`` in the database; a full-pool reference
+``<study>-full-s<seed>`` labels the whole pool in one round, giving the curves a ceiling.
+Runs of one seed share their simulated data and their round-0 model (same frames, same
+training seed), so the initial highway detector is trained once per seed. The study is
+resumable: a finished run is skipped, an interrupted one resumes where its database
+says it stopped; ``workers`` > 1 runs experiments in parallel processes, one torch
+thread each.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+from alwork.config import from_dict, load_toml
+from alwork.errors import AlworkError
+from alwork.settings import Settings, settings_from_dict
+
+FULL = "full"
+
+
+@dataclass(frozen=True)
+class StudyConfig:
+    """The ``[study]`` section."""
+
+    name: str = "study"
+    strategies: tuple[str, ...] = ("random", "mi")
+    seeds: tuple[int, ...] = (0,)
+    rounds: int = 3
+    workers: int = 1
+    full_reference: bool = True
+    out: str = "reports"  # the report goes to out/<name>/
+
+
+@dataclass(frozen=True)
+class Run:
+    """One experiment of the study."""
+
+    name: str
+    strategy: str
+    seed: int
+    rounds: int
+    settings: Settings = field(compare=False)
+
+
+def load_study(path: str | Path) -> tuple[StudyConfig, Settings]:
+    data = load_toml(path)
+    study = from_dict(StudyConfig, data.pop("study", {}), f"{path}: study")
+    return study, settings_from_dict(data, str(path))
+
+
+def plan_runs(study: StudyConfig, base: Settings) -> list[Run]:
+    """The study's experiments; data of one seed shared under ``data.root/<study>-s<seed>``."""
+    from alwork.pool.strategies import get_strategy
+
+    for s in study.strategies:
+        get_strategy(s)  # an unknown strategy fails before anything runs
+    runs = []
+    for seed in study.seeds:
+        data = replace(base.data, root=str(Path(base.data.root) / f"{study.name}-s{seed}"))
+        for strategy in (*study.strategies, *((FULL,) if study.full_reference else ())):
+            al = replace(base.al, strategy=strategy)
+            settings = replace(base, seed=seed, data=data, al=al)
+            rounds = 1 if strategy == FULL else study.rounds
+            runs.append(Run(f"{study.name}-{strategy}-s{seed}", strategy, seed, rounds, settings))
+    return runs
+
+
+def _done_rounds(engine, name: str) -> int | None:
+    """Finished rounds after round 0, or None when the experiment does not exist yet."""
+    from alwork.pool import status_table
+
+    try:
+        table = status_table(engine, name)
+    except AlworkError:
+        return None
+    done = table[(table["status"] == "done") & (table["round"] > 0)]
+    return len(done)
+
+
+def _shared_round0(run: Run, runs_dir: Path) -> None:
+    """Copy round 0's checkpoint from a finished sibling of the same seed, if any: its
+    config and seed are the same, so training again would write the same weights."""
+    target = runs_dir / run.name / "round_000.pt"
+    if target.exists():
+        return
+    shared = runs_dir / f"_round0-{run.name.rsplit('-', 2)[0]}-s{run.seed}.pt"
+    if shared.exists():
+        target.parent.mkdir(parents=True, exist_ok=True)
+        tmp = target.with_suffix(".tmp")
+        shutil.copyfile(shared, tmp)
+        os.replace(tmp, target)
+
+
+def _publish_round0(run: Run, runs_dir: Path) -> None:
+    src = runs_dir / run.name / "round_000.pt"
+    shared = runs_dir / f"_round0-{run.name.rsplit('-', 2)[0]}-s{run.seed}.pt"
+    if src.exists() and not shared.exists():
+        tmp = shared.with_suffix(".tmp")
+        shutil.copyfile(src, tmp)
+        os.replace(tmp, shared)
+
+
+def run_one(run: Run, db: str | None, threads: int | None = None) -> str:
+    """Bring one experiment to ``run.rounds`` finished rounds; returns a one-line summary."""
+    import torch
+
+    from alwork.backend import DetectorBackend
+    from alwork.experiment import init_experiment, runs_dir, runs_root
+    from alwork.pool import Budget, RoundPlan, open_db, run_round, split_counts, status_table
+    from alwork.progress import StageProgress
+
+    if threads:
+        torch.set_num_threads(threads)
+    engine = open_db(db, create=True)
+    root = runs_root()
+    t0 = time.perf_counter()
+    with StageProgress() as progress:
+        if _done_rounds(engine, run.name) is None:
+            init_experiment(engine, run.name, run.settings, progress)
+        backend = DetectorBackend(run.settings, runs_dir(run.name), progress=_prefixed(progress, run.name))
+        _shared_round0(run, root)
+        al = run.settings.al
+        if run.strategy == FULL:
+            pool = int(split_counts(engine, run.name).set_index("split").loc["pool", "frames"])
+            plan = RoundPlan(strategy="random", budget=Budget("frames", pool), finetune=al.finetune)
+        else:
+            budget = Budget("boxes", al.batch_boxes) if al.batch_boxes > 0 else Budget("frames", al.batch_frames)
+            plan = RoundPlan(strategy=run.strategy, budget=budget, finetune=al.finetune,
+                             strategy_options=dict(al.strategy_options))
+        table = status_table(engine, run.name)
+        if table.empty or table["status"].iloc[0] != "done":
+            run_round(engine, run.name, backend, plan)  # round 0, or the rest of it
+        _publish_round0(run, root)
+        while (_done_rounds(engine, run.name) or 0) < run.rounds:
+            run_round(engine, run.name, backend, plan)
+    table = status_table(engine, run.name)
+    last = table.iloc[-1]
+    f1 = last.get("test_urban F1@0.5", float("nan"))
+    return (f"{run.name}: {int(last['round'])} rounds, {int(last['frames'])} frames labeled, "
+            f"urban F1@0.5 {f1:.3f} ({time.perf_counter() - t0:.0f} s)")
+
+
+def _prefixed(progress, name: str):
+    return lambda stage, total: progress(f"{name} {stage}", total)
+
+
+def run_study(path: str | Path, db: str | None = None, workers: int | None = None) -> tuple[StudyConfig, list[str]]:
+    """Run (or resume) every experiment of the study; returns the study config and summaries."""
+    study, base = load_study(path)
+    runs = plan_runs(study, base)
+    workers = workers or study.workers
+    from alwork.pool import open_db
+
+    open_db(db, create=True)  # create the schema once, before workers race to
+    lines = []
+    # Round 0 of each seed first, in one pass over the seeds, so the siblings reuse it.
+    first = {r.seed: r for r in runs}
+    leaders = [next(r for r in runs if r.seed == seed) for seed in first]
+    rest = [r for r in runs if r not in leaders]
+    if workers <= 1:
+        for r in leaders + rest:
+            lines.append(run_one(r, db))
+            print(lines[-1], file=sys.stderr, flush=True)
+        return study, lines
+    with ProcessPoolExecutor(workers) as pool:
+        for batch in (leaders, rest):
+            futures = [pool.submit(run_one, r, db, 1) for r in batch]
+            for f in as_completed(futures):
+                lines.append(f.result())
+                print(lines[-1], file=sys.stderr, flush=True)
+    return study, lines
+
+
+def mi_before_adaptation(run: Run, db: str | None) -> "pd.DataFrame":
+    """Frame MI of the highway test set and the urban pool under the round-0 (highway)
+    model: the domain shift the epistemic score should see."""
+    import pandas as pd
+    from sqlalchemy import select
+
+    from alwork.backend import DetectorBackend
+    from alwork.experiment import runs_dir
+    from alwork.pool import get_experiment, open_db, transaction
+    from alwork.pool.schema import Frame
+    from alwork.pool.store import FrameRef
+
+    engine = open_db(db)
+    with transaction(engine, read_only=True) as s:
+        exp = get_experiment(s, run.name)
+        rows = s.execute(
+            select(Frame).where(Frame.experiment_id == exp.id, Frame.split.in_(["test_highway", "pool"]))
+            .order_by(Frame.id)
+        ).scalars().all()
+        refs = [FrameRef.from_row(r) for r in rows]
+    backend = DetectorBackend(run.settings, runs_dir(run.name))
+    scores = backend.score(runs_dir(run.name) / "round_000.pt", refs)
+    by_id = {r.id: r for r in refs}
+    return pd.DataFrame({
+        "seed": run.seed,
+        "split": [by_id[i].key.split("/")[0] for i in scores["frame_id"]],
+        "frame_key": [by_id[i].key for i in scores["frame_id"]],
+        "mi": scores["mi"],
+        "tv": scores["tv"],
+    })
+
+
+def write_mi_before(study: StudyConfig, runs: list[Run], db: str | None, out_dir: Path) -> Path:
+    """``out_dir/mi_before.csv`` for every seed (computed once; kept across resumes)."""
+    import pandas as pd
+
+    path = out_dir / "mi_before.csv"
+    if path.exists():
+        return path
+    leaders = {r.seed: r for r in reversed(runs)}
+    table = pd.concat([mi_before_adaptation(r, db) for r in leaders.values()])
+    out_dir.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    table.to_csv(tmp, index=False)
+    os.replace(tmp, path)
+    return path

@@ -1,0 +1,166 @@
+"""A deterministic test backend and a driver that runs one round in its own process.
+
+The backend's scores are fixed formulas of the frame key and the round whose checkpoint
+scores them, so two runs agree bit for bit and a crashed run can be compared with an
+uninterrupted one. ``train`` writes a small text checkpoint naming its round and labeled
+set; ``evaluate`` derives metrics from that file. This exercises the engine, not a model.
+
+Run as a script (the crash tests do)::
+
+    python tests/pool_driver.py DB_URL NAME WORKDIR --strategy random --boxes 30
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import math
+import os
+import sys
+import time
+from pathlib import Path
+
+import pandas as pd
+
+from alwork.errors import AlworkError
+from alwork.pool import Budget, FrameRef, RoundPlan, add_frames, create_experiment, open_db, run_round
+
+# Set to a directory: train() writes <dir>/ready and waits for <dir>/go (concurrency tests).
+BLOCK_ENV = "POOL_DRIVER_BLOCK_DIR"
+# Seconds each backend call sleeps, so that a kill from outside can land in any step.
+DELAY_ENV = "POOL_DRIVER_DELAY"
+
+
+def _delay() -> None:
+    time.sleep(float(os.environ.get(DELAY_ENV, "0")))
+
+
+def checkpoint_round(checkpoint: Path) -> int:
+    return int(checkpoint.read_text().split()[1])
+
+
+class DeterministicBackend:
+    """Scores from the frame key and the scoring model's round by fixed formulas."""
+
+    def __init__(self, workdir: Path, with_features: bool = True, aleatoric: bool = True):
+        self.workdir = Path(workdir)
+        self.with_features = with_features
+        self.aleatoric = aleatoric
+        self.calls: list[tuple[str, int]] = []
+
+    def score(self, checkpoint: Path, frames: list[FrameRef]) -> pd.DataFrame:
+        r = checkpoint_round(checkpoint)
+        self.calls.append(("score", len(frames)))
+        _delay()
+        rows = []
+        for f in frames:
+            k = int(f.key)
+            mi = ((k * 7919 + r * 104729) % 1009) / 1009 * 0.5
+            row = {
+                "frame_id": f.id,
+                "se": mi + ((k * 31) % 7) / 70,
+                "mi": mi,
+                "tv": ((k * 13 + r) % 17) / 17,  # 17 values: many ties
+                "aleatoric": ((k * 5) % 11) / 11 if self.aleatoric else math.nan,
+                "softmax_entropy": ((k * 37 + r * 3) % 101) / 101 * math.log(2),
+                "n_detections": k % 4,
+            }
+            if self.with_features:
+                row["feature"] = [math.cos(k), math.sin(k), (k % 5) / 5]
+            rows.append(row)
+        return pd.DataFrame(rows)
+
+    def train(self, labeled: list[FrameRef], init_checkpoint: Path | None, round_index: int) -> Path:
+        self.calls.append(("train", round_index))
+        _delay()
+        block = os.environ.get(BLOCK_ENV)
+        if block:
+            Path(block, "ready").write_text(str(os.getpid()))
+            deadline = time.monotonic() + 60
+            while not Path(block, "go").exists():
+                if time.monotonic() > deadline:
+                    raise RuntimeError("nobody said go")
+                time.sleep(0.02)
+        keys = ",".join(f.key for f in labeled)
+        parent = "none" if init_checkpoint is None else str(checkpoint_round(init_checkpoint))
+        self.workdir.mkdir(parents=True, exist_ok=True)
+        path = self.workdir / f"round_{round_index:03d}.ckpt"
+        path.write_text(
+            f"round {round_index} labeled {len(labeled)} from {parent} "
+            f"{hashlib.sha256(keys.encode()).hexdigest()}\n"
+        )
+        return path
+
+    def evaluate(self, checkpoint: Path, split: str, frames: list[FrameRef]) -> dict[str, float]:
+        self.calls.append(("evaluate", len(frames)))
+        _delay()
+        n = int(checkpoint.read_text().split()[3])
+        base = n / (n + 20)
+        shift = 0.0 if split.endswith("highway") else 0.1
+        return {"f1@0.5": base - shift, "f1@0.7": base / 2 - shift, "ap": base * 0.8 - shift, "n_frames": len(frames)}
+
+
+def frame_rows(n_labeled: int = 8, n_pool: int = 60, n_test: int = 5) -> list[dict]:
+    """Frames with keys 000000.. and n_boxes = key % 6 (some frames have none)."""
+    rows = []
+    k = 0
+    for split, n, domain in (
+        ("labeled", n_labeled, "highway"),
+        ("pool", n_pool, "urban"),
+        ("test_highway", n_test, "highway"),
+        ("test_urban", n_test, "urban"),
+    ):
+        for _ in range(n):
+            key = f"{k:06d}"
+            rows.append(
+                {"key": key, "path": f"/data/velodyne/{key}.bin", "source": "sim",
+                 "domain": domain, "split": split, "n_boxes": k % 6}
+            )
+            k += 1
+    return rows
+
+
+def make_experiment(url: str, name: str, workdir: Path, seed: int = 7, **frames) -> None:
+    """Create the experiment, its frames, and run round 0 (in this process)."""
+    engine = open_db(url, create=True)
+    try:
+        create_experiment(engine, name, seed, {"test": True})
+        add_frames(engine, name, frame_rows(**frames))
+        run_round(engine, name, DeterministicBackend(workdir))
+    finally:
+        engine.dispose()
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser()
+    p.add_argument("db")
+    p.add_argument("name")
+    p.add_argument("workdir", type=Path)
+    p.add_argument("--strategy")
+    p.add_argument("--batch", type=int)
+    p.add_argument("--boxes", type=int)
+    p.add_argument("--chunk", type=int, default=7)
+    p.add_argument("--stale-after", type=float, default=60.0)
+    args = p.parse_args(argv)
+    budget = None
+    if args.batch:
+        budget = Budget("frames", args.batch)
+    elif args.boxes:
+        budget = Budget("boxes", args.boxes)
+    plan = RoundPlan(
+        strategy=args.strategy, budget=budget, score_chunk=args.chunk, stale_after_s=args.stale_after,
+    )
+    engine = open_db(args.db)
+    try:
+        result = run_round(engine, args.name, DeterministicBackend(args.workdir), plan)
+    except AlworkError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    finally:
+        engine.dispose()
+    print(f"round {result.round_index} {result.status}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

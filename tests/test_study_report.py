@@ -1,0 +1,396 @@
+"""The study report: rounds table, labels saved, picks, figures and report.md, from a
+hand-built pool database with known labels and metrics."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+from sqlalchemy import select
+
+from alwork.errors import AlworkError
+from alwork.pool import add_frames, create_experiment, open_db, transaction
+from alwork.pool.schema import Acquisition, Frame, Metric, Round, utcnow
+from alwork.study import report as rep
+
+STUDY = "st"
+SEEDS = (0, 1)
+# Pool frames: boxes per frame; frame 1 is a highway frame mixed into the pool.
+POOL_BOXES = (1, 1, 2, 2, 3, 3)
+HIGHWAY_POOL = {1}
+# Pool frame indices each strategy acquires in rounds 1, 2, ...
+PICKS = {"random": ([0, 1], [2, 3]), "mi": ([4, 5], [0, 1]), "full": ([0, 1, 2, 3, 4, 5],)}
+# test_urban f1@0.5 per round (round 0 first) for each (strategy, seed).
+URBAN_F1 = {
+    ("random", 0): (0.40, 0.60, 0.80),
+    ("random", 1): (0.30, 0.50, 0.55),
+    ("mi", 0): (0.40, 0.80, 0.82),
+    ("mi", 1): (0.30, 0.62, 0.64),
+    ("full", 0): (0.40, 0.80),
+    ("full", 1): (0.30, 0.60),
+}
+SIM_CLASSES = ("Car", "Van", "Truck", "Pedestrian")
+
+
+def _pool_key(i: int) -> str:
+    return f"{'pool_highway' if i in HIGHWAY_POOL else 'pool_urban'}/{i:06d}"
+
+
+def _write_data(root: Path) -> dict[str, Path]:
+    """Split folders with sim_gt files: pool frame i has POOL_BOXES[i] objects, object j
+    of class SIM_CLASSES[(i + j) % 4] at 10 (i + 1) + j metres, occluded 0.25 j."""
+    dirs = {name: root / name for name in ("labeled_highway", "pool_urban", "pool_highway",
+                                           "test_highway", "test_urban")}
+    for d in dirs.values():
+        (d / "sim_gt").mkdir(parents=True, exist_ok=True)
+    for i, n in enumerate(POOL_BOXES):
+        split, fid = _pool_key(i).split("/")
+        objs = [{"name": SIM_CLASSES[(i + j) % 4], "box": [0.0] * 7, "num_points": 10,
+                 "distance": 10.0 * (i + 1) + j, "occlusion": 0.25 * j, "in_fov": True}
+                for j in range(n)]
+        (dirs[split] / "sim_gt" / f"{fid}.json").write_text(json.dumps(objs))
+    return dirs
+
+
+def _frames(dirs: dict[str, Path]) -> list[dict]:
+    rows = [dict(key=f"labeled_highway/{100 + i:06d}", path=str(dirs["labeled_highway"]), source="sim",
+                 domain="highway", split="labeled", n_boxes=3) for i in range(2)]
+    for i, n in enumerate(POOL_BOXES):
+        key = _pool_key(i)
+        rows.append(dict(key=key, path=str(dirs[key.split("/")[0]]), source="sim",
+                         domain="highway" if i in HIGHWAY_POOL else "urban", split="pool", n_boxes=n))
+    rows.append(dict(key="test_highway/000200", path=str(dirs["test_highway"]), source="sim",
+                     domain="highway", split="test_highway", n_boxes=2))
+    rows.append(dict(key="test_urban/000300", path=str(dirs["test_urban"]), source="sim",
+                     domain="urban", split="test_urban", n_boxes=2))
+    return rows
+
+
+def _round(s, exp_id: int, index: int, strategy: str, status: str = "done") -> Round:
+    rnd = Round(experiment_id=exp_id, round_index=index, strategy=strategy, status=status,
+                budget_unit=None if index == 0 else "frames", budget=None if index == 0 else 2,
+                label_source="oracle", finetune=False, strategy_options={}, pool_size=None,
+                pool_mi_mean=None, timings={}, started=utcnow())
+    s.add(rnd)
+    s.flush()
+    return rnd
+
+
+def _label(s, exp_id: int, rnd: Round, keys: list[str]) -> None:
+    frames = s.execute(select(Frame).where(Frame.experiment_id == exp_id, Frame.key.in_(keys))).scalars().all()
+    assert len(frames) == len(keys)
+    for rank, f in enumerate(sorted(frames, key=lambda f: keys.index(f.key)), start=1):
+        s.add(Acquisition(experiment_id=exp_id, round_id=rnd.id, frame_id=f.id, rank=rank, score=None,
+                          n_boxes=f.n_boxes, labeled_at=utcnow()))
+        f.split, f.labeled_round = "labeled", rnd.round_index
+
+
+def _metrics(s, rnd: Round, urban_f1: float) -> None:
+    # The other metrics are fixed offsets of the urban F1@0.5, so each column is checkable.
+    values = {("test_urban", "f1@0.5"): urban_f1, ("test_urban", "f1@0.7"): urban_f1 - 0.2,
+              ("test_urban", "ap"): urban_f1 - 0.1,
+              ("test_highway", "f1@0.5"): 0.9 - 0.05 * rnd.round_index}
+    for (split, name), v in values.items():
+        s.add(Metric(round_id=rnd.id, split=split, name=name, value=v))
+
+
+def _build(tmp: Path) -> object:
+    engine = open_db(f"sqlite:///{tmp}/x.sqlite", create=True)
+    for seed in SEEDS:
+        dirs = _write_data(tmp / "data" / f"s{seed}")
+        for strategy in ("random", "mi", "full"):
+            name = f"{STUDY}-{strategy}-s{seed}"
+            # The reference of seed 1 says 'random' in its config: its name marks it.
+            stored = "random" if (strategy, seed) == ("full", 1) else strategy
+            exp_id = create_experiment(engine, name, seed, {"seed": seed, "al": {"strategy": stored}})
+            add_frames(engine, name, _frames(dirs))
+            with transaction(engine) as s:
+                r0 = _round(s, exp_id, 0, "initial")
+                _label(s, exp_id, r0, ["labeled_highway/000100", "labeled_highway/000101"])
+                f1 = URBAN_F1[strategy, seed]
+                _metrics(s, r0, f1[0])
+                for index, picks in enumerate(PICKS[strategy], start=1):
+                    rnd = _round(s, exp_id, index, strategy)
+                    _label(s, exp_id, rnd, [_pool_key(i) for i in picks])
+                    _metrics(s, rnd, f1[index])
+                if (strategy, seed) == ("mi", 1):
+                    _round(s, exp_id, 3, "mi", status="scoring")  # in progress: no labels yet
+    # Experiments of other studies, one of them a prefix collision.
+    for name in ("st-extra-mi-s0", "other-mi-s0"):
+        create_experiment(engine, name, 0, {"seed": 0, "al": {"strategy": "mi"}})
+    return engine
+
+
+@pytest.fixture(scope="module")
+def study_db(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("study")
+    engine = _build(tmp)
+    yield engine, tmp
+    engine.dispose()
+
+
+@pytest.fixture(scope="module")
+def table(study_db):
+    return rep.rounds_table(study_db[0], STUDY)
+
+
+def _row(table: pd.DataFrame, strategy: str, seed: int, rnd: int) -> pd.Series:
+    rows = table[(table["strategy"] == strategy) & (table["seed"] == seed) & (table["round"] == rnd)]
+    assert len(rows) == 1
+    return rows.iloc[0]
+
+
+# --- rounds table ---------------------------------------------------------------------------------
+
+
+def test_rounds_table_has_one_row_per_round_of_the_study_only(table):
+    # random 2 x 3, mi 3 + 4 (one round in progress), full 2 x 2; decoys excluded.
+    assert len(table) == 17
+    assert set(table["experiment"]) == {f"{STUDY}-{s}-s{k}" for s in ("random", "mi", "full") for k in SEEDS}
+    assert list(table.columns[: len(rep.BASE_COLUMNS)]) == rep.BASE_COLUMNS
+    assert rep.metric_columns(table) == [
+        "test_highway f1@0.5", "test_urban f1@0.5", "test_urban f1@0.7", "test_urban ap",
+    ]
+    # Display order: random first, full last.
+    assert list(dict.fromkeys(table["strategy"])) == ["random", "mi", "full"]
+    assert (table["study"] == STUDY).all()
+
+
+def test_rounds_table_counts_labels_and_reads_metrics(table):
+    r0 = _row(table, "random", 0, 0)
+    assert (r0["round_strategy"], r0["labeled_frames"], r0["labeled_boxes"]) == ("initial", 2, 6)
+    assert (r0["acquired_frames"], r0["acquired_boxes"], r0["urban_frames_labeled"]) == (0, 0, 0)
+    r2 = _row(table, "random", 0, 2)  # frames 0, 1 then 2, 3: 1 + 1 + 2 + 2 boxes, frame 1 highway
+    assert (r2["labeled_frames"], r2["labeled_boxes"]) == (6, 12)
+    assert (r2["acquired_frames"], r2["acquired_boxes"], r2["urban_frames_labeled"]) == (4, 6, 3)
+    assert r2["test_urban f1@0.5"] == pytest.approx(0.80)
+    assert r2["test_urban f1@0.7"] == pytest.approx(0.60)
+    assert r2["test_urban ap"] == pytest.approx(0.70)
+    assert r2["test_highway f1@0.5"] == pytest.approx(0.80)
+    m1 = _row(table, "mi", 0, 1)  # frames 4, 5 first: 6 boxes
+    assert (m1["acquired_frames"], m1["acquired_boxes"], m1["urban_frames_labeled"]) == (2, 6, 2)
+    full = _row(table, "full", 1, 1)
+    assert full["experiment"] == "st-full-s1"  # config said 'random'; the name wins
+    assert (full["acquired_frames"], full["acquired_boxes"], full["urban_frames_labeled"]) == (6, 12, 5)
+
+
+def test_round_in_progress_keeps_labels_and_has_no_metrics(table):
+    r3 = _row(table, "mi", 1, 3)
+    assert r3["status"] == "scoring"
+    assert (r3["acquired_frames"], r3["acquired_boxes"]) == (4, 8)
+    assert r3[rep.metric_columns(table)].isna().all()
+
+
+def test_unknown_study_lists_the_studies_there(study_db):
+    with pytest.raises(AlworkError, match=r"no experiments of study 'nope'.*other, st, st-extra"):
+        rep.rounds_table(study_db[0], "nope")
+
+
+# --- labels saved ---------------------------------------------------------------------------------
+
+
+def test_labels_saved_interpolates_between_rounds(table):
+    saved = rep.labels_saved(table).set_index(["strategy", "fraction"])
+    assert list(saved.index) == [("random", 0.9), ("random", 0.95), ("mi", 0.9), ("mi", 0.95)]
+    # Full pool: 0.80 (seed 0), 0.60 (seed 1). Thresholds 0.72 / 0.54 and 0.76 / 0.57.
+    # random s0 0.60 -> 0.80 over frames 2 -> 4, boxes 2 -> 6: t = 0.6 at 90 %, 0.8 at 95 %;
+    # random s1 0.50 -> 0.55: t = 0.8 at 90 %, never 0.57.
+    r90 = saved.loc[("random", 0.9)]
+    assert r90["reference"] == pytest.approx(0.70)
+    assert r90["frames"] == pytest.approx((3.2 + 3.6) / 2)
+    assert r90["boxes"] == pytest.approx((4.4 + 5.2) / 2)
+    assert (r90["seeds"], r90["seeds_reached"]) == (2, 2)
+    assert r90["frames_vs_random"] == pytest.approx(1.0)
+    r95 = saved.loc[("random", 0.95)]
+    assert math.isnan(r95["frames"]) and math.isnan(r95["boxes"]) and r95["seeds_reached"] == 1
+    # Lower bounds: seed 0's crossing (3.6 frames, 5.2 boxes), seed 1's last round (4, 6).
+    assert (r95["frames_at_least"], r95["boxes_at_least"]) == (pytest.approx(3.8), pytest.approx(5.6))
+    assert (r90["frames_at_least"], r90["boxes_at_least"]) == (pytest.approx(3.4), pytest.approx(4.8))
+    assert math.isnan(r90["frames_vs_random_below"])  # random got there: the exact share applies
+    # mi s0 0.40 -> 0.80 over frames 0 -> 2, boxes 0 -> 6: t = 0.8 (90 %), 0.9 (95 %);
+    # mi s1 0.30 -> 0.62: t = 0.75 (90 %), 0.84375 (95 %).
+    m90 = saved.loc[("mi", 0.9)]
+    assert m90["frames"] == pytest.approx((1.6 + 1.5) / 2)
+    assert m90["boxes"] == pytest.approx((4.8 + 4.5) / 2)
+    assert m90["frames_vs_random"] == pytest.approx(1.55 / 3.4)
+    assert m90["boxes_vs_random"] == pytest.approx(4.65 / 4.8)
+    m95 = saved.loc[("mi", 0.95)]
+    assert m95["frames"] == pytest.approx((1.8 + 1.6875) / 2)
+    assert m95["boxes"] == pytest.approx((5.4 + 5.0625) / 2)
+    assert m95["seeds_reached"] == 2
+    assert math.isnan(m95["frames_vs_random"])  # random never got there ...
+    assert m95["frames_vs_random_below"] == pytest.approx(1.74375 / 3.8)  # ... so a bound
+    assert m95["boxes_vs_random_below"] == pytest.approx(5.23125 / 5.6)
+    verdict = rep.goal_verdict(rep.labels_saved(table))
+    assert verdict.startswith("Goal met: the best uncertainty strategy, mi, reaches 95% of the full-pool")
+    assert "needs more than 3.8), so that is under 46% of random's need" in verdict
+
+
+def _curve(strategy: str, seed: int, f1: list[float], frames: list[int]) -> list[dict]:
+    return [{"experiment": f"s-{strategy}-s{seed}", "strategy": strategy, "seed": seed, "round": r,
+             "acquired_frames": x, "acquired_boxes": 2 * x, rep.TARGET_METRIC: v}
+            for r, (v, x) in enumerate(zip(f1, frames))]
+
+
+def test_labels_saved_round_zero_fallback_reference_and_goal():
+    rows = (
+        _curve("full", 0, [0.5, 1.0], [0, 100])
+        + _curve("random", 0, [0.5, 0.7, 0.9, 1.0], [0, 10, 20, 30])
+        + _curve("random", 1, [0.5, 0.6, 0.8, 1.0], [0, 10, 20, 30])  # seed 1: no full run
+        + _curve("mi", 0, [0.96, 0.97], [0, 10])  # there before any pool label
+        + _curve("mi", 1, [0.5, 1.0], [0, 10])
+    )
+    saved = rep.labels_saved(pd.DataFrame(rows), fractions=(0.95,)).set_index("strategy")
+    # Threshold 0.95 for both seeds (seed 1 falls back to the mean reference, 1.0).
+    assert saved.loc["random", "frames"] == pytest.approx((20 + 5 + 20 + 7.5) / 2)
+    assert saved.loc["random", "boxes"] == pytest.approx(2 * 26.25)
+    assert saved.loc["mi", "frames"] == pytest.approx((0 + 9) / 2)
+    assert saved.loc["mi", "frames_vs_random"] == pytest.approx(4.5 / 26.25)
+    verdict = rep.goal_verdict(saved.reset_index())
+    assert verdict.startswith("Goal met: the best uncertainty strategy, mi,") and "17%" in verdict
+
+
+def test_goal_undecided_when_random_falls_short_early():
+    rows = (_curve("full", 0, [0.5, 1.0], [0, 100]) + _curve("random", 0, [0.5, 0.6], [0, 10])
+            + _curve("mi", 0, [0.5, 1.0], [0, 10]))
+    saved = rep.labels_saved(pd.DataFrame(rows), fractions=(0.95,)).set_index("strategy")
+    assert saved.loc["mi", "frames"] == pytest.approx(9.0)  # t = 0.45 / 0.5
+    assert saved.loc["mi", "frames_vs_random_below"] == pytest.approx(0.9)  # random needs > 10
+    assert rep.goal_verdict(saved.reset_index()).startswith("Goal undecided:")
+
+
+def test_labels_saved_without_a_reference_reaches_nothing():
+    table = pd.DataFrame(_curve("random", 0, [0.5, 0.9], [0, 10]) + _curve("mi", 0, [0.5, 0.9], [0, 10]))
+    saved = rep.labels_saved(table)
+    assert len(saved) == 4 and saved["frames"].isna().all() and (saved["seeds_reached"] == 0).all()
+    assert rep.goal_verdict(saved) == "Goal not measurable: the study has no evaluated full-pool reference run."
+    with pytest.raises(AlworkError, match="no metric 'test_urban ap'"):
+        rep.labels_saved(table, target_metric="test_urban ap")
+
+
+def test_curve_summary_means_and_bands_over_seeds(table):
+    summary = rep.curve_summary(table, rep.TARGET_METRIC).set_index(["strategy", "round"])
+    mi2 = summary.loc[("mi", 2)]
+    assert (mi2["x"], mi2["seeds"]) == (4, 2)
+    assert mi2["mean"] == pytest.approx(0.73)
+    assert (mi2["min"], mi2["max"]) == (pytest.approx(0.64), pytest.approx(0.82))
+    assert mi2["std"] == pytest.approx(np.std([0.82, 0.64], ddof=1))
+    assert ("mi", 3) not in summary.index  # not evaluated yet
+    boxes = rep.curve_summary(table, rep.TARGET_METRIC, "acquired_boxes").set_index(["strategy", "round"])
+    assert boxes.loc[("random", 2), "x"] == 6 and boxes.loc[("mi", 1), "x"] == 6
+
+
+def test_final_table_uses_the_last_round_all_seeds_evaluated(table):
+    final = rep.final_table(table).set_index("strategy")
+    assert final.loc["mi", "round"] == 2 and final.loc["full", "round"] == 1
+    assert final.loc["mi", rep.TARGET_METRIC] == pytest.approx(0.73)
+    assert final.loc["random", "acquired_frames"] == 4
+
+
+# --- picks ----------------------------------------------------------------------------------------
+
+
+def test_sim_classes_match_the_simulator():
+    from alwork.sim.classes import LABELED_CLASSES, VEHICLE_CLASSES
+
+    assert rep.LABELED_CLASSES == LABELED_CLASSES and rep.VEHICLE_CLASSES == VEHICLE_CLASSES
+
+
+def test_picks_table_from_sim_gt(study_db):
+    frames = rep.acquired_frames(study_db[0], STUDY)
+    assert len(frames) == 2 * (4 + 4 + 6) and (frames["round"] >= 1).all()
+    objects = rep.sim_objects(frames)
+    assert len(objects) == 2 * (6 + 8 + 12)
+    picks = rep.picks_table(frames, objects).set_index("strategy")
+    assert list(picks.index) == ["random", "mi", "full"]
+    assert (picks.loc["random", "frames"], picks.loc["random", "boxes"]) == (8, 12)
+    assert picks.loc["random", "boxes_per_frame"] == pytest.approx(1.5)
+    assert picks.loc["mi", "boxes_per_frame"] == pytest.approx(2.0)
+    assert picks.loc["random", "urban_share"] == pytest.approx(0.75)
+    assert picks.loc["full", "urban_share"] == pytest.approx(5 / 6)
+    # random's frames 0-3 hold Car, Van, Truck + Pedestrian, Pedestrian + Car.
+    assert picks.loc["random", "Car share"] == pytest.approx(2 / 6)
+    assert picks.loc["random", "Pedestrian share"] == pytest.approx(2 / 6)
+    assert picks.loc["random", "vehicle distance mean"] == pytest.approx((10 + 20 + 30 + 41) / 4)
+    assert picks.loc["random", "vehicle occlusion mean"] == pytest.approx(0.25 / 4)
+    # mi's frames 4, 5, 0, 1: vehicles at 50, 51, 52, 60, 61, 10, 20 m.
+    assert picks.loc["mi", "vehicle distance mean"] == pytest.approx(304 / 7)
+    assert picks.loc["mi", "vehicles occluded >= 0.5"] == pytest.approx(1 / 7)
+    assert "Cyclist share" not in picks.columns  # no cyclist was simulated
+
+
+def test_sim_objects_skips_frames_without_sim_gt(tmp_path):
+    frames = pd.DataFrame([{"experiment": "e", "strategy": "mi", "seed": 0, "round": 1,
+                            "frame_key": "pool_urban/000001", "path": str(tmp_path),
+                            "domain": "urban", "n_boxes": 2}])
+    assert len(rep.sim_objects(frames)) == 0
+
+
+# --- the report -----------------------------------------------------------------------------------
+
+PNGS = ("curves_frames.png", "curves_boxes.png", "urban_f1.png", "forgetting.png", "picks.png")
+
+
+def test_write_report_writes_tables_figures_and_markdown(study_db):
+    engine, tmp = study_db
+    out = tmp / "report"
+    out.mkdir()
+    pd.DataFrame({
+        "split": ["test_highway"] * 3 + ["pool_urban"] * 3,
+        "frame_key": [f"k{i}" for i in range(6)],
+        "mi": [0.01, 0.02, 0.03, 0.10, 0.20, 0.30],
+    }).to_csv(out / "mi_before.csv", index=False)
+    config = "[study]\nname = \"st\"\nseeds = [0, 1]\n"
+    path = rep.write_report(engine, STUDY, out, config_text=config)
+    assert path == out / "report.md"
+
+    rounds = pd.read_csv(out / "rounds.csv")
+    assert len(rounds) == 17 and "test_urban f1@0.5" in rounds.columns
+    saved = pd.read_csv(out / "labels_saved.csv")
+    assert list(saved["strategy"]) == ["random", "random", "mi", "mi"]
+    assert saved["frames"].iloc[2] == pytest.approx(1.55)
+    assert len(pd.read_csv(out / "picks.csv")) == 3
+    for name in (*PNGS, "mi_before.png"):
+        assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", name
+
+    text = path.read_text()
+    for name in (*PNGS, "mi_before.png"):
+        assert f"]({name})" in text
+    # Thresholds are 90 % / 95 % of the mean reference 0.70; shares 1.55 / 3.4 and 4.65 / 4.8.
+    assert "| mi | 90% = 0.630 | 1.6 | 4.7 | 46% | 97% | 2/2 |" in text
+    assert "| mi | 95% = 0.665 | 1.7 | 5.2 | < 46% | < 93% | 2/2 |" in text
+    assert "| random | 95% = 0.665 | not reached (> 3.8) | not reached (> 5.6) | n/a | n/a | 1/2 |" in text
+    assert "reach 90% and 95% of the full-pool `test_urban f1@0.5`" in text
+    assert "Goal met: the best uncertainty strategy, mi," in text
+    assert config.strip() in text
+    assert "| numpy |" in text and "| torch |" in text and "| alwork |" in text
+    assert "| pool_urban | 3 | 0.200 | 0.200 |" in text  # MI summary (count, mean, median)
+
+
+def test_write_report_without_mi_before_notes_it_and_embeds_the_stored_config(study_db):
+    engine, tmp = study_db
+    out = tmp / "report2"
+    path = rep.write_report(engine, STUDY, out)
+    text = path.read_text()
+    assert not (out / "mi_before.png").exists()
+    assert "no mi_before.csv beside the report" in text
+    assert '"strategy": "random"' in text  # the stored config of the first experiment
+    for name in PNGS:
+        assert (out / name).is_file()
+
+
+def test_write_report_of_a_study_without_rounds(study_db):
+    engine, tmp = study_db
+    path = rep.write_report(engine, "st-extra", tmp / "report3")  # one experiment, never run
+    assert list(pd.read_csv(tmp / "report3" / "rounds.csv").columns) == rep.BASE_COLUMNS
+    text = path.read_text()
+    assert "1 experiment: strategies mi; seeds 0." in text
+    assert "no experiment of the study has started a round yet" in text
+    assert not list((tmp / "report3").glob("*.png"))
+    with pytest.raises(AlworkError, match="no experiments of study 'nope'"):
+        rep.write_report(engine, "nope", tmp / "report4")
+    assert not (tmp / "report4").exists()
