@@ -55,3 +55,22 @@ def test_toml_syntax_error_names_the_file(tmp_path):
         load_toml(path)
     with pytest.raises(ConfigError, match="not found"):
         load_toml(tmp_path / "missing.toml")
+
+
+def test_every_shipped_config_loads_and_is_complete():
+    from pathlib import Path
+
+    from alwork.settings import load_settings
+    from alwork.study.run import load_study, plan_runs
+
+    configs = sorted((Path(__file__).resolve().parents[1] / "configs").glob("*.toml"))
+    assert {p.name for p in configs} >= {"demo.toml", "highway_to_urban.toml", "paper.toml", "table1.toml"}
+    for path in configs:
+        if path.name == "table1.toml":
+            assert load_settings(path).model.variant == "baseline"
+            continue
+        study, base = load_study(path)
+        runs = plan_runs(study, base)
+        assert len(runs) == len(study.seeds) * (len(study.strategies) + int(study.full_reference))
+    _, paper = load_study(configs[[p.name for p in configs].index("paper.toml")])
+    assert paper.grid.shape == (6, 1000, 600) and paper.model.widths == (64, 128, 256, 512)

@@ -110,8 +110,9 @@ def _publish_round0(run: Run, runs_dir: Path) -> None:
         os.replace(tmp, shared)
 
 
-def run_one(run: Run, db: str | None, threads: int | None = None) -> str:
-    """Bring one experiment to ``run.rounds`` finished rounds; returns a one-line summary."""
+def run_one(run: Run, db: str | None, threads: int | None = None, only_round0: bool = False) -> str:
+    """Bring one experiment to ``run.rounds`` finished rounds (or only through round 0);
+    returns a one-line summary."""
     import torch
 
     from alwork.backend import DetectorBackend
@@ -141,7 +142,7 @@ def run_one(run: Run, db: str | None, threads: int | None = None) -> str:
         if table.empty or table["status"].iloc[0] != "done":
             run_round(engine, run.name, backend, plan)  # round 0, or the rest of it
         _publish_round0(run, root)
-        while (_done_rounds(engine, run.name) or 0) < run.rounds:
+        while not only_round0 and (_done_rounds(engine, run.name) or 0) < run.rounds:
             run_round(engine, run.name, backend, plan)
     table = status_table(engine, run.name)
     last = table.iloc[-1]
@@ -162,23 +163,25 @@ def run_study(path: str | Path, db: str | None = None, workers: int | None = Non
     from alwork.pool import open_db
 
     open_db(db, create=True)  # create the schema once, before workers race to
-    lines = []
-    # Round 0 of each seed first, in one pass over the seeds, so the siblings reuse it.
-    first = {r.seed: r for r in runs}
-    leaders = [next(r for r in runs if r.seed == seed) for seed in first]
-    rest = [r for r in runs if r not in leaders]
-    if workers <= 1:
-        for r in leaders + rest:
-            lines.append(run_one(r, db))
-            print(lines[-1], file=sys.stderr, flush=True)
-        return study, lines
-    with ProcessPoolExecutor(workers) as pool:
-        for batch in (leaders, rest):
-            futures = [pool.submit(run_one, r, db, 1) for r in batch]
-            for f in as_completed(futures):
-                lines.append(f.result())
-                print(lines[-1], file=sys.stderr, flush=True)
-    return study, lines
+    lines: list[str] = []
+    # Phase 1 trains each seed's round-0 (highway) detector once; in phase 2 every run of
+    # that seed starts from a copy of it.
+    leaders = [next(r for r in runs if r.seed == seed) for seed in dict.fromkeys(r.seed for r in runs)]
+    cores = os.cpu_count() or 1
+    for batch, only_round0 in ((leaders, True), (runs, False)):
+        n = min(workers, len(batch))
+        threads = max(1, cores // n)
+        if n <= 1:
+            results = [run_one(r, db, threads, only_round0) for r in batch]
+        else:
+            with ProcessPoolExecutor(n) as pool:
+                futures = [pool.submit(run_one, r, db, threads, only_round0) for r in batch]
+                results = [f.result() for f in as_completed(futures)]
+        if not only_round0:
+            lines += results
+            for line in results:
+                print(line, file=sys.stderr, flush=True)
+    return study, sorted(lines)
 
 
 def mi_before_adaptation(run: Run, db: str | None) -> "pd.DataFrame":
