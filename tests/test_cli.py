@@ -49,3 +49,34 @@ def test_console_script_exit_code_and_help():
     assert bad.returncode == 1 and "Traceback" not in bad.stderr
     helped = subprocess.run(exe + ["--help"], capture_output=True, text=True)
     assert helped.returncode == 0 and "sim" in helped.stdout and "train" in helped.stdout
+
+
+def test_pool_commands_refuse_bad_input_with_one_line(tmp_path, capsys):
+    from alwork.pool import open_db
+
+    from alwork.config import to_dict
+    from alwork.pool import create_experiment
+    from alwork.settings import Settings
+
+    db = f"sqlite:///{tmp_path}/a.sqlite"
+    create_experiment(open_db(db, create=True), "e", 0, to_dict(Settings()))
+    not_alwork = tmp_path / "other.sqlite"
+    import sqlite3
+
+    with sqlite3.connect(not_alwork) as con:
+        con.execute("CREATE TABLE t (x INTEGER)")
+    cases = [
+        (["status", "nosuch", "--db", db], "nosuch"),
+        (["round", "nosuch", "--db", db], "nosuch"),
+        (["round", "e", "--strategy", "bogus", "--db", db], "bogus"),
+        (["round", "e", "--batch", "2", "--boxes", "3", "--db", db], "not both"),
+        (["status", "x", "--db", f"sqlite:///{not_alwork}"], "not an alwork database"),
+        (["init", "x", "--config", str(tmp_path / "missing.toml"), "--db", db], "not found"),
+    ]
+    before = not_alwork.read_bytes()
+    for argv, message in cases:
+        code, _, err = run(capsys, *argv)
+        assert code == 1, argv
+        assert message in err, (argv, err)
+        assert err.count("\n") == 1 and "Traceback" not in err
+    assert not_alwork.read_bytes() == before
