@@ -105,26 +105,25 @@ def mc_predict(
         f = model.features(bev)
         counts = f.counts
         head = model.head
+        width = f.h1.shape[1]
         if masks is None:
-            per_frame = [
-                head.draw_masks((n_samples, r, f.h1.shape[1]), g, f.h1.device)
-                for r, g in zip(counts, _frame_generators(seed, keys))
-            ]
-            masks = tuple(torch.cat([m[i] for m in per_frame], dim=1) for i in range(3))
-        cls, offsets, log_var = head.sample(f.h1, masks=masks)  # [N, R, 2], [N, R, 24], ...
-        det_cls, _, _ = head(f.h1)  # eval mode: no dropout
-        probs = torch.softmax(cls, dim=-1)[..., 1].transpose(0, 1)  # [R, N]
-        det_p = torch.softmax(det_cls, dim=-1)[:, 1]
+            # Pass n samples one network: one mask per layer, shared by all of the frame's
+            # proposals (dropout as a distribution over weights). Each proposal's N samples
+            # are distributed exactly as with independent per-row masks, and [N, 1, F]
+            # masks instead of [N, R, F] remove the largest costs of the MC head (drawing
+            # and applying the masks).
+            frame_masks = [head.draw_masks((n_samples, 1, width), g, f.h1.device)
+                           for g in _frame_generators(seed, keys)]
+        else:
+            bounds = torch.tensor([0, *counts]).cumsum(0).tolist()
+            frame_masks = [tuple(m[:, a:b] for m in masks) for a, b in zip(bounds[:-1], bounds[1:])]
+        det_p = torch.softmax(head(f.h1)[0], dim=-1)[:, 1].split(counts)  # eval: no dropout
         pooled = f.feature_map.mean(dim=(2, 3))
         out = []
-        start = 0
-        for b, (props, r) in enumerate(zip(f.proposals, counts)):
-            sl = slice(start, start + r)
-            start += r
-            out.append(
-                _fuse(model, props, probs[sl], offsets[:, sl], None if log_var is None else log_var[:, sl],
-                      det_p[sl], pooled[b], score_threshold)
-            )
+        for b, (props, h1, m) in enumerate(zip(f.proposals, f.h1.split(counts), frame_masks)):
+            cls, offsets, log_var = head.sample(h1, masks=m)  # [N, R, 2], [N, R, 24], ...
+            probs = torch.softmax(cls, dim=-1)[..., 1].transpose(0, 1)  # [R, N]
+            out.append(_fuse(model, props, probs, offsets, log_var, det_p[b], pooled[b], score_threshold))
         return out
     finally:
         model.train(was_training)

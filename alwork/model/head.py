@@ -106,7 +106,8 @@ class Head(nn.Module):
     ) -> HeadOutput:
         """N MC-dropout passes on one ``h1 [R, F]``, batched, whatever the module's mode.
 
-        Give either ``masks`` (three ``[N, R, F]`` keep-masks) or ``n`` and a ``generator``.
+        Give either ``masks`` (three ``[N, R, F]`` keep-masks, or ``[N, 1, F]``: one mask
+        per pass shared by every row) or ``n`` and a ``generator``.
         Returns ``(cls [N, R, 2], offsets [N, R, 24], log_var [N, R, 24] | None)``.
         """
         if masks is None:
@@ -114,6 +115,10 @@ class Head(nn.Module):
                 raise ValueError("Head.sample: give masks, or n and a generator")
             masks = self.draw_masks((n, *h1.shape), generator, h1.device)
         else:
-            if len(masks) != 3 or any(m.dim() != 3 or m.shape[1:] != h1.shape for m in masks):
-                raise ValueError(f"Head.sample: masks must be three [N, {h1.shape[0]}, {h1.shape[1]}] tensors")
+            if len(masks) != 3 or any(
+                m.dim() != 3 or m.shape[2] != h1.shape[1] or m.shape[1] not in (1, h1.shape[0]) for m in masks
+            ):
+                raise ValueError(
+                    f"Head.sample: masks must be three [N, {h1.shape[0]} or 1, {h1.shape[1]}] tensors"
+                )
         return self._tail(h1, masks)

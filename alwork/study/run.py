@@ -69,6 +69,10 @@ def plan_runs(study: StudyConfig, base: Settings) -> list[Run]:
         data = replace(base.data, root=str(Path(base.data.root) / f"{study.name}-s{seed}"))
         for strategy in (*study.strategies, *((FULL,) if study.full_reference else ())):
             al = replace(base.al, strategy=strategy)
+            if strategy == FULL:
+                # The ceiling gets as many fine-tuning steps as a whole strategy run, else
+                # it would be undertrained next to the runs it bounds.
+                al = replace(al, finetune_steps=al.finetune_steps * study.rounds)
             settings = replace(base, seed=seed, data=data, al=al)
             rounds = 1 if strategy == FULL else study.rounds
             runs.append(Run(f"{study.name}-{strategy}-s{seed}", strategy, seed, rounds, settings))
