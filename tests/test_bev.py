@@ -16,14 +16,6 @@ SMALL = BevGrid(
 PAPER = BevGrid(x_range=(0.0, 100.0), y_range=(-30.0, 30.0), z_range=(-3.5, 0.6), resolution=0.1)
 
 
-def kitti_dir() -> Path:
-    """The three real KITTI frames (DESIGN.md section 6), or skip."""
-    env = os.environ.get("ALWORK_KITTI_DIR")
-    path = Path(env) if env else Path(__file__).resolve().parents[2] / "shared/data/kitti/training"
-    if not (path / "velodyne").is_dir():
-        pytest.skip(f"real KITTI frames not found at {path}")
-    return path
-
 
 def test_small_grid_every_channel_by_hand():
     points = np.array(
@@ -123,8 +115,8 @@ def test_cell_helpers_invert_each_other():
     assert inside2.all() and (r2 == r.ravel()).all() and (c2 == c.ravel()).all()
 
 
-def test_real_scan_default_and_paper_grid():
-    root = kitti_dir()
+def test_real_scan_default_and_paper_grid(kitti_dir):
+    root = kitti_dir
     points = read_points(root / "velodyne/000002.bin")
     for grid in (BevGrid(), PAPER):
         start = time.perf_counter()
@@ -147,8 +139,8 @@ def test_real_scan_default_and_paper_grid():
     assert np.argmax((bev[:4] > 0).sum(axis=(1, 2))) == 1
 
 
-def test_real_car_shows_above_the_road():
-    root = kitti_dir()
+def test_real_car_shows_above_the_road(kitti_dir):
+    root = kitti_dir
     points = read_points(root / "velodyne/000002.bin")
     calib = read_calib(root / "calib/000002.txt")
     boxes, names, _ = read_labels(root / "label_2/000002.txt", calib)

@@ -10,14 +10,6 @@ from alwork.dataset import KittiDataset
 from alwork.errors import DataError
 
 
-def kitti_dir() -> Path:
-    """The three real KITTI frames (DESIGN.md section 6), or skip."""
-    env = os.environ.get("ALWORK_KITTI_DIR")
-    path = Path(env) if env else Path(__file__).resolve().parents[2] / "shared/data/kitti/training"
-    if not (path / "velodyne").is_dir():
-        pytest.skip(f"real KITTI frames not found at {path}")
-    return path
-
 
 def make_split(split: Path, n: int = 3, labels: bool = True) -> None:
     """A tiny simulated-style split: n frames, one car each at x = 10 + fid."""
@@ -36,8 +28,8 @@ def make_split(split: Path, n: int = 3, labels: bool = True) -> None:
         (split / f"sim_gt/{fid}.json").write_text(json.dumps(gt))
 
 
-def test_real_kitti_from_root_and_from_split():
-    training = kitti_dir()
+def test_real_kitti_from_root_and_from_split(kitti_dir):
+    training = kitti_dir
     for root in (training.parent, training):
         ds = KittiDataset(root)
         assert ds.split_dir == training

@@ -12,14 +12,6 @@ from alwork.kitti import Calib, LabelExtras
 FRAMES = ("000000", "000001", "000002")
 
 
-def kitti_dir() -> Path:
-    """The three real KITTI frames (DESIGN.md section 6), or skip."""
-    env = os.environ.get("ALWORK_KITTI_DIR")
-    path = Path(env) if env else Path(__file__).resolve().parents[2] / "shared/data/kitti/training"
-    if not (path / "velodyne").is_dir():
-        pytest.skip(f"real KITTI frames not found at {path}")
-    return path
-
 
 def ideal_calib(tr_offset=(0.0, 0.0, 0.0)) -> Calib:
     """Camera = LiDAR axes permuted (x_cam = -y, y_cam = -z, z_cam = x), no rectification."""
@@ -49,8 +41,8 @@ def test_ideal_calib_maps_axes_by_hand():
     np.testing.assert_allclose(calib.rect_to_lidar(rect), [[10.0, 2.0, -1.0]])
 
 
-def test_real_calib_roundtrip_transform_and_typical_values():
-    calib = kitti.read_calib(kitti_dir() / "calib/000000.txt")
+def test_real_calib_roundtrip_transform_and_typical_values(kitti_dir):
+    calib = kitti.read_calib(kitti_dir / "calib/000000.txt")
     assert calib.P2[0, 0] == pytest.approx(707.0493)
     assert calib.Tr_velo_to_cam[2, 3] == pytest.approx(-0.3321029)
     pts = np.random.default_rng(0).uniform(-50, 50, size=(100, 3))
@@ -64,8 +56,8 @@ def test_real_calib_roundtrip_transform_and_typical_values():
         np.testing.assert_array_equal(getattr(default, key), getattr(calib, key))
 
 
-def test_calib_write_read_roundtrip_is_exact(tmp_path):
-    calib = kitti.read_calib(kitti_dir() / "calib/000001.txt")
+def test_calib_write_read_roundtrip_is_exact(tmp_path, kitti_dir):
+    calib = kitti.read_calib(kitti_dir / "calib/000001.txt")
     calib.Tr_velo_to_cam[0, 3] += 1e-13  # a value no 12-digit format would keep
     kitti.write_calib(tmp_path / "c.txt", calib)
     back = kitti.read_calib(tmp_path / "c.txt")
@@ -94,8 +86,8 @@ def test_read_calib_accepts_tracking_spelling(tmp_path):
     np.testing.assert_array_equal(calib.R0_rect, np.eye(3))
 
 
-def test_calib_missing_tr_velo_to_cam_names_file(tmp_path):
-    lines = (kitti_dir() / "calib/000000.txt").read_text().splitlines()
+def test_calib_missing_tr_velo_to_cam_names_file(tmp_path, kitti_dir):
+    lines = (kitti_dir / "calib/000000.txt").read_text().splitlines()
     bad = tmp_path / "000007.txt"
     bad.write_text("\n".join(line for line in lines if not line.startswith("Tr_velo_to_cam")))
     with pytest.raises(DataError, match=r"000007\.txt.*Tr_velo_to_cam"):
@@ -112,12 +104,12 @@ def test_calib_with_wrong_count_names_file_and_line(tmp_path):
 # --------------------------------------------------------------------------- points
 
 
-def test_points_roundtrip_exact(tmp_path):
-    points = kitti.read_points(kitti_dir() / "velodyne/000000.bin")
+def test_points_roundtrip_exact(tmp_path, kitti_dir):
+    points = kitti.read_points(kitti_dir / "velodyne/000000.bin")
     assert points.dtype == np.float32 and points.shape[1] == 4 and len(points) > 100_000
     kitti.write_points(tmp_path / "p.bin", points)
     np.testing.assert_array_equal(kitti.read_points(tmp_path / "p.bin"), points)
-    assert (tmp_path / "p.bin").read_bytes() == (kitti_dir() / "velodyne/000000.bin").read_bytes()
+    assert (tmp_path / "p.bin").read_bytes() == (kitti_dir / "velodyne/000000.bin").read_bytes()
 
 
 def test_points_bad_size_names_file(tmp_path):
@@ -194,8 +186,8 @@ def test_heading_conversion_inverts_exactly_under_a_tilted_calib():
     assert np.all((boxes[:, 6] >= -np.pi) & (boxes[:, 6] < np.pi))
 
 
-def test_real_objects_contain_lidar_points():
-    root = kitti_dir()
+def test_real_objects_contain_lidar_points(kitti_dir):
+    root = kitti_dir
     checked = near = 0
     for fid in FRAMES:
         calib = kitti.read_calib(root / f"calib/{fid}.txt")
@@ -214,12 +206,12 @@ def test_real_objects_contain_lidar_points():
     assert checked == 5 and near == 2  # Pedestrian 000000 (377 points), Car 000002 (67)
 
 
-def test_real_pedestrian_in_lidar_frame_by_hand():
+def test_real_pedestrian_in_lidar_frame_by_hand(kitti_dir):
     # 000000: Pedestrian, h 1.89, bottom centre (1.84, 1.47, 8.41), ry 0.01. Tr_velo_to_cam
     # puts the camera 0.33 m ahead, 0.025 m right of and 0.06 m below the LiDAR: x = 8.41 +
     # 0.33, y = -(1.84 + 0.025), z = -(1.47 - 1.89/2 + 0.06) = -0.59, which the ~0.5 degree
     # rotations of R0_rect and Tr_velo_to_cam lower by a further 0.07 m at this range.
-    root = kitti_dir()
+    root = kitti_dir
     boxes, names, extras = kitti.read_labels(root / "label_2/000000.txt", root / "calib/000000.txt")
     assert names == ["Pedestrian"]
     np.testing.assert_allclose(boxes[0, :3], [8.74, -1.865, -0.655], atol=0.01)
@@ -228,8 +220,8 @@ def test_real_pedestrian_in_lidar_frame_by_hand():
     assert extras.alpha[0] == pytest.approx(-0.20)
 
 
-def test_dontcare_is_kept_with_nan_box_and_written_back_as_sentinels(tmp_path):
-    root = kitti_dir()
+def test_dontcare_is_kept_with_nan_box_and_written_back_as_sentinels(tmp_path, kitti_dir):
+    root = kitti_dir
     calib = kitti.read_calib(root / "calib/000001.txt")
     boxes, names, extras = kitti.read_labels(root / "label_2/000001.txt", calib)
     dontcare = np.array([n == "DontCare" for n in names])
@@ -243,8 +235,8 @@ def test_dontcare_is_kept_with_nan_box_and_written_back_as_sentinels(tmp_path):
 
 
 @pytest.mark.parametrize("fid", FRAMES)
-def test_labels_roundtrip_exact(tmp_path, fid):
-    root = kitti_dir()
+def test_labels_roundtrip_exact(tmp_path, fid, kitti_dir):
+    root = kitti_dir
     calib = kitti.read_calib(root / f"calib/{fid}.txt")
     boxes, names, extras = kitti.read_labels(root / f"label_2/{fid}.txt", calib)
     kitti.write_labels(tmp_path / "l.txt", boxes, names, calib, extras)
@@ -261,8 +253,8 @@ def test_labels_roundtrip_exact(tmp_path, fid):
         np.testing.assert_allclose([float(v) for v in b[1:]], [float(v) for v in a[1:]], atol=1e-9)
 
 
-def test_labels_without_extras_derive_2d_fields_close_to_kitti(tmp_path):
-    root = kitti_dir()
+def test_labels_without_extras_derive_2d_fields_close_to_kitti(tmp_path, kitti_dir):
+    root = kitti_dir
     calib = kitti.read_calib(root / "calib/000002.txt")
     boxes, names, extras = kitti.read_labels(root / "label_2/000002.txt", calib)
     kitti.write_labels(tmp_path / "l.txt", boxes, names, calib)
@@ -379,8 +371,8 @@ def test_projection_of_boxes_behind_and_straddling_the_camera():
     assert kitti.derive_extras(straddle, calib).truncated[0] > 0.99
 
 
-def test_in_camera_fov_of_real_objects():
-    root = kitti_dir()
+def test_in_camera_fov_of_real_objects(kitti_dir):
+    root = kitti_dir
     calib = kitti.read_calib(root / "calib/000001.txt")
     boxes, names, _ = kitti.read_labels(root / "label_2/000001.txt", calib)
     fov = kitti.in_camera_fov(boxes, calib)
