@@ -11,11 +11,13 @@ Measures, through the package's own code paths:
   query must skip);
 - the ``alwork status`` table and the per-split counts.
 
-Goals: top-k < 1 s and status < 1 s at 1,000,000 frames. One round's wall time split by
-stage on the real model is the CLI's job (``alwork round`` prints it); here the stages
-are timed with the instant backend, so they are the engine's overhead only.
+Goals: top-k < 1 s and status < 1 s at 1,000,000 frames. Here the stages are timed with
+the instant backend, so they are the engine's overhead only; ``--rounds-of EXPERIMENT``
+instead prints the stored stage split of every round of a real experiment (e.g. one of
+the demo study's, run on the default configuration) from the database at ``--db``.
 
     python scripts/bench_pool.py [--frames 1000000] [--topk 1000]
+    python scripts/bench_pool.py --rounds-of demo-random-s0 [--db sqlite:///db/alwork.sqlite]
 """
 
 from __future__ import annotations
@@ -82,7 +84,12 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=1_000_000, help="pool frames")
     ap.add_argument("--topk", type=int, default=1000)
     ap.add_argument("--chunk", type=int, default=50_000, help="frames per scoring transaction")
+    ap.add_argument("--rounds-of", default=None, help="print a real experiment's stage split instead")
+    ap.add_argument("--db", default=None, help="database of --rounds-of (default: ALWORK_DB or db/alwork.sqlite)")
     args = ap.parse_args()
+    if args.rounds_of:
+        print_round_stages(args.rounds_of, args.db)
+        return
 
     with tempfile.TemporaryDirectory(prefix="alwork-bench-") as tmp:
         tmpdir = Path(tmp)
@@ -147,6 +154,29 @@ def main() -> None:
     print(f"\nround 1 with an instant backend: {t_round:.1f} s wall; stages (s): "
           + ", ".join(f"{k} {v:.2f}" for k, v in r1.timings.items()))
     print("top-k query plan: " + " | ".join(str(r[-1]) for r in plan))
+
+
+def print_round_stages(experiment: str, db: str | None) -> None:
+    """One row per round: seconds per stage as the round engine stored them."""
+    from sqlalchemy import select as sql_select
+
+    from alwork.pool import get_experiment, transaction
+    from alwork.pool.schema import Round
+
+    engine = open_db(db)
+    with transaction(engine, read_only=True) as s:
+        exp = get_experiment(s, experiment)
+        rounds = s.execute(
+            sql_select(Round.round_index, Round.strategy, Round.frames_acquired, Round.timings)
+            .where(Round.experiment_id == exp.id).order_by(Round.round_index)
+        ).all()
+    stages = ("score", "select", "label", "train", "evaluate")
+    print(f"| round | strategy | frames acquired | {' | '.join(stages)} | total |")
+    print("|---" * (len(stages) + 4) + "|")
+    for idx, strategy, frames, timings in rounds:
+        t = timings or {}
+        cells = [f"{t[k]:.2f} s" if k in t else "-" for k in stages]
+        print(f"| {idx} | {strategy} | {frames} | {' | '.join(cells)} | {sum(t.values()):.1f} s |")
 
 
 if __name__ == "__main__":
