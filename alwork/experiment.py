@@ -18,7 +18,14 @@ from sqlalchemy import Engine
 from alwork.config import to_dict
 from alwork.dataset import KittiDataset
 from alwork.errors import AlworkError
-from alwork.pool import add_frames, count_kitti_boxes, create_experiment, get_experiment, transaction
+from alwork.pool import (
+    add_frames,
+    count_kitti_boxes,
+    create_experiment,
+    get_experiment,
+    split_counts,
+    transaction,
+)
 from alwork.seeding import derive_seed
 from alwork.settings import Settings, settings_from_dict
 
@@ -99,20 +106,27 @@ def frame_rows(spec: SplitSpec, folder: Path, source: str) -> list[dict[str, Any
 
 
 def init_experiment(engine: Engine, name: str, settings: Settings, progress=None) -> dict[str, int]:
-    """Create experiment ``name``: its data, frames and splits. Returns frames per split."""
+    """Create experiment ``name``: its data, frames and splits. Returns frames per split.
+
+    An experiment whose creation was interrupted before its frames were added (they go
+    in one transaction, all or none) is completed rather than refused.
+    """
+    exists = False
     with transaction(engine, read_only=True) as s:
         try:
             get_experiment(s, name)
+            exists = True
         except AlworkError:
             pass
-        else:
-            raise AlworkError(f"experiment {name!r} already exists (alwork status {name})")
+    if exists and split_counts(engine, name)["frames"].sum() > 0:
+        raise AlworkError(f"experiment {name!r} already exists (alwork status {name})")
     if settings.data.source == "sim":
         splits, source = _simulate(settings, name, progress), "sim"
     else:
         splits, source = _kitti_splits(settings), "kitti"
     rows = [r for spec, folder in splits for r in frame_rows(spec, folder, source)]
-    create_experiment(engine, name, settings.seed, to_dict(settings))
+    if not exists:
+        create_experiment(engine, name, settings.seed, to_dict(settings))
     add_frames(engine, name, rows)
     counts: dict[str, int] = {}
     for r in rows:
