@@ -13,7 +13,6 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
-import torch
 
 from alwork.dataset import KittiDataset
 from alwork.eval.run import evaluate_detections, headline, predict

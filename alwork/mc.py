@@ -27,7 +27,6 @@ from alwork.uncertainty import (
     axis_total_variance,
     binary_entropy,
     classification_uncertainty,
-    total_variance,
 )
 
 

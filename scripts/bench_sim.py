@@ -93,7 +93,7 @@ def print_encoder_and_iou_table(points: np.ndarray, seed: int) -> None:
         rng.uniform(3.5, 5.0, n), rng.uniform(1.5, 2.0, n), np.full(n, 1.5),
         rng.uniform(-np.pi, np.pi, n),
     ])
-    print(f"\n| measure | value |\n| --- | --- |")
+    print("\n| measure | value |\n| --- | --- |")
     for name, grid in grids.items():
         ms = _best_of(lambda: encode_bev(points, grid)) * 1e3
         print(f"| encode_bev, {name}, {len(points)} points | {ms:.2f} ms/frame |")

@@ -1,7 +1,5 @@
 import math
-import os
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest

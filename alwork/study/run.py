@@ -19,7 +19,6 @@ import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any
 
 from alwork.config import from_dict, load_toml
 from alwork.errors import AlworkError
