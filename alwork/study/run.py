@@ -90,27 +90,31 @@ def _done_rounds(engine, name: str) -> int | None:
     return len(done)
 
 
+def _round0_paths(run: Run, runs_dir: Path) -> tuple[Path, Path]:
+    """``(this run's round-0 checkpoint, the copy shared by every run of its seed)``."""
+    study = run.name.rsplit("-", 2)[0]
+    return runs_dir / run.name / "round_000.pt", runs_dir / f"_round0-{study}-s{run.seed}.pt"
+
+
+def _copy_atomically(src: Path, dst: Path) -> None:
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    tmp = dst.with_suffix(".tmp")
+    shutil.copyfile(src, tmp)
+    os.replace(tmp, dst)
+
+
 def _shared_round0(run: Run, runs_dir: Path) -> None:
     """Copy round 0's checkpoint from a finished sibling of the same seed, if any: its
     config and seed are the same, so training again would write the same weights."""
-    target = runs_dir / run.name / "round_000.pt"
-    if target.exists():
-        return
-    shared = runs_dir / f"_round0-{run.name.rsplit('-', 2)[0]}-s{run.seed}.pt"
-    if shared.exists():
-        target.parent.mkdir(parents=True, exist_ok=True)
-        tmp = target.with_suffix(".tmp")
-        shutil.copyfile(shared, tmp)
-        os.replace(tmp, target)
+    own, shared = _round0_paths(run, runs_dir)
+    if not own.exists() and shared.exists():
+        _copy_atomically(shared, own)
 
 
 def _publish_round0(run: Run, runs_dir: Path) -> None:
-    src = runs_dir / run.name / "round_000.pt"
-    shared = runs_dir / f"_round0-{run.name.rsplit('-', 2)[0]}-s{run.seed}.pt"
-    if src.exists() and not shared.exists():
-        tmp = shared.with_suffix(".tmp")
-        shutil.copyfile(src, tmp)
-        os.replace(tmp, shared)
+    own, shared = _round0_paths(run, runs_dir)
+    if own.exists() and not shared.exists():
+        _copy_atomically(own, shared)
 
 
 def run_one(run: Run, db: str | None, threads: int | None = None, only_round0: bool = False) -> str:
