@@ -11,7 +11,7 @@ from alwork.commands.pool import DbOption
 
 
 def study(
-    config: Annotated[Path, typer.Argument(help="Study TOML (an experiment config plus a [study] section).")],
+    config: Annotated[Path, typer.Argument(help="Study TOML (an experiment config plus a study table).")],
     workers: Annotated[Optional[int], typer.Option(min=1, help="Parallel experiments (default: the config's).")] = None,
     db: DbOption = None,
 ) -> None:
@@ -33,7 +33,7 @@ def study(
 
 
 def report(
-    name: Annotated[str, typer.Argument(help="Study name (the [study] name of its config).")],
+    name: Annotated[str, typer.Argument(help="Study name (the name in its config's study table).")],
     out: Annotated[Optional[Path], typer.Option(help="Folder (default: reports/NAME).")] = None,
     db: DbOption = None,
 ) -> None:

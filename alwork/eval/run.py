@@ -34,13 +34,7 @@ def predict(
         for start in range(0, len(samples), batch_size):
             chunk = samples[start : start + batch_size]
             bev = torch.from_numpy(np.stack([s.bev for s in chunk]))
-            f = model.features(bev)
-            cls, offsets, log_var = model.head(f.h1)
-            probs = torch.softmax(cls, dim=-1)[:, 1]
-            counts = f.counts
-            lv = log_var.split(counts) if log_var is not None else [None] * len(counts)
-            for props, p, o, v in zip(f.proposals, probs.split(counts), offsets.split(counts), lv):
-                det = model.postprocess(props, p, o, v, score_threshold=score_floor)
+            for det in model(bev, score_threshold=score_floor):
                 out.append({k: t.numpy() for k, t in det.items()})
             if progress is not None:
                 progress(len(chunk))

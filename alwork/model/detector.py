@@ -257,10 +257,12 @@ class Detector(nn.Module):
         bev: Tensor,
         targets: list[Tensor] | None = None,
         generator: torch.Generator | None = None,
+        score_threshold: float | None = None,
     ) -> dict[str, Tensor] | list[dict[str, Tensor]]:
         """Train mode: the loss dict (``targets`` and ``generator`` required).
         Eval mode: one deterministic pass -> a detections dict per frame (see
-        :meth:`postprocess`)."""
+        :meth:`postprocess`; ``score_threshold`` overrides the config's floor, e.g. lower
+        for AP)."""
         if self.training:
             if targets is None or generator is None:
                 raise ValueError("Detector: training needs targets (list of [G, 7]) and a torch.Generator")
@@ -275,5 +277,5 @@ class Detector(nn.Module):
             log_var.split(counts) if log_var is not None else [None] * len(counts),
         )
         for props, p, o, lv in per_frame:
-            out.append(self.postprocess(props, p, o, lv))
+            out.append(self.postprocess(props, p, o, lv, score_threshold=score_threshold))
         return out
