@@ -423,6 +423,8 @@ def test_features_then_head_reproduce_forward_and_sample():
             torch.testing.assert_close(again[key], out[1][key])
         strict = det.postprocess(f.proposals[1], probs.split(f.counts)[1], off.split(f.counts)[1], score_threshold=1.1)
         assert strict["boxes"].shape == (0, 7) and "log_var" not in strict
+        # forward's override reaches postprocess: nothing reaches probability 1.1
+        assert [o["boxes"].shape[0] for o in det(bev, score_threshold=1.1)] == [0, 0]
         mc = det.head.sample(f.h1, n=6, generator=gen(0))
         assert mc[0].shape == (6, r, 2) and mc[1].shape == (6, r, 24) and mc[2].shape == (6, r, 24)
         corners = det.decode_corners(mc[1].split(f.counts, dim=1)[0], f.proposals[0])
