@@ -6,6 +6,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 import pytest
 from sqlalchemy import text
@@ -90,6 +91,21 @@ def test_every_run_finishes_and_the_report_holds_its_rows(finished):
     assert acquired.loc["tiny-mi-s0"] == 4 and acquired.loc["tiny-random-s1"] == 4
     assert acquired.loc["tiny-full-s0"] == 6  # the whole urban pool
     assert not sel.duplicated(["name", "key"]).any()  # no frame labeled twice
+    # MI before adaptation covers the whole pool, including the frames acquired since
+    mi = pd.read_csv(report / "mi_before.csv")
+    assert mi.groupby("seed").size().to_dict() == {0: 6 + 2, 1: 6 + 2}
+    assert (mi["split"] == "test_highway").sum() == 2 * 2
+
+
+def test_running_a_finished_study_again_changes_nothing(finished):
+    tmp, cfg, db, _ = finished
+    before = _selections(db)
+    env = dict(os.environ, ALWORK_RUNS=str(tmp / "a" / "runs"))
+    again = subprocess.run([sys.executable, "-m", "alwork", "study", str(cfg), "--db", db],
+                           capture_output=True, text=True, env=env, cwd=tmp)
+    assert again.returncode == 0, again.stderr[-2000:]
+    assert "report:" in again.stdout
+    pd.testing.assert_frame_equal(_selections(db), before)
 
 
 def test_a_killed_study_resumes_to_the_same_selections(finished, tmp_path):
@@ -104,3 +120,19 @@ def test_a_killed_study_resumes_to_the_same_selections(finished, tmp_path):
                              capture_output=True, text=True, env=env, cwd=tmp_path)
     assert resumed.returncode == 0, resumed.stderr[-2000:]
     pd.testing.assert_frame_equal(_selections(db), _selections(db_ref))
+
+
+def test_diagnostics_read_the_finished_study(finished, monkeypatch):
+    from alwork.study.diagnose import HEURISTICS, redundancy_table, signal_table
+
+    tmp, _, db, _ = finished
+    monkeypatch.setenv("ALWORK_RUNS", str(tmp / "a" / "runs"))
+    engine = open_db(db)
+    spread = redundancy_table(engine, "tiny")
+    # 2 strategies x 2 seeds x rounds 1 and 2, each picking 2 of the pool's frames
+    assert len(spread) == 8 and set(spread["round"]) == {1, 2}
+    assert (spread["spread"] > 0).all()
+    signal = signal_table(engine, "tiny", 0)
+    assert list(signal["heuristic"]) == list(HEURISTICS) and (signal["seed"] == 0).all()
+    rho = signal.filter(like="rho_").to_numpy(dtype=float)
+    assert np.all(np.isnan(rho) | (np.abs(rho) <= 1.0 + 1e-12))

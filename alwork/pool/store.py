@@ -6,7 +6,7 @@ from collections.abc import Iterable, Mapping, Sequence
 from typing import Any, NamedTuple
 
 import pandas as pd
-from sqlalchemy import Engine, func, insert, select
+from sqlalchemy import ColumnElement, Engine, func, insert, or_, select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
@@ -149,6 +149,21 @@ def frame_refs(session: Session, experiment_id: int, split: str, ids: Sequence[i
     if ids is not None:
         q = q.where(Frame.id.in_(list(ids)))
     return [FrameRef.from_row(f) for f in session.execute(q.order_by(Frame.id))]
+
+
+def in_pool_at(round_index: int) -> ColumnElement[bool]:
+    """SQL condition: the frame was in the unlabeled pool when round ``round_index``
+    scored it (still unlabeled, or labeled by that round or a later one). Acquisition
+    moves a frame to split 'labeled', so ``split == 'pool'`` alone forgets past pools."""
+    return or_(Frame.split == "pool", Frame.labeled_round >= round_index)
+
+
+def pool_size_at(engine: Engine, experiment: str, round_index: int) -> int:
+    """How many frames the pool held when round ``round_index`` scored it."""
+    with transaction(engine, read_only=True) as s:
+        exp = get_experiment(s, experiment)
+        return int(s.scalar(select(func.count()).select_from(Frame).where(
+            Frame.experiment_id == exp.id, in_pool_at(round_index))))
 
 
 def eval_splits(session: Session, experiment_id: int) -> list[str]:

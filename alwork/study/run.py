@@ -124,7 +124,8 @@ def run_one(run: Run, db: str | None, threads: int | None = None, only_round0: b
 
     from alwork.backend import DetectorBackend
     from alwork.experiment import init_experiment, runs_dir, runs_root
-    from alwork.pool import Budget, RoundPlan, open_db, run_round, split_counts, status_table
+    from alwork.pool import Budget, RoundPlan, open_db, run_round, status_table
+    from alwork.pool.store import pool_size_at
     from alwork.progress import StageProgress
 
     if threads:
@@ -139,7 +140,8 @@ def run_one(run: Run, db: str | None, threads: int | None = None, only_round0: b
         _shared_round0(run, root)
         al = run.settings.al
         if run.strategy == FULL:
-            pool = int(split_counts(engine, run.name).set_index("split").loc["pool", "frames"])
+            # The whole pool of round 1: after that round the 'pool' split is empty.
+            pool = pool_size_at(engine, run.name, 1)
             plan = RoundPlan(strategy="random", budget=Budget("frames", pool), finetune=al.finetune)
         else:
             budget = Budget("boxes", al.batch_boxes) if al.batch_boxes > 0 else Budget("frames", al.batch_frames)
@@ -201,13 +203,13 @@ def mi_before_adaptation(run: Run, db: str | None) -> "pd.DataFrame":
     from alwork.experiment import runs_dir
     from alwork.pool import get_experiment, open_db, transaction
     from alwork.pool.schema import Frame
-    from alwork.pool.store import FrameRef
+    from alwork.pool.store import FrameRef, in_pool_at
 
     engine = open_db(db)
     with transaction(engine, read_only=True) as s:
         exp = get_experiment(s, run.name)
         rows = s.execute(
-            select(Frame).where(Frame.experiment_id == exp.id, Frame.split.in_(["test_highway", "pool"]))
+            select(Frame).where(Frame.experiment_id == exp.id, (Frame.split == "test_highway") | in_pool_at(1))
             .order_by(Frame.id)
         ).scalars().all()
         refs = [FrameRef.from_row(r) for r in rows]
