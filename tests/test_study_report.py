@@ -252,6 +252,7 @@ def test_labels_saved_round_zero_fallback_reference_and_goal():
     assert saved.loc["mi", "frames_vs_random"] == pytest.approx(4.5 / 26.25)
     verdict = rep.goal_verdict(saved.reset_index())
     assert verdict.startswith("Goal met: the best uncertainty strategy, mi,") and "17%" in verdict
+    assert verdict.endswith("run 3 or more before reading this as evidence.") and "Only 2 seeds" in verdict
 
 
 def test_goal_undecided_when_random_falls_short_early():

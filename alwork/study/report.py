@@ -125,6 +125,7 @@ VEHICLE_CLASSES = ("Car", "Van", "Truck")
 # Strategies that rank by an uncertainty score: the ones the issue's goal is about.
 NOT_UNCERTAINTY = (BASELINE, "coreset", FULL)
 GOAL_FRACTION = 0.95
+MIN_SEEDS = 3  # fewer seeds than this: a goal verdict is flagged as anecdotal
 GOAL_SHARE = 0.5
 
 FIGURE_DPI = 120
@@ -411,7 +412,17 @@ def goal_verdict(saved: pd.DataFrame, fraction: float = GOAL_FRACTION, share: fl
 
     Where random never got there, a strategy that did is compared with random's lower
     bound (its labels at the last round): the share is then an upper bound, enough to
-    call the goal met when it is at most ``share``, and undecided otherwise."""
+    call the goal met when it is at most ``share``, and undecided otherwise. A verdict
+    from fewer than :data:`MIN_SEEDS` seeds says that it is not evidence."""
+    verdict = _verdict(saved, fraction, share)
+    seeds = int(saved["seeds"].min()) if "seeds" in saved and len(saved) else 0
+    if verdict.startswith(("Goal met", "Goal missed")) and seeds < MIN_SEEDS:
+        verdict += (f" Only {seeds} seed{'s' if seeds != 1 else ''} per strategy: one seed's curve moves by"
+                    f" more than strategies differ, so run {MIN_SEEDS} or more before reading this as evidence.")
+    return verdict
+
+
+def _verdict(saved: pd.DataFrame, fraction: float, share: float) -> str:
     at = saved[np.isclose(saved["fraction"], fraction)]
     if not len(at):
         return f"The goal ({fraction:.0%} of the full-pool value) was not evaluated."
