@@ -123,7 +123,8 @@ def test_a_killed_study_resumes_to_the_same_selections(finished, tmp_path):
 
 
 def test_diagnostics_read_the_finished_study(finished, monkeypatch):
-    from alwork.study.diagnose import HEURISTICS, redundancy_table, signal_table
+    from alwork.pool.schema import SCORE_COLUMNS
+    from alwork.study.diagnose import redundancy_table, signal_table
 
     tmp, _, db, _ = finished
     monkeypatch.setenv("ALWORK_RUNS", str(tmp / "a" / "runs"))
@@ -133,6 +134,6 @@ def test_diagnostics_read_the_finished_study(finished, monkeypatch):
     assert len(spread) == 8 and set(spread["round"]) == {1, 2}
     assert (spread["spread"] > 0).all()
     signal = signal_table(engine, "tiny", 0)
-    assert list(signal["heuristic"]) == list(HEURISTICS) and (signal["seed"] == 0).all()
+    assert list(signal["heuristic"]) == list(SCORE_COLUMNS) and (signal["seed"] == 0).all()
     rho = signal.filter(like="rho_").to_numpy(dtype=float)
     assert np.all(np.isnan(rho) | (np.abs(rho) <= 1.0 + 1e-12))

@@ -4,6 +4,7 @@ the candidates (scores, features) that the other strategies take as arrays."""
 from __future__ import annotations
 
 from collections.abc import Iterator
+from typing import Any
 
 import numpy as np
 from sqlalchemy import Select, exists, func, select
@@ -97,22 +98,24 @@ def load_candidates(session: Session, rnd: Round, strategy: Strategy) -> Candida
     }
     features = labeled = None
     if strategy.needs_features:
-        vecs = _features(session, rnd.id, rnd.experiment_id, "pool")
+        vecs = feature_vectors(session, rnd.id, Frame.experiment_id == rnd.experiment_id, Frame.split == "pool")
         if len(vecs) != len(fid):
             raise AlworkError(
                 f"strategy {strategy.name!r} needs pooled backbone features, and "
                 f"{len(fid) - len(vecs)} pool frames have none this round"
             )
         features = np.stack([vecs[int(f)] for f in fid]) if len(fid) else None
-        lab = _features(session, rnd.id, rnd.experiment_id, "labeled")
+        lab = feature_vectors(session, rnd.id, Frame.experiment_id == rnd.experiment_id, Frame.split == "labeled")
         labeled = np.stack([lab[k] for k in sorted(lab)]) if lab else None
     return Candidates.build(fid, n_boxes, scores, features, labeled)
 
 
-def _features(session: Session, round_id: int, experiment_id: int, split: str) -> dict[int, np.ndarray]:
+def feature_vectors(session: Session, round_id: int, *where: Any) -> dict[int, np.ndarray]:
+    """Frame id -> ``[D]`` float64 pooled feature stored by round ``round_id``, for the
+    frames matching the SQL conditions ``where`` (on :class:`Frame`)."""
     rows = session.execute(
         select(Feature.frame_id, Feature.vector)
         .join(Frame, Frame.id == Feature.frame_id)
-        .where(Feature.round_id == round_id, Frame.experiment_id == experiment_id, Frame.split == split)
+        .where(Feature.round_id == round_id, *where)
     ).all()
     return {int(f): np.frombuffer(v, dtype="<f4").astype(np.float64) for f, v in rows}

@@ -25,11 +25,11 @@ from sqlalchemy.engine import Engine
 from alwork.analysis import spearman
 from alwork.eval.metrics import FrameResult, match_detections
 from alwork.pool import transaction
-from alwork.pool.schema import Acquisition, Feature, Frame, Round, Score
+from alwork.pool.schema import SCORE_COLUMNS, Acquisition, Frame, Round, Score
+from alwork.pool.selection import feature_vectors
 from alwork.pool.store import FrameRef, in_pool_at
 from alwork.study.report import study_experiments
-
-HEURISTICS = ("se", "mi", "tv", "aleatoric", "softmax_entropy")
+from alwork.study.run import FULL
 
 
 def frame_errors(results: Sequence[FrameResult], iou_threshold: float = 0.5,
@@ -49,7 +49,7 @@ def frame_errors(results: Sequence[FrameResult], iou_threshold: float = 0.5,
     return pd.DataFrame(rows, columns=["frame_key", "n_gt", "tp", "fp", "fn", "errors", "one_minus_f1"])
 
 
-def score_correlations(table: pd.DataFrame, heuristics: Sequence[str] = HEURISTICS,
+def score_correlations(table: pd.DataFrame, heuristics: Sequence[str] = SCORE_COLUMNS,
                        targets: Sequence[str] = ("errors", "one_minus_f1", "n_gt")) -> pd.DataFrame:
     """Spearman of each heuristic column with each target column: one row per heuristic,
     one column ``rho_<target>`` per target (NaN where a column is missing or constant)."""
@@ -91,22 +91,20 @@ def redundancy_table(engine: Engine, study: str) -> pd.DataFrame:
     """``strategy, seed, round, spread`` for every acquisition round of the study, from
     the features each round scored and the frames it acquired (no model is run)."""
     exps = study_experiments(engine, study)
-    exps = exps[exps["strategy"] != "full"]
+    exps = exps[exps["strategy"] != FULL]
     rows = []
     with transaction(engine, read_only=True) as s:
         for e in exps.itertuples():
             rounds = s.execute(select(Round.id, Round.round_index).where(
                 Round.experiment_id == int(e.experiment_id), Round.round_index >= 1)).all()
             for rid, index in rounds:
-                feats = s.execute(
-                    select(Feature.frame_id, Feature.vector).join(Frame, Frame.id == Feature.frame_id)
-                    .where(Feature.round_id == rid, in_pool_at(index)).order_by(Feature.frame_id)
-                ).all()
+                vecs = feature_vectors(s, rid, in_pool_at(index))
                 picked = set(s.execute(select(Acquisition.frame_id).where(Acquisition.round_id == rid)).scalars())
-                if len(feats) < 2 or len(picked) < 2:
+                if len(vecs) < 2 or len(picked) < 2:
                     continue
-                x = np.stack([np.frombuffer(v, dtype="<f4") for _, v in feats])
-                mask = np.array([f in picked for f, _ in feats])
+                fids = sorted(vecs)
+                x = np.stack([vecs[f] for f in fids])
+                mask = np.array([f in picked for f in fids])
                 rows.append({"strategy": e.strategy, "seed": int(e.seed), "round": int(index),
                              "spread": spread_ratio(x, mask)})
     return pd.DataFrame(rows, columns=["strategy", "seed", "round", "spread"])
@@ -116,11 +114,11 @@ def round1_scores(engine: Engine, study: str, seed: int) -> tuple[pd.DataFrame, 
     """The round-0 model's frame scores of the whole pool (round 1's scoring of one
     non-reference experiment of ``seed``), the pool's frame refs, and that experiment."""
     exps = study_experiments(engine, study)
-    exps = exps[(exps["strategy"] != "full") & (exps["seed"] == seed)]
+    exps = exps[(exps["strategy"] != FULL) & (exps["seed"] == seed)]
     if exps.empty:
         raise ValueError(f"study {study!r} has no acquisition experiment for seed {seed}")
     e = exps.iloc[0]
-    cols = [Score.__table__.c[h] for h in HEURISTICS]
+    cols = [Score.__table__.c[h] for h in SCORE_COLUMNS]
     with transaction(engine, read_only=True) as s:
         rid = s.execute(select(Round.id).where(Round.experiment_id == int(e.experiment_id),
                                                Round.round_index == 1)).scalar_one()
@@ -130,7 +128,7 @@ def round1_scores(engine: Engine, study: str, seed: int) -> tuple[pd.DataFrame, 
         ).all()
         refs = [FrameRef.from_row(r[0]) for r in rows]
     table = pd.DataFrame([[r[0].key, *r[1:]] for r in rows],
-                         columns=["frame_key", "n_detections", *HEURISTICS])
+                         columns=["frame_key", "n_detections", *SCORE_COLUMNS])
     return table, refs, str(e.experiment)
 
 

@@ -57,6 +57,7 @@ import alwork
 from alwork.errors import AlworkError
 from alwork.pool.db import transaction
 from alwork.pool.schema import Acquisition, Experiment, Frame, Metric, Round
+from alwork.study.run import FULL
 
 __all__ = [
     "FULL",
@@ -82,9 +83,6 @@ __all__ = [
     "versions",
     "write_report",
 ]
-
-FULL = "full"
-"""The strategy name of the full-pool reference run."""
 
 BASELINE = "random"
 TARGET_METRIC = "test_urban f1@0.5"

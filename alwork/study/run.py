@@ -24,7 +24,7 @@ from alwork.config import from_dict, load_toml
 from alwork.errors import AlworkError
 from alwork.settings import Settings, settings_from_dict
 
-FULL = "full"
+FULL = "full"  # the strategy name of the full-pool reference run
 
 
 @dataclass(frozen=True)
