@@ -223,12 +223,6 @@ def _sq_dist_to_rows(x: np.ndarray, rows: np.ndarray, block_bytes: int = 64 << 2
                 out=best[xs : xs + bx],
             )
     return best
-    step = max(1, block_bytes // max(1, 8 * d * n))
-    for start in range(0, rows.shape[0], step):
-        block = rows[start : start + step]
-        diff = x[:, None, :] - block[None, :, :]
-        best = np.minimum(best, np.einsum("nmd,nmd->nm", diff, diff).min(axis=1))
-    return best
 
 
 def kcenter_greedy(
