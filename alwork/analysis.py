@@ -33,6 +33,7 @@ import pandas as pd
 
 from alwork.eval.metrics import best_iou
 from alwork.geometry import box_corners
+from alwork.markdown import markdown_table  # re-exported: the scripts print their tables with it
 
 __all__ = [
     "IOU_BINS",
@@ -353,7 +354,7 @@ def sensor_facing_corners(boxes: Any) -> np.ndarray:
     comparable for every view: "nearer than the box centre" can pick 0, 1 or 2 corners,
     and from a diagonal view three corners are visible, one of which this rule counts as
     occluded. Seen straight ahead at yaw 0 the facing corners are the rear ones, 1 and 2
-    (rear-left, rear-right; DESIGN.md section 1) and 5, 6. A tie for second place (a view
+    (rear-left, rear-right; docs/conventions.md section 1) and 5, 6. A tie for second place (a view
     along a diagonal direction) goes to the lower corner index.
     """
     b = np.asarray(boxes, dtype=np.float64).reshape(-1, 7)
@@ -426,33 +427,3 @@ def occluded_corner_share(sigma2: Any, boxes: Any) -> CornerShare:
     if len(f) == 0:
         return CornerShare(math.nan, math.nan, math.nan, 0)
     return CornerShare(float(f.mean()), float(o.mean()), float((o > f).mean()), int(len(f)))
-
-
-# --- report helpers ---------------------------------------------------------------------------
-
-
-def _cell(v: Any, digits: int) -> str:
-    if isinstance(v, (bool, np.bool_)):
-        return str(bool(v))
-    if isinstance(v, (int, np.integer)):
-        return str(int(v))
-    if isinstance(v, (float, np.floating)):
-        if not math.isfinite(v):
-            return "n/a"
-        # Variances span decades (1e-4 .. 10 m^2): small ones keep significant digits.
-        if v != 0 and (abs(v) < 10.0 ** -(digits - 1) or abs(v) >= 1e5):
-            return f"{v:.{digits}g}"
-        return f"{v:.{digits}f}"
-    if v is None or v is pd.NA:
-        return "n/a"
-    return str(v).replace("|", "\\|")
-
-
-def markdown_table(df: pd.DataFrame, digits: int = 3, index: bool = False) -> str:
-    """A GitHub-flavoured Markdown table of ``df`` (floats to ``digits`` places)."""
-    frame = df.reset_index() if index else df
-    header = [str(c) for c in frame.columns]
-    lines = ["| " + " | ".join(header) + " |", "| " + " | ".join("---" for _ in header) + " |"]
-    for row in frame.itertuples(index=False):
-        lines.append("| " + " | ".join(_cell(v, digits) for v in row) + " |")
-    return "\n".join(lines)

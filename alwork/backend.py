@@ -90,8 +90,11 @@ class DetectorBackend:
         s = self.settings.scoring
         model = self._detector(checkpoint)
         samples = self.samples(frames)
+        # Detections down to the scoring floor, so that ``prob_floor`` decides which count
+        # even below the model's own detection threshold (NMS keeps the same boxes above
+        # a floor whatever lower ones join, since a box is only suppressed by higher ones).
         mc = mc_over_samples(model, samples, s.mc_samples, self.settings.seed, s.batch_size,
-                             progress=self._advance("score", len(samples)))
+                             score_threshold=s.prob_floor, progress=self._advance("score", len(samples)))
         rows = []
         for ref, f in zip(frames, mc):
             row = frame_scores(f, s)

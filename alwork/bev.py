@@ -1,4 +1,4 @@
-"""Bird's-eye-view encoding of a LiDAR scan (MV3D, paper Sec. III-A; DESIGN.md section 2).
+"""Bird's-eye-view encoding of a LiDAR scan (MV3D, paper Sec. III-A; docs/conventions.md section 2).
 
 Tensor layout ``[C, H, W]`` with ``C = M + 2``: ``M`` height slices, one intensity map,
 one density map. Rows run along x ascending, columns along y ascending.
@@ -98,7 +98,7 @@ def bev_cell_centres(rows: np.ndarray, cols: np.ndarray, grid: BevGrid) -> np.nd
 
 
 def encode_bev(points: np.ndarray, grid: BevGrid) -> np.ndarray:
-    """MV3D bird's-eye-view encoding of one scan (DESIGN.md section 2).
+    """MV3D bird's-eye-view encoding of one scan (docs/conventions.md section 2).
 
     ``points``: ``[P, 4]`` (x, y, z in metres, LiDAR frame; reflectance). Returns float32
     ``[M + 2, H, W]``:

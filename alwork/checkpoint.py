@@ -10,13 +10,13 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 from pathlib import Path
 from typing import Any
 
 import torch
 
 from alwork.errors import AlworkError
+from alwork.fileio import atomic_path
 
 FORMAT = "alwork-checkpoint/1"
 
@@ -35,15 +35,6 @@ def weights_hash(state_dict: dict[str, torch.Tensor]) -> str:
         h.update(name.encode())
         h.update(str(tuple(t.shape)).encode())
         h.update(t.numpy().tobytes() if t.dtype != torch.bfloat16 else t.float().numpy().tobytes())
-    return h.hexdigest()
-
-
-def file_sha256(path: str | Path) -> str:
-    """SHA-256 of a file's bytes (what the pool database stores per round)."""
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            h.update(block)
     return h.hexdigest()
 
 
@@ -69,9 +60,8 @@ def save_checkpoint(path: str | Path, payload: dict[str, Any]) -> None:
     payload["format"] = FORMAT
     payload["config_hash"] = config_hash(payload["config"])
     payload["weights_hash"] = weights_hash(payload["model_state"])
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    torch.save(payload, tmp)
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        torch.save(payload, tmp)
 
 
 def load_checkpoint(path: str | Path) -> dict[str, Any]:

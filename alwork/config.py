@@ -1,13 +1,20 @@
-"""Typed configs from TOML, strict about keys.
+"""Typed configs from TOML, strict about keys and ranges.
 
 Each module owns the dataclass for its own section (``BevGrid`` in ``alwork.bev``, the
-domain samplers in ``alwork.sim``); this module only turns nested dicts into those
-dataclasses, refusing unknown keys and wrong types with a message that names the key.
+domain samplers in ``alwork.sim``) and checks its own values in ``__post_init__`` (with
+:func:`check_range`), so a value is refused where its setting is declared; this module
+turns nested dicts into those dataclasses, refusing unknown keys and wrong types with a
+message that names the key.
+
+A ``where`` may start with the file it came from: ``"configs/x.toml: train"`` names the
+key ``steps`` as ``"configs/x.toml: train.steps"``, and an error a dataclass raises
+itself is prefixed with the file too, so every message reads ``file: section.key: why``.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
 import tomllib
 import types
 import typing
@@ -29,6 +36,52 @@ def load_toml(path: str | Path) -> dict[str, Any]:
             return tomllib.load(fh)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: {exc}") from None
+
+
+def _key(where: str, key: str) -> str:
+    """``where`` extended by ``key``; after a bare ``"file: "`` the key starts the path."""
+    return f"{where}{key}" if not where or where.endswith(": ") else f"{where}.{key}"
+
+
+def _source(where: str) -> str:
+    """The ``"file: "`` part of ``where`` (empty when it names no file)."""
+    head, sep, _ = where.rpartition(": ")
+    return head + sep
+
+
+def check_range(
+    section: str,
+    obj: Any,
+    name: str,
+    lo: float | None = None,
+    hi: float | None = None,
+    *,
+    lo_open: bool = False,
+    hi_open: bool = False,
+) -> None:
+    """Refuse ``obj.name`` unless it is a finite number within ``lo``..``hi``.
+
+    ``lo_open`` / ``hi_open`` exclude the bound itself; ``None`` leaves that side open.
+    The message names ``section.name``, the allowed range and the value, e.g.
+    ``train.steps: must be >= 1, got -5``. NaN and infinities never pass.
+    """
+    value = getattr(obj, name)
+    ok = (
+        math.isfinite(value)
+        and (lo is None or (value > lo if lo_open else value >= lo))
+        and (hi is None or (value < hi if hi_open else value <= hi))
+    )
+    if ok:
+        return
+    if lo is not None and hi is not None:
+        rule = f"in {'(' if lo_open else '['}{lo}, {hi}{')' if hi_open else ']'}"
+    elif lo is not None:
+        rule = f"{'>' if lo_open else '>='} {lo}"
+    elif hi is not None:
+        rule = f"{'<' if hi_open else '<='} {hi}"
+    else:
+        rule = "a finite number"
+    raise ConfigError(f"{section}.{name}: must be {rule}, got {value!r}")
 
 
 def _coerce(value: Any, hint: Any, where: str) -> Any:
@@ -65,7 +118,7 @@ def _coerce(value: Any, hint: Any, where: str) -> Any:
         if not isinstance(value, dict):
             raise ConfigError(f"{where}: expected a table, got {value!r}")
         _, vt = typing.get_args(hint) or (Any, Any)
-        return {k: _coerce(v, vt, f"{where}.{k}") for k, v in value.items()}
+        return {k: _coerce(v, vt, _key(where, k)) for k, v in value.items()}
     if origin is typing.Literal:
         if value not in typing.get_args(hint):
             choices = ", ".join(map(repr, typing.get_args(hint)))
@@ -95,19 +148,26 @@ def _coerce(value: Any, hint: Any, where: str) -> Any:
 def from_dict(cls: type[T], data: dict[str, Any], where: str = "config") -> T:
     """Build dataclass ``cls`` from ``data``; missing keys keep their defaults.
 
-    An unknown key raises ``ConfigError("where.key: unknown key (known: ...)")``.
+    An unknown key raises ``ConfigError("where.key: unknown key (known: ...)")``; a value
+    the dataclass itself refuses (its ``__post_init__``) keeps its message, prefixed with
+    the file ``where`` names, if any.
     """
     hints = typing.get_type_hints(cls)
     names = {f.name for f in dataclasses.fields(cls)}
     unknown = sorted(set(data) - names)
     if unknown:
         known = ", ".join(sorted(names))
-        raise ConfigError(f"{where}.{unknown[0]}: unknown key (known: {known})")
-    kwargs = {k: _coerce(v, hints[k], f"{where}.{k}") for k, v in data.items()}
+        raise ConfigError(f"{_key(where, unknown[0])}: unknown key (known: {known})")
+    kwargs = {k: _coerce(v, hints[k], _key(where, k)) for k, v in data.items()}
+    source = _source(where)
     try:
         obj = cls(**kwargs)
     except TypeError as exc:
-        raise ConfigError(f"{where}: {exc}") from None
+        raise ConfigError(f"{where.removesuffix(': ')}: {exc}") from None
+    except ConfigError as exc:
+        if source and not str(exc).startswith(source):
+            raise ConfigError(f"{source}{exc}") from None
+        raise
     return obj
 
 

@@ -21,10 +21,12 @@ from alwork.errors import DataError
 class KittiDataset:
     """Frames of one split, listed from ``velodyne/*.bin`` (sorted by name).
 
-    With ``require_labels`` (the default) every frame must have a label file and a calib
-    file, checked once here so that a half-copied data set fails at the start with one
-    line instead of in the middle of a run. Without it (an unlabeled pool) only the point
-    clouds are required; :meth:`labels` then raises for a frame without labels.
+    Every label file must have its point cloud. With ``require_labels`` (the default)
+    every frame must also have a label file and a calib file. Both are checked once here,
+    so that a half-copied data set fails at the start with one line instead of in the
+    middle of a run (or, for a label without its scan, by leaving that frame out). Without
+    ``require_labels`` (an unlabeled pool) a frame may lack its label; :meth:`labels` then
+    raises for it.
     """
 
     def __init__(self, root: str | Path, require_labels: bool = True) -> None:
@@ -43,6 +45,15 @@ class KittiDataset:
         self.frame_ids: list[str] = sorted(p.stem for p in (split / "velodyne").glob("*.bin"))
         if not self.frame_ids:
             raise DataError(f"{split / 'velodyne'}: no .bin point clouds")
+        # A label without its scan would silently drop out of training and evaluation.
+        scans = set(self.frame_ids)
+        stray = sorted(p.stem for p in (split / "label_2").glob("*.txt") if p.stem not in scans)
+        if stray:
+            more = f" ({len(stray)} such frames)" if len(stray) > 1 else ""
+            raise DataError(
+                f"{split / 'label_2'}: frame {stray[0]} has a label file but no point cloud "
+                f"velodyne/{stray[0]}.bin{more}"
+            )
         if require_labels:
             for folder, suffix in (("label_2", ".txt"), ("calib", ".txt")):
                 missing = [f for f in self.frame_ids if not self._path(folder, f, suffix).is_file()]
@@ -51,7 +62,7 @@ class KittiDataset:
                         f"{split / folder}: {len(missing)} of {len(self.frame_ids)} frames have "
                         f"no {folder} file (first: {missing[0]}{suffix})"
                     )
-        self._known = set(self.frame_ids)
+        self._known = scans
         self._calibs: dict[str, kitti.Calib] = {}
 
     def __len__(self) -> int:

@@ -78,15 +78,13 @@ def _simulate(settings: Settings, name: str, progress=None) -> list[tuple[SplitS
         if not reuse:
             adv = progress(f"sim {spec.name}", spec.frames) if progress else None
             write_dataset(folder, spec.domain, spec.frames, seed, settings.sim.domain(spec.domain),
-                          settings.sim.lidar, progress=(lambda _n: adv()) if adv else None, overwrite=True)
+                          settings.sim.lidar, progress=(lambda _n, adv=adv: adv()) if adv else None, overwrite=True)
         out.append((spec, folder))
     return out
 
 
 def _kitti_splits(settings: Settings) -> list[tuple[SplitSpec, Path]]:
-    d = settings.data
-    if not d.kitti_labeled or not d.kitti_pool:
-        raise AlworkError("data.source = 'kitti' needs data.kitti_labeled and data.kitti_pool")
+    d = settings.data  # DataSettings has checked that both folders are named
     named = [("labeled", "labeled", d.kitti_labeled), ("pool", "pool", d.kitti_pool)]
     named += [(f"test_{k}", f"test_{k}", v) for k, v in d.kitti_tests.items()]
     return [(SplitSpec(n, split, "kitti", 0), Path(p)) for n, split, p in named]

@@ -1,6 +1,6 @@
 """Box geometry on numpy arrays: corners, box fits, rotated IoU, NMS, points in boxes.
 
-Conventions (``shared/DESIGN.md`` section 1): a box is ``[x, y, z, l, w, h, yaw]`` in
+Conventions (``docs/conventions.md`` section 1): a box is ``[x, y, z, l, w, h, yaw]`` in
 metres and radians, ``yaw`` about +z from +x and wrapped to [-pi, pi); corners
 ``[..., 8, 3]`` are the bottom face then the top face, each front-left, rear-left,
 rear-right, front-right (counter-clockwise seen from above).

@@ -3,7 +3,7 @@
 This is where the maths lives; :mod:`alwork.geometry` is the numpy face of the same
 functions (it converts to float64 tensors and calls these), so the two cannot drift.
 
-Conventions (``shared/DESIGN.md`` section 1): a box is ``[x, y, z, l, w, h, yaw]`` in
+Conventions (``docs/conventions.md`` section 1): a box is ``[x, y, z, l, w, h, yaw]`` in
 metres and radians, ``yaw`` about +z from +x; corners ``[..., 8, 3]`` are the bottom face
 then the top face, each front-left, rear-left, rear-right, front-right (counter-clockwise
 seen from above). Everything runs on the inputs' device and dtype; corners, fits and IoUs
@@ -24,7 +24,7 @@ from torch import Tensor
 
 PairIoU = Callable[[Tensor, Tensor], Tensor]
 
-# Signs of (u, v) for the four corners of a face (u along heading, v to its left), DESIGN.md order.
+# Signs of (u, v) for the four corners of a face (u along heading, v to its left), docs/conventions.md order.
 _FACE_SIGNS = ((1.0, 1.0), (-1.0, 1.0), (-1.0, -1.0), (1.0, -1.0))
 
 # Candidate pairs are intersected in chunks so memory stays bounded (~2 KB per pair).
@@ -51,7 +51,7 @@ def wrap_angle(a: Tensor) -> Tensor:
 
 
 def _footprint(boxes: Tensor) -> Tensor:
-    """BEV corners ``[..., 4, 2]`` (metres) of boxes ``[..., 7]``, DESIGN.md face order."""
+    """BEV corners ``[..., 4, 2]`` (metres) of boxes ``[..., 7]``, face order of docs/conventions.md."""
     signs = torch.tensor(_FACE_SIGNS, dtype=boxes.dtype, device=boxes.device)
     local = 0.5 * boxes[..., None, 3:5] * signs  # [..., 4, 2] in (u, v)
     cos = torch.cos(boxes[..., 6:7])
@@ -74,7 +74,7 @@ def box_corners(boxes: Tensor) -> Tensor:
 
 
 def boxes_from_corners(corners: Tensor) -> Tensor:
-    """Least-squares box ``[..., 7]`` for corners ``[..., 8, 3]`` in DESIGN.md order.
+    """Least-squares box ``[..., 7]`` for corners ``[..., 8, 3]`` in the order of docs/conventions.md.
 
     The model is an upright box: corner ``i`` = centre + R(yaw) diag(l, w, h) s_i with the
     fixed signs s_i = (+-1/2, +-1/2, +-1/2). Minimising the squared corner residuals gives

@@ -87,13 +87,12 @@ def mc_predict(
     seed: int,
     frame_keys: Sequence[str | int] | None = None,
     score_threshold: float | None = None,
-    masks: tuple[Tensor, Tensor, Tensor] | None = None,
 ) -> list[McFrame]:
     """MC-dropout predictions for ``bev [B, C, H, W]``, one :class:`McFrame` per frame.
 
     Frame ``b``'s masks come from ``(seed, "mc", frame_keys[b])``, so a frame's result does
-    not depend on which frames share its batch. ``masks`` (three ``[N, R_total, F]``) replaces
-    the drawn ones (for tests). ``score_threshold`` overrides the model's detection floor.
+    not depend on which frames share its batch. ``score_threshold`` overrides the model's
+    detection floor.
     """
     if n_samples < 1:
         raise ValueError(f"mc_predict: n_samples must be >= 1, got {n_samples}")
@@ -105,17 +104,13 @@ def mc_predict(
         counts = f.counts
         head = model.head
         width = f.h1.shape[1]
-        if masks is None:
-            # Pass n samples one network: one mask per layer, shared by all of the frame's
-            # proposals (dropout as a distribution over weights). Each proposal's N samples
-            # are distributed exactly as with independent per-row masks, and [N, 1, F]
-            # masks instead of [N, R, F] remove the largest costs of the MC head (drawing
-            # and applying the masks).
-            frame_masks = [head.draw_masks((n_samples, 1, width), g, f.h1.device)
-                           for g in _frame_generators(seed, keys)]
-        else:
-            bounds = torch.tensor([0, *counts]).cumsum(0).tolist()
-            frame_masks = [tuple(m[:, a:b] for m in masks) for a, b in zip(bounds[:-1], bounds[1:])]
+        # Pass n samples one network: one mask per layer, shared by all of the frame's
+        # proposals (dropout as a distribution over weights). Each proposal's N samples
+        # are distributed exactly as with independent per-row masks, and [N, 1, F]
+        # masks instead of [N, R, F] remove the largest costs of the MC head (drawing
+        # and applying the masks).
+        frame_masks = [head.draw_masks((n_samples, 1, width), g, f.h1.device)
+                       for g in _frame_generators(seed, keys)]
         det_p = torch.softmax(head(f.h1)[0], dim=-1)[:, 1].split(counts)  # eval: no dropout
         pooled = f.feature_map.mean(dim=(2, 3))
         out = []
@@ -142,6 +137,8 @@ def _fuse(
     corners = model.decode_corners(offsets, proposals).transpose(0, 1)  # [R, N, 8, 3]
     p, se, mi = classification_uncertainty(probs)
     r = corners.shape[0]
+    # Eq. 4-5 by axis; their sum is total_variance(corners.flatten(-2)) up to the float
+    # summation order, kept as it was so that stored TV scores do not move.
     tv_axis = axis_total_variance(corners)
     tv = tv_axis.sum(dim=-1)
     if log_var is not None:

@@ -3,7 +3,7 @@
 The same rules decide which boxes are training targets and which are evaluation ground
 truth, so that training and evaluation can never disagree about what a vehicle is:
 
-- vehicles are ``Car``, ``Van``, ``Truck`` (DESIGN.md section 1);
+- vehicles are ``Car``, ``Van``, ``Truck`` (docs/conventions.md section 5);
 - a vehicle whose centre lies outside the BEV grid, or that holds fewer than
   ``min_points`` LiDAR points, is *ignored*: not a target, and in evaluation neither a
   miss nor a false positive when detected (KITTI handles its hard cases the same way);

@@ -13,10 +13,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Literal
 
-import numpy as np
-
+from alwork.config import check_range
 from alwork.mc import McFrame
-from alwork.uncertainty import frame_score
+from alwork.uncertainty import FrameScore, frame_score
 
 HEURISTICS = ("se", "mi", "tv", "aleatoric", "softmax_entropy")
 
@@ -31,26 +30,35 @@ class ScoringConfig:
     prob_floor: float = 0.5
     batch_size: int = 4
 
+    def __post_init__(self) -> None:
+        for name in ("mc_samples", "topk", "batch_size"):
+            check_range("scoring", self, name, 1)
+        check_range("scoring", self, "prob_floor", 0, 1)
+
 
 def frame_scores(frame: McFrame, cfg: ScoringConfig) -> dict[str, float]:
     """``{heuristic: score}`` plus ``n_detections`` for one frame."""
     f = frame.numpy()
     idx = f["index"]
-    out: dict[str, float] = {}
-    per_proposal = {"se": f["se"], "mi": f["mi"], "tv": f["tv"], "aleatoric": f["ale"]}
-    n_det = 0
-    for name, values in per_proposal.items():
-        if np.isnan(values).all():
-            out[name] = float("nan")
-            continue
-        s = frame_score(values[idx], f["p"][idx], cfg.aggregate, cfg.topk, cfg.prob_floor,
-                        fallback_scores=values, fallback_prob=f["p"])
-        out[name] = float(s.score)
-        n_det = int(s.n_detections)
+
+    def at_detections(values) -> FrameScore:
+        return frame_score(values[idx], f["p"][idx], cfg.aggregate, cfg.topk, cfg.prob_floor,
+                           fallback_scores=values, fallback_prob=f["p"])
+
+    se = at_detections(f["se"])
+    out: dict[str, float] = {
+        "se": float(se.score),
+        "mi": float(at_detections(f["mi"]).score),
+        "tv": float(at_detections(f["tv"]).score),
+        # No log-variance head: a score this model cannot give (stored as missing). Told
+        # by the head, not by all-NaN values: a frame without any proposal has empty
+        # arrays and scores 0.0, like any frame where nothing is found.
+        "aleatoric": float("nan") if frame.sigma2 is None else float(at_detections(f["ale"]).score),
+    }
     # The deterministic baseline sees only its own pass: its detections are the proposals
     # it scores above the floor.
-    s = frame_score(f["det_se"], f["det_p"], cfg.aggregate, cfg.topk, cfg.prob_floor,
-                    fallback_scores=f["det_se"], fallback_prob=f["det_p"])
-    out["softmax_entropy"] = float(s.score)
-    out["n_detections"] = n_det
+    det = frame_score(f["det_se"], f["det_p"], cfg.aggregate, cfg.topk, cfg.prob_floor,
+                      fallback_scores=f["det_se"], fallback_prob=f["det_p"])
+    out["softmax_entropy"] = float(det.score)
+    out["n_detections"] = int(se.n_detections)
     return out

@@ -20,6 +20,7 @@ import torch
 
 from alwork.bev import BevGrid
 from alwork.checkpoint import first_difference, load_checkpoint, save_checkpoint
+from alwork.config import check_range
 from alwork.errors import AlworkError
 from alwork.model import Detector, ModelConfig
 from alwork.samples import LabelRules, Sample
@@ -37,10 +38,19 @@ class TrainConfig:
     grad_clip: float = 10.0
     # Step decay: after lr_drop_at x steps the rate is multiplied by lr_drop_factor, which
     # tightens box regression at the end of a short CPU schedule.
-    lr_drop_at: float = 0.75
+    lr_drop_at: float = 0.75  # a fraction of the steps; 1.0 never drops
     lr_drop_factor: float = 0.1
     flip_y: bool = True  # mirror y -> -y; only used on grids symmetric about y = 0
     checkpoint_every: int = 250
+
+    def __post_init__(self) -> None:
+        for name in ("steps", "batch_size", "checkpoint_every"):
+            check_range("train", self, name, 1)
+        for name in ("lr", "grad_clip"):
+            check_range("train", self, name, 0, lo_open=True)
+        check_range("train", self, "weight_decay", 0)
+        check_range("train", self, "lr_drop_at", 0, 1)
+        check_range("train", self, "lr_drop_factor", 0, 1, lo_open=True)
 
 
 class TrainingDiverged(AlworkError):

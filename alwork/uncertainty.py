@@ -101,6 +101,13 @@ def classification_uncertainty(
     return _back(p, was_numpy), _back(se, was_numpy), _back(mi, was_numpy)
 
 
+def _population_variance(t: torch.Tensor, dim: int) -> torch.Tensor:
+    """The variance along the MC axis ``dim`` with the paper's 1/N normaliser (Eq. 4-5);
+    the one home of the equation that :func:`total_variance` and
+    :func:`axis_total_variance` sum in two ways."""
+    return (t - t.mean(dim=dim, keepdim=True)).square().mean(dim=dim)
+
+
 def total_variance(samples: ArrayLike) -> torch.Tensor | np.ndarray:
     """Trace of the population covariance of N samples of a D-vector (Eq. 4-5).
 
@@ -116,8 +123,7 @@ def total_variance(samples: ArrayLike) -> torch.Tensor | np.ndarray:
     t, was_numpy = _as_tensor(samples)
     if t.ndim < 2 or t.shape[-2] == 0:
         raise ValueError(f"samples must be [..., N, D] with N >= 1, got {tuple(t.shape)}")
-    var = (t - t.mean(dim=-2, keepdim=True)).square().mean(dim=-2)  # [..., D]
-    return _back(var.sum(dim=-1), was_numpy)
+    return _back(_population_variance(t, dim=-2).sum(dim=-1), was_numpy)
 
 
 def axis_total_variance(corners: ArrayLike) -> torch.Tensor | np.ndarray:
@@ -133,8 +139,7 @@ def axis_total_variance(corners: ArrayLike) -> torch.Tensor | np.ndarray:
     t, was_numpy = _as_tensor(corners)
     if t.ndim < 3 or t.shape[-2:] != (8, 3) or t.shape[-3] == 0:
         raise ValueError(f"corners must be [..., N, 8, 3] with N >= 1, got {tuple(t.shape)}")
-    var = (t - t.mean(dim=-3, keepdim=True)).square().mean(dim=-3)  # [..., 8, 3]
-    return _back(var.sum(dim=-2), was_numpy)
+    return _back(_population_variance(t, dim=-3).sum(dim=-2), was_numpy)
 
 
 def aleatoric_variance(
@@ -149,7 +154,7 @@ def aleatoric_variance(
     the variance in metres is ``exp(lambda) * d^2``.
 
     Args:
-        log_var: ``[..., 24]`` axis-major ``[x0..x7, y0..y7, z0..z7]`` (DESIGN.md Sec. 1),
+        log_var: ``[..., 24]`` axis-major ``[x0..x7, y0..y7, z0..z7]`` (docs/conventions.md section 1),
             or ``[..., N, 24]`` MC samples when ``mean_over_samples`` is set.
         diagonal: the proposal's BEV diagonal ``d = sqrt(l^2 + w^2)``, metres, broadcastable
             to ``log_var.shape[:-1]`` (to ``log_var.shape[:-2]`` with ``mean_over_samples``,

@@ -58,7 +58,7 @@ def bench(name: str, model, grid: BevGrid, frames: int, repeats: int, profile: b
     with torch.no_grad():
         row["det"] = best_ms(lambda: model(one), repeats)
     for n in (10, 20, 40):
-        row[f"mc{n}"] = best_ms(lambda: mc_predict(model, one, n, seed=0), repeats)
+        row[f"mc{n}"] = best_ms(lambda n=n: mc_predict(model, one, n, seed=0), repeats)
     g = torch.Generator().manual_seed(0)
     row["naive40"] = best_ms(lambda: naive_mc(model, one, 40, g), max(1, repeats // 2))
     row["mc40/det"] = row["mc40"] / row["det"]

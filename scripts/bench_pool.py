@@ -106,7 +106,7 @@ def main() -> None:
                              "domain": "urban", "split": split, "n_boxes": k % 9})
                 k += 1
         total_frames = len(rows)
-        t_frames, _ = _timed(lambda: add_frames(engine, "bench", rows))
+        t_frames, _ = _timed(lambda rows=rows: add_frames(engine, "bench", rows))
         del rows
 
         backend = InstantBackend(tmpdir)

@@ -95,7 +95,7 @@ def print_encoder_and_iou_table(points: np.ndarray, seed: int) -> None:
     ])
     print("\n| measure | value |\n| --- | --- |")
     for name, grid in grids.items():
-        ms = _best_of(lambda: encode_bev(points, grid)) * 1e3
+        ms = _best_of(lambda grid=grid: encode_bev(points, grid)) * 1e3
         print(f"| encode_bev, {name}, {len(points)} points | {ms:.2f} ms/frame |")
     t = _best_of(lambda: iou_bev(boxes, boxes), repeats=5)
     print(f"| iou_bev {n}x{n} boxes spread over 60x48 m | {n * n / t / 1e6:.1f} M pairs/s |")

@@ -24,7 +24,7 @@ import torch
 from alwork.analysis import markdown_table
 from alwork.pool import open_db
 from alwork.study.diagnose import redundancy_table, signal_table
-from alwork.study.report import study_experiments
+from alwork.study.tables import study_experiments
 
 
 def main() -> None:

@@ -40,20 +40,22 @@ def box(x=0.0, y=0.0, z=0.0, l=4.0, w=2.0, h=2.0, yaw=0.0):
     return [x, y, z, l, w, h, yaw]
 
 
-def fake_frame(boxes, mi, tv_axis, sigma2=None) -> McFrame:
-    """An McFrame whose detection d is proposal d (identity index), values set by hand."""
-    d = len(boxes)
+def fake_frame(boxes, mi, tv_axis, sigma2=None, index=None) -> McFrame:
+    """An McFrame with values set by hand: ``mi``, ``tv_axis`` and ``sigma2`` per proposal,
+    ``boxes`` per detection; detection d is proposal ``index[d]`` (default: proposal d)."""
+    d, r = len(boxes), len(mi)
     t = lambda v: torch.tensor(np.asarray(v), dtype=torch.float64)  # noqa: E731
-    zeros = torch.zeros(d, dtype=torch.float64)
+    zeros = torch.zeros(r, dtype=torch.float64)
     tv_axis_t = t(tv_axis)
     return McFrame(
-        proposals=torch.zeros(d, 4), probs=torch.full((d, 1), 0.9, dtype=torch.float64),
-        corners=torch.zeros(d, 1, 8, 3), p=torch.full((d,), 0.9, dtype=torch.float64),
+        proposals=torch.zeros(r, 4), probs=torch.full((r, 1), 0.9, dtype=torch.float64),
+        corners=torch.zeros(r, 1, 8, 3), p=torch.full((r,), 0.9, dtype=torch.float64),
         se=t(mi) + 0.05, mi=t(mi), tv=tv_axis_t.sum(-1), tv_axis=tv_axis_t,
         ale=zeros if sigma2 is None else t(sigma2).sum(dim=(-2, -1)),
         sigma2=None if sigma2 is None else t(sigma2), det_p=zeros + 0.8, det_se=zeros + 0.5,
         boxes=t(boxes), scores=torch.linspace(0.9, 0.6, d, dtype=torch.float64),
-        det_corners=torch.zeros(d, 8, 3), index=torch.arange(d), pooled=torch.zeros(4),
+        det_corners=torch.zeros(d, 8, 3), index=torch.arange(d) if index is None else torch.tensor(index),
+        pooled=torch.zeros(4),
     )
 
 
@@ -78,6 +80,46 @@ def test_pearson_of_lines_and_a_hand_example():
     assert math.isnan(pearson([1.0], [2.0]))
     with pytest.raises(ValueError):
         pearson([1, 2], [1, 2, 3])
+
+
+def test_pearson_and_spearman_of_two_points_and_exact_lines():
+    # Two pairs are enough; here sum dx^2 = 0.5, sum dy^2 = 2, so the denominator is 1.
+    assert pearson([0.0, 1.0], [0.0, 2.0]) == 1.0
+    assert pearson([0.0, 1.0], [2.0, 0.0]) == -1.0
+    assert spearman([3.0, 7.0], [1.0, 0.5]) == -1.0
+    # Collinear data whose raw quotient rounds to 1 + 2e-16 (or -1 - 2e-16) is exactly +-1.
+    assert pearson([6.4, 2.7, 0.4], [0.2 * v for v in (6.4, 2.7, 0.4)]) == 1.0
+    assert pearson([0.3, 1.2, 6.7], [-3.3 * v for v in (0.3, 1.2, 6.7)]) == -1.0
+    with pytest.raises(ValueError, match="pearson: x has 2 values, y has 3"):
+        pearson([1, 2], [1, 2, 3])
+    with pytest.raises(ValueError, match="spearman: x has 3 values, y has 2"):
+        spearman([1, 2, 3], [1, 2])
+
+
+def test_spearman_drops_pairs_with_a_nan_on_either_side():
+    # The NaN pair drops out and the hand example (ranks (1, 3, 2) -> 0.5) remains.
+    # The ranks are taken after dropping: ranking the full columns would give (1, 2, 4)
+    # and (1, 4, 3) here.
+    assert spearman([1, 2, 3, np.nan], [10, 300, 20, 15]) == pytest.approx(0.5)
+    assert spearman([1, 2, 3, 2.5], [10, 300, 20, np.nan]) == pytest.approx(0.5)
+    assert math.isnan(spearman([1.0, np.nan], [np.nan, 2.0]))
+
+
+def test_correlations_read_database_columns_with_nulls():
+    """Score columns read from SQL come back as objects holding None where the value is
+    NULL (a model without an aleatoric head): those pairs drop out like NaN ones."""
+    x = pd.Series([1.0, 2.0, 3.0, None], dtype=object)
+    y = pd.Series([1.0, 3.0, 2.0, 4.0], dtype=object)
+    assert pearson(x, y) == pytest.approx(0.5)
+    assert pearson(y, x) == pytest.approx(0.5)
+    assert spearman(x, y) == pytest.approx(0.5)
+    assert spearman(y, x) == pytest.approx(0.5)
+    assert math.isnan(spearman(pd.Series([None, None], dtype=object), [1.0, 2.0]))
+    # A column vector (a one-column frame's values) is a sample like any other.
+    column = np.array([[1.0], [2.0], [3.0]])
+    assert pearson(column, [1, 3, 2]) == pytest.approx(0.5) and pearson([1, 3, 2], column) == pytest.approx(0.5)
+    assert spearman(column, [10, 300, 20]) == pytest.approx(0.5)
+    assert spearman([10, 300, 20], column) == pytest.approx(0.5)
 
 
 def test_spearman_uses_ranks():
@@ -136,9 +178,79 @@ def test_detection_records_by_hand():
     plain = fake_frame([box(10.0)], [0.1], [[0.1, 0.1, 0.1]])
     rec2 = detection_records([plain], [s])
     assert rec2.occlusion.isna().all() and rec2.ale.isna().all()
+    assert rec2.occlusion.dtype == np.float64  # a number column, not one of None objects
     assert np.isnan(detection_sigma2([plain])).all()
-    with pytest.raises(ValueError):
+
+
+def test_detection_records_take_each_detections_own_proposal():
+    """Fused detection d comes from proposal ``index[d]``: its record carries that
+    proposal's uncertainties, not those of the d-th proposal."""
+    sigma2 = np.zeros((3, 8, 3))
+    sigma2[:, :, 1] = np.array([1.0, 2.0, 3.0])[:, None] / 8  # y: 1, 2, 3 summed over corners
+    frame = fake_frame([box(10.0), box(20.0)], mi=[0.1, 0.2, 0.3],
+                       tv_axis=[[0.1, 0.0, 0.0], [0.0, 0.2, 0.0], [0.0, 0.0, 0.3]],
+                       sigma2=sigma2, index=[2, 0])
+    frame.mi.requires_grad_()  # values still attached to autograd are read all the same
+    rec = detection_records([frame], [sample([box(10.0)], ignore=[False])])
+    np.testing.assert_allclose(rec[["x", "y", "z", "l", "w", "h", "yaw"]], [box(10.0), box(20.0)])
+    np.testing.assert_allclose(rec.distance, [10.0, 20.0])
+    np.testing.assert_allclose(rec.mi, [0.3, 0.1])
+    np.testing.assert_allclose(rec.se, [0.35, 0.15])
+    np.testing.assert_allclose(rec.tv, [0.3, 0.1])
+    np.testing.assert_allclose(rec.tv_z, [0.3, 0.0])
+    np.testing.assert_allclose(rec.tv_x, [0.0, 0.1])
+    np.testing.assert_allclose(rec.det_se, [0.5, 0.5])
+    np.testing.assert_allclose(rec.ale, [3.0, 1.0])
+    np.testing.assert_allclose(rec.ale_y, [3.0, 1.0])
+    np.testing.assert_allclose(detection_sigma2([frame]), sigma2[[2, 0]])
+    np.testing.assert_allclose(rec.iou_3d, [1.0, 0.0], atol=1e-6)
+
+
+def test_detection_records_match_each_ground_truth_box_and_its_sim_gt_object():
+    """Each detection takes its best 3D-IoU ground truth's flags and the occlusion of the
+    sim_gt object within the tolerance of that box's centre."""
+    gt = [box(10.0), box(30.0)]  # GT 0 ignored, GT 1 scored
+    s = sample(gt, ignore=[True, False])
+    # Detection 0 sits on GT 1 raised by 1 m (BEV IoU 1, 3D IoU 8 / 24), detection 1 on GT 0.
+    frame = fake_frame([box(30.0, z=1.0), box(10.0)], [0.1, 0.2], [[0.0] * 3] * 2)
+    objects = [{"box": [10.2, 0.0, 0.0], "occlusion": 0.1}, {"box": [30.5, 0.0, 0.0], "occlusion": 0.7}]
+    rec = detection_records([frame], [s], [objects])
+    np.testing.assert_allclose(rec.iou_bev, [1.0, 1.0], atol=1e-6)
+    np.testing.assert_allclose(rec.iou_3d, [1 / 3, 1.0], atol=1e-6)
+    assert rec.gt_index.tolist() == [1, 0]
+    assert rec.gt_ignored.tolist() == [False, True]
+    assert rec.gt_num_points.tolist() == [11, 10]
+    # 0.2 m off: paired under the default 0.3 m; 0.5 m off: only with a 0.5 m tolerance.
+    assert math.isnan(rec.occlusion[0]) and rec.occlusion[1] == pytest.approx(0.1)
+    wide = detection_records([frame], [s], [objects], sim_gt_tolerance=0.5)
+    np.testing.assert_allclose(wide.occlusion, [0.7, 0.1])
+    # An empty object list, or no point counts, leave those columns unknown.
+    s.num_points = None
+    bare = detection_records([frame], [s], [[]])
+    assert bare.occlusion.isna().all() and bare.gt_num_points.isna().all()
+    # A frame with a single ground truth pairs it too (detection 1 now overlaps nothing).
+    one = detection_records([frame], [sample([box(30.0)], ignore=[False])], [objects], sim_gt_tolerance=0.5)
+    assert one.occlusion[0] == pytest.approx(0.7) and math.isnan(one.occlusion[1])
+
+
+def test_detection_records_and_sigma2_across_frames_and_with_none():
+    frame, s, objects = hand_frame()
+    plain = fake_frame([box(10.0)], [0.1], [[0.1, 0.1, 0.1]])
+    rec = detection_records([frame, plain], [s, s], [objects, None])
+    assert rec.index.equals(pd.RangeIndex(5))  # one table, not two stacked indexes
+    assert rec.det.tolist() == [0, 1, 2, 3, 0]
+    s2 = detection_sigma2([frame, plain])
+    assert s2.shape == (5, 8, 3)
+    np.testing.assert_allclose(s2[:4], frame.sigma2.numpy())
+    assert np.isnan(s2[4]).all()
+    assert detection_sigma2([plain]).shape == (1, 8, 3)
+    empty = detection_records([], [])
+    assert list(empty.columns) == list(RECORD_COLUMNS) and len(empty) == 0
+    assert detection_sigma2([]).shape == (0, 8, 3)
+    with pytest.raises(ValueError, match="1 MC frames but 2 samples"):
         detection_records([frame], [s, s])
+    with pytest.raises(ValueError, match="2 sim_gt lists but 1 samples"):
+        detection_records([frame], [s], [objects, objects])
 
 
 def test_by_iou_interval_means_on_a_small_frame():
@@ -166,8 +278,24 @@ def test_by_iou_interval_edges():
     assert t.n.tolist() == [2, 0, 0, 2, 0, 0, 0, 0, 0, 1]
     assert t.v.iloc[0] == pytest.approx(2.0) and t.v.iloc[3] == pytest.approx(5.0)
     assert t.v.iloc[9] == pytest.approx(7.0)
-    with pytest.raises(ValueError):
-        by_iou_interval(rec, "v", bins=(0.0, 0.5, 0.5, 1.0))
+    assert t.lo.iloc[3] == pytest.approx(0.3) and t.hi.iloc[3] == pytest.approx(0.4) and t.hi.iloc[9] == 1.0
+    # A NULL (None) IoU or value read from a database counts like NaN.
+    nulls = pd.DataFrame({"iou_3d": pd.Series([0.05, None, 0.5], dtype=object),
+                          "v": pd.Series([1.0, 2.0, None], dtype=object)})
+    t_null = by_iou_interval(nulls, "v")
+    assert t_null.n.tolist() == [1, 0, 0, 0, 0, 1, 0, 0, 0, 0]
+    assert t_null.v.iloc[0] == 1.0 and math.isnan(t_null.v.iloc[5])
+    high, low = split_by_iou(pd.DataFrame({"iou_3d": pd.Series([0.05, None, 0.9], dtype=object)}))
+    assert high.iou_3d.tolist() == [0.9] and low.iou_3d.tolist() == [0.05]
+    # A single column may be named by a plain string, of any length.
+    rec["value"] = rec["v"]
+    assert by_iou_interval(rec, "value").value.iloc[0] == pytest.approx(2.0)
+    # Two edges make one closed interval; fewer, repeated or 2-D edges are refused.
+    whole = by_iou_interval(rec, "v", bins=(0.0, 1.0))
+    assert whole.interval.tolist() == ["[0, 1]"] and whole.n.tolist() == [5]
+    for bad in ((0.0, 0.5, 0.5, 1.0), (0.5,), ((0.0, 1.0), (1.0, 2.0))):
+        with pytest.raises(ValueError, match="bins must be at least two increasing edges"):
+            by_iou_interval(rec, "v", bins=bad)
 
 
 def test_split_by_iou_is_strict():
@@ -196,6 +324,10 @@ def test_distance_correlation_table_by_hand():
     assert e["all"] == pytest.approx(3.0 / math.sqrt(12.0))
     assert a.x == pytest.approx(1.0) and math.isnan(a.z)  # constant z: undefined
     # All four detections: the false positive at 4 m breaks the x line.
+    assert t.index.name == "uncertainty"
+    assert distance_correlation_table(rec, None, min_iou=0.6).n.tolist() == [3]  # IoU 0.6 counts
+    unknown = pd.concat([rec, rec.iloc[:1].assign(iou_3d=None)], ignore_index=True).astype({"iou_3d": object})
+    assert distance_correlation_table(unknown, None, min_iou=0.5).n.tolist() == [3]  # a NULL IoU does not
     full = distance_correlation_table(None, rec)
     assert list(full.index) == ["aleatoric"] and full.n.iloc[0] == 4
     assert full.loc["aleatoric", "x"] == pytest.approx(pearson([1, 2, 3, 4], [1, 2, 3, 0]))
@@ -210,6 +342,8 @@ def test_sensor_facing_corners():
     assert np.flatnonzero(ahead[0]).tolist() == [1, 2, 5, 6]
     behind = sensor_facing_corners([box(-10.0)])
     assert np.flatnonzero(behind[0]).tolist() == [0, 3, 4, 7]  # the front faces the sensor
+    # Behind and to the right: the front-left corner (0) is nearest, then front-right (3).
+    assert np.flatnonzero(sensor_facing_corners([box(-10.0, -5.0)])[0]).tolist() == [0, 3, 4, 7]
     # Heading +y, straight ahead: the box's left side (corners 0, 1; v = -x) faces the sensor.
     turned = sensor_facing_corners([box(10.0, yaw=math.pi / 2)])
     assert np.flatnonzero(turned[0]).tolist() == [0, 1, 4, 5]
@@ -244,12 +378,41 @@ def test_occluded_corner_share_on_constructed_variances():
     assert share.facing == pytest.approx(0.25) and share.occluded == pytest.approx(0.25)
     assert share.share == pytest.approx(0.5)
     none = occluded_corner_share(s[2:], boxes[2:])
-    assert none.n == 0 and math.isnan(none.share)
+    assert none.n == 0 and math.isnan(none.share) and math.isnan(none.facing) and math.isnan(none.occluded)
+    # One detection alone; equal means are not "occluded higher"; a single NaN corner
+    # leaves its detection out.
+    assert occluded_corner_share(s[:1], boxes[:1]) == (pytest.approx(0.1), pytest.approx(0.3), 1.0, 1)
+    tie = np.full((1, 8, 3), 0.1)
+    assert occluded_corner_share(tie, boxes[:1]).share == 0.0
+    partly = s[:2].copy()
+    partly[1, occluded[0], 0] = np.nan
+    assert occluded_corner_share(partly, boxes[:2]) == (pytest.approx(0.1), pytest.approx(0.3), 1.0, 1)
+    with pytest.raises(ValueError, match="sigma2 has 2 detections, boxes 3"):
+        corner_variance_means(s[:2], boxes)
 
 
 def test_markdown_table():
     df = pd.DataFrame({"a": [1], "b": [0.5], "c": [np.nan], "d": [0.00012345]})
     assert markdown_table(df) == "| a | b | c | d |\n| --- | --- | --- | --- |\n| 1 | 0.500 | n/a | 0.000123 |"
+
+
+@pytest.mark.parametrize("value, text", [
+    (0.0, "0.000"), (0.01, "0.010"), (0.0095, "0.0095"), (0.05, "0.050"), (12.5, "12.500"),
+    (99999.0, "99999.000"), (1e5, "1e+05"), (-2e-5, "-2e-05"), (True, "True"), (np.bool_(False), "False"),
+    (np.int64(7), "7"), (None, "n/a"), (pd.NA, "n/a"), (np.inf, "n/a"), ("a|b", "a\\|b"),
+])
+def test_markdown_cells(value, text):
+    """Floats to 3 places, tiny and huge ones to 3 significant digits (variances span
+    decades), missing as n/a, pipes escaped so a cell cannot split the row."""
+    df = pd.DataFrame({"v": pd.Series([value], dtype=object)})
+    assert markdown_table(df).splitlines()[2] == f"| {text} |"
+
+
+def test_markdown_table_with_the_index():
+    t = pd.DataFrame({"x": [0.5]}, index=pd.Index(["epistemic"], name="uncertainty"))
+    assert markdown_table(t, index=True).splitlines() == [
+        "| uncertainty | x |", "| --- | --- |", "| epistemic | 0.500 |"]
+    assert markdown_table(t).splitlines()[0] == "| x |"
 
 
 # --- end to end on a tiny untrained model ---------------------------------------------------
@@ -279,11 +442,30 @@ def test_detection_records_end_to_end():
     assert rec.occlusion.iloc[0] == pytest.approx(0.5)
     assert ((rec.iou_3d >= 0) & (rec.iou_3d <= 1 + 1e-6)).all()
     assert (rec.iou_3d[n[0]:] == 0).all() and (rec.gt_index[n[0]:] == -1).all()
-    np.testing.assert_allclose(rec.mi[: n[0]], frames[0].detection("mi").numpy(), rtol=1e-6)
-    np.testing.assert_allclose(rec.tv[: n[0]], frames[0].detection("tv").numpy(), rtol=1e-5)
-    np.testing.assert_allclose(rec.ale[n[0]:], frames[1].detection("ale").numpy(), rtol=1e-5)
-    np.testing.assert_allclose(rec.score[: n[0]], frames[0].scores.numpy(), rtol=1e-6)
+    # Each record carries its own proposal's uncertainty (the detections are a reordered
+    # subset of the proposals), recomputed here from that proposal's raw MC passes:
+    # Eq. 1-3 on the per-pass probabilities, and the population variance of the corners.
+    a = frames[0]
+    assert not torch.equal(a.index, torch.arange(n[0]))
+    passes = a.probs[a.index].double().numpy()  # [D, N]
+    h = lambda q: -q * np.log(q) - (1 - q) * np.log(1 - q)  # noqa: E731
+    np.testing.assert_allclose(rec.score[: n[0]], passes.mean(1), rtol=1e-6)
+    np.testing.assert_allclose(rec.se[: n[0]], h(passes.mean(1)), rtol=1e-5)
+    # MI is a float32 difference of two entropies near ln 2: a few 1e-8 nats of rounding.
+    np.testing.assert_allclose(rec.mi[: n[0]], h(passes.mean(1)) - h(passes).mean(1), rtol=0, atol=3e-7)
+    corners = a.corners[a.index].double().numpy()  # [D, N, 8, 3]
+    tv_axis = corners.var(axis=1).sum(axis=1)  # [D, 3]
+    np.testing.assert_allclose(rec[["tv_x", "tv_y", "tv_z"]][: n[0]], tv_axis, rtol=1e-4, atol=1e-12)
+    sig_b = frames[1].sigma2[frames[1].index].double().numpy()  # frame b's rows follow a's
+    np.testing.assert_allclose(rec.ale[n[0]:], sig_b.sum(axis=(1, 2)), rtol=1e-5)
     s2 = detection_sigma2(frames)
-    assert s2.shape == (sum(n), 8, 3) and np.isfinite(s2).all()
-    share = occluded_corner_share(s2, rec[["x", "y", "z", "l", "w", "h", "yaw"]].to_numpy())
-    assert share.n == sum(n) and 0.0 <= share.share <= 1.0
+    assert s2.shape == (sum(n), 8, 3)
+    np.testing.assert_allclose(s2[n[0]:], sig_b, rtol=1e-6)
+    # Fig. 9's share, counted detection by detection from the facing-corner rule.
+    boxes = rec[["x", "y", "z", "l", "w", "h", "yaw"]].to_numpy()
+    higher = 0
+    for sigma2, facing in zip(s2, sensor_facing_corners(boxes)):
+        per_corner = sigma2.sum(axis=1)
+        higher += per_corner[~facing].mean() > per_corner[facing].mean()
+    share = occluded_corner_share(s2, boxes)
+    assert share.n == sum(n) and share.share == pytest.approx(higher / sum(n))

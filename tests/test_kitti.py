@@ -1,3 +1,7 @@
+"""The KITTI reader and writer: calibration, points, labels and projection, by hand and
+on the three real frames (``kitti_dir``)."""
+
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -27,6 +31,61 @@ def label_line(name="Car", hwl=(1.5, 1.6, 4.0), loc=(1.0, 2.0, 10.0), ry=0.0, ex
     h, w, l = hwl
     x, y, z = loc
     return f"{name} 0.00 0 0.10 100 120 200 220 {h} {w} {l} {x} {y} {z} {ry}{extra}\n"
+
+
+# --------------------------------------------------------------------------- the kitti_dir fixture
+
+_USES_KITTI_DIR = "def test_reads_frames(kitti_dir):\n    assert kitti_dir.is_dir()\n"
+
+
+def _kitti_dir_session(pytester, monkeypatch, tmp_path, ci: str | None):
+    """A pytest session with this suite's conftest and one test asking for ``kitti_dir``,
+    pointed at an empty folder."""
+    pytester.makeconftest(Path(__file__).with_name("conftest.py").read_text())
+    pytester.makepyfile(_USES_KITTI_DIR)
+    empty = tmp_path / "no_kitti"
+    empty.mkdir()
+    monkeypatch.setenv("ALWORK_KITTI_DIR", str(empty))
+    if ci is None:
+        monkeypatch.delenv("CI", raising=False)
+    else:
+        monkeypatch.setenv("CI", ci)
+    return pytester.runpytest_inprocess("-p", "no:cacheprovider", "-rs"), empty
+
+
+def test_missing_kitti_data_fails_the_run_under_ci(pytester, monkeypatch, tmp_path):
+    """In CI the real frames are always there; their absence must turn the run red."""
+    result, empty = _kitti_dir_session(pytester, monkeypatch, tmp_path, ci="true")
+    result.assert_outcomes(errors=1)
+    assert result.ret == pytest.ExitCode.TESTS_FAILED
+    result.stdout.fnmatch_lines([f"*real KITTI frames not found at {empty}*CI is set*"])
+
+
+@pytest.mark.parametrize("ci", [None, ""])
+def test_missing_kitti_data_skips_off_ci(pytester, monkeypatch, tmp_path, ci):
+    """On a developer's machine (CI unset or empty) the real-data tests skip, saying where
+    they looked."""
+    result, empty = _kitti_dir_session(pytester, monkeypatch, tmp_path, ci=ci)
+    result.assert_outcomes(skipped=1)
+    assert result.ret == pytest.ExitCode.OK
+    result.stdout.fnmatch_lines([f"*SKIPPED*real KITTI frames not found at {empty} (from ALWORK_KITTI_DIR)"])
+
+
+def test_ci_finds_the_shared_folder_beside_a_fresh_clone(pytester, monkeypatch, tmp_path):
+    """CI's layout: the project cloned into a folder, the shared folder linked beside it
+    as ../shared. Without ALWORK_KITTI_DIR the fixture must find the frames there."""
+    training = tmp_path / "real_shared" / "data" / "kitti" / "training"
+    (training / "velodyne").mkdir(parents=True)
+    (pytester.path / "shared").symlink_to(tmp_path / "real_shared")
+    tests = pytester.mkdir("project").joinpath("tests")
+    tests.mkdir()
+    tests.joinpath("conftest.py").write_text(Path(__file__).with_name("conftest.py").read_text())
+    tests.joinpath("test_uses_kitti.py").write_text(
+        _USES_KITTI_DIR + f"    assert kitti_dir.samefile({str(training)!r})\n")
+    monkeypatch.delenv("ALWORK_KITTI_DIR", raising=False)
+    monkeypatch.setenv("CI", "true")
+    result = pytester.runpytest_inprocess(str(tests), "-p", "no:cacheprovider")
+    result.assert_outcomes(passed=1)
 
 
 # --------------------------------------------------------------------------- calibration

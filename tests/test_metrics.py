@@ -275,3 +275,164 @@ def test_table_i_layout_and_values(tmp_path):
     assert records[4]["threshold"] == 0.5 and records[0]["ap_r40"] is None
     with pytest.raises(ConfigError):
         save_table(t, tmp_path / "table.xlsx")
+
+
+# --- input handling ------------------------------------------------------------------
+
+
+def test_frame_result_converts_lists_to_typed_arrays():
+    """Frames built from plain lists (JSON, a DataFrame column) get the documented types:
+    [N, 7] float64 boxes (also when empty), float64 scores, a bool ignore mask."""
+    f = FrameResult([[0, 0, 0, 4, 2, 2, 0]], [[1]], [box(0), box(10)], [0, 1])
+    assert f.det_boxes.dtype == np.float64 and f.det_boxes.shape == (1, 7)
+    assert f.gt_boxes.dtype == np.float64 and f.gt_boxes.shape == (2, 7)
+    assert f.det_scores.dtype == np.float64 and f.det_scores.shape == (1,)
+    assert f.gt_ignore.dtype == bool and f.gt_ignore.tolist() == [False, True]
+    empty = FrameResult([], [], [box()])
+    assert empty.det_boxes.shape == (0, 7) and empty.det_scores.shape == (0,)
+    assert empty.gt_ignore.dtype == bool and empty.gt_ignore.tolist() == [False]
+
+
+@pytest.mark.parametrize(
+    "make, message",
+    [
+        (lambda: FrameResult(DET4[:, :6], SCORES4, GT3), r"^det_boxes must be \[N, 7\], got shape \(4, 6\)$"),
+        (lambda: FrameResult(DET4, SCORES4, GT3[:, :6]), r"^gt_boxes must be \[N, 7\], got shape \(3, 6\)$"),
+        (lambda: FrameResult(DET4, SCORES4[:3], GT3), r"^det_scores has 3 entries, expected 4$"),
+        (lambda: FrameResult(DET4, SCORES4, GT3, [True]), r"^gt_ignore has 1 entries, expected 3$"),
+        (lambda: best_iou(DET4[:, :6], GT3), r"^a must be \[N, 7\]"),
+        (lambda: best_iou(DET4, GT3[:, :6]), r"^b must be \[N, 7\]"),
+        (lambda: match_from_iou(np.zeros(3), [0.5], 0.5), r"^iou_matrix must be \[D, G\], got shape \(3,\)$"),
+        (lambda: match_from_iou(np.zeros((1, 2)), [0.5, 0.4], 0.5), r"^det_scores has 2 entries, expected 1$"),
+        (lambda: match_from_iou(np.zeros((1, 2)), [0.5], 0.5, [True]), r"^ignore_gt has 1 entries, expected 2$"),
+        (lambda: ap_from_ranking([0.9, 0.8], [True], 1), r"^tp has 1 entries, expected 2$"),
+    ],
+)
+def test_shape_errors_name_the_argument(make, message):
+    with pytest.raises(ValueError, match=message):
+        make()
+
+
+def test_config_errors_name_the_bad_value(tmp_path):
+    with pytest.raises(ConfigError, match=r"iou kind '2d' is not one of \('3d', 'bev'\)"):
+        evaluate([frame3()], iou="2d")
+    with pytest.raises(ConfigError, match=r"IoU threshold 1.5 is outside \[0, 1\]"):
+        evaluate([frame3()], thresholds=[1.5])
+    with pytest.raises(ConfigError, match="n_points must be >= 1, got 0"):
+        ap_from_ranking([0.9], [True], 1, n_points=0)
+    with pytest.raises(ConfigError, match=r"written as .csv or .json, not '.xlsx'"):
+        save_table(pd.DataFrame(), tmp_path / "t.xlsx")
+
+
+def test_threshold_bounds_zero_and_one_are_allowed():
+    table = evaluate([frame3()], thresholds=[0.0, 1.0], iou="3d")
+    assert table.threshold.tolist() == [0.0, 1.0]
+    assert table.tp.tolist() == [3, 0]  # at 0 every overlapping detection matches
+
+
+def test_default_iou_is_3d_and_bev_is_honoured():
+    det, gt = np.array([box(z=1.0)]), np.array([box()])  # BEV IoU 1, 3D IoU 1/3
+    from alwork.eval.metrics import pairwise_iou
+
+    assert pairwise_iou(det, gt)[0, 0] == pytest.approx(1 / 3)
+    assert best_iou(det, gt, "bev").iou[0] == pytest.approx(1.0)
+    no_gt = best_iou(det, np.zeros((0, 7)))
+    assert no_gt.gt_index.dtype == np.int64
+
+
+def test_match_masks_and_indices_can_index_arrays():
+    """tp / fp / ignored are bool masks and gt_index an int index, as callers use them."""
+    m = match_detections(DET4, SCORES4, GT3, 0.3, ignore_gt=[False, False, True])
+    assert m.tp.dtype == m.fp.dtype == m.ignored.dtype == bool
+    assert m.gt_index.dtype == np.int64
+    assert DET4[m.ignored].tolist() == DET4[3:].tolist()  # IoU 1/3 with the ignored g2
+    assert GT3[m.gt_index[m.tp]].tolist() == GT3[:2].tolist()
+
+
+def test_integer_ignore_mask_is_read_as_bool():
+    m = match_from_iou(np.array([[0.9, 0.0], [0.0, 0.8]]), [0.9, 0.8], 0.5, [0, 1])
+    assert m.tp.tolist() == [True, False] and m.ignored.tolist() == [False, True]
+    assert (m.n_gt, m.fn) == (1, 0)
+
+
+def test_iou_exactly_at_the_threshold_matches():
+    m = match_from_iou(np.array([[0.5]]), [0.9], 0.5)
+    assert m.tp.tolist() == [True]
+
+
+def test_tied_scores_match_in_input_order_even_for_long_lists():
+    # 20 detections tie at 0.5, all overlapping both GTs equally, behind one FP at 0.9:
+    # the first two tied ones in input order take the GTs (numpy's default sort would not).
+    iou = np.full((21, 2), 0.8)
+    iou[20] = 0.0
+    m = match_from_iou(iou, [0.5] * 20 + [0.9], 0.5)
+    assert np.flatnonzero(m.tp).tolist() == [0, 1]
+    assert m.fp.sum() == 19
+
+
+def test_one_of_one_is_perfect():
+    assert precision_recall_f1(1, 0, 0) == (1.0, 1.0, 1.0)
+    assert precision_recall_f1(0, 1, 1) == (0.0, 0.0, 0.0)
+
+
+def test_ap_single_recall_position_and_integer_tp_flags():
+    # one position (recall 1): the best precision reaching recall 1
+    assert ap_from_ranking([0.9, 0.8, 0.7], [True, False, True], n_gt=2, n_points=1) == pytest.approx(2 / 3)
+    # 0/1 flags from a CSV mean the same as booleans
+    assert ap_from_ranking([0.9, 0.8, 0.7], [1, 0, 1], n_gt=2) == pytest.approx((20 + 20 * 2 / 3) / 40)
+    # scores as a column vector, ranked all the same
+    assert ap_from_ranking([[0.8], [0.9]], [False, True], n_gt=1) == 1.0
+    # unsigned counts as scores: negating them must not wrap (0 would rank first)
+    assert ap_from_ranking(np.array([0, 2, 1], dtype=np.uint8), [False, True, True], n_gt=2) == 1.0
+
+
+def test_ap_is_zero_without_valid_gt_even_with_detections():
+    assert ap_from_ranking([0.9, 0.8], [False, False], n_gt=0) == 0.0
+
+
+def test_ap_tie_after_a_distinct_score_is_one_point():
+    # TP at 0.9, then a TP and a FP tied at 0.5, 2 GT: points (P 1, R 1/2), (P 2/3, R 1).
+    # AP = (20 * 1 + 20 * 2/3) / 40 = 5/6; splitting the tie (TP first) would give 1.
+    assert ap_from_ranking([0.9, 0.5, 0.5], [True, True, False], n_gt=2) == pytest.approx(5 / 6)
+
+
+def test_empty_frame_list_gives_zero_rows():
+    row = evaluate([], [0.5], "3d").iloc[0]
+    assert (row.tp, row.fp, row.fn, row.f1) == (0, 0, 0, 0.0)
+    assert average_precision([]) == 0.0
+    t = table_i([], thresholds=[0.5], iou="bev", ap_thresholds=[0.5])
+    assert t.ap_r40.tolist() == [0.0]
+
+
+def test_frames_may_be_given_as_dicts():
+    frames = [dict(det_boxes=DET4, det_scores=SCORES4, gt_boxes=GT3)]
+    assert evaluate(frames, [0.5], "3d").iloc[0].tp == 2
+
+
+def test_score_threshold_is_inclusive():
+    row = evaluate([frame3()], [0.3], "3d", score_threshold=0.6).iloc[0]
+    assert (row.tp, row.fp) == (3, 1)  # the 0.6 detection stays
+
+
+def test_evaluate_rows_carry_their_threshold_and_columns_even_when_empty():
+    t = evaluate([frame3()], thresholds=[0.5, 0.7], iou="bev")
+    assert t.threshold.tolist() == [0.5, 0.7]
+    assert list(evaluate([frame3()], thresholds=[]).columns) == [
+        "iou_kind", "threshold", "precision", "recall", "f1", "tp", "fp", "fn",
+    ]
+    assert list(table_i([frame3()], thresholds=[], ap_thresholds=[]).columns)[-1] == "ap_r40"
+    # without AP thresholds the column is still numeric NaN (mean / plots work), not None
+    no_ap = table_i([frame3()], thresholds=[0.5], ap_thresholds=[])
+    assert no_ap.ap_r40.dtype == np.float64 and no_ap.ap_r40.isna().all()
+
+
+def test_average_precision_passes_n_points():
+    # recall 2/3 at precision 1: 26 of 40 positions, but 2 of 4 (1/4, 1/2)
+    assert average_precision([frame3()], 0.5, n_points=4) == pytest.approx(2 / 4)
+
+
+def test_table_i_ap_leaves_ignored_detections_out():
+    gts = np.array([box(0), box(10)])
+    f = FrameResult(np.array([box(10), box(0)]), [0.9, 0.8], gts, [False, True])
+    t = table_i([f], thresholds=[0.7], iou="3d", ap_thresholds=[0.7])
+    assert t.ap_r40.tolist() == [1.0]

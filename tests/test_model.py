@@ -13,7 +13,6 @@ from alwork.config import from_dict
 from alwork.errors import ConfigError
 from alwork.geometry_torch import box_corners, iou_3d, iou_bev
 from alwork.model import Detector, Head, ModelConfig
-from alwork.model import losses
 from alwork.model.anchors import anchor_shapes, bev_envelope, grid_anchors, lift_to_3d
 from alwork.model.roi_align import roi_align
 from alwork.model.targets import (
@@ -332,27 +331,6 @@ def test_head_train_mode_dropout_needs_generator_and_is_reproducible():
     assert not torch.allclose(a[0], head.eval()(h1)[0])
 
 
-# ---- losses ---------------------------------------------------------------------------------
-
-
-def test_aleatoric_loss_values_and_clamp():
-    pred = torch.zeros(3)
-    target = torch.tensor([0.5, 0.5, 0.0])
-    lam = torch.tensor([0.0, math.log(0.5), -1e4])
-    out = losses.aleatoric_l1(pred, target, lam, (-10.0, 10.0))
-    torch.testing.assert_close(out[:2], torch.tensor([0.25, 0.5 + 0.5 * math.log(0.5)]))
-    assert out[2] == pytest.approx(-5.0)  # clamped at -10, residual 0
-    big = losses.aleatoric_l1(torch.zeros(1), torch.ones(1) * 1e6, torch.tensor([-1e4], requires_grad=True), (-10.0, 10.0))
-    assert torch.isfinite(big).all()
-
-
-def test_regression_losses_without_positives_are_attached_zero():
-    pred = torch.zeros(0, 24, requires_grad=True)
-    for value in (losses.box_loss(pred, torch.zeros(0, 24), 0.1),
-                  losses.corner_loss(pred, torch.zeros(0, 24), torch.zeros(0, 24), 0.1, (-10.0, 10.0))):
-        assert value.item() == 0.0 and value.requires_grad
-
-
 # ---- detector -------------------------------------------------------------------------------
 
 
@@ -486,23 +464,35 @@ def one_thread():
     torch.set_num_threads(before)
 
 
-def overfit(cfg: ModelConfig, steps: int) -> tuple[list[float], Detector, torch.Tensor, list[torch.Tensor]]:
+# Fewer candidates, a narrower head and 4 x 4 ROI bins than the paper's: the same parts,
+# a third of the time per step.
+FAST_FIT = {"head_batch_size": 32, "rpn_batch_size": 64, "rpn_pre_nms_top_n_train": 200,
+            "rpn_post_nms_top_n_train": 30, "fc_width": 128, "roi_size": 4}
+
+
+def overfit(
+    cfg: ModelConfig, steps: int, scenes: list = OVERFIT_SCENES, lr: float = 1e-3
+) -> tuple[list[dict[str, float]], Detector, torch.Tensor, list[torch.Tensor]]:
+    """Adam on all of ``scenes`` per step; the loss dict of every step."""
     torch.manual_seed(0)  # parameter init only
     det = Detector(cfg, SMALL_GRID)
-    bev = make_bev(OVERFIT_SCENES, SMALL_GRID)
-    targets = [torch.tensor(s) for s in OVERFIT_SCENES]
-    opt = torch.optim.Adam(det.parameters(), lr=1e-3)
+    bev = make_bev(scenes, SMALL_GRID)
+    targets = [torch.tensor(s) for s in scenes]
+    opt = torch.optim.Adam(det.parameters(), lr=lr)
     g = gen(0)
     history = []
     det.train()
-    for step in range(steps):
-        batch = [(2 * step) % len(targets), (2 * step + 1) % len(targets)]
-        loss = det(bev[batch], [targets[i] for i in batch], generator=g)
+    for _ in range(steps):
+        loss = det(bev, targets, generator=g)
         opt.zero_grad()
         loss["total"].backward()
         opt.step()
-        history.append(loss["total"].item())
+        history.append({k: v.item() for k, v in loss.items()})
     return history, det.eval(), bev, targets
+
+
+def total(history: list[dict[str, float]]) -> np.ndarray:
+    return np.array([h["total"] for h in history])
 
 
 def assert_detects(
@@ -521,13 +511,49 @@ def assert_detects(
     assert hits_3d >= min_3d_share * total, (hits_3d, total)
 
 
+def test_overfit_one_frame(one_thread):
+    """Dropout off, one frame with two cars, 50 steps: the loss falls tenfold and both
+    cars are found (the detector's parts fit together and can fit data)."""
+    cfg = ModelConfig(variant="baseline", dropout=0.0, **FAST_FIT)
+    history, det, bev, targets = overfit(cfg, steps=50, scenes=OVERFIT_SCENES[:1], lr=2e-3)
+    loss = total(history)
+    assert loss[-5:].mean() < loss[:3].mean() / 10
+    assert_detects(det, bev, targets, min_bev_share=1.0, min_3d_share=0.5)
+
+
+def envelope_log_var(det: Detector, bev: torch.Tensor, gt: torch.Tensor) -> torch.Tensor:
+    """The head's lambda ``[G, 24]`` at the cars' own envelopes (one frame), the positive
+    ROIs that every training step sees."""
+    c = det.config
+    with torch.no_grad():
+        rois = roi_align(det.backbone(bev), [bev_envelope(gt)], SMALL_GRID.x_range,
+                         SMALL_GRID.y_range, c.roi_size, c.roi_sampling_ratio)
+        return det.head(det.head.embed(rois))[2]
+
+
+def test_aleatoric_head_learns_its_log_variances(one_thread):
+    """The variance head starts near lambda = 0 (sigma = 1 offset unit, far more than a
+    car's residuals) and in a few steps learns lambda well below 0 at the cars: lambda =
+    ln |r| minimises the aleatoric loss, whose value turns negative on the way. A head
+    left out of the loss would stay at 0; a loss missing its residual term would drive
+    lambda onto the clamp at -10."""
+    cfg = ModelConfig(variant="aleatoric", dropout=0.0, **FAST_FIT)
+    _, untrained, bev, targets = overfit(cfg, steps=0, scenes=OVERFIT_SCENES[:1])
+    assert envelope_log_var(untrained, bev, targets[0]).abs().max() < 0.5
+    history, det, bev, targets = overfit(cfg, steps=10, scenes=OVERFIT_SCENES[:1], lr=2e-3)
+    assert history[0]["head_reg"] > 0 > history[-1]["head_reg"]
+    assert -9.0 < envelope_log_var(det, bev, targets[0]).mean() < -1.0
+
+
+@pytest.mark.slow
 def test_overfit_a_few_frames(one_thread):
     # Dropout off: this checks that the detector's parts fit together and can fit the
     # data; the paper's dropout only slows this down (see the slow test below).
     cfg = ModelConfig(variant="baseline", dropout=0.0, head_batch_size=64,
                       rpn_pre_nms_top_n_train=500, rpn_post_nms_top_n_train=100)
     history, det, bev, targets = overfit(cfg, steps=100)
-    assert np.mean(history[-10:]) < np.mean(history[:3]) / 10
+    loss = total(history)
+    assert loss[-10:].mean() < loss[:3].mean() / 10
     assert_detects(det, bev, targets, min_bev_share=1.0, min_3d_share=1.0)
 
 
@@ -537,5 +563,6 @@ def test_overfit_with_paper_dropout_and_aleatoric_head(one_thread):
                       rpn_pre_nms_top_n_train=500, rpn_post_nms_top_n_train=100)
     history, det, bev, targets = overfit(cfg, steps=600)
     # The aleatoric loss goes negative as the log variances fall: compare differences.
-    assert np.mean(history[-20:]) < np.mean(history[:3]) - 1.0
+    loss = total(history)
+    assert loss[-20:].mean() < loss[:3].mean() - 1.0
     assert_detects(det, bev, targets, min_bev_share=0.8, min_3d_share=0.6)

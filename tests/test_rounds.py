@@ -34,7 +34,7 @@ from alwork.pool.crash import CRASH_POINTS
 from alwork.pool.db import transaction
 from alwork.pool.selection import load_candidates, select_by_column_sql
 from alwork.pool.schema import Round
-from alwork.pool.strategies import SelectContext
+from alwork.strategies import SelectContext
 
 from pool_driver import BLOCK_ENV, DELAY_ENV, DeterministicBackend, make_experiment
 
@@ -254,30 +254,12 @@ def _crash_and_resume(exp, reference, point, spec=RANDOM_BOXES):
     assert hashlib.sha256(Path(path).read_bytes()).hexdigest() == sha
 
 
-# The default run kills where a resume has the most to get right: a stale lock, a
-# rolled-back transaction in each writing step ('inside'), partial scores and metrics,
-# each commit that hands over to the next step; the slow run kills at all other points.
-DEFAULT_POINTS = (
-    "lock:after", "score:inside", "score:chunk", "select:inside", "select:after", "label:inside",
-    "label:after", "train:inside", "evaluate:split", "done:inside", "done:after",
-)  # fmt: skip
-
-
-@pytest.mark.parametrize("point", DEFAULT_POINTS)
-def test_round_killed_at_a_step_boundary_resumes_to_the_same_result(exp, reference, point):
-    _crash_and_resume(exp, reference, point)
-
-
-@pytest.mark.slow
-@pytest.mark.parametrize("point", [p for p in CRASH_POINTS if p not in DEFAULT_POINTS])
-def test_round_killed_at_the_other_step_boundaries_resumes(exp, reference, point):
-    _crash_and_resume(exp, reference, point)
-
-
-@pytest.mark.slow
+# Every step boundary, for both plans: each case is one driver process killed, then a
+# resume in this process (about a second), so all of them stay in the default run.
 @pytest.mark.parametrize("point", CRASH_POINTS)
-def test_diversity_round_killed_at_a_step_boundary_resumes(exp, reference, point):
-    _crash_and_resume(exp, reference, point, DIVERSE_FRAMES)
+@pytest.mark.parametrize("spec", [RANDOM_BOXES, DIVERSE_FRAMES], ids=["random-boxes", "mi_diverse-frames"])
+def test_round_killed_at_a_step_boundary_resumes_to_the_same_result(exp, reference, spec, point):
+    _crash_and_resume(exp, reference, point, spec)
 
 
 @pytest.mark.slow
@@ -471,7 +453,7 @@ def test_people_label_exported_queries_and_the_round_waits_for_them(exp, tmp_pat
 
     (labels / f"{keys[1]}.txt").write_text("Car 0 0\n")  # malformed: nothing is imported
     before = dump(db)
-    with pytest.raises(DataError, match=rf"{keys[1]}\.txt:1: expected 15 fields"):
+    with pytest.raises(DataError, match=rf"{keys[1]}\.txt:1: expected 15 label fields"):
         import_labels(engine, "e", labels)
     assert dump(db) == before
 

@@ -2,6 +2,7 @@
 study killed mid-round resumes to the same selections as an uninterrupted one."""
 
 import os
+import sqlite3
 import subprocess
 import sys
 from pathlib import Path
@@ -9,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
-from sqlalchemy import text
+from sqlalchemy import select, text
 
 from alwork.pool import open_db
 
@@ -65,6 +66,34 @@ def _selections(db: str) -> pd.DataFrame:
         ), c)
 
 
+def _sql(path: Path, query: str, *args) -> list[tuple]:
+    with sqlite3.connect(path) as con:
+        return con.execute(query, args).fetchall()
+
+
+def _spreads_by_hand(path: Path) -> dict[tuple[str, int, int], float]:
+    """Per acquisition round: mean pairwise distance of the picks' stored features over
+    that of all features the round scored, from the raw rows."""
+    rows = _sql(path, """
+        SELECT e.name, r.round_index, x.vector,
+               EXISTS (SELECT 1 FROM acquisitions a WHERE a.round_id = r.id AND a.frame_id = x.frame_id)
+        FROM features x JOIN rounds r ON r.id = x.round_id JOIN experiments e ON e.id = r.experiment_id
+        WHERE r.round_index >= 1 AND e.name NOT LIKE '%-full-%'""")
+    by_round: dict[tuple[str, int], list] = {}
+    for name, index, blob, picked in rows:
+        by_round.setdefault((name, index), []).append((np.frombuffer(blob, "<f4").astype(float), picked))
+
+    def mean_distance(vectors):
+        return np.mean([np.linalg.norm(a - b) for i, a in enumerate(vectors) for b in vectors[i + 1:]])
+
+    out = {}
+    for (name, index), items in by_round.items():
+        _, strategy, seed = name.split("-")
+        out[strategy, int(seed[1:]), index] = (
+            mean_distance([v for v, picked in items if picked]) / mean_distance([v for v, _ in items]))
+    return out
+
+
 @pytest.fixture(scope="module")
 def finished(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("study")
@@ -114,7 +143,16 @@ def test_a_killed_study_resumes_to_the_same_selections(finished, tmp_path):
     env = dict(os.environ, ALWORK_RUNS=str(tmp_path / "b" / "runs"), ALWORK_CRASH_AT="label:inside")
     killed = subprocess.run([sys.executable, "-m", "alwork", "study", str(cfg), "--db", db],
                             capture_output=True, text=True, env=env, cwd=tmp_path)
-    assert killed.returncode != 0
+    # SIGKILL at the crash point, not an error exit on the way there ...
+    assert killed.returncode == -9, (killed.returncode, killed.stderr[-2000:])
+    # ... with the labeling transaction rolled back: one round stopped after selecting,
+    # its queries stored and nothing acquired.
+    path = tmp_path / "b" / "alwork.sqlite"
+    assert _sql(path, "SELECT status FROM rounds WHERE status != 'done'") == [("selected",)]
+    assert _sql(path, "SELECT COUNT(*) FROM queries q JOIN rounds r ON r.id = q.round_id "
+                      "WHERE r.status = 'selected'") == [(2,)]
+    assert _sql(path, "SELECT COUNT(*) FROM acquisitions a JOIN rounds r ON r.id = a.round_id "
+                      "WHERE r.round_index > 0") == [(0,)]
     env.pop("ALWORK_CRASH_AT")
     resumed = subprocess.run([sys.executable, "-m", "alwork", "study", str(cfg), "--db", db],
                              capture_output=True, text=True, env=env, cwd=tmp_path)
@@ -123,17 +161,62 @@ def test_a_killed_study_resumes_to_the_same_selections(finished, tmp_path):
 
 
 def test_diagnostics_read_the_finished_study(finished, monkeypatch):
-    from alwork.pool.schema import SCORE_COLUMNS
-    from alwork.study.diagnose import redundancy_table, signal_table
+    """The diagnostics agree with a recomputation from the raw rows: the batch spread
+    from the stored features, and each heuristic's Spearman with the round-0 model's
+    errors and vehicle counts, matched frame by frame (the frames fed in reverse order,
+    so a mix-up of rows shows)."""
+    from alwork.backend import DetectorBackend
+    from alwork.eval.run import frame_results, predict
+    from alwork.experiment import experiment_settings, runs_dir
+    from alwork.pool import transaction
+    from alwork.pool.schema import SCORE_COLUMNS, Experiment, Frame
+    from alwork.pool.store import FrameRef
+    from alwork.study.diagnose import frame_errors, redundancy_table, signal_table
+    from alwork.train import load_detector
 
     tmp, _, db, _ = finished
     monkeypatch.setenv("ALWORK_RUNS", str(tmp / "a" / "runs"))
+    path = tmp / "a" / "alwork.sqlite"
     engine = open_db(db)
     spread = redundancy_table(engine, "tiny")
     # 2 strategies x 2 seeds x rounds 1 and 2, each picking 2 of the pool's frames
     assert len(spread) == 8 and set(spread["round"]) == {1, 2}
-    assert (spread["spread"] > 0).all()
+    by_hand = _spreads_by_hand(path)
+    assert len(by_hand) == 8
+    assert spread.set_index(["strategy", "seed", "round"])["spread"].to_dict() == pytest.approx(by_hand)
+
+    # Round 1 of every strategy of a seed is scored by the same round-0 model.
+    columns = ", ".join(f"s.{h}" for h in SCORE_COLUMNS)
+    scores = {name: pd.DataFrame(_sql(path, f"""
+        SELECT f.key, {columns} FROM scores s JOIN frames f ON f.id = s.frame_id
+        JOIN rounds r ON r.id = s.round_id JOIN experiments e ON e.id = r.experiment_id
+        WHERE e.name = ? AND r.round_index = 1 ORDER BY f.key""", name), columns=["key", *SCORE_COLUMNS])
+        for name in ("tiny-random-s0", "tiny-mi-s0")}
+    pd.testing.assert_frame_equal(scores["tiny-random-s0"], scores["tiny-mi-s0"])
+    table = scores["tiny-mi-s0"].set_index("key").astype(float)
+    assert len(table) == 6  # the urban pool
+
+    experiment = "tiny-mi-s0"
+    with transaction(engine, read_only=True) as s:
+        rows = s.execute(select(Frame).join(Experiment, Experiment.id == Frame.experiment_id).where(
+            Experiment.name == experiment, Frame.key.in_(list(table.index))).order_by(Frame.key.desc()))
+        refs = [FrameRef.from_row(f) for f in rows.scalars()]
+    assert [r.key for r in refs] == list(table.index[::-1])
+    model, _ = load_detector(runs_dir(experiment) / "round_000.pt")
+    samples = DetectorBackend(experiment_settings(engine, experiment), runs_dir(experiment)).samples(refs)
+    errors = frame_errors(frame_results(samples, predict(model, samples)))
+    key_of = {ref.key.split("/")[-1]: ref.key for ref in refs}  # frame id within its split
+    table = table.join(errors.set_index(errors["frame_key"].map(key_of)))
+
     signal = signal_table(engine, "tiny", 0)
     assert list(signal["heuristic"]) == list(SCORE_COLUMNS) and (signal["seed"] == 0).all()
-    rho = signal.filter(like="rho_").to_numpy(dtype=float)
-    assert np.all(np.isnan(rho) | (np.abs(rho) <= 1.0 + 1e-12))
+    signal = signal.set_index("heuristic")
+    finite = 0
+    for h in SCORE_COLUMNS:
+        ok = table[h].notna()
+        for target in ("errors", "one_minus_f1", "n_gt"):
+            want = table.loc[ok, h].rank().corr(table.loc[ok, target].rank())
+            got = signal.loc[h, f"rho_{target}"]
+            assert (np.isnan(got) and np.isnan(want)) or got == pytest.approx(want), (h, target, got, want)
+            finite += not np.isnan(want)
+    assert finite >= 4  # real correlations were compared, not only undefined ones

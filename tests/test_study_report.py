@@ -297,8 +297,9 @@ def test_final_table_uses_the_last_round_all_seeds_evaluated(table):
 
 def test_sim_classes_match_the_simulator():
     from alwork.sim.classes import LABELED_CLASSES, VEHICLE_CLASSES
+    from alwork.study import picks
 
-    assert rep.LABELED_CLASSES == LABELED_CLASSES and rep.VEHICLE_CLASSES == VEHICLE_CLASSES
+    assert picks.LABELED_CLASSES == LABELED_CLASSES and picks.VEHICLE_CLASSES == VEHICLE_CLASSES
 
 
 def test_picks_table_from_sim_gt(study_db):

@@ -242,3 +242,120 @@ def test_frame_score_rejects_bad_config():
         frame_score(SCORES, PROB, method="topk_mean", k=0)
     with pytest.raises(ValueError):
         frame_score(SCORES, PROB[:2])
+
+
+# --- kinds, dtypes and shapes the callers rely on ----------------------------------
+
+
+def test_binary_entropy_hand_values_numpy_in_numpy_out():
+    """H at the endpoints is 0 (not NaN), at 0.5 ln 2, and a numpy caller gets numpy back."""
+    out = binary_entropy(np.array([0.0, 0.5, 1.0, 0.2]))
+    assert isinstance(out, np.ndarray) and out.dtype == np.float64
+    np.testing.assert_allclose(out, [0.0, LN2, 0.0, h(0.2)], rtol=1e-12)
+
+
+def test_integer_torch_scores_become_the_default_float_dtype():
+    """An int tensor is promoted to torch's default float (float32), not to numpy's float64."""
+    p, se, _ = classification_uncertainty(torch.tensor([[1, 0]]))
+    assert p.dtype == se.dtype == torch.get_default_dtype() == torch.float32
+    assert float(se[0]) == pytest.approx(LN2, rel=1e-6)
+
+
+def test_total_variance_batched_keeps_leading_dims():
+    """[B, N, D] -> [B]: each detection's trace is computed over its own N passes."""
+    samples = torch.zeros(2, 3, 2, dtype=torch.float64)  # 2 detections, 3 passes, D = 2
+    samples[1, :, 0] = torch.tensor([0.0, 0.0, 3.0])  # x: mean 1, var (1 + 1 + 4) / 3 = 2
+    samples[1, :, 1] = torch.tensor([1.0, 2.0, 3.0])  # y: mean 2, var 2 / 3
+    tv = total_variance(samples)
+    assert tv.shape == (2,)
+    assert tv.tolist() == pytest.approx([0.0, 8 / 3])
+
+
+def test_axis_total_variance_of_one_pass_is_zero():
+    """A single MC pass is a valid input (the deterministic model) and has no spread."""
+    axis = axis_total_variance(torch.ones(1, 8, 3))
+    assert axis.tolist() == [0.0, 0.0, 0.0]
+
+
+def test_aleatoric_mean_over_samples_for_one_detection_and_one_pass():
+    """[N, 24] with a scalar diagonal is one detection's passes; N = 1 is the pass itself."""
+    lam = torch.zeros(2, 24, dtype=torch.float64)
+    lam[1] = math.log(5.0)  # variances 1 and 5 -> mean 3, times d^2 = 4 -> 12
+    sigma2 = aleatoric_variance(lam, 2.0, mean_over_samples=True)
+    assert sigma2.shape == (8, 3)
+    assert torch.allclose(sigma2, torch.full((8, 3), 12.0, dtype=torch.float64))
+    one = aleatoric_variance(lam[1:], 2.0, mean_over_samples=True)
+    assert torch.allclose(one, torch.full((8, 3), 20.0, dtype=torch.float64))
+
+
+def test_aleatoric_variance_takes_the_dtype_of_log_var():
+    """A float64 numpy diagonal must not turn float32 head outputs into float64."""
+    sigma2 = aleatoric_variance(torch.zeros(3, 24), np.array([1.0, 2.0, 3.0]))
+    assert sigma2.dtype == torch.float32
+    assert aleatoric_total(sigma2).tolist() == [24.0, 96.0, 216.0]
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a GPU")
+def test_aleatoric_variance_moves_a_cpu_diagonal_to_the_device_of_log_var():
+    sigma2 = aleatoric_variance(torch.zeros(3, 24, device="cuda"), np.array([1.0, 2.0, 3.0]))
+    assert sigma2.device.type == "cuda"
+    assert aleatoric_total(sigma2).tolist() == [24.0, 96.0, 216.0]
+
+
+def test_aleatoric_total_numpy_in_numpy_out():
+    total = aleatoric_total(np.full((2, 8, 3), 0.5))
+    assert isinstance(total, np.ndarray)
+    assert total.tolist() == [12.0, 12.0]
+
+
+@pytest.mark.parametrize(
+    "call, shape",
+    [
+        (lambda: classification_uncertainty(torch.zeros(3, 0)), "(3, 0)"),
+        (lambda: classification_uncertainty(torch.tensor(0.5)), "()"),
+        (lambda: total_variance(torch.zeros(5)), "(5,)"),
+        (lambda: total_variance(torch.zeros(0, 4)), "(0, 4)"),
+        (lambda: axis_total_variance(torch.zeros(8, 3)), "(8, 3)"),
+        (lambda: axis_total_variance(torch.zeros(2, 8, 2)), "(2, 8, 2)"),
+        (lambda: axis_total_variance(torch.zeros(0, 8, 3)), "(0, 8, 3)"),
+        (lambda: aleatoric_variance(torch.zeros(23), 1.0), "(23,)"),
+        (lambda: aleatoric_variance(torch.zeros(24), 1.0, mean_over_samples=True), "(24,)"),
+        (lambda: aleatoric_variance(torch.zeros(0, 24), 1.0, mean_over_samples=True), "(0, 24)"),
+        (lambda: aleatoric_total(torch.zeros(8, 4)), "(8, 4)"),
+        (lambda: aleatoric_total(torch.zeros(24)), "(24,)"),
+    ],
+)
+def test_bad_shapes_are_value_errors_naming_the_shape(call, shape):
+    """A malformed input fails loudly, with its shape in the message, instead of a NaN or
+    an IndexError from deep inside."""
+    with pytest.raises(ValueError) as err:
+        call()
+    assert shape in str(err.value)
+
+
+# --- frame aggregation: defaults, k and fallback ------------------------------------
+
+
+def test_topk_mean_default_k_is_three_and_k_one_is_the_max():
+    scores, prob = [0.1, 0.2, 0.3, 0.4, 0.5], [0.9] * 5
+    assert frame_score(scores, prob, "topk_mean").score == pytest.approx(0.4)  # mean of 0.3-0.5
+    assert frame_score(scores, prob, "topk_mean", k=1).score == pytest.approx(0.5)
+
+
+def test_fallback_topk_mean_uses_the_k_most_probable_proposals():
+    fs = frame_score(
+        [], [], "topk_mean", k=2,
+        fallback_scores=[0.2, 0.6, 0.4, 0.8], fallback_prob=[0.4, 0.1, 0.3, 0.2],
+    )
+    assert fs == FrameScore(pytest.approx(0.3), 0, True)  # proposals 0 and 2
+
+
+def test_frame_score_errors_say_what_is_wrong():
+    with pytest.raises(ConfigError, match="'median'"):
+        frame_score(SCORES, PROB, method="median")
+    with pytest.raises(ConfigError, match="got 0"):
+        frame_score(SCORES, PROB, method="topk_mean", k=0)
+    with pytest.raises(ValueError, match=r"\(4,\) and det_prob \(2,\)"):
+        frame_score(SCORES, PROB[:2])
+    with pytest.raises(ValueError, match=r"\(3,\) and fallback_prob \(2,\)"):
+        frame_score([], [], fallback_scores=[0.1, 0.2, 0.3], fallback_prob=[0.5, 0.5])

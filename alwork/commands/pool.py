@@ -30,12 +30,11 @@ def _engine(db: str | None, create: bool = False):
 def _defaults(settings):
     """The config's round plan: fills what the command line leaves open, for new rounds
     only (an interrupted round is always finished as it was started)."""
-    from alwork.pool import Budget, RoundPlan
+    from alwork.pool import RoundPlan
 
     al = settings.al
-    budget = Budget("boxes", al.batch_boxes) if al.batch_boxes > 0 else Budget("frames", al.batch_frames)
     return RoundPlan(
-        strategy=al.strategy, budget=budget, label_source=al.label_source,
+        strategy=al.strategy, budget=al.budget(), label_source=al.label_source,
         finetune=al.finetune, strategy_options=dict(al.strategy_options),
     )
 
@@ -101,7 +100,8 @@ def init(
         counts = init_experiment(engine, name, settings, progress)
         typer.echo(f"{name}: " + ", ".join(f"{k} {v}" for k, v in sorted(counts.items())))
         _, backend = _backend(engine, name, progress)
-        result = run_round(engine, name, backend, _plan(None, None, None), defaults=_defaults(settings))
+        result = run_round(engine, name, backend, _plan(None, None, None), defaults=_defaults(settings),
+                           progress=progress)
     _summary(result)
 
 
@@ -120,7 +120,8 @@ def round_(
     engine = _engine(db)
     with StageProgress() as progress:
         settings, backend = _backend(engine, name, progress)
-        result = run_round(engine, name, backend, _plan(strategy, batch, boxes), defaults=_defaults(settings))
+        result = run_round(engine, name, backend, _plan(strategy, batch, boxes), defaults=_defaults(settings),
+                           progress=progress)
     _summary(result)
 
 
@@ -133,18 +134,14 @@ def run(
     db: DbOption = None,
 ) -> None:
     """Run several rounds in a row (stops early at a round waiting for human labels)."""
-    from alwork.pool import run_round
+    from alwork.pool import run_rounds
     from alwork.progress import StageProgress
 
     engine = _engine(db)
     with StageProgress() as progress:
         settings, backend = _backend(engine, name, progress)
-        plan, defaults = _plan(strategy, batch, boxes), _defaults(settings)
-        for _ in range(rounds):
-            result = run_round(engine, name, backend, plan, defaults=defaults)
-            _summary(result)
-            if result.status != "done":
-                break
+        run_rounds(engine, name, backend, rounds, _plan(strategy, batch, boxes), defaults=_defaults(settings),
+                   progress=progress, on_result=_summary)
 
 
 def status(
@@ -189,4 +186,16 @@ def import_labels(
     from alwork.pool import import_labels as run_import
 
     result = run_import(_engine(db), name, label_dir)
-    typer.echo(str(result))
+    typer.echo(_import_summary(name, result, label_dir))
+
+
+def _import_summary(name: str, result, label_dir: Path) -> str:
+    """What an import did, as a sentence (``result``: :class:`alwork.pool.ImportResult`)."""
+    def frames(n: int) -> str:
+        return f"{n} frame{'' if n == 1 else 's'}"
+
+    head = f"{name} round {result.round_index}: imported the labels of {frames(len(result.imported))}"
+    if result.missing:
+        return (f"{head}; {frames(len(result.missing))} still without a label file in {label_dir} "
+                f"(first: {result.missing[0]}.txt), so the round keeps waiting for them")
+    return f"{head}; every query is labeled, finish the round with: alwork round {name}"

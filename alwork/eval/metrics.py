@@ -1,6 +1,6 @@
 """Detection evaluation: greedy matching, precision / recall / F1 and KITTI-style AP (R40).
 
-Boxes are ``[x, y, z, l, w, h, yaw]`` in the LiDAR frame (DESIGN.md Sec. 1); overlaps come
+Boxes are ``[x, y, z, l, w, h, yaw]`` in the LiDAR frame (docs/conventions.md section 1); overlaps come
 from :mod:`alwork.geometry` (rotated BEV IoU or 3D IoU). Everything is numpy.
 
 Conventions, chosen once here and used everywhere:

@@ -4,7 +4,7 @@ Defaults are the CPU configuration (width multiplier 0.25 -> backbone widths 16-
 ``width_multiplier = 1.0`` gives the paper's 64-128-256-512. Lengths are metres, so one
 config serves any BEV resolution.
 
-Variants (paper Sec. IV; DESIGN.md section 3):
+Variants (paper Sec. IV; docs/conventions.md section 3):
 
 | variant               | log-variance head | MC-dropout at test |
 | --------------------- | ----------------- | ------------------ |

@@ -20,7 +20,7 @@ def smooth_l1(pred: Tensor, target: Tensor, beta: float) -> Tensor:
 
 
 def aleatoric_l1(pred: Tensor, target: Tensor, log_var: Tensor, clamp: tuple[float, float]) -> Tensor:
-    """Element-wise ``0.5 * exp(-lambda) * |target - pred| + 0.5 * lambda`` (DESIGN.md 3).
+    """Element-wise ``0.5 * exp(-lambda) * |target - pred| + 0.5 * lambda`` (docs/conventions.md section 3).
 
     ``lambda = log sigma^2`` is clamped so ``exp(-lambda)`` can neither overflow nor let
     the loss run to minus infinity on a perfectly fitted element.

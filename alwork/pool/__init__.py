@@ -4,11 +4,14 @@
 - ``schema``: the tables.
 - ``store``: experiments and frames (``create_experiment``, ``add_frames``, ``FrameRef``).
 - ``lock``: the experiment lock with its stale-lock rule.
-- ``strategies``: pure selection functions and their registry.
+- (the selection maths, ``Budget`` and the strategy registry are ``alwork.strategies``,
+  which imports no database code.)
 - ``selection``: the SQL side of selection (indexed top-k, loading candidates).
 - ``backend``: the ``Backend`` protocol the detector implements, and its output checks.
 - ``acquire``: labeling frames (acquisitions + split change in one transaction).
-- ``rounds``: the round state machine (``run_round``).
+- ``plan``: what the next round does (``RoundPlan``), checked before any step writes.
+- ``steps``: the steps of one round (score, select, label, train, evaluate, finish).
+- ``rounds``: the round state machine (``run_round``, ``run_rounds``).
 - ``crash``: ``ALWORK_CRASH_AT`` kill points for crash tests.
 - ``labels``: export queries / import KITTI labels from people.
 - ``report``: the ``alwork status`` table.
@@ -21,10 +24,12 @@ from alwork.pool.db import open_db, resolve_url, transaction
 from alwork.pool.labels import ImportResult, count_kitti_boxes, export_queries, import_labels
 from alwork.pool.lock import ExperimentLock, acquire_lock
 from alwork.pool.report import STATUS_METRICS, status_table
-from alwork.pool.rounds import RoundPlan, RoundResult, run_round, run_rounds, verify_checkpoint
+from alwork.pool.plan import RoundPlan
+from alwork.pool.rounds import RoundResult, run_round, run_rounds
+from alwork.pool.store import verify_checkpoint
 from alwork.pool.schema import ROUND_STATUSES, SCHEMA_VERSION, SCORE_COLUMNS
 from alwork.pool.store import FrameRef, add_frames, create_experiment, get_experiment, split_counts
-from alwork.pool.strategies import STRATEGIES, Budget, Candidates, Selection, get_strategy, select
+from alwork.strategies import STRATEGIES, Budget, Candidates, Selection, get_strategy, select
 
 __all__ = [
     "Backend",

@@ -35,7 +35,6 @@ from alwork.pool.schema import ALL_TABLES, SCHEMA_VERSION, Base, SchemaInfo, utc
 
 ENV_VAR = "ALWORK_DB"
 DEFAULT_PATH = Path("db") / "alwork.sqlite"
-SQLITE_MAGIC = b"SQLite format 3\x00"
 BUSY_TIMEOUT_MS = 30_000
 READ_ONLY_OPTION = "alwork_read_only"
 
@@ -106,10 +105,11 @@ def _check_sqlite_file(path: Path, create: bool) -> None:
         if not os.access(parent, os.W_OK):
             raise AlworkError(f"cannot create {path}: directory {parent} is read-only")
         return
-    with path.open("rb") as fh:
-        head = fh.read(len(SQLITE_MAGIC))
-    if head and head != SQLITE_MAGIC:
-        raise AlworkError(f"{path} is not an alwork database (not an SQLite file)")
+    # The file is never opened here: closing any descriptor of a database file drops every
+    # POSIX lock this process holds on it, including those of its open SQLite connections,
+    # and another process's SQLite would then believe it is the last user and remove the
+    # WAL under them (a "disk I/O error" in a parallel study). SQLite itself tells a
+    # non-SQLite file by its header (see _check_schema).
     if _is_read_only(path):
         raise AlworkError(
             f"database file {path} is read-only; alwork writes to its database "
@@ -177,6 +177,8 @@ def _check_schema(engine: Engine, where: str, create: bool) -> None:
                 version = conn.execute(select(SchemaInfo.version)).scalars().first()
     except DBAPIError as exc:
         reason = str(exc.orig).splitlines()[0] if exc.orig else str(exc)
+        if "file is not a database" in reason:
+            raise AlworkError(f"{where} is not an alwork database (not an SQLite file)") from None
         raise AlworkError(f"{where} cannot be opened as an alwork database: {reason}") from None
 
     if version is None and SchemaInfo.__tablename__ in names:

@@ -17,43 +17,23 @@ from pathlib import Path
 import pandas as pd
 from sqlalchemy import Engine, exists, select, update
 
-from alwork.errors import AlworkError, DataError
+from alwork.errors import AlworkError
+from alwork.kitti_text import DONTCARE, parse_label_text
 from alwork.pool.db import transaction
 from alwork.pool.lock import DEFAULT_STALE_AFTER_S, acquire_lock
 from alwork.pool.acquire import pending_queries, record_labeling, update_label_counts
-from alwork.pool.rounds import get_round, latest_round
 from alwork.pool.schema import Acquisition, Frame, Query, Round
-from alwork.pool.store import get_experiment
-
-# KITTI label line: type, truncated, occluded, alpha, bbox(4), dimensions(3), location(3),
-# rotation_y, and an optional score.
-_KITTI_FIELDS = 15
-
+from alwork.pool.store import get_experiment, get_round, latest_round
 
 def count_kitti_boxes(path: Path) -> int:
     """Boxes a labeler drew in a KITTI label file: every object except ``DontCare``.
 
     Raises:
-        DataError: a line without the 15 KITTI fields or with a non-numeric value,
+        DataError: a malformed file, as :func:`alwork.kitti_text.parse_label_text` says,
             naming ``file:line``.
     """
-    n = 0
-    with Path(path).open(encoding="utf-8", errors="replace") as fh:
-        for lineno, line in enumerate(fh, start=1):
-            parts = line.split()
-            if not parts:
-                continue
-            if len(parts) not in (_KITTI_FIELDS, _KITTI_FIELDS + 1):
-                raise DataError(
-                    f"{path}:{lineno}: expected {_KITTI_FIELDS} fields of a KITTI label, got {len(parts)}"
-                )
-            try:
-                [float(v) for v in parts[1:]]
-            except ValueError:
-                raise DataError(f"{path}:{lineno}: non-numeric value in a KITTI label line") from None
-            if parts[0] != "DontCare":
-                n += 1
-    return n
+    names, _ = parse_label_text(path)
+    return sum(name != DONTCARE for name in names)
 
 
 def _round_with_queries(s, exp, round_index: int | None) -> Round:  # type: ignore[no-untyped-def]

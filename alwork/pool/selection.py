@@ -12,7 +12,7 @@ from sqlalchemy.orm import Session
 
 from alwork.errors import AlworkError
 from alwork.pool.schema import SCORE_COLUMNS, Feature, Frame, Round, Score
-from alwork.pool.strategies import Budget, Candidates, Strategy, fill_budget
+from alwork.strategies import Budget, Candidates, Strategy, fill_budget
 
 
 def pool_mi_mean(session: Session, round_id: int) -> float | None:

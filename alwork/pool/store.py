@@ -1,8 +1,9 @@
-"""Experiments and their frames: creating them, bulk-adding frames, reading them back."""
+"""Experiments, their frames and rounds: creating them, bulk-adding frames, reading them back."""
 
 from __future__ import annotations
 
 from collections.abc import Iterable, Mapping, Sequence
+from pathlib import Path
 from typing import Any, NamedTuple
 
 import pandas as pd
@@ -11,6 +12,7 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from alwork.errors import AlworkError
+from alwork.fileio import sha256_file
 from alwork.pool.db import transaction
 from alwork.pool.schema import TRAIN_SPLITS, Experiment, Frame, Round, is_test_split, utcnow
 
@@ -185,3 +187,42 @@ def split_counts(engine: Engine, experiment: str) -> pd.DataFrame:
             .order_by(Frame.split)
         ).all()
     return pd.DataFrame(rows, columns=["split", "frames", "boxes"])
+
+
+# -- rounds ---------------------------------------------------------------------------
+
+
+def verify_checkpoint(rnd: Round) -> Path:
+    """The round's checkpoint path, after checking the file is there and unchanged."""
+    if not rnd.checkpoint_path or not rnd.checkpoint_sha256:
+        raise AlworkError(f"round {rnd.round_index} has no checkpoint stored")
+    path = Path(rnd.checkpoint_path)
+    if not path.is_file():
+        raise AlworkError(f"checkpoint {path} of round {rnd.round_index} is missing")
+    digest = sha256_file(path)
+    if digest != rnd.checkpoint_sha256:
+        raise AlworkError(
+            f"checkpoint {path} of round {rnd.round_index} has changed since it was stored "
+            f"(sha256 {digest[:12]}... != {rnd.checkpoint_sha256[:12]}...)"
+        )
+    return path
+
+
+def latest_round(session: Session, experiment_id: int) -> Round | None:
+    return session.execute(
+        select(Round)
+        .where(Round.experiment_id == experiment_id)
+        .order_by(Round.round_index.desc())
+        .limit(1)
+    ).scalar_one_or_none()
+
+
+def get_round(session: Session, experiment: Experiment, round_index: int) -> Round:
+    rnd = session.execute(
+        select(Round).where(Round.experiment_id == experiment.id, Round.round_index == round_index)
+    ).scalar_one_or_none()
+    if rnd is None:
+        last = latest_round(session, experiment.id)
+        have = f"rounds 0..{last.round_index}" if last else "no rounds yet"
+        raise AlworkError(f"experiment {experiment.name!r} has no round {round_index} ({have})")
+    return rnd

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 VEHICLE_CLASSES: tuple[str, ...] = ("Car", "Van", "Truck")
-"""The positive class of the detector (DESIGN.md section 1)."""
+"""The positive class of the detector (docs/conventions.md section 5)."""
 
 LABELED_CLASSES: tuple[str, ...] = ("Car", "Van", "Truck", "Pedestrian", "Cyclist")
 """Classes written to ``label_2``; everything else in a scene is unlabeled structure."""

@@ -11,7 +11,7 @@ import numpy as np
 
 
 def bev_corners(boxes: np.ndarray) -> np.ndarray:
-    """BEV corners [..., 4, 2] of boxes [..., 7], DESIGN.md order (FL, RL, RR, FR)."""
+    """BEV corners [..., 4, 2] of boxes [..., 7], docs/conventions.md order (FL, RL, RR, FR)."""
     boxes = np.asarray(boxes, dtype=np.float64)
     half_l = boxes[..., 3:4] / 2
     half_w = boxes[..., 4:5] / 2

@@ -1,7 +1,7 @@
 """The scene a sampler produces: boxes on a flat ground, each with a class and material.
 
 Everything the sensor can hit except the ground is a box ``[x, y, z, l, w, h, yaw]``
-(LiDAR frame, metres, radians; DESIGN.md section 1): vehicles, pedestrians and cyclists
+(LiDAR frame, metres, radians; docs/conventions.md section 1): vehicles, pedestrians and cyclists
 (labeled) as well as walls, rails, poles and bushes (unlabeled structure).
 """
 

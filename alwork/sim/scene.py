@@ -22,7 +22,7 @@ DomainConfig = Union[HighwayConfig, UrbanConfig]
 DOMAINS: dict[str, type] = {"highway": HighwayConfig, "urban": UrbanConfig}
 
 DEFAULT_GROUND_Z = -1.73
-"""Ground height in the sensor frame for the KITTI mount (DESIGN.md section 1)."""
+"""Ground height in the sensor frame for the KITTI mount (docs/conventions.md section 1)."""
 
 
 def domain_config(name: str, overrides: dict[str, Any] | None = None) -> DomainConfig:

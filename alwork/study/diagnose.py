@@ -28,7 +28,7 @@ from alwork.pool import transaction
 from alwork.pool.schema import SCORE_COLUMNS, Acquisition, Frame, Round, Score
 from alwork.pool.selection import feature_vectors
 from alwork.pool.store import FrameRef, in_pool_at
-from alwork.study.report import study_experiments
+from alwork.study.tables import study_experiments
 from alwork.study.run import FULL
 
 

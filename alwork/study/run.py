@@ -13,16 +13,24 @@ thread each.
 from __future__ import annotations
 
 import os
+import re
 import shutil
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures.process import BrokenProcessPool
+from multiprocessing import get_context
 from dataclasses import dataclass, field, replace
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-from alwork.config import from_dict, load_toml
-from alwork.errors import AlworkError
+from alwork.config import check_range, from_dict, load_toml
+from alwork.errors import AlworkError, ConfigError
+from alwork.fileio import atomic_path, atomic_write
 from alwork.settings import Settings, settings_from_dict
+
+if TYPE_CHECKING:  # pandas loads in the functions that need it, not with the CLI
+    import pandas as pd
 
 FULL = "full"  # the strategy name of the full-pool reference run
 
@@ -38,6 +46,24 @@ class StudyConfig:
     workers: int = 1
     full_reference: bool = True
     out: str = "reports"  # the report goes to out/<name>/
+
+    def __post_init__(self) -> None:
+        # The name becomes experiment names and folder names: keep it to one path part.
+        if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_.-]*", self.name):
+            raise ConfigError(
+                f"study.name: must be letters, digits, '_', '.' or '-' (not first), got {self.name!r}"
+            )
+        for key, one in (("strategies", "strategy"), ("seeds", "seed")):
+            values = getattr(self, key)
+            if not values:
+                raise ConfigError(f"study.{key}: must list at least one {one}, got []")
+            repeated = sorted({v for v in values if values.count(v) > 1}, key=str)
+            if repeated:
+                raise ConfigError(f"study.{key}: {repeated[0]!r} is listed twice")
+        check_range("study", self, "rounds", 1)
+        check_range("study", self, "workers", 1)
+        if not self.out:
+            raise ConfigError("study.out: must name a folder, got ''")
 
 
 @dataclass(frozen=True)
@@ -59,7 +85,7 @@ def load_study(path: str | Path) -> tuple[StudyConfig, Settings]:
 
 def plan_runs(study: StudyConfig, base: Settings) -> list[Run]:
     """The study's experiments; data of one seed shared under ``data.root/<study>-s<seed>``."""
-    from alwork.pool.strategies import get_strategy
+    from alwork.strategies import get_strategy
 
     for s in study.strategies:
         get_strategy(s)  # an unknown strategy fails before anything runs
@@ -97,10 +123,11 @@ def _round0_paths(run: Run, runs_dir: Path) -> tuple[Path, Path]:
 
 
 def _copy_atomically(src: Path, dst: Path) -> None:
+    # Two workers of one seed may publish the same file at once: each writes its own
+    # temporary file (atomic_path names it by pid), and the renames replace whole files.
     dst.parent.mkdir(parents=True, exist_ok=True)
-    tmp = dst.with_suffix(".tmp")
-    shutil.copyfile(src, tmp)
-    os.replace(tmp, dst)
+    with atomic_path(dst) as tmp:
+        shutil.copyfile(src, tmp)
 
 
 def _shared_round0(run: Run, runs_dir: Path) -> None:
@@ -122,21 +149,31 @@ def run_one(run: Run, db: str | None, threads: int | None = None, only_round0: b
     returns a one-line summary."""
     import torch
 
-    from alwork.backend import DetectorBackend
-    from alwork.experiment import init_experiment, runs_dir, runs_root
-    from alwork.pool import Budget, RoundPlan, open_db, run_round, status_table
-    from alwork.pool.store import pool_size_at
-    from alwork.progress import StageProgress
+    from alwork.pool import open_db
 
     if threads:
         torch.set_num_threads(threads)
     engine = open_db(db, create=True)
+    try:
+        return _run_one(run, engine, only_round0)
+    finally:
+        engine.dispose()
+
+
+def _run_one(run: Run, engine, only_round0: bool) -> str:
+    from alwork.backend import DetectorBackend
+    from alwork.experiment import init_experiment, runs_dir, runs_root
+    from alwork.pool import Budget, RoundPlan, run_round, status_table
+    from alwork.pool.store import pool_size_at
+    from alwork.progress import StageProgress
+
     root = runs_root()
     t0 = time.perf_counter()
     with StageProgress() as progress:
         if _done_rounds(engine, run.name) is None:
             init_experiment(engine, run.name, run.settings, progress)
-        backend = DetectorBackend(run.settings, runs_dir(run.name), progress=_prefixed(progress, run.name))
+        shown = _prefixed(progress, run.name)
+        backend = DetectorBackend(run.settings, runs_dir(run.name), progress=shown)
         _shared_round0(run, root)
         al = run.settings.al
         if run.strategy == FULL:
@@ -144,15 +181,14 @@ def run_one(run: Run, db: str | None, threads: int | None = None, only_round0: b
             pool = pool_size_at(engine, run.name, 1)
             plan = RoundPlan(strategy="random", budget=Budget("frames", pool), finetune=al.finetune)
         else:
-            budget = Budget("boxes", al.batch_boxes) if al.batch_boxes > 0 else Budget("frames", al.batch_frames)
-            plan = RoundPlan(strategy=run.strategy, budget=budget, finetune=al.finetune,
+            plan = RoundPlan(strategy=run.strategy, budget=al.budget(), finetune=al.finetune,
                              strategy_options=dict(al.strategy_options))
         table = status_table(engine, run.name)
         if table.empty or table["status"].iloc[0] != "done":
-            run_round(engine, run.name, backend, plan)  # round 0, or the rest of it
+            run_round(engine, run.name, backend, plan, progress=shown)  # round 0, or the rest of it
         _publish_round0(run, root)
         while not only_round0 and (_done_rounds(engine, run.name) or 0) < run.rounds:
-            run_round(engine, run.name, backend, plan)
+            run_round(engine, run.name, backend, plan, progress=shown)
     table = status_table(engine, run.name)
     last = table.iloc[-1]
     f1 = last.get("test_urban F1@0.5", float("nan"))
@@ -171,7 +207,9 @@ def run_study(path: str | Path, db: str | None = None, workers: int | None = Non
     workers = workers or study.workers
     from alwork.pool import open_db
 
-    open_db(db, create=True)  # create the schema once, before workers race to
+    # Create the schema once, before workers race to; no connection may stay open across
+    # the workers' start (SQLite forbids carrying one into a child process).
+    open_db(db, create=True).dispose()
     lines: list[str] = []
     # Phase 1 trains each seed's round-0 (highway) detector once; in phase 2 every run of
     # that seed starts from a copy of it.
@@ -180,12 +218,7 @@ def run_study(path: str | Path, db: str | None = None, workers: int | None = Non
     for batch, only_round0 in ((leaders, True), (runs, False)):
         n = min(workers, len(batch))
         threads = max(1, cores // n)
-        if n <= 1:
-            results = [run_one(r, db, threads, only_round0) for r in batch]
-        else:
-            with ProcessPoolExecutor(n) as pool:
-                futures = [pool.submit(run_one, r, db, threads, only_round0) for r in batch]
-                results = [f.result() for f in as_completed(futures)]
+        results = _run_batch(batch, db, n, threads, only_round0)
         if not only_round0:
             lines += results
             for line in results:
@@ -193,7 +226,42 @@ def run_study(path: str | Path, db: str | None = None, workers: int | None = Non
     return study, sorted(lines)
 
 
-def mi_before_adaptation(run: Run, db: str | None) -> "pd.DataFrame":
+def _run_batch(batch: list[Run], db: str | None, n: int, threads: int, only_round0: bool) -> list[str]:
+    """Summaries of ``batch`` run by ``n`` processes (in this one when ``n`` is 1).
+
+    A failing run does not stop its siblings: each failure is printed as one line and the
+    batch then ends with an :class:`AlworkError` that says how to resume.
+    """
+    if n <= 1:
+        return [run_one(r, db, threads, only_round0) for r in batch]
+    results, failed = [], []
+    # spawn, not fork: a forked child would inherit the parent's open files and threads
+    # (SQLite connections, torch's thread pools), which neither supports.
+    with ProcessPoolExecutor(n, mp_context=get_context("spawn")) as pool:
+        futures = {pool.submit(run_one, r, db, threads, only_round0): r for r in batch}
+        for future in as_completed(futures):
+            try:
+                results.append(future.result())
+            except Exception as exc:  # noqa: BLE001 - reported per run, then raised below
+                line = _one_line(exc)
+                failed.append(futures[future].name)
+                print(f"error: {futures[future].name} failed: {line}", file=sys.stderr, flush=True)
+    if failed:
+        raise AlworkError(
+            f"{len(failed)} of {len(batch)} runs failed ({', '.join(sorted(failed))}); "
+            "run the same study command again to resume them"
+        )
+    return results
+
+
+def _one_line(exc: BaseException) -> str:
+    if isinstance(exc, BrokenProcessPool):
+        return "its worker process died (killed, or out of memory); what it committed is kept"
+    text = str(exc).splitlines()[0] if str(exc) else ""
+    return text if isinstance(exc, AlworkError) else f"{type(exc).__name__}: {text}".rstrip(": ")
+
+
+def mi_before_adaptation(run: Run, db: str | None) -> pd.DataFrame:
     """Frame MI of the highway test set and the urban pool under the round-0 (highway)
     model: the domain shift the epistemic score should see."""
     import pandas as pd
@@ -213,6 +281,7 @@ def mi_before_adaptation(run: Run, db: str | None) -> "pd.DataFrame":
             .order_by(Frame.id)
         ).scalars().all()
         refs = [FrameRef.from_row(r) for r in rows]
+    engine.dispose()
     backend = DetectorBackend(run.settings, runs_dir(run.name))
     scores = backend.score(runs_dir(run.name) / "round_000.pt", refs)
     by_id = {r.id: r for r in refs}
@@ -235,7 +304,5 @@ def write_mi_before(study: StudyConfig, runs: list[Run], db: str | None, out_dir
     leaders = {r.seed: r for r in reversed(runs)}
     table = pd.concat([mi_before_adaptation(r, db) for r in leaders.values()])
     out_dir.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp")
-    table.to_csv(tmp, index=False)
-    os.replace(tmp, path)
+    atomic_write(path, table.to_csv(index=False))
     return path

@@ -1,0 +1,347 @@
+"""The steps of one round, each leaving it one status further (see :mod:`alwork.pool.rounds`).
+
+Each step reads what it needs in a short transaction, does the slow work (the backend's
+scoring, training, evaluation) outside any transaction, and stores its result together
+with the next status, re-checking the experiment lock in that same transaction.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+from sqlalchemy import Engine, bindparam, delete, exists, func, insert, select, update
+from sqlalchemy.orm import Session
+
+from alwork.errors import AlworkError
+from alwork.fileio import sha256_file
+from alwork.pool.acquire import pending_queries, record_labeling, update_label_counts
+from alwork.pool.backend import Backend, score_rows
+from alwork.pool.crash import crash_point
+from alwork.pool.db import transaction
+from alwork.pool.lock import ExperimentLock
+from alwork.pool.plan import RoundPlan
+from alwork.pool.schema import Experiment, Feature, Frame, Metric, Query, Round, Score, utcnow
+from alwork.pool.selection import load_candidates, pool_mi_mean, select_by_column_sql
+from alwork.pool.store import FRAME_REF_COLUMNS, FrameRef, eval_splits, frame_refs, get_round, verify_checkpoint
+from alwork.strategies import Budget, SelectContext, Strategy, get_strategy
+
+# progress(stage, total) -> advance(n=1, info=""), as for the backend; None draws nothing.
+Progress = Callable[[str, int], Callable[..., None]]
+
+
+def _no_progress(n: int = 1, info: str = "") -> None:
+    return None
+
+
+def _merge_timing(rnd: Round, stage: str, seconds: float) -> None:
+    # A new dict: JSON columns notice reassignment, not in-place changes.
+    timings = dict(rnd.timings or {})
+    timings[stage] = round(float(timings.get(stage, 0.0)) + seconds, 6)
+    rnd.timings = timings
+
+
+class RoundSteps:
+    """Runs the steps of one round; each method leaves the round one status further."""
+
+    def __init__(
+        self,
+        engine: Engine,
+        lock: ExperimentLock,
+        backend: Backend,
+        round_id: int,
+        plan: RoundPlan,
+        progress: Progress | None = None,
+        previous_checkpoint: Path | None = None,
+    ) -> None:
+        self.engine = engine
+        self.lock = lock
+        self.backend = backend
+        self.round_id = round_id
+        self.plan = plan
+        self.progress = progress
+        # Checkpoints verified by this call, by round index: a file is hashed once per call
+        # (the lock keeps anyone else from replacing it meanwhile).
+        self._verified: dict[int, Path] = {}
+        self._strategy: Strategy | None = None
+        if previous_checkpoint is not None:
+            with transaction(engine, read_only=True) as s:
+                index = self._round(s).round_index
+            self._verified[index - 1] = previous_checkpoint
+
+    def _advance(self, stage: str, total: int) -> Callable[..., None]:
+        return self.progress(stage, total) if self.progress is not None else _no_progress
+
+    def _strategy_of(self, rnd: Round) -> Strategy:
+        """The round's strategy, looked up once (the plan is settled before any step runs)."""
+        if self._strategy is None:
+            self._strategy = get_strategy(rnd.strategy)
+        return self._strategy
+
+    def _checkpoint(self, s: Session, rnd: Round) -> Path:
+        """``rnd``'s checkpoint, verified against its stored hash once per call."""
+        if rnd.round_index not in self._verified:
+            self._verified[rnd.round_index] = verify_checkpoint(rnd)
+        return self._verified[rnd.round_index]
+
+    def _round(self, s: Session) -> Round:
+        return s.get_one(Round, self.round_id, populate_existing=True)
+
+    def _previous(self, s: Session, rnd: Round) -> Round:
+        exp = s.get_one(Experiment, rnd.experiment_id)
+        return get_round(s, exp, rnd.round_index - 1)
+
+    def status(self) -> str:
+        with transaction(self.engine) as s:
+            return self._round(s).status
+
+    # scoring ---------------------------------------------------------------------------
+
+    def _missing(self, rnd: Round, split: str, table: type[Score] | type[Feature], page: int) -> Iterator[list[FrameRef]]:
+        """Frames of ``split`` without a row in ``table`` for this round, ``page`` at a
+        time by ascending id (keyset pages: a million-frame pool is never held at once)."""
+        after = -1
+        while True:
+            with transaction(self.engine, read_only=True) as s:
+                done = exists().where(table.round_id == rnd.id, table.frame_id == Frame.id)
+                rows = s.execute(
+                    select(*FRAME_REF_COLUMNS)
+                    .where(Frame.experiment_id == rnd.experiment_id, Frame.split == split,
+                           Frame.id > after, ~done)
+                    .order_by(Frame.id)
+                    .limit(page)
+                ).all()
+            if not rows:
+                return
+            after = rows[-1].id
+            yield [FrameRef.from_row(r) for r in rows]
+
+    def _count_missing(self, rnd: Round, split: str, table: type[Score] | type[Feature]) -> int:
+        with transaction(self.engine, read_only=True) as s:
+            done = exists().where(table.round_id == rnd.id, table.frame_id == Frame.id)
+            return s.execute(
+                select(func.count()).where(
+                    Frame.experiment_id == rnd.experiment_id, Frame.split == split, ~done
+                )
+            ).scalar_one()
+
+    def score(self) -> None:
+        crash_point("score:before")
+        with transaction(self.engine) as s:
+            rnd = self._round(s)
+            checkpoint = self._checkpoint(s, self._previous(s, rnd))
+            strategy = self._strategy_of(rnd)
+        page = max(1, int(self.plan.score_chunk))
+        total = self._count_missing(rnd, "pool", Score)
+        if strategy.needs_features:
+            total += self._count_missing(rnd, "labeled", Feature)
+        first = True
+        advance = self._advance(f"round {rnd.round_index}: scoring", total)
+        pages = self._missing(rnd, "pool", Score, page)
+        # The stage's time includes fetching each page, not only the backend's work.
+        while True:
+            t0 = time.perf_counter()
+            if (chunk := next(pages, None)) is None:
+                break
+            df = self.backend.score(checkpoint, chunk)
+            rows, feats = score_rows(df, chunk, self.round_id, strategy.column)
+            with transaction(self.engine) as s:
+                self.lock.assert_held(s)
+                s.execute(insert(Score.__table__), rows)
+                if feats:
+                    s.execute(insert(Feature.__table__), feats)
+                _merge_timing(self._round(s), "score", time.perf_counter() - t0)
+                s.flush()
+                if first:
+                    crash_point("score:inside")
+            if first:
+                crash_point("score:chunk")
+                first = False
+            advance(len(chunk))
+        if not strategy.needs_features:
+            return
+        # Of labeled frames only the features are kept: they are the k-center's
+        # initial centres; their uncertainty scores are of no use.
+        pages = self._missing(rnd, "labeled", Feature, page)
+        while True:
+            t0 = time.perf_counter()
+            if (chunk := next(pages, None)) is None:
+                break
+            df = self.backend.score(checkpoint, chunk)
+            _, feats = score_rows(df, chunk, self.round_id, None)
+            if len(feats) != len(chunk):
+                raise AlworkError(
+                    f"strategy {strategy.name!r} needs features of every labeled frame, "
+                    "and the model returned none for some"
+                )
+            with transaction(self.engine) as s:
+                self.lock.assert_held(s)
+                s.execute(insert(Feature.__table__), feats)
+                _merge_timing(self._round(s), "score", time.perf_counter() - t0)
+            advance(len(chunk))
+
+    # selection -------------------------------------------------------------------------
+
+    def select(self) -> None:
+        crash_point("select:before")
+        t0 = time.perf_counter()
+        with transaction(self.engine) as s:
+            rnd = self._round(s)
+            exp = s.get_one(Experiment, rnd.experiment_id)
+            strategy = self._strategy_of(rnd)
+            budget = Budget(rnd.budget_unit, int(rnd.budget))  # type: ignore[arg-type]
+            if strategy.column is not None:
+                chosen = select_by_column_sql(s, rnd.id, strategy.column, budget)
+                frame_scores = None
+            else:
+                cands = load_candidates(s, rnd, strategy)
+                ctx = SelectContext(int(exp.seed), rnd.round_index, dict(rnd.strategy_options or {}))
+                sel = strategy.select(cands, budget, ctx)
+                chosen = [(int(f), float(v)) for f, v in zip(sel.frame_id, sel.score)]
+                frame_scores = (cands.frame_id, sel.frame_score)
+        if not chosen:
+            raise AlworkError(
+                f"round {rnd.round_index}: strategy {strategy.name!r} found no frame within a "
+                f"budget of {budget}"
+            )
+        with transaction(self.engine) as s:
+            self.lock.assert_held(s)
+            rnd = self._round(s)
+            if frame_scores is not None:
+                s.execute(
+                    update(Score.__table__)
+                    .where(Score.round_id == bindparam("b_round"), Score.frame_id == bindparam("b_frame"))
+                    .values(score=bindparam("b_score")),
+                    [
+                        {"b_round": rnd.id, "b_frame": int(f), "b_score": _finite_or_none(v)}
+                        for f, v in zip(*frame_scores)
+                    ],
+                )
+            s.execute(
+                insert(Query.__table__),
+                [
+                    {"round_id": rnd.id, "frame_id": f, "rank": i + 1, "score": _finite_or_none(v)}
+                    for i, (f, v) in enumerate(chosen)
+                ],
+            )
+            rnd.pool_mi_mean = pool_mi_mean(s, rnd.id)
+            rnd.status = "selected"
+            _merge_timing(rnd, "select", time.perf_counter() - t0)
+            s.flush()
+            crash_point("select:inside")
+        crash_point("select:after")
+
+    # labeling --------------------------------------------------------------------------
+
+    def label(self) -> None:
+        crash_point("label:before")
+        t0 = time.perf_counter()
+        with transaction(self.engine) as s:
+            self.lock.assert_held(s)
+            rnd = self._round(s)
+            if rnd.label_source == "people":
+                rnd.status = "awaiting_labels"
+            else:
+                pending = pending_queries(s, rnd.id)
+                if pending:
+                    record_labeling(s, rnd, pending)
+                update_label_counts(s, rnd)
+                rnd.status = "labeled"
+            _merge_timing(rnd, "label", time.perf_counter() - t0)
+            s.flush()
+            crash_point("label:inside")
+        crash_point("label:after")
+
+    # training --------------------------------------------------------------------------
+
+    def train(self) -> None:
+        crash_point("train:before")
+        with transaction(self.engine) as s:
+            rnd = self._round(s)
+            init = None
+            if rnd.round_index > 0 and rnd.finetune:
+                init = self._checkpoint(s, self._previous(s, rnd))
+            labeled = frame_refs(s, rnd.experiment_id, "labeled")
+        t0 = time.perf_counter()
+        path = self.backend.train(labeled, init, rnd.round_index)
+        seconds = time.perf_counter() - t0
+        path = Path(path).absolute()
+        if not path.is_file():
+            raise AlworkError(f"training round {rnd.round_index} returned {path}, which is not a file")
+        digest = sha256_file(path)
+        with transaction(self.engine) as s:
+            self.lock.assert_held(s)
+            rnd = self._round(s)
+            rnd.checkpoint_path = str(path)
+            rnd.checkpoint_sha256 = digest
+            rnd.status = "trained"
+            self._verified[rnd.round_index] = path  # hashed just now
+            _merge_timing(rnd, "train", seconds)
+            s.flush()
+            crash_point("train:inside")
+        crash_point("train:after")
+
+    # evaluation ------------------------------------------------------------------------
+
+    def evaluate(self) -> None:
+        crash_point("evaluate:before")
+        with transaction(self.engine) as s:
+            rnd = self._round(s)
+            checkpoint = self._checkpoint(s, rnd)
+            done = set(
+                s.execute(select(Metric.split).where(Metric.round_id == rnd.id).distinct()).scalars()
+            )
+            todo = [sp for sp in eval_splits(s, rnd.experiment_id) if sp not in done]
+        first = True
+        for split in todo:
+            with transaction(self.engine) as s:
+                frames = frame_refs(s, rnd.experiment_id, split)
+            t0 = time.perf_counter()
+            metrics = self.backend.evaluate(checkpoint, split, frames)
+            seconds = time.perf_counter() - t0
+            # An undefined metric (NaN, e.g. AP of a split without vehicles) is left out:
+            # status shows it as missing, the same as a metric never computed.
+            rows = [
+                {"round_id": rnd.id, "split": split, "name": str(name), "value": float(value)}
+                for name, value in dict(metrics).items()
+                if not math.isnan(float(value))
+            ]
+            with transaction(self.engine) as s:
+                self.lock.assert_held(s)
+                s.execute(delete(Metric).where(Metric.round_id == rnd.id, Metric.split == split))
+                if rows:
+                    s.execute(insert(Metric.__table__), rows)
+                _merge_timing(self._round(s), "evaluate", seconds)
+                s.flush()
+                if first:
+                    crash_point("evaluate:inside")
+            if first:
+                crash_point("evaluate:split")
+                first = False
+        with transaction(self.engine) as s:
+            self.lock.assert_held(s)
+            self._round(s).status = "evaluated"
+        crash_point("evaluate:after")
+
+    def finish(self) -> None:
+        crash_point("done:before")
+        with transaction(self.engine) as s:
+            self.lock.assert_held(s)
+            rnd = self._round(s)
+            rnd.finished = utcnow()
+            rnd.status = "done"
+            s.flush()
+            crash_point("done:inside")
+        crash_point("done:after")
+
+
+def _finite_or_none(v: float) -> float | None:
+    v = float(v)
+    return v if math.isfinite(v) else None
+
+
+def _finite_or_none(v: float) -> float | None:
+    v = float(v)
+    return v if math.isfinite(v) else None

@@ -1,0 +1,264 @@
+"""Budget statistics of a study: the labels each strategy needs, and the verdict.
+
+Pure functions of :func:`alwork.study.tables.rounds_table`. Seeds are aggregated by
+round index: a strategy's curve point for round r is the mean over seeds of the labels
+and of the metric after round r; the band spans the minimum to the maximum over seeds
+(with 2 or 3 seeds a standard deviation says little, the min-max band shows every seed).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from alwork.errors import AlworkError
+from alwork.study.run import FULL
+from alwork.study.tables import (
+    BASELINE,
+    HIGHWAY_SPLIT,
+    TARGET_METRIC,
+    URBAN_SPLIT,
+    metric_columns,
+    strategy_key,
+    strategies_in,
+)
+
+CURVE_METRICS = ("f1@0.5", "f1@0.7", "ap")
+
+LABELS_SAVED_COLUMNS = [
+    "strategy", "fraction", "metric", "reference", "threshold", "seeds", "seeds_reached",
+    "frames", "boxes", "frames_at_least", "boxes_at_least", "frames_vs_random",
+    "boxes_vs_random", "frames_vs_random_below", "boxes_vs_random_below",
+]  # fmt: skip
+
+# Strategies that rank by an uncertainty score: the ones the issue's goal is about.
+NOT_UNCERTAINTY = (BASELINE, "coreset", FULL)
+GOAL_FRACTION = 0.95
+MIN_SEEDS = 3  # fewer seeds than this: a goal verdict is flagged as anecdotal
+GOAL_SHARE = 0.5
+
+
+def require_metric(table: pd.DataFrame, column: str) -> None:
+    """Refuse a rounds table without ``column``, naming the metrics it has."""
+    if column not in table.columns:
+        shown = ", ".join(metric_columns(table)) or "none"
+        raise AlworkError(f"the rounds table has no metric {column!r} (it has: {shown})")
+
+
+def reference_values(table: pd.DataFrame, metric: str = TARGET_METRIC) -> pd.Series:
+    """The full-pool reference value of ``metric`` per seed: each full run's value at its
+    last round that has the metric (round 1, everything labeled). Empty without one."""
+    require_metric(table, metric)
+    full = table[(table["strategy"] == FULL) & table[metric].notna()]
+    last = full.sort_values("round").groupby("seed").tail(1)
+    return last.set_index("seed")[metric].sort_index()
+
+
+def _crossing(curve: pd.DataFrame, metric: str, threshold: float) -> tuple[float, float] | None:
+    """Acquired ``(frames, boxes)`` where ``curve`` (one run, rounds in order) first reaches
+    ``threshold``, linearly interpolated between the round below it and the round at or
+    above it; None where no round reaches it."""
+    y = curve[metric].to_numpy(dtype=float)
+    x = curve["acquired_frames"].to_numpy(dtype=float)
+    b = curve["acquired_boxes"].to_numpy(dtype=float)
+    hits = np.flatnonzero(y >= threshold)
+    if not len(hits):
+        return None
+    i = int(hits[0])
+    if i == 0:
+        return float(x[0]), float(b[0])
+    # y[i - 1] < threshold <= y[i], so the step is positive and t lies in (0, 1].
+    t = (threshold - y[i - 1]) / (y[i] - y[i - 1])
+    return float(x[i - 1] + t * (x[i] - x[i - 1])), float(b[i - 1] + t * (b[i] - b[i - 1]))
+
+
+def labels_saved(
+    table: pd.DataFrame,
+    target_metric: str = TARGET_METRIC,
+    fractions: Sequence[float] = (0.9, 0.95),
+    baseline: str = BASELINE,
+) -> pd.DataFrame:
+    """Labels each strategy needs to reach ``fraction`` x the full-pool ``target_metric``.
+
+    For each run (strategy, seed) the threshold is ``fraction`` times the full-pool
+    reference of the same seed (seeds simulate different data, so each run is held to its
+    own ceiling; a seed without a full run uses the mean of the others). The run's
+    acquired frames and boxes at its first round reaching the threshold are interpolated
+    linearly from the round before it (a run already there at round 0 needs 0). A
+    strategy's ``frames`` / ``boxes`` are the mean over its seeds, and NaN (not reached)
+    unless every seed reached the threshold; ``seeds_reached`` says how many did.
+
+    A run that never reached the threshold needs more than the labels of its last
+    evaluated round, so ``frames_at_least`` / ``boxes_at_least`` (the mean over seeds of
+    the crossing, or of the last round's labels where there is none) bound the need from
+    below; they equal ``frames`` / ``boxes`` when every seed reached it.
+
+    ``*_vs_random`` divide by the baseline's numbers at the same fraction (NaN where
+    either is not reached or the baseline needed 0). Where the strategy reached the
+    threshold and the baseline did not, ``*_vs_random_below`` is the strategy's need over
+    the baseline's lower bound: the true share is smaller than that.
+
+    Returns:
+        One row per (strategy, fraction), the reference excluded: ``strategy, fraction,
+        metric, reference, threshold, seeds, seeds_reached, frames, boxes,
+        frames_at_least, boxes_at_least, frames_vs_random, boxes_vs_random,
+        frames_vs_random_below, boxes_vs_random_below``.
+    """
+    require_metric(table, target_metric)
+    refs = reference_values(table, target_metric)
+    fallback = float(refs.mean()) if len(refs) else math.nan
+    runs = table[(table["strategy"] != FULL) & table[target_metric].notna()]
+    rows = []
+    for strategy in strategies_in(runs) if len(runs) else []:
+        own = runs[runs["strategy"] == strategy]
+        for fraction in fractions:
+            refs_used, frames, boxes, least_frames, least_boxes = [], [], [], [], []
+            for (_, seed), curve in own.groupby(["experiment", "seed"], sort=True):
+                ref = float(refs.get(seed, fallback))
+                refs_used.append(ref)
+                curve = curve.sort_values("round")
+                hit = None if math.isnan(ref) else _crossing(curve, target_metric, fraction * ref)
+                if hit is not None:
+                    frames.append(hit[0])
+                    boxes.append(hit[1])
+                last = curve.iloc[-1]
+                f_least, b_least = hit if hit is not None else (last["acquired_frames"], last["acquired_boxes"])
+                least_frames.append(float(f_least))
+                least_boxes.append(float(b_least))
+            n = len(refs_used)
+            reached = len(frames) == n and n > 0
+            reference = float(np.mean(refs_used)) if n else math.nan
+            rows.append({
+                "strategy": strategy,
+                "fraction": float(fraction),
+                "metric": target_metric,
+                "reference": reference,
+                "threshold": fraction * reference,
+                "seeds": n,
+                "seeds_reached": len(frames),
+                "frames": float(np.mean(frames)) if reached else math.nan,
+                "boxes": float(np.mean(boxes)) if reached else math.nan,
+                # No reference, no threshold: nothing to bound.
+                "frames_at_least": float(np.mean(least_frames)) if n and not math.isnan(reference) else math.nan,
+                "boxes_at_least": float(np.mean(least_boxes)) if n and not math.isnan(reference) else math.nan,
+            })
+    out = pd.DataFrame(rows, columns=LABELS_SAVED_COLUMNS[:11])
+    base = out[out["strategy"] == baseline].set_index("fraction")
+
+    def baseline_values(column: str) -> pd.Series:
+        """The baseline's ``column`` at each row's fraction; NaN where it is 0 or absent."""
+        if not len(base):
+            return pd.Series(math.nan, index=out.index)
+        values = out["fraction"].map(base[column])
+        return values.where(values > 0)
+
+    for col in ("frames", "boxes"):
+        out[f"{col}_vs_random"] = out[col] / baseline_values(col)
+        # Only where the baseline fell short: otherwise the exact share above applies.
+        short = baseline_values(col).isna() & out[col].notna()
+        out[f"{col}_vs_random_below"] = (out[col] / baseline_values(f"{col}_at_least")).where(short)
+    return out[LABELS_SAVED_COLUMNS]
+
+
+def goal_verdict(saved: pd.DataFrame, fraction: float = GOAL_FRACTION, share: float = GOAL_SHARE) -> str:
+    """One sentence on the issue's goal: the best uncertainty strategy reaches ``fraction``
+    of the full-pool value with at most ``share`` of the frames random needs.
+
+    Where random never got there, a strategy that did is compared with random's lower
+    bound (its labels at the last round): the share is then an upper bound, enough to
+    call the goal met when it is at most ``share``, and undecided otherwise. A verdict
+    from fewer than :data:`MIN_SEEDS` seeds says that it is not evidence."""
+    verdict = _verdict(saved, fraction, share)
+    seeds = int(saved["seeds"].min()) if "seeds" in saved and len(saved) else 0
+    if verdict.startswith(("Goal met", "Goal missed")) and seeds < MIN_SEEDS:
+        verdict += (f" Only {seeds} seed{'s' if seeds != 1 else ''} per strategy: one seed's curve moves by"
+                    f" more than strategies differ, so run {MIN_SEEDS} or more before reading this as evidence.")
+    return verdict
+
+
+def _verdict(saved: pd.DataFrame, fraction: float, share: float) -> str:
+    at = saved[np.isclose(saved["fraction"], fraction)]
+    if not len(at):
+        return f"The goal ({fraction:.0%} of the full-pool value) was not evaluated."
+    target = f"{fraction:.0%} of the full-pool {at['metric'].iloc[0]}"
+    if at["reference"].isna().all():
+        return "Goal not measurable: the study has no evaluated full-pool reference run."
+    rnd = at[at["strategy"] == BASELINE]
+    if not len(rnd):
+        return f"Goal not measurable: no {BASELINE!r} runs to compare with."
+    random_reached = not rnd["frames"].isna().all()
+    cands = at[~at["strategy"].isin(NOT_UNCERTAINTY) & at["frames"].notna()]
+    if not len(cands):
+        return f"Goal missed: no uncertainty strategy reached {target} within the rounds run."
+    column = "frames_vs_random" if random_reached else "frames_vs_random_below"
+    cands = cands[cands[column].notna()]
+    if not len(cands):
+        return f"Goal not measurable: random needed no pool labels to reach {target}."
+    best = cands.loc[cands[column].idxmin()]
+    ratio = float(best[column])
+    head = f"the best uncertainty strategy, {best['strategy']}, reaches {target} with {best['frames']:.1f} acquired frames"
+    if random_reached:
+        verdict = "met" if ratio <= share else "missed"
+        return (f"Goal {verdict}: {head}, {ratio:.0%} of random's "
+                f"{float(rnd['frames'].iloc[0]):.1f} (goal: at most {share:.0%}).")
+    bound = float(rnd["frames_at_least"].iloc[0])
+    if ratio <= share:
+        return (f"Goal met: {head}; random did not get there within its rounds (it needs more "
+                f"than {bound:.1f}), so that is under {ratio:.0%} of random's need "
+                f"(goal: at most {share:.0%}).")
+    return (f"Goal undecided: {head}; random did not get there within its rounds (it needs "
+            f"more than {bound:.1f}), so the share is under {ratio:.0%}, which does not settle "
+            f"the goal of at most {share:.0%} (run more rounds).")
+
+
+def curve_summary(table: pd.DataFrame, metric: str, x: str = "acquired_frames") -> pd.DataFrame:
+    """Mean curve and band of ``metric`` over seeds, per strategy and round.
+
+    Returns ``strategy, round, x, mean, std, min, max, seeds``: ``x`` the mean over
+    seeds of column ``x`` after that round, ``std`` with ddof 1 (0 for one seed). Rounds
+    without the metric (not evaluated yet) are left out.
+    """
+    require_metric(table, metric)
+    rows = table[table[metric].notna()]
+    if not len(rows):
+        return pd.DataFrame(columns=["strategy", "round", "x", "mean", "std", "min", "max", "seeds"])
+    g = rows.groupby(["strategy", "round"])
+    out = pd.DataFrame({
+        "x": g[x].mean(),
+        "mean": g[metric].mean(),
+        "std": g[metric].std(ddof=1).fillna(0.0),
+        "min": g[metric].min(),
+        "max": g[metric].max(),
+        "seeds": g[metric].count(),
+    }).reset_index()
+    out["_order"] = out["strategy"].map(strategy_key)
+    return out.sort_values(["_order", "round"]).drop(columns="_order").reset_index(drop=True)
+
+
+def final_table(table: pd.DataFrame, metrics: Sequence[str] | None = None) -> pd.DataFrame:
+    """Per strategy, the last round every one of its seeds has evaluated: that round,
+    its mean acquired frames and boxes, and mean and std over seeds of ``metrics``
+    (default: the urban and highway F1@0.5, F1@0.7 and AP that exist)."""
+    if metrics is None:
+        metrics = [f"{split} {m}" for split in (URBAN_SPLIT, HIGHWAY_SPLIT) for m in CURVE_METRICS]
+    metrics = [m for m in metrics if m in table.columns]
+    evaluated = table[table[metrics].notna().any(axis=1)] if metrics else table.iloc[:0]
+    rows = []
+    for strategy in strategies_in(evaluated) if len(evaluated) else []:
+        own = evaluated[evaluated["strategy"] == strategy]
+        last = int(own.groupby("experiment")["round"].max().min())
+        at = own[own["round"] == last]
+        row: dict[str, Any] = {
+            "strategy": strategy, "seeds": at["experiment"].nunique(), "round": last,
+            "acquired_frames": float(at["acquired_frames"].mean()),
+            "acquired_boxes": float(at["acquired_boxes"].mean()),
+        }
+        for m in metrics:
+            row[m] = float(at[m].mean())
+            row[f"{m} std"] = float(at[m].std(ddof=1)) if at[m].count() > 1 else 0.0
+        rows.append(row)
+    return pd.DataFrame(rows)

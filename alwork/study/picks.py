@@ -1,0 +1,101 @@
+"""What each strategy picked: the simulator's objects in its acquired frames.
+
+Reads the ``sim_gt`` JSON files the simulator writes beside each frame (real KITTI data
+has none and contributes no rows); pure tables after that.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Iterable
+from pathlib import Path
+from typing import Any
+
+import pandas as pd
+
+from alwork.study.tables import strategies_in
+
+# The simulator's classes (alwork.sim.classes), spelled out so that a report never
+# imports the simulator package (which pulls in torch); a test checks they agree.
+LABELED_CLASSES = ("Car", "Van", "Truck", "Pedestrian", "Cyclist")
+VEHICLE_CLASSES = ("Car", "Van", "Truck")
+
+
+def _sim_gt_path(path: str, frame_key: str) -> Path:
+    """Where a frame's ``sim_gt`` JSON is: ``path`` is its KITTI split folder (or, in
+    older rows, the point cloud ``<split>/velodyne/<id>.bin`` itself)."""
+    fid = frame_key.rsplit("/", 1)[-1]
+    p = Path(path)
+    if p.suffix == ".bin":
+        fid, p = p.stem, p.parent.parent
+    return p / "sim_gt" / f"{fid}.json"
+
+
+def sim_objects(frames: pd.DataFrame) -> pd.DataFrame:
+    """The simulator's objects of ``frames`` (rows of :func:`acquired_frames`), one row per
+    object: the frame's columns but ``path``, then ``name, distance, occlusion,
+    num_points, in_fov``. Frames without a readable ``sim_gt`` file (real KITTI data)
+    contribute no rows; each file is read once however many runs picked the frame."""
+    cache: dict[Path, list[dict[str, Any]] | None] = {}
+    keep = [c for c in frames.columns if c != "path"]
+    rows: list[dict[str, Any]] = []
+    for frame in frames.itertuples(index=False):
+        path = _sim_gt_path(frame.path, frame.frame_key)
+        if path not in cache:
+            try:
+                data = json.loads(path.read_text())
+            except (OSError, json.JSONDecodeError):
+                data = None
+            cache[path] = data if isinstance(data, list) else None
+        base = {c: getattr(frame, c) for c in keep}
+        for obj in cache[path] or ():
+            if not isinstance(obj, dict):
+                continue
+            rows.append({
+                **base,
+                "name": str(obj.get("name", "")),
+                "distance": float(obj.get("distance", math.nan)),
+                "occlusion": float(obj.get("occlusion", math.nan)),
+                "num_points": obj.get("num_points"),
+                "in_fov": obj.get("in_fov"),
+            })
+    columns = [*keep, "name", "distance", "occlusion", "num_points", "in_fov"]
+    return pd.DataFrame(rows, columns=columns)
+
+
+def class_order(names: Iterable[str]) -> list[str]:
+    present = set(names)
+    return [c for c in LABELED_CLASSES if c in present] + sorted(present - set(LABELED_CLASSES))
+
+
+def picks_table(frames: pd.DataFrame, objects: pd.DataFrame) -> pd.DataFrame:
+    """What each strategy acquired, pooled over its seeds.
+
+    Columns: ``strategy, frames, boxes, boxes_per_frame, urban_share`` (from ``frames``,
+    the :func:`acquired_frames` rows) and, from the ``sim_gt`` ``objects``: the share of
+    each class among the objects, and over vehicle objects the mean distance (m), mean
+    occlusion fraction and the share occluded at least half. The 'full' row is the
+    whole pool, the mix the strategies choose from.
+    """
+    classes = class_order(objects["name"]) if len(objects) else []
+    rows = []
+    for strategy in strategies_in(frames) if len(frames) else []:
+        f = frames[frames["strategy"] == strategy]
+        o = objects[objects["strategy"] == strategy] if len(objects) else objects
+        n_boxes = pd.to_numeric(f["n_boxes"], errors="coerce")
+        row: dict[str, Any] = {
+            "strategy": strategy,
+            "frames": len(f),
+            "boxes": int(n_boxes.sum()),
+            "boxes_per_frame": float(n_boxes.mean()) if len(f) else math.nan,
+            "urban_share": float((f["domain"] == "urban").mean()) if len(f) else math.nan,
+        }
+        for c in classes:
+            row[f"{c} share"] = float((o["name"] == c).mean()) if len(o) else math.nan
+        v = o[o["name"].isin(VEHICLE_CLASSES)] if len(o) else o
+        row["vehicle distance mean"] = float(v["distance"].mean()) if len(v) else math.nan
+        row["vehicle occlusion mean"] = float(v["occlusion"].mean()) if len(v) else math.nan
+        row["vehicles occluded >= 0.5"] = float((v["occlusion"] >= 0.5).mean()) if len(v) else math.nan
+        rows.append(row)
+    return pd.DataFrame(rows)

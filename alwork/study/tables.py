@@ -1,0 +1,226 @@
+"""A study read back from the pool database: its experiments, rounds, metrics and picks.
+
+A study is the set of experiments named ``<study>-<strategy>-s<seed>``, with the
+full-pool reference ``<study>-full-s<seed>`` (every pool frame labeled in round 1) as the
+ceiling. These are the only database reads of the report; everything after them
+(:mod:`alwork.study.budget`, :mod:`alwork.study.picks`, :mod:`alwork.study.figures`) is
+pure functions of the tables returned here.
+
+Counting conventions (the same in every table and figure):
+
+- **Labels are counted as acquired pool frames and their boxes**: frames labeled by
+  rounds >= 1. The initial highway set (round 0) is the same for every strategy of a
+  seed and costs nothing the strategies compete over, so it is left out of
+  ``acquired_frames`` / ``acquired_boxes`` (``labeled_frames`` / ``labeled_boxes``
+  keep the whole labeled set, initial set included). Round 0 sits at 0 acquired frames.
+- **Boxes** are a frame's ``n_boxes`` (every labeled object but DontCare), falling back
+  to the count stored with the acquisition where the frame's is unknown.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from typing import Any
+
+import numpy as np
+import pandas as pd
+from sqlalchemy import Engine, func, select
+
+from alwork.errors import AlworkError
+from alwork.pool.db import transaction
+from alwork.pool.schema import Acquisition, Experiment, Frame, Metric, Round
+from alwork.study.run import FULL
+
+BASELINE = "random"
+TARGET_METRIC = "test_urban f1@0.5"
+URBAN_SPLIT = "test_urban"
+HIGHWAY_SPLIT = "test_highway"
+
+# Metric names as the backend stores them, in the order columns and panels show them;
+# any other stored metric follows, sorted.
+METRIC_ORDER = ("f1@0.5", "f1@0.7", "ap", "ap@0.7", "f1_bev@0.5", "ap_bev@0.7")
+
+BASE_COLUMNS = [
+    "study", "experiment", "strategy", "seed", "round", "round_strategy", "status",
+    "budget_unit", "budget", "labeled_frames", "labeled_boxes", "acquired_frames",
+    "acquired_boxes", "urban_frames_labeled", "pool_mi_mean",
+]  # fmt: skip
+
+
+def _name_pattern(study: str) -> re.Pattern[str]:
+    # The strategy token has no '-' (strategy names use '_'), so study 'a' never picks
+    # up the experiments of a study 'a-b' ('a-b-mi-s0' leaves 'b-mi-s0', two tokens).
+    return re.compile(rf"^{re.escape(study)}-(?P<strategy>[^-]+)-s(?P<seed>\d+)$")
+
+
+def stored_config_of(exp: Experiment) -> dict[str, Any]:
+    """The resolved config stored with an experiment, as a dict."""
+    config = exp.config
+    if isinstance(config, str):  # a backend without a JSON type hands back text
+        config = json.loads(config)
+    return config if isinstance(config, dict) else {}
+
+
+def study_experiments(engine: Engine, study: str) -> pd.DataFrame:
+    """The study's experiments: ``experiment_id, experiment, strategy, seed``.
+
+    Strategy and seed come from the stored config (``config['al']['strategy']``,
+    ``config['seed']``), falling back to the name; the reference is strategy ``'full'``
+    whether its config or its name says so.
+
+    Raises:
+        AlworkError: no experiment is named ``<study>-<strategy>-s<seed>``; the message
+            lists the studies the database does hold.
+    """
+    pattern = _name_pattern(study)
+    with transaction(engine, read_only=True) as s:
+        experiments = s.execute(select(Experiment).order_by(Experiment.id)).scalars().all()
+        rows = []
+        for exp in experiments:
+            m = pattern.match(exp.name)
+            if m is None:
+                continue
+            config = stored_config_of(exp)
+            al = config.get("al") if isinstance(config.get("al"), dict) else {}
+            strategy = str(al.get("strategy") or m["strategy"])
+            if strategy == FULL or m["strategy"] == FULL:
+                strategy = FULL
+            seed = config.get("seed", exp.seed)
+            rows.append((exp.id, exp.name, strategy, int(seed)))
+        names = [e.name for e in experiments]
+    if not rows:
+        studies = sorted({m[1] for n in names if (m := re.match(r"^(.+)-[^-]+-s\d+$", n))})
+        known = ", ".join(studies) if studies else "none"
+        raise AlworkError(
+            f"no experiments of study {study!r} (named {study}-<strategy>-s<seed>) in the "
+            f"database (studies there: {known})"
+        )
+    return pd.DataFrame(rows, columns=["experiment_id", "experiment", "strategy", "seed"])
+
+
+def strategy_key(name: str) -> tuple[int, str]:
+    # Random first (everything is compared with it), the reference last.
+    return (0 if name == BASELINE else 2 if name == FULL else 1, name)
+
+
+def strategies_in(table: pd.DataFrame) -> list[str]:
+    """The table's strategies in display order: random, the others by name, full."""
+    return sorted(table["strategy"].unique(), key=strategy_key)
+
+
+def _metric_key(column: str) -> tuple[str, int, str]:
+    split, _, name = column.partition(" ")
+    rank = METRIC_ORDER.index(name) if name in METRIC_ORDER else len(METRIC_ORDER)
+    return (split, rank, name)
+
+
+def metric_columns(table: pd.DataFrame) -> list[str]:
+    """The ``'<split> <metric>'`` columns of a rounds table."""
+    return [c for c in table.columns if c not in BASE_COLUMNS]
+
+
+def rounds_table(engine: Engine, study: str) -> pd.DataFrame:
+    """Every round of every experiment of ``study``, one row each.
+
+    Columns: :data:`BASE_COLUMNS` (``labeled_*`` the whole labeled set after the round,
+    ``acquired_*`` the pool frames labeled by rounds 1..r and their boxes,
+    ``urban_frames_labeled`` the labeled frames of domain 'urban', ``round_strategy``
+    'initial' for round 0) and then every stored metric as ``'<split> <metric>'``
+    (NaN where a round has not been evaluated yet). Rows are ordered by strategy
+    (random first, full last), seed and round.
+    """
+    exps = study_experiments(engine, study)
+    ids = [int(i) for i in exps["experiment_id"]]
+    with transaction(engine, read_only=True) as s:
+        rounds = s.execute(
+            select(
+                Round.id, Round.experiment_id, Round.round_index, Round.strategy, Round.status,
+                Round.budget_unit, Round.budget, Round.pool_mi_mean,
+            ).where(Round.experiment_id.in_(ids))
+        ).all()
+        boxes = func.coalesce(Frame.n_boxes, Acquisition.n_boxes, 0)
+        acquired = s.execute(
+            select(
+                Acquisition.experiment_id, Round.round_index, Frame.domain,
+                func.count(), func.sum(boxes),
+            )
+            .join(Round, Round.id == Acquisition.round_id)
+            .join(Frame, Frame.id == Acquisition.frame_id)
+            .where(Acquisition.experiment_id.in_(ids))
+            .group_by(Acquisition.experiment_id, Round.round_index, Frame.domain)
+        ).all()
+        metrics = s.execute(
+            select(Metric.round_id, Metric.split, Metric.name, Metric.value)
+            .join(Round, Round.id == Metric.round_id)
+            .where(Round.experiment_id.in_(ids))
+        ).all()
+
+    table = pd.DataFrame(
+        rounds,
+        columns=["round_id", "experiment_id", "round", "round_strategy", "status",
+                 "budget_unit", "budget", "pool_mi_mean"],
+    )
+    table = exps.merge(table, on="experiment_id", how="inner")
+    table["study"] = study
+
+    # Labels per round, then running sums over the experiment's rounds.
+    acq = pd.DataFrame(acquired, columns=["experiment_id", "round", "domain", "frames", "boxes"])
+    acq["urban"] = np.where(acq["domain"] == "urban", acq["frames"], 0)
+    per_round = acq.groupby(["experiment_id", "round"], as_index=False)[["frames", "boxes", "urban"]].sum()
+    table = table.merge(per_round, on=["experiment_id", "round"], how="left")
+    for col in ("frames", "boxes", "urban"):
+        table[col] = table[col].fillna(0).astype(np.int64)
+    table = table.sort_values(["experiment_id", "round"]).reset_index(drop=True)
+    later = table["round"] >= 1
+    grouped = table.assign(
+        acq_frames=np.where(later, table["frames"], 0), acq_boxes=np.where(later, table["boxes"], 0)
+    ).groupby("experiment_id")
+    table["labeled_frames"] = grouped["frames"].cumsum()
+    table["labeled_boxes"] = grouped["boxes"].cumsum()
+    table["acquired_frames"] = grouped["acq_frames"].cumsum()
+    table["acquired_boxes"] = grouped["acq_boxes"].cumsum()
+    table["urban_frames_labeled"] = grouped["urban"].cumsum()
+
+    m = pd.DataFrame(metrics, columns=["round_id", "split", "name", "value"])
+    metric_cols: list[str] = []
+    if len(m):
+        m["column"] = m["split"] + " " + m["name"]
+        wide = m.pivot_table(index="round_id", columns="column", values="value", aggfunc="first")
+        wide = wide.reindex(columns=sorted(wide.columns, key=_metric_key))
+        table = table.merge(wide, left_on="round_id", right_index=True, how="left")
+        metric_cols = list(wide.columns)
+
+    table["_order"] = table["strategy"].map(strategy_key)
+    table = table.sort_values(["_order", "seed", "experiment", "round"]).reset_index(drop=True)
+    table["budget"] = table["budget"].astype("Int64")
+    return table[BASE_COLUMNS + metric_cols]
+
+
+def acquired_frames(engine: Engine, study: str, include_initial: bool = False) -> pd.DataFrame:
+    """One row per frame a study's rounds acquired: ``experiment, strategy, seed, round,
+    frame_key, path, domain, n_boxes`` (round 0's initial set only with
+    ``include_initial``)."""
+    exps = study_experiments(engine, study)
+    ids = [int(i) for i in exps["experiment_id"]]
+    with transaction(engine, read_only=True) as s:
+        q = (
+            select(Acquisition.experiment_id, Round.round_index, Frame.key, Frame.path, Frame.domain,
+                   func.coalesce(Frame.n_boxes, Acquisition.n_boxes))
+            .join(Round, Round.id == Acquisition.round_id)
+            .join(Frame, Frame.id == Acquisition.frame_id)
+            .where(Acquisition.experiment_id.in_(ids))
+        )
+        if not include_initial:
+            q = q.where(Round.round_index >= 1)
+        rows = s.execute(q.order_by(Acquisition.experiment_id, Round.round_index, Acquisition.rank)).all()
+    frames = pd.DataFrame(rows, columns=["experiment_id", "round", "frame_key", "path", "domain", "n_boxes"])
+    frames = exps.merge(frames, on="experiment_id", how="inner").drop(columns="experiment_id")
+    return frames[["experiment", "strategy", "seed", "round", "frame_key", "path", "domain", "n_boxes"]]
+
+
+def stored_config(engine: Engine, experiment: str) -> dict[str, Any]:
+    """The resolved config stored with ``experiment``."""
+    with transaction(engine, read_only=True) as s:
+        exp = s.execute(select(Experiment).where(Experiment.name == experiment)).scalar_one()
+        return stored_config_of(exp)
