@@ -115,8 +115,6 @@ class DetectorBackend:
         else:
             dets = predict(model, samples, score_floor=0.05, progress=adv)
         table = evaluate_detections(samples, dets, model.config.score_threshold)
-        m = headline(table)
-        return {"f1@0.5": m["f1_3d_0.5"], "f1@0.7": m["f1_3d_0.7"], "ap": m["ap_3d_0.5"], "ap@0.7": m["ap_3d_0.7"],
-                "f1_bev@0.5": m["f1_bev_0.5"], "ap_bev@0.7": m["ap_bev_0.7"]}
+        return headline(table)
 
 

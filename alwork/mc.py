@@ -18,6 +18,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from alwork.eval.run import ScoredBoxes
 from alwork.model import Detector
 from alwork.model.targets import proposal_diagonal
 from alwork.seeding import torch_generator
@@ -148,11 +149,11 @@ def _fuse(
     else:
         sigma2, ale = None, torch.full((r,), float("nan"), dtype=probs.dtype)
     det = model.postprocess(proposals, p, offsets.mean(dim=0), score_threshold=score_threshold)
-    index = det["proposal_index"]
+    index = det.proposal_index
     return McFrame(
         proposals=proposals, probs=probs, corners=corners, p=p, se=se, mi=mi, tv=tv,
         tv_axis=tv_axis, ale=ale, sigma2=sigma2, det_p=det_p, det_se=binary_entropy(det_p),
-        boxes=det["boxes"], scores=det["scores"], det_corners=det["corners"], index=index,
+        boxes=det.boxes, scores=det.scores, det_corners=det.corners, index=index,
         pooled=pooled,
     )
 
@@ -180,6 +181,6 @@ def mc_over_samples(
     return out
 
 
-def as_detections(frames: Sequence[McFrame]) -> list[dict[str, np.ndarray]]:
+def as_detections(frames: Sequence[McFrame]) -> list[ScoredBoxes]:
     """The fused MC detections in the format of :func:`alwork.eval.run.predict`."""
-    return [{"boxes": f.boxes.numpy(), "scores": f.scores.numpy()} for f in frames]
+    return [ScoredBoxes(f.boxes.numpy(), f.scores.numpy()) for f in frames]

@@ -20,7 +20,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from alwork.bev import BevGrid, encode_bev
+from alwork.config import check_range
 from alwork.dataset import KittiDataset
+from alwork.errors import ConfigError
 from alwork.geometry import points_in_boxes
 
 VEHICLE_CLASSES = ("Car", "Van", "Truck")
@@ -36,6 +38,12 @@ class LabelRules:
     # outside a tight box: count points in the box grown by this margin on every side.
     count_margin: float = 0.2
     camera_fov_only: bool = False
+
+    def __post_init__(self) -> None:
+        if not self.vehicle_classes:
+            raise ConfigError("labels.vehicle_classes: must list at least one class, got []")
+        check_range("labels", self, "min_points", 0)
+        check_range("labels", self, "count_margin", 0)
 
 
 @dataclass

@@ -11,14 +11,13 @@ detection above the floor is scored from its most probable proposals instead of 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Literal
+from typing import Literal, TypedDict
+
+import numpy as np
 
 from alwork.config import check_range
 from alwork.mc import McFrame
 from alwork.uncertainty import FrameScore, frame_score
-
-HEURISTICS = ("se", "mi", "tv", "aleatoric", "softmax_entropy")
-
 
 @dataclass(frozen=True)
 class ScoringConfig:
@@ -36,29 +35,46 @@ class ScoringConfig:
         check_range("scoring", self, "prob_floor", 0, 1)
 
 
-def frame_scores(frame: McFrame, cfg: ScoringConfig) -> dict[str, float]:
-    """``{heuristic: score}`` plus ``n_detections`` for one frame."""
-    f = frame.numpy()
-    idx = f["index"]
+class FrameScores(TypedDict):
+    """One frame's score per heuristic (what a round stores for it): ``se``, ``mi`` (nats),
+    ``tv``, ``aleatoric`` (m^2; NaN without a log-variance head), ``softmax_entropy``
+    (nats, one deterministic pass) and ``n_detections`` (fused MC detections at or above
+    the probability floor). A TypedDict, so that it is the row the pool's table is built
+    from."""
 
-    def at_detections(values) -> FrameScore:
-        return frame_score(values[idx], f["p"][idx], cfg.aggregate, cfg.topk, cfg.prob_floor,
-                           fallback_scores=values, fallback_prob=f["p"])
+    se: float
+    mi: float
+    tv: float
+    aleatoric: float
+    softmax_entropy: float
+    n_detections: int
 
-    se = at_detections(f["se"])
-    out: dict[str, float] = {
+
+def frame_scores(frame: McFrame, cfg: ScoringConfig) -> FrameScores:
+    """Every heuristic's score of one frame (see :class:`FrameScores`)."""
+    idx = frame.index.numpy()
+    p = frame.p.numpy()
+
+    def at_detections(values: np.ndarray) -> FrameScore:
+        return frame_score(values[idx], p[idx], cfg.aggregate, cfg.topk, cfg.prob_floor,
+                           fallback_scores=values, fallback_prob=p)
+
+    se = at_detections(frame.se.numpy())
+    out: FrameScores = {
         "se": float(se.score),
-        "mi": float(at_detections(f["mi"]).score),
-        "tv": float(at_detections(f["tv"]).score),
+        "mi": float(at_detections(frame.mi.numpy()).score),
+        "tv": float(at_detections(frame.tv.numpy()).score),
         # No log-variance head: a score this model cannot give (stored as missing). Told
         # by the head, not by all-NaN values: a frame without any proposal has empty
         # arrays and scores 0.0, like any frame where nothing is found.
-        "aleatoric": float("nan") if frame.sigma2 is None else float(at_detections(f["ale"]).score),
+        "aleatoric": float("nan") if frame.sigma2 is None else float(at_detections(frame.ale.numpy()).score),
+        "softmax_entropy": float("nan"),
+        "n_detections": int(se.n_detections),
     }
     # The deterministic baseline sees only its own pass: its detections are the proposals
     # it scores above the floor.
-    det = frame_score(f["det_se"], f["det_p"], cfg.aggregate, cfg.topk, cfg.prob_floor,
-                      fallback_scores=f["det_se"], fallback_prob=f["det_p"])
+    det_se, det_p = frame.det_se.numpy(), frame.det_p.numpy()
+    det = frame_score(det_se, det_p, cfg.aggregate, cfg.topk, cfg.prob_floor,
+                      fallback_scores=det_se, fallback_prob=det_p)
     out["softmax_entropy"] = float(det.score)
-    out["n_detections"] = int(se.n_detections)
     return out

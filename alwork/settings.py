@@ -103,6 +103,8 @@ class ALSettings:
     strategy: str = "mi"
     batch_frames: int = 20
     batch_boxes: int = 0  # > 0: budget in labeled boxes instead of frames
+    # Read by nothing (a study's [study] rounds and `alwork run --rounds` decide), but kept:
+    # the configs stored in existing databases carry it, and reading is strict.
     rounds: int = 4
     finetune: bool = True  # fine-tune from the last round; False: retrain from scratch
     finetune_steps: int = 300

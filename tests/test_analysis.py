@@ -323,11 +323,11 @@ def test_distance_correlation_table_by_hand():
     # tv = (6, 9, 9): dx = (-1, 0, 1), dy = (-2, 1, 1) -> 3 / sqrt(2 * 6).
     assert e["all"] == pytest.approx(3.0 / math.sqrt(12.0))
     assert a.x == pytest.approx(1.0) and math.isnan(a.z)  # constant z: undefined
-    # All four detections: the false positive at 4 m breaks the x line.
     assert t.index.name == "uncertainty"
     assert distance_correlation_table(rec, None, min_iou=0.6).n.tolist() == [3]  # IoU 0.6 counts
     unknown = pd.concat([rec, rec.iloc[:1].assign(iou_3d=None)], ignore_index=True).astype({"iou_3d": object})
     assert distance_correlation_table(unknown, None, min_iou=0.5).n.tolist() == [3]  # a NULL IoU does not
+    # All four detections: the false positive at 4 m breaks the x line.
     full = distance_correlation_table(None, rec)
     assert list(full.index) == ["aleatoric"] and full.n.iloc[0] == 4
     assert full.loc["aleatoric", "x"] == pytest.approx(pearson([1, 2, 3, 4], [1, 2, 3, 0]))

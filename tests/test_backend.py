@@ -16,7 +16,7 @@ from alwork.backend import DetectorBackend, frame_id_of
 from alwork.bev import BevGrid
 from alwork.checkpoint import load_checkpoint, save_checkpoint
 from alwork.dataset import KittiDataset
-from alwork.eval.run import evaluate_detections, headline, predict
+from alwork.eval.run import ScoredBoxes, evaluate_detections, headline, predict
 from alwork.mc import as_detections, mc_over_samples
 from alwork.model import ModelConfig
 from alwork.pool import FrameRef
@@ -69,10 +69,6 @@ def world(tmp_path_factory) -> World:
     return World(refs, settings, ckpts, root, samples, DetectorBackend(settings, root))
 
 
-def logged(m: dict) -> dict:
-    """The names a round logs for :func:`headline`'s numbers (``alwork status`` shows them)."""
-    return {"f1@0.5": m["f1_3d_0.5"], "f1@0.7": m["f1_3d_0.7"], "ap": m["ap_3d_0.5"],
-            "ap@0.7": m["ap_3d_0.7"], "f1_bev@0.5": m["f1_bev_0.5"], "ap_bev@0.7": m["ap_bev_0.7"]}
 
 
 def test_score_rows_are_the_frame_scores_of_the_frames_in_the_order_given(world):
@@ -137,7 +133,7 @@ def _designed_detections(samples):
         if i == 2:
             boxes = np.vstack([boxes, [8.0, 400.0, -1.0, 4.0, 1.8, 1.5, 0.0]])
             scores = np.append(scores, 0.6)
-        out.append({"boxes": boxes, "scores": scores})
+        out.append(ScoredBoxes(boxes, scores))
     return out
 
 
@@ -160,7 +156,7 @@ def test_evaluate_of_a_deterministic_model_scores_one_pass_under_the_logged_name
     assert set(got) == METRIC_KEYS
     model, _ = load_detector(w.ckpts["baseline"])
     dets = predict(model, w.samples, score_floor=0.05)
-    assert got == pytest.approx(logged(headline(evaluate_detections(w.samples, dets, 0.5))))
+    assert got == pytest.approx((headline(evaluate_detections(w.samples, dets, 0.5))))
 
     # With detections of known quality every name holds its own, distinct number.
     n_valid = sum(len(s.targets) for s in w.samples)
@@ -182,7 +178,7 @@ def test_ap_counts_detections_below_the_f1_threshold(world, monkeypatch):
         out = []
         for s in samples:
             boxes = s.targets.astype(np.float64) if 0.3 >= floor else np.zeros((0, 7))
-            out.append({"boxes": boxes, "scores": np.full(len(boxes), 0.3)})
+            out.append(ScoredBoxes(boxes, np.full(len(boxes), 0.3)))
         return out
 
     monkeypatch.setattr("alwork.backend.predict", low)
@@ -198,7 +194,7 @@ def test_perfect_detections_score_one_and_ignored_vehicles_do_not_count(world, m
     assert any(s.ignore.any() for s in w.samples)
 
     def perfect(model, samples, **kw):
-        return [{"boxes": s.boxes.astype(np.float64), "scores": np.full(len(s.boxes), 0.9)} for s in samples]
+        return [ScoredBoxes(s.boxes.astype(np.float64), np.full(len(s.boxes), 0.9)) for s in samples]
 
     monkeypatch.setattr("alwork.backend.predict", perfect)
     got = w.backend.evaluate(w.ckpts["baseline"], "test_urban", w.refs)
@@ -211,7 +207,7 @@ def test_evaluate_of_an_epistemic_model_scores_the_fused_mc_detections(world, mo
     w = world
     model, _ = load_detector(w.ckpts["epistemic"])
     mc = mc_over_samples(model, w.samples, 3, w.settings.seed, 2, score_threshold=0.05)
-    want = logged(headline(evaluate_detections(w.samples, as_detections(mc), 0.5)))
+    want = (headline(evaluate_detections(w.samples, as_detections(mc), 0.5)))
 
     def no_predict(*a, **kw):
         raise AssertionError("an epistemic model was evaluated on a deterministic pass")
@@ -227,12 +223,12 @@ def test_evaluate_of_an_epistemic_model_scores_the_fused_mc_detections(world, mo
     assert w.backend.evaluate(w.ckpts["epistemic"], "test_urban", w.refs) == pytest.approx(want)
     # AP sees fused detections below the model's 0.5 threshold (this untrained model's
     # probabilities lie just under 0.5), down to a low floor.
-    scores = np.concatenate([d["scores"] for d in evaluated])
+    scores = np.concatenate([d.scores for d in evaluated])
     assert len(scores) > 0 and scores.min() >= 0.05 and (scores < 0.5).all()
     # ... and they are the MC-dropout passes of the configured N and seed, fused.
     for got_d, want_d in zip(evaluated, as_detections(mc)):
-        np.testing.assert_array_equal(got_d["boxes"], want_d["boxes"])
-        np.testing.assert_array_equal(got_d["scores"], want_d["scores"])
+        np.testing.assert_array_equal(got_d.boxes, want_d.boxes)
+        np.testing.assert_array_equal(got_d.scores, want_d.scores)
 
     # What is evaluated is exactly what as_detections makes of the frames' MC results.
     seen = []
@@ -254,7 +250,7 @@ def test_f1_counts_detections_at_the_model_threshold(world, monkeypatch):
     w = world
 
     def exact(model, samples, **kw):
-        return [{"boxes": s.targets.astype(np.float64), "scores": np.full(len(s.targets), 0.3)} for s in samples]
+        return [ScoredBoxes(s.targets.astype(np.float64), np.full(len(s.targets), 0.3)) for s in samples]
 
     monkeypatch.setattr("alwork.backend.predict", exact)
     got = w.backend.evaluate(w.ckpts["lenient"], "test_urban", w.refs)

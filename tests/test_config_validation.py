@@ -85,6 +85,8 @@ BAD_VALUES = [
     ("al", "batch_frames = 0", "al.batch_frames: must be >= 1, got 0"),
     ("al", "batch_boxes = -1", "al.batch_boxes: must be >= 0, got -1"),
     ("al", "rounds = 0", "al.rounds: must be >= 1, got 0"),
+    ("labels", "min_points = -1", "labels.min_points: must be >= 0, got -1"),
+    ("labels", "vehicle_classes = []", "labels.vehicle_classes: must list at least one class, got []"),
     ("al", "finetune_steps = 0", "al.finetune_steps: must be >= 1, got 0"),
     ("al", "finetune_lr = -5e-4", "al.finetune_lr: must be > 0, got -0.0005"),
     ("al", 'strategy = "bogus"', "al.strategy: unknown strategy 'bogus' (known: random,"),
@@ -114,7 +116,7 @@ def test_the_tiny_config_itself_is_valid_and_the_bounds_are_inclusive(tmp_path):
     assert (s.train.steps, s.train.lr_drop_at) == (2, 1.0)
     assert TrainConfig(steps=1, batch_size=1, weight_decay=0.0, lr_drop_at=0.0, lr_drop_factor=1.0,
                        checkpoint_every=1).lr_drop_factor == 1.0
-    assert ALSettings(batch_boxes=0, rounds=1, finetune_steps=1).rounds == 1
+    assert ALSettings(batch_boxes=0, finetune_steps=1).finetune_steps == 1
     assert DataSettings(pool_urban=0, pool_highway=1, test_highway=0, test_urban=0).pool_highway == 1
     assert DataSettings(source="kitti", kitti_labeled="a", kitti_pool="b", labeled_highway=0,
                         pool_urban=0).kitti_pool == "b"

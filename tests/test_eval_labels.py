@@ -9,7 +9,7 @@ from test_kitti import ideal_calib
 from alwork.bev import BevGrid
 from alwork.dataset import KittiDataset
 from alwork.eval.metrics import table_i
-from alwork.eval.run import evaluate_detections, frame_results, headline, in_dontcare
+from alwork.eval.run import ScoredBoxes, evaluate_detections, frame_results, headline, in_dontcare
 from alwork.kitti import project_to_image
 from alwork.samples import LabelRules, load_sample, make_sample
 
@@ -37,7 +37,7 @@ def frame(boxes, names, points_per_box, frame_id="000042", **kw):
 
 def counts(samples, dets, iou_kind="3d", threshold=0.5):
     """(tp, fp, fn) over the frames; ``dets`` per frame a list of boxes, each scored 0.9."""
-    detections = [{"boxes": np.asarray(d, float).reshape(-1, 7), "scores": np.full(len(d), 0.9)} for d in dets]
+    detections = [ScoredBoxes(np.asarray(d, float).reshape(-1, 7), np.full(len(d), 0.9)) for d in dets]
     table = evaluate_detections(samples, detections)
     row = table[(table.iou_kind == iou_kind) & np.isclose(table.threshold, threshold)].iloc[0]
     return int(row.tp), int(row.fp), int(row.fn)
@@ -165,7 +165,7 @@ def test_unmatched_detection_mostly_inside_a_dontcare_region_is_dropped(rects, d
     s = dontcare_frame(rects)
     mask = in_dontcare(s, np.array([CUBE]))
     assert mask.dtype == bool and mask.tolist() == [dropped]
-    (result,) = frame_results([s], [{"boxes": np.array([CUBE]), "scores": np.array([0.9])}])
+    (result,) = frame_results([s], [ScoredBoxes(np.array([CUBE]), np.array([0.9]))])
     assert len(result.det_boxes) == (0 if dropped else 1)
     assert result.frame_id == s.frame_id
     assert counts([s], [[CUBE]]) == (0, 0 if dropped else 1, 0)
@@ -214,7 +214,7 @@ def test_detection_inside_dontcare_overlapping_only_an_ignored_vehicle_is_droppe
     sparse = car(10.0)
     s = dontcare_frame([[0, 0, 1241, 374]], [sparse], ["Car"], [1])
     assert s.ignore.tolist() == [True]
-    (result,) = frame_results([s], [{"boxes": np.array([sparse]), "scores": np.array([0.9])}])
+    (result,) = frame_results([s], [ScoredBoxes(np.array([sparse]), np.array([0.9]))])
     assert len(result.det_boxes) == 0
 
 
@@ -267,7 +267,7 @@ def test_real_frame_detection_in_a_dontcare_region_is_not_a_false_positive(kitti
 
 def test_headline_of_a_table_without_bev_rows_gives_nan_for_them():
     s = frame([car(10.0)], ["Car"], [30])
-    (result,) = frame_results([s], [{"boxes": np.array([car(10.0)]), "scores": np.array([0.9])}])
+    (result,) = frame_results([s], [ScoredBoxes(np.array([car(10.0)]), np.array([0.9]))])
     h = headline(table_i([result], iou="3d"))
-    assert h["f1_3d_0.5"] == 1.0 and h["ap_3d_0.7"] == 1.0
-    assert np.isnan(h["f1_bev_0.5"]) and np.isnan(h["ap_bev_0.7"])
+    assert h["f1@0.5"] == 1.0 and h["ap@0.7"] == 1.0
+    assert np.isnan(h["f1_bev@0.5"]) and np.isnan(h["ap_bev@0.7"])

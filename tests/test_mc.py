@@ -151,8 +151,8 @@ def test_detections_fuse_mean_probability_and_mean_corners():
     (ref,) = _reference(model, bev, 5, seed=1, keys=[0])
     expected = model.postprocess(ref.proposals, ref.probs.mean(dim=1), ref.offsets.mean(dim=0))
     assert frame.boxes.shape[0] >= 2
-    torch.testing.assert_close(frame.index, expected["proposal_index"])
-    torch.testing.assert_close(frame.boxes, expected["boxes"], atol=1e-4, rtol=0)
+    torch.testing.assert_close(frame.index, expected.proposal_index)
+    torch.testing.assert_close(frame.boxes, expected.boxes, atol=1e-4, rtol=0)
     torch.testing.assert_close(frame.scores, frame.p[frame.index])
     torch.testing.assert_close(frame.det_corners, frame.corners.mean(dim=1)[frame.index], atol=1e-4, rtol=0)
     torch.testing.assert_close(frame.detection("tv"), frame.tv[frame.index])
@@ -263,7 +263,7 @@ def test_mc_over_samples_batches_by_frame_id():
     dets = as_detections(frames)
     assert len(dets) == 3
     for det, f in zip(dets, frames):
-        assert isinstance(det["boxes"], np.ndarray) and set(det) == {"boxes", "scores"}
-        np.testing.assert_array_equal(det["boxes"], f.boxes.numpy())
-        np.testing.assert_array_equal(det["scores"], f.scores.numpy())
-    assert math.isfinite(float(dets[0]["scores"].sum()))
+        assert isinstance(det.boxes, np.ndarray) and det._fields == ("boxes", "scores")
+        np.testing.assert_array_equal(det.boxes, f.boxes.numpy())
+        np.testing.assert_array_equal(det.scores, f.scores.numpy())
+    assert math.isfinite(float(dets[0].scores.sum()))

@@ -374,15 +374,15 @@ def test_detector_shapes_per_variant(variant):
         out = det(bev)
     assert len(out) == 2
     for frame in out:
-        d = frame["boxes"].shape[0]
+        d = frame.boxes.shape[0]
         assert 1 <= d <= 7
-        assert frame["boxes"].shape == (d, 7) and frame["scores"].shape == (d,)
-        assert frame["corners"].shape == (d, 8, 3) and frame["diag"].shape == (d,)
-        assert frame["proposals"].shape[1] == 4 and frame["proposals"].shape[0] <= 20
-        assert ("log_var" in frame) == cfg.aleatoric
+        assert frame.boxes.shape == (d, 7) and frame.scores.shape == (d,)
+        assert frame.corners.shape == (d, 8, 3) and frame.diag.shape == (d,)
+        assert frame.proposals.shape[1] == 4 and frame.proposals.shape[0] <= 20
+        assert (frame.log_var is not None) == cfg.aleatoric
         if cfg.aleatoric:
-            assert frame["log_var"].shape == (d, 24)
-        assert torch.all(frame["scores"][:-1] >= frame["scores"][1:])
+            assert frame.log_var.shape == (d, 24)
+        assert torch.all(frame.scores[:-1] >= frame.scores[1:])
 
 
 def test_features_then_head_reproduce_forward_and_sample():
@@ -398,11 +398,11 @@ def test_features_then_head_reproduce_forward_and_sample():
         probs = torch.softmax(cls, -1)[:, 1]
         again = det.postprocess(f.proposals[1], probs.split(f.counts)[1], off.split(f.counts)[1], lv.split(f.counts)[1])
         for key in ("boxes", "scores", "corners", "log_var"):
-            torch.testing.assert_close(again[key], out[1][key])
+            torch.testing.assert_close(getattr(again, key), getattr(out[1], key))
         strict = det.postprocess(f.proposals[1], probs.split(f.counts)[1], off.split(f.counts)[1], score_threshold=1.1)
-        assert strict["boxes"].shape == (0, 7) and "log_var" not in strict
+        assert strict.boxes.shape == (0, 7) and strict.log_var is None
         # forward's override reaches postprocess: nothing reaches probability 1.1
-        assert [o["boxes"].shape[0] for o in det(bev, score_threshold=1.1)] == [0, 0]
+        assert [o.boxes.shape[0] for o in det(bev, score_threshold=1.1)] == [0, 0]
         mc = det.head.sample(f.h1, n=6, generator=gen(0))
         assert mc[0].shape == (6, r, 2) and mc[1].shape == (6, r, 24) and mc[2].shape == (6, r, 24)
         corners = det.decode_corners(mc[1].split(f.counts, dim=1)[0], f.proposals[0])
@@ -420,7 +420,7 @@ def test_frame_without_vehicles_and_empty_bev_train_finite():
     det.eval()
     with torch.no_grad():
         out = det(torch.zeros(1, *SMALL_GRID.shape))
-    assert out[0]["boxes"].shape[1] == 7
+    assert out[0].boxes.shape[1] == 7
 
 
 def test_no_surviving_proposals_gives_empty_detections_and_trains_on_gt():
@@ -429,8 +429,8 @@ def test_no_surviving_proposals_gives_empty_detections_and_trains_on_gt():
     det = Detector(ModelConfig(variant="aleatoric", rpn_min_size=100.0), SMALL_GRID).eval()
     with torch.no_grad():
         out = det(torch.zeros(2, *SMALL_GRID.shape))
-    assert out[0]["proposals"].shape == (0, 4) and out[0]["boxes"].shape == (0, 7)
-    assert out[0]["log_var"].shape == (0, 24)
+    assert out[0].proposals.shape == (0, 4) and out[0].boxes.shape == (0, 7)
+    assert out[0].log_var.shape == (0, 24)
     det.train()
     loss = det(torch.zeros(2, *SMALL_GRID.shape), [torch.zeros(0, 7), torch.tensor([car(5.0, 0.0, 0.0)])], generator=gen(0))
     assert all(torch.isfinite(v) for v in loss.values()) and loss["head_reg"].item() != 0.0
@@ -503,9 +503,9 @@ def assert_detects(
         out = det(bev)
     hits_bev = hits_3d = total = 0
     for frame, gt in zip(out, targets):
-        assert frame["boxes"].shape[0] >= 1
-        hits_bev += int((iou_bev(gt, frame["boxes"]).max(dim=1).values >= 0.5).sum())
-        hits_3d += int((iou_3d(gt, frame["boxes"]).max(dim=1).values >= 0.5).sum())
+        assert frame.boxes.shape[0] >= 1
+        hits_bev += int((iou_bev(gt, frame.boxes).max(dim=1).values >= 0.5).sum())
+        hits_3d += int((iou_3d(gt, frame.boxes).max(dim=1).values >= 0.5).sum())
         total += gt.shape[0]
     assert hits_bev >= min_bev_share * total, (hits_bev, total)
     assert hits_3d >= min_3d_share * total, (hits_3d, total)

@@ -16,7 +16,8 @@ import torch
 
 from alwork.errors import ConfigError
 from alwork.mc import McFrame
-from alwork.scoring import HEURISTICS, ScoringConfig, frame_scores
+from alwork.pool.schema import SCORE_COLUMNS
+from alwork.scoring import ScoringConfig, frame_scores
 
 P = [0.875, 0.75, 0.625, 0.375, 0.8125, 0.25]  # exact in binary: the floor compares exactly
 INDEX = [2, 0, 1, 3]
@@ -67,9 +68,9 @@ def check(out: dict, expected: dict) -> None:
 def test_returns_every_heuristic_and_the_detection_count():
     """A round stores every heuristic for every frame, whichever one selects."""
     out = frame_scores(make_frame(), ScoringConfig())
-    assert set(out) == {*HEURISTICS, "n_detections"}
+    assert set(out) == {*SCORE_COLUMNS, "n_detections"}  # every column the pool stores
     assert isinstance(out["n_detections"], int)
-    assert all(isinstance(out[h], float) for h in HEURISTICS)
+    assert all(isinstance(out[h], float) for h in SCORE_COLUMNS)
 
 
 # Counted detections 0, 1, 2 have SE 0.2, 0.6, 0.1; softmax entropy counts proposals

@@ -295,6 +295,13 @@ def test_final_table_uses_the_last_round_all_seeds_evaluated(table):
 # --- picks ----------------------------------------------------------------------------------------
 
 
+def test_metric_names_are_the_evaluators():
+    from alwork.eval.run import HEADLINE_METRICS
+    from alwork.study import tables
+
+    assert tables.METRIC_ORDER == tuple(HEADLINE_METRICS)
+
+
 def test_sim_classes_match_the_simulator():
     from alwork.sim.classes import LABELED_CLASSES, VEHICLE_CLASSES
     from alwork.study import picks

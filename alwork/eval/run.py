@@ -8,6 +8,7 @@ paper's rule for a detection).
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
+from typing import NamedTuple
 
 import numpy as np
 import pandas as pd
@@ -18,6 +19,14 @@ from alwork.model import Detector
 from alwork.samples import Sample
 
 
+class ScoredBoxes(NamedTuple):
+    """One frame's detections as evaluation reads them: ``boxes [D, 7]`` (LiDAR frame,
+    metres) and ``scores [D]`` vehicle probability, numpy."""
+
+    boxes: np.ndarray
+    scores: np.ndarray
+
+
 @torch.no_grad()
 def predict(
     model: Detector,
@@ -25,17 +34,17 @@ def predict(
     batch_size: int = 4,
     score_floor: float | None = None,
     progress: Callable[..., None] | None = None,
-) -> list[dict[str, np.ndarray]]:
-    """One deterministic pass per frame; detections as numpy (``boxes [D,7]``, ``scores [D]``)."""
+) -> list[ScoredBoxes]:
+    """One deterministic pass per frame, down to ``score_floor`` (None: the model's)."""
     was_training = model.training
     model.eval()
-    out: list[dict[str, np.ndarray]] = []
+    out: list[ScoredBoxes] = []
     try:
         for start in range(0, len(samples), batch_size):
             chunk = samples[start : start + batch_size]
             bev = torch.from_numpy(np.stack([s.bev for s in chunk]))
             for det in model(bev, score_threshold=score_floor):
-                out.append({k: t.numpy() for k, t in det.items()})
+                out.append(ScoredBoxes(det.boxes.numpy(), det.scores.numpy()))
             if progress is not None:
                 progress(len(chunk))
     finally:
@@ -58,7 +67,7 @@ def in_dontcare(sample: Sample, boxes: np.ndarray, min_share: float = 0.5) -> np
     return ((w * h) / area[:, None] >= min_share).any(axis=1)
 
 
-def frame_results(samples: Sequence[Sample], detections: Sequence[dict]) -> list[FrameResult]:
+def frame_results(samples: Sequence[Sample], detections: Sequence[ScoredBoxes]) -> list[FrameResult]:
     """Pair each frame's detections with its ground truth (ignored boxes flagged).
 
     Detections inside a DontCare region that overlap no scored vehicle are dropped, so
@@ -66,7 +75,7 @@ def frame_results(samples: Sequence[Sample], detections: Sequence[dict]) -> list
     """
     out = []
     for s, d in zip(samples, detections):
-        boxes, scores = d["boxes"], d["scores"]
+        boxes, scores = d.boxes, d.scores
         drop = in_dontcare(s, boxes)
         if drop.any():
             valid = s.boxes[~s.ignore]
@@ -78,23 +87,31 @@ def frame_results(samples: Sequence[Sample], detections: Sequence[dict]) -> list
 
 
 def evaluate_detections(
-    samples: Sequence[Sample], detections: Sequence[dict], score_threshold: float = 0.5
+    samples: Sequence[Sample], detections: Sequence[ScoredBoxes], score_threshold: float = 0.5
 ) -> pd.DataFrame:
     """The paper's Table I (P/R/F1 at 3D and BEV IoU 0.1..0.8) with AP_R40 at 0.5 and 0.7."""
     return table_i(frame_results(samples, detections), score_threshold=score_threshold)
 
 
+# The metrics a round logs, by the one name each keeps from here to the database, the
+# status table and the study report (renderers add their display labels):
+# name -> (IoU kind, threshold, column of the evaluation table).
+HEADLINE_METRICS: dict[str, tuple[str, float, str]] = {
+    "f1@0.5": ("3d", 0.5, "f1"),
+    "f1@0.7": ("3d", 0.7, "f1"),
+    "ap": ("3d", 0.5, "ap_r40"),
+    "ap@0.7": ("3d", 0.7, "ap_r40"),
+    "f1_bev@0.5": ("bev", 0.5, "f1"),
+    "ap_bev@0.7": ("bev", 0.7, "ap_r40"),
+}
+
+
 def headline(table: pd.DataFrame) -> dict[str, float]:
-    """The few numbers a round logs: F1 at 3D IoU 0.5 / 0.7 and AP_R40 (3D) at 0.5 / 0.7."""
+    """The numbers a round logs (:data:`HEADLINE_METRICS`): F1 at 3D IoU 0.5 / 0.7,
+    AP_R40 (3D) at 0.5 / 0.7, BEV F1 at 0.5 and BEV AP at 0.7; NaN where ``table`` has
+    no such row."""
     def pick(kind: str, t: float, col: str) -> float:
         row = table[(table.iou_kind == kind) & np.isclose(table.threshold, t)]
         return float(row[col].iloc[0]) if len(row) else float("nan")
 
-    return {
-        "f1_3d_0.5": pick("3d", 0.5, "f1"),
-        "f1_3d_0.7": pick("3d", 0.7, "f1"),
-        "ap_3d_0.5": pick("3d", 0.5, "ap_r40"),
-        "ap_3d_0.7": pick("3d", 0.7, "ap_r40"),
-        "f1_bev_0.5": pick("bev", 0.5, "f1"),
-        "ap_bev_0.7": pick("bev", 0.7, "ap_r40"),
-    }
+    return {name: pick(*spec) for name, spec in HEADLINE_METRICS.items()}

@@ -23,6 +23,7 @@ masks) comes from the ``generator`` the caller passes.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import torch
 from torch import Tensor, nn
@@ -46,6 +47,26 @@ from alwork.model.targets import (
     proposal_diagonal,
     sample_balanced,
 )
+
+
+
+class Detections(NamedTuple):
+    """One frame's detections, D of its R proposals (what :meth:`Detector.postprocess` gives).
+
+    ``boxes [D, 7]`` (LiDAR frame, metres; the least-squares box of ``corners``),
+    ``scores [D]`` vehicle probability, ``corners [D, 8, 3]`` the regressed corners (metres),
+    ``diag [D]`` the proposals' BEV diagonals (metres), ``proposal_index [D]`` rows of
+    ``proposals [R, 4]``, and ``log_var [D, 24]`` (offset units: times ``diag**2`` a
+    variance in m^2) for the aleatoric variants, else None.
+    """
+
+    boxes: Tensor
+    scores: Tensor
+    corners: Tensor
+    diag: Tensor
+    proposal_index: Tensor
+    proposals: Tensor
+    log_var: Tensor | None = None
 
 
 @dataclass
@@ -152,7 +173,7 @@ class Detector(nn.Module):
         offsets: Tensor,
         log_var: Tensor | None = None,
         score_threshold: float | None = None,
-    ) -> dict[str, Tensor]:
+    ) -> Detections:
         """One frame's detections from per-proposal vehicle probabilities and offsets.
 
         Args:
@@ -161,11 +182,7 @@ class Detector(nn.Module):
 
         Keeps scores >= ``score_threshold`` (None: the config's; a lower floor serves AP
         curves) with a non-degenerate fitted box, then rotated BEV NMS at ``nms_iou``, at
-        most ``max_detections``. Returns ``boxes [D, 7]``,
-        ``scores [D]``, ``corners [D, 8, 3]`` (the regressed corners; ``boxes`` is their
-        least-squares box), ``log_var [D, 24]`` when given (in offset units: times
-        ``diag**2`` it is a variance in m^2), ``diag [D]`` (the proposals' BEV diagonals,
-        metres), ``proposal_index [D]`` (rows of ``proposals``) and ``proposals [R, 4]``.
+        most ``max_detections``.
         """
         c = self.config
         corners = self.decode_corners(offsets, proposals)
@@ -175,17 +192,11 @@ class Detector(nn.Module):
         index = torch.nonzero(ok).flatten()
         keep = nms_bev(boxes[index], scores[index], c.nms_iou)[: c.max_detections]
         index = index[keep]
-        out = {
-            "boxes": boxes[index],
-            "scores": scores[index],
-            "corners": corners[index],
-            "diag": proposal_diagonal(proposals[index]),
-            "proposal_index": index,
-            "proposals": proposals,
-        }
-        if log_var is not None:
-            out["log_var"] = log_var[index]
-        return out
+        return Detections(
+            boxes=boxes[index], scores=scores[index], corners=corners[index],
+            diag=proposal_diagonal(proposals[index]), proposal_index=index, proposals=proposals,
+            log_var=None if log_var is None else log_var[index],
+        )
 
     # ---- training targets ---------------------------------------------------------------
 
@@ -258,9 +269,9 @@ class Detector(nn.Module):
         targets: list[Tensor] | None = None,
         generator: torch.Generator | None = None,
         score_threshold: float | None = None,
-    ) -> dict[str, Tensor] | list[dict[str, Tensor]]:
+    ) -> dict[str, Tensor] | list[Detections]:
         """Train mode: the loss dict (``targets`` and ``generator`` required).
-        Eval mode: one deterministic pass -> a detections dict per frame (see
+        Eval mode: one deterministic pass -> :class:`Detections` per frame (see
         :meth:`postprocess`; ``score_threshold`` overrides the config's floor, e.g. lower
         for AP)."""
         if self.training:

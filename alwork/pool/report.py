@@ -13,7 +13,7 @@ from alwork.pool.db import transaction
 from alwork.pool.schema import Metric, Round
 from alwork.pool.store import get_experiment
 
-# Metric names (as the backend's evaluate() returns them) -> column labels.
+# Display labels of the stored metric names (alwork.eval.run.HEADLINE_METRICS), for this table only.
 STATUS_METRICS: dict[str, str] = {"f1@0.5": "F1@0.5", "f1@0.7": "F1@0.7", "ap": "AP"}
 
 BASE_COLUMNS = [

@@ -189,9 +189,9 @@ def _run_one(run: Run, engine, only_round0: bool) -> str:
         _publish_round0(run, root)
         while not only_round0 and (_done_rounds(engine, run.name) or 0) < run.rounds:
             run_round(engine, run.name, backend, plan, progress=shown)
-    table = status_table(engine, run.name)
+    table = status_table(engine, run.name, metrics={"f1@0.5": "f1@0.5"})  # the stored name
     last = table.iloc[-1]
-    f1 = last.get("test_urban F1@0.5", float("nan"))
+    f1 = last.get("test_urban f1@0.5", float("nan"))
     return (f"{run.name}: {int(last['round'])} rounds, {int(last['frames'])} frames labeled, "
             f"urban F1@0.5 {f1:.3f} ({time.perf_counter() - t0:.0f} s)")
 

@@ -37,8 +37,9 @@ TARGET_METRIC = "test_urban f1@0.5"
 URBAN_SPLIT = "test_urban"
 HIGHWAY_SPLIT = "test_highway"
 
-# Metric names as the backend stores them, in the order columns and panels show them;
-# any other stored metric follows, sorted.
+# The stored metric names (alwork.eval.run.HEADLINE_METRICS, spelled out so that a report
+# never imports the evaluator and torch; a test checks they agree), in the order columns
+# and panels show them; any other stored metric follows, sorted.
 METRIC_ORDER = ("f1@0.5", "f1@0.7", "ap", "ap@0.7", "f1_bev@0.5", "ap_bev@0.7")
 
 BASE_COLUMNS = [
