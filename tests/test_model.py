@@ -14,7 +14,7 @@ from alwork.errors import ConfigError
 from alwork.geometry_torch import box_corners, iou_3d, iou_bev
 from alwork.model import Detector, Head, ModelConfig
 from alwork.model.anchors import anchor_shapes, bev_envelope, grid_anchors, lift_to_3d
-from alwork.model.roi_align import roi_align
+from alwork.model.roi_align import METHODS, roi_align
 from alwork.model.targets import (
     BACKGROUND,
     FOREGROUND,
@@ -238,22 +238,24 @@ def test_corner_encoding_roundtrip_random():
 # ---- ROI align ------------------------------------------------------------------------------
 
 
-def test_roi_align_constant_map():
+@pytest.mark.parametrize("method", METHODS)
+def test_roi_align_constant_map(method):
     feats = torch.full((2, 3, 10, 8), 2.5)
     rois = [torch.tensor([[0.0, -4.0, 20.0, 4.0], [3.0, 1.0, 5.5, 2.0]]), torch.tensor([[19.0, 3.0, 20.0, 4.0]])]
-    out = roi_align(feats, rois, (0.0, 20.0), (-4.0, 4.0), output_size=7, sampling_ratio=2)
+    out = roi_align(feats, rois, (0.0, 20.0), (-4.0, 4.0), output_size=7, sampling_ratio=2, method=method)
     assert out.shape == (3, 3, 7, 7)
     torch.testing.assert_close(out, torch.full((3, 3, 7, 7), 2.5))
 
 
-def test_roi_align_linear_ramps_exact():
+@pytest.mark.parametrize("method", METHODS)
+def test_roi_align_linear_ramps_exact(method):
     hf, wf = 10, 8  # pixels of 2 m along x (0..20) and 1 m along y (-4..4)
     rows = torch.arange(hf, dtype=torch.float32)[:, None].expand(hf, wf)
     cols = torch.arange(wf, dtype=torch.float32)[None, :].expand(hf, wf)
     feats = torch.stack((rows, cols, 3 * rows - 2 * cols + 1))[None]  # [1, 3, 10, 8]
     roi = torch.tensor([[4.0, -2.0, 12.0, 1.5]])  # inside the pixel centres: no border effects
     s = 4
-    out = roi_align(feats, [roi], (0.0, 20.0), (-4.0, 4.0), output_size=s, sampling_ratio=3)
+    out = roi_align(feats, [roi], (0.0, 20.0), (-4.0, 4.0), output_size=s, sampling_ratio=3, method=method)
     # A bin's mean of a linear function = its value at the bin centre; in pixel units the
     # centre x maps to (x - 0) / 2 - 0.5 and y to (y + 4) / 1 - 0.5.
     bx = 4.0 + (torch.arange(s) + 0.5) * 8.0 / s
@@ -265,11 +267,52 @@ def test_roi_align_linear_ramps_exact():
     torch.testing.assert_close(out[0, 2], 3 * u - 2 * v + 1)
 
 
-def test_roi_align_per_frame_and_empty():
+@pytest.mark.parametrize("method", METHODS)
+def test_roi_align_per_frame_and_empty(method):
     feats = torch.stack((torch.zeros(1, 4, 4), torch.ones(1, 4, 4)))  # frame b holds value b
     rois = [torch.zeros(0, 4), torch.tensor([[1.0, 1.0, 3.0, 3.0]] * 2)]
-    out = roi_align(feats, rois, (0.0, 4.0), (0.0, 4.0), 2, 2)
+    out = roi_align(feats, rois, (0.0, 4.0), (0.0, 4.0), 2, 2, method=method)
     assert out.shape == (2, 1, 2, 2) and torch.all(out == 1)
+
+
+def test_roi_align_gather_equals_grid_sample_values_and_gradients():
+    """The gather path is a drop-in for the grid_sample one: same pooled values and the
+    same gradient w.r.t. the feature map (1e-5), for ROIs inside, across and beyond the
+    map's border (clamped samples), a sampling ratio of 3 and an empty frame."""
+    g = torch.Generator().manual_seed(3)
+    feats = torch.randn(3, 5, 12, 10, generator=g, dtype=torch.float64).float()
+    x_range, y_range = (0.0, 24.0), (-5.0, 5.0)
+
+    def random_rois(n: int) -> torch.Tensor:
+        centre = torch.rand(n, 2, generator=g) * torch.tensor([30.0, 14.0]) + torch.tensor([-3.0, -7.0])
+        size = torch.rand(n, 2, generator=g) * torch.tensor([8.0, 4.0]) + 0.1
+        return torch.cat((centre - size / 2, centre + size / 2), dim=1)
+
+    border = torch.tensor([
+        [0.0, -5.0, 24.0, 5.0],     # the whole map
+        [23.5, 4.6, 24.0, 5.0],     # inside the last half pixel: clamped samples only
+        [-2.0, -6.0, 1.0, -4.0],    # sticks out of the lower corner
+        [22.0, -1.0, 26.0, 6.0],    # sticks out of the upper edges
+    ])
+    rois = [torch.cat((border, random_rois(20))), torch.zeros(0, 4), random_rois(7)]
+    grad_out = torch.randn(31, 5, 7, 7, generator=g)
+    pooled, grads = {}, {}
+    for method in METHODS:
+        f = feats.clone().requires_grad_(True)
+        pooled[method] = roi_align(f, rois, x_range, y_range, 7, 3, method=method)
+        (grads[method],) = torch.autograd.grad(pooled[method], f, grad_out)
+    assert pooled["gather"].shape == (31, 5, 7, 7)
+    torch.testing.assert_close(pooled["gather"], pooled["grid_sample"], atol=1e-5, rtol=0)
+    torch.testing.assert_close(grads["gather"], grads["grid_sample"], atol=1e-5, rtol=1e-5)
+    assert grads["gather"].abs().sum() > 0
+
+
+def test_roi_align_unknown_method_and_config():
+    """A misspelt method fails loudly, in the function and in the model config."""
+    with pytest.raises(ValueError, match="unknown method"):
+        roi_align(torch.zeros(1, 1, 4, 4), [torch.zeros(1, 4)], (0.0, 4.0), (0.0, 4.0), 2, 2, method="nearest")
+    with pytest.raises(ConfigError, match="model.roi_align"):
+        ModelConfig(roi_align="nearest")
 
 
 # ---- head -----------------------------------------------------------------------------------

@@ -67,6 +67,9 @@ class ModelConfig:
     # ROI head.
     roi_size: int = 7
     roi_sampling_ratio: int = 2  # bilinear samples per bin side, averaged
+    # ROI align implementation (alwork/model/roi_align.py): "gather" (fast backward) or
+    # "grid_sample" (the original; same values to float rounding).
+    roi_align: Literal["gather", "grid_sample"] = "gather"
     fc_width: int = 512
     dropout: float = 0.5
     head_fg_iou: float = 0.5
@@ -119,6 +122,8 @@ class ModelConfig:
         ):
             if getattr(self, name) < 1:
                 fail(name, "must be at least 1")
+        if self.roi_align not in ("gather", "grid_sample"):
+            fail("roi_align", 'must be "gather" or "grid_sample"')
         if not 0 <= self.dropout < 1:
             fail("dropout", "must lie in [0, 1)")
         for name in ("rpn_nms_iou", "nms_iou", "score_threshold"):

@@ -150,7 +150,8 @@ class Detector(nn.Module):
     def _pool(self, feature_map: Tensor, rois: list[Tensor]) -> Tensor:
         c = self.config
         return roi_align(
-            feature_map, rois, self.grid.x_range, self.grid.y_range, c.roi_size, c.roi_sampling_ratio
+            feature_map, rois, self.grid.x_range, self.grid.y_range, c.roi_size,
+            c.roi_sampling_ratio, method=c.roi_align,
         )
 
     def features(self, bev: Tensor) -> DetectorFeatures:
