@@ -42,6 +42,9 @@ class TrainConfig:
     lr_drop_factor: float = 0.1
     flip_y: bool = True  # mirror y -> -y; only used on grids symmetric about y = 0
     checkpoint_every: int = 250
+    # Adam's update in one fused kernel per step (torch's fused=True; ~5x cheaper on CPU than
+    # the per-parameter loop, same update up to float rounding, ~1e-8). False: the loop.
+    fused_adam: bool = True
 
     def __post_init__(self) -> None:
         for name in ("steps", "batch_size", "checkpoint_every"):
@@ -65,6 +68,12 @@ def build_detector(model_cfg: ModelConfig, grid: BevGrid, seed: int) -> Detector
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(derive_seed(seed, "init"))
         return Detector(model_cfg, grid)
+
+
+def make_optimizer(model: torch.nn.Module, cfg: TrainConfig) -> torch.optim.Adam:
+    """The paper's Adam with L2 weight decay; fused into one kernel when ``cfg.fused_adam``."""
+    extra = {"fused": True} if cfg.fused_adam else {}
+    return torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay, **extra)
 
 
 def resolved_config(
@@ -133,7 +142,7 @@ def train(
         raise AlworkError("no training frames: the labeled set is empty")
     config = resolved_config(grid, model_cfg, train_cfg, labels, seed)
     model = build_detector(model_cfg, grid, seed)
-    optim = torch.optim.Adam(model.parameters(), lr=train_cfg.lr, weight_decay=train_cfg.weight_decay)
+    optim = make_optimizer(model, train_cfg)
     start, history = 0, []
     if checkpoint.exists():
         payload = load_checkpoint(checkpoint)

@@ -11,7 +11,7 @@ from alwork.checkpoint import load_checkpoint, weights_hash
 from alwork.errors import AlworkError
 from alwork.model import ModelConfig
 from alwork.samples import LabelRules, make_sample
-from alwork.train import TrainConfig, TrainingDiverged, batch_indices, train
+from alwork.train import TrainConfig, TrainingDiverged, batch_indices, make_optimizer, train
 
 GRID = BevGrid(x_range=(0.0, 32.0), y_range=(-16.0, 16.0), resolution=0.25)
 RULES = LabelRules()
@@ -69,6 +69,27 @@ def test_same_seed_same_weights_and_resume_equals_uninterrupted(tmp_path):
     assert resumed["step"] == 6
     assert weights_hash(resumed["model_state"]) == weights_hash(full["model_state"])
     assert load_checkpoint(tmp_path / "c.pt")["variant"] == "baseline"
+
+
+def test_fused_adam_makes_the_loop_adams_update():
+    """``fused_adam`` only changes how Adam runs: after three steps on the same gradients the
+    weights match the per-parameter loop's to float rounding, and the flag reaches torch."""
+    g = torch.Generator().manual_seed(0)
+    init = torch.nn.Linear(6, 3)
+    grads = [[torch.randn(p.shape, generator=g) for p in init.parameters()] for _ in range(3)]
+    weights = {}
+    for fused in (True, False):
+        model = torch.nn.Linear(6, 3)
+        model.load_state_dict(init.state_dict())
+        opt = make_optimizer(model, replace(FAST, fused_adam=fused, weight_decay=0.1))
+        assert bool(opt.param_groups[0]["fused"]) is fused
+        for step in grads:
+            for p, grad in zip(model.parameters(), step):
+                p.grad = grad.clone()
+            opt.step()
+        weights[fused] = torch.cat([p.detach().flatten() for p in model.parameters()])
+    assert not torch.equal(weights[True], torch.cat([p.detach().flatten() for p in init.parameters()]))
+    torch.testing.assert_close(weights[True], weights[False], atol=1e-6, rtol=1e-6)
 
 
 def test_checkpoint_with_another_config_is_refused(tmp_path):
