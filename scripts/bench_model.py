@@ -1,38 +1,96 @@
-"""Time the detector: eval forward per frame and one training step, on random BEVs.
+"""Time the detector: eval forward and one training step, today's path against the original.
 
-    python scripts/bench_model.py                       # default grid, multiplier 0.25
-    python scripts/bench_model.py --paper --repeat 1    # 1000 x 600 grid, multiplier 1.0
+    python scripts/bench_model.py --threads 1                       # default grid, x0.25
+    python scripts/bench_model.py --threads 1 --paper --repeat 2    # 1000 x 600, x1.0
 
-Prints a small table (milliseconds). A random BEV is a fair load: the cost does not depend
-on the scan, only on the grid and widths (proposal counts are capped by the config).
+Two set-ups with the same initial weights run in the same process, their repeats
+interleaved so load from other processes hits both alike; each time is the best of
+``--repeat`` runs (after a warm-up), and only ratios are meant to be compared:
+
+- ``original``: ``model.roi_align = "grid_sample"``, Adam's per-parameter loop;
+- ``current``: the defaults (``"gather"`` ROI align, fused Adam).
+
+Printed (Markdown table): eval forward of 1 frame and of the training batch, the training
+step (forward + backward + Adam), the step's cost in eval forwards of its batch, and the
+speed-up current / original. A random BEV is a fair load: the cost does not depend on the
+scan, only on the grid and widths (proposal counts are capped by the config).
 """
 
 from __future__ import annotations
 
 import argparse
 import time
+from dataclasses import replace
+from typing import Callable
 
 import torch
 
 from alwork.bev import BevGrid
 from alwork.model import Detector, ModelConfig
+from alwork.train import TrainConfig, make_optimizer
+
+# Two cars per frame so every loss term is exercised.
+CARS = [[20.0, 3.0, -0.95, 3.9, 1.6, 1.56, 0.3], [30.0, -4.0, -0.95, 4.2, 1.7, 1.5, -1.0]]
 
 
-def timed(fn, repeat: int) -> float:
-    """Median wall time of ``fn()`` in ms over ``repeat`` runs (after one warm-up run)."""
-    fn()
-    times = []
+class Setup:
+    """One detector + optimiser and its timed closures (eval forward 1 / B frames, a step)."""
+
+    def __init__(self, name: str, cfg: ModelConfig, train_cfg: TrainConfig, grid: BevGrid,
+                 state: dict, bev: torch.Tensor, device: torch.device) -> None:
+        self.name = name
+        self.det = Detector(cfg, grid).to(device)
+        self.det.load_state_dict(state)
+        self.opt = make_optimizer(self.det, train_cfg)
+        self.bev = bev
+        self.targets = [torch.tensor(CARS, device=device) for _ in range(bev.shape[0])]
+        self.gen = torch.Generator(device="cpu").manual_seed(1)
+        self.device = device
+        self.times: dict[str, list[float]] = {"forward 1": [], "forward B": [], "train step": []}
+
+    def _sync(self) -> None:
+        if self.device.type == "cuda":
+            torch.cuda.synchronize()
+
+    def forward(self, frames: int) -> None:
+        with torch.no_grad():
+            self.det.eval()(self.bev[:frames])
+        self._sync()
+
+    def train_step(self) -> None:
+        self.det.train()
+        loss = self.det(self.bev, self.targets, generator=self.gen)
+        self.opt.zero_grad(set_to_none=True)
+        loss["total"].backward()
+        self.opt.step()
+        self._sync()
+
+    def jobs(self) -> dict[str, Callable[[], None]]:
+        b = self.bev.shape[0]
+        return {"forward 1": lambda: self.forward(1), "forward B": lambda: self.forward(b),
+                "train step": self.train_step}
+
+    def best(self, key: str) -> float:
+        return min(self.times[key])
+
+
+def run(setups: list[Setup], repeat: int) -> None:
+    """Warm up every job once, then ``repeat`` rounds of every job of every set-up in turn."""
+    for s in setups:
+        for job in s.jobs().values():
+            job()
     for _ in range(repeat):
-        t = time.perf_counter()
-        fn()
-        times.append((time.perf_counter() - t) * 1000.0)
-    return sorted(times)[len(times) // 2]
+        for key in setups[0].times:
+            for s in setups:
+                t = time.perf_counter()
+                s.jobs()[key]()
+                s.times[key].append((time.perf_counter() - t) * 1000.0)
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--paper", action="store_true", help="paper grid (1000 x 600) and widths 64-512")
-    ap.add_argument("--repeat", type=int, default=5)
+    ap.add_argument("--repeat", type=int, default=5, help="timed runs per job (best is kept)")
     ap.add_argument("--batch", type=int, default=2, help="frames per training step")
     ap.add_argument("--threads", type=int, default=0, help="torch intra-op threads (0: leave)")
     ap.add_argument("--device", default="cpu")
@@ -47,37 +105,34 @@ def main() -> None:
         cfg = ModelConfig()
     device = torch.device(args.device)
     gen = torch.Generator(device="cpu").manual_seed(0)
-    det = Detector(cfg, grid).to(device)
+    torch.manual_seed(0)
+    state = Detector(cfg, grid).state_dict()
     bev = torch.rand((args.batch, *grid.shape), generator=gen).to(device)
-    # Two cars per frame so every loss term is exercised.
-    car = [[20.0, 3.0, -0.95, 3.9, 1.6, 1.56, 0.3], [30.0, -4.0, -0.95, 4.2, 1.7, 1.5, -1.0]]
-    targets = [torch.tensor(car, device=device) for _ in range(args.batch)]
-    opt = torch.optim.Adam(det.parameters(), lr=1e-3)
+    train_cfg = TrainConfig(lr=1e-3)
+    setups = [
+        Setup("original", replace(cfg, roi_align="grid_sample"), replace(train_cfg, fused_adam=False),
+              grid, state, bev, device),
+        Setup("current", cfg, train_cfg, grid, state, bev, device),
+    ]
+    run(setups, args.repeat)
 
-    def sync() -> None:
-        if device.type == "cuda":
-            torch.cuda.synchronize()
-
-    def forward() -> None:
-        with torch.no_grad():
-            det.eval()(bev[:1])
-        sync()
-
-    def train_step() -> None:
-        det.train()
-        loss = det(bev, targets, generator=gen)
-        opt.zero_grad()
-        loss["total"].backward()
-        opt.step()
-        sync()
-
-    f_ms = timed(forward, args.repeat)
-    t_ms = timed(train_step, args.repeat)
-    print(f"grid {grid.height} x {grid.width}, widths {cfg.widths}, threads {torch.get_num_threads()}, device {device}")
-    print(f"anchors {det.anchors.shape[0]}, proposals <= {cfg.rpn_post_nms_top_n_train} train / {cfg.rpn_post_nms_top_n_test} test per frame")
-    print(f"parameters {sum(p.numel() for p in det.parameters())}")
-    print(f"| forward, 1 frame | {f_ms:.1f} ms |")
-    print(f"| train step, batch {args.batch} | {t_ms:.1f} ms |")
+    det = setups[1].det
+    print(f"grid {grid.height} x {grid.width}, widths {cfg.widths}, threads {torch.get_num_threads()}, "
+          f"device {device}, best of {args.repeat}")
+    print(f"anchors {det.anchors.shape[0]}, proposals <= {cfg.rpn_post_nms_top_n_train} train / "
+          f"{cfg.rpn_post_nms_top_n_test} test per frame, parameters {sum(p.numel() for p in det.parameters())}")
+    b = args.batch
+    print(f"\n| ms | {' | '.join(s.name for s in setups)} | current / original |")
+    print("| --- | --- | --- | --- |")
+    rows = [("eval forward, 1 frame", "forward 1"), (f"eval forward, {b} frames", "forward B"),
+            (f"train step, batch {b}", "train step")]
+    for label, key in rows:
+        old, new = (s.best(key) for s in setups)
+        print(f"| {label} | {old:.1f} | {new:.1f} | {new / old:.2f} |")
+    per_fwd = [s.best("train step") / s.best("forward B") for s in setups]
+    print(f"| train step / eval forward of its batch | {per_fwd[0]:.2f} | {per_fwd[1]:.2f} | |")
+    speedup = setups[0].best("train step") / setups[1].best("train step")
+    print(f"\ntraining speed-up (original step / current step): {speedup:.2f}x")
 
 
 if __name__ == "__main__":

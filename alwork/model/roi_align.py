@@ -14,8 +14,9 @@ Two implementations (``ModelConfig.roi_align``):
 
 - ``"gather"`` (default): each bin is a weighted sum of ``(2k)^2`` feature-map pixels
   (k samples x 2 bilinear neighbours per axis), one ``F.embedding_bag`` over the
-  channels-last map for all frames at once. Its backward is a scatter-add of the bins'
-  gradients into those pixels, about 5x cheaper on CPU than ``grid_sampler_2d_backward``.
+  channels-last map for all frames at once. Its backward is the transposed gather (each
+  pixel sums its bins' weighted gradients); together ~5x cheaper on CPU than
+  ``grid_sample`` and its ``grid_sampler_2d_backward``.
 - ``"grid_sample"``: the original per-frame ``grid_sample``. Kept as the reference (tests
   compare the two) and to reproduce models trained before the gather path existed: the
   two agree to float rounding (~1e-6), so training with one or the other drifts apart
@@ -122,11 +123,37 @@ def _roi_align_gather(
     index = base[:, :, None, :, None] + col[:, None, :, None, :]  # [R, S, S, 2k, 2k]
     weight = (w_row[:, :, None, :, None] * w_col[:, None, :, None, :]) / float(k * k)
     table = features.permute(0, 2, 3, 1).reshape(b * hf * wf, c)
-    pooled = F.embedding_bag(
-        index.reshape(n * s * s, -1), table,
-        per_sample_weights=weight.reshape(n * s * s, -1), mode="sum",
-    )  # [R * S * S, C]
-    return pooled.reshape(n, s, s, c).permute(0, 3, 1, 2)
+    pooled = _WeightedGather.apply(table, index.reshape(n * s * s, -1), weight.reshape(n * s * s, -1))
+    return pooled.reshape(n, s, s, c).permute(0, 3, 1, 2)  # [R, C, S, S]
+
+
+class _WeightedGather(torch.autograd.Function):
+    """``out[m] = sum_t weight[m, t] * table[index[m, t]]``: ``[M, C]`` from ``table [P, C]``,
+    ``index``, ``weight`` ``[M, T]``; differentiable in ``table`` only.
+
+    The backward is the same gather transposed: each table row collects its ``weight *
+    grad_out`` terms, listed by a stable sort of ``index``, in one more ``embedding_bag``
+    (its default backward sorts too but then loops per index, ~2x slower on CPU).
+    """
+
+    @staticmethod
+    def forward(ctx, table: Tensor, index: Tensor, weight: Tensor) -> Tensor:  # type: ignore[override]
+        ctx.save_for_backward(index, weight)
+        ctx.rows = table.shape[0]
+        return F.embedding_bag(index, table, per_sample_weights=weight, mode="sum")
+
+    @staticmethod
+    def backward(ctx, grad_out: Tensor) -> tuple[Tensor, None, None]:  # type: ignore[override]
+        index, weight = ctx.saved_tensors
+        flat = index.reshape(-1)
+        order = torch.sort(flat, stable=True).indices
+        counts = torch.bincount(flat, minlength=ctx.rows)
+        offsets = torch.cumsum(counts, 0) - counts  # rows without taps get an empty bag: 0
+        grad_table = F.embedding_bag(
+            order // index.shape[1], grad_out.contiguous(), offsets,
+            per_sample_weights=weight.reshape(-1)[order], mode="sum",
+        )
+        return grad_table, None, None
 
 
 def _roi_align_grid_sample(
