@@ -59,6 +59,11 @@ def frame_scores(frame: McFrame, cfg: ScoringConfig) -> FrameScores:
         return frame_score(values[idx], p[idx], cfg.aggregate, cfg.topk, cfg.prob_floor,
                            fallback_scores=values, fallback_prob=p)
 
+    # The deterministic baseline sees only its own pass: its detections are the proposals
+    # it scores above the floor.
+    det_se, det_p = frame.det_se.numpy(), frame.det_p.numpy()
+    det = frame_score(det_se, det_p, cfg.aggregate, cfg.topk, cfg.prob_floor,
+                      fallback_scores=det_se, fallback_prob=det_p)
     se = at_detections(frame.se.numpy())
     out: FrameScores = {
         "se": float(se.score),
@@ -68,13 +73,7 @@ def frame_scores(frame: McFrame, cfg: ScoringConfig) -> FrameScores:
         # by the head, not by all-NaN values: a frame without any proposal has empty
         # arrays and scores 0.0, like any frame where nothing is found.
         "aleatoric": float("nan") if frame.sigma2 is None else float(at_detections(frame.ale.numpy()).score),
-        "softmax_entropy": float("nan"),
+        "softmax_entropy": float(det.score),
         "n_detections": int(se.n_detections),
     }
-    # The deterministic baseline sees only its own pass: its detections are the proposals
-    # it scores above the floor.
-    det_se, det_p = frame.det_se.numpy(), frame.det_p.numpy()
-    det = frame_score(det_se, det_p, cfg.aggregate, cfg.topk, cfg.prob_floor,
-                      fallback_scores=det_se, fallback_prob=det_p)
-    out["softmax_entropy"] = float(det.score)
     return out

@@ -43,8 +43,9 @@ class TrainConfig:
     flip_y: bool = True  # mirror y -> -y; only used on grids symmetric about y = 0
     checkpoint_every: int = 250
     # Adam's update in one fused kernel per step (torch's fused=True; ~5x cheaper on CPU than
-    # the per-parameter loop, same update up to float rounding, ~1e-8). False: the loop.
-    fused_adam: bool = True
+    # the per-parameter loop, same update up to float rounding, ~1e-8). Off by default for
+    # the same reason as model.roi_align = "gather": opt in with true.
+    fused_adam: bool = False
 
     def __post_init__(self) -> None:
         for name in ("steps", "batch_size", "checkpoint_every"):
@@ -87,6 +88,17 @@ def resolved_config(
         "train": asdict(train),
         "labels": asdict(labels),
     }
+
+
+def _with_new_keys(stored: dict[str, Any], current: dict[str, Any]) -> dict[str, Any]:
+    """``stored`` with the settings added to alwork since it was written taken at their
+    defaults, which reproduce what the older code did (so its checkpoints still resume)."""
+    defaults = resolved_config(BevGrid(), ModelConfig(), TrainConfig(), LabelRules(), 0)
+    out = dict(stored)
+    for section, values in defaults.items():
+        if isinstance(values, dict) and isinstance(out.get(section), dict):
+            out[section] = {**{k: v for k, v in values.items() if k not in out[section]}, **out[section]}
+    return out
 
 
 def batch_indices(n_samples: int, batch_size: int, step: int, seed: int) -> np.ndarray:
@@ -146,6 +158,7 @@ def train(
     start, history = 0, []
     if checkpoint.exists():
         payload = load_checkpoint(checkpoint)
+        payload["config"] = _with_new_keys(payload["config"], config)
         if payload["config"] != config:
             where = first_difference(payload["config"], config)
             raise AlworkError(

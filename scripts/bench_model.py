@@ -8,7 +8,8 @@ interleaved so load from other processes hits both alike; each time is the best 
 ``--repeat`` runs (after a warm-up), and only ratios are meant to be compared:
 
 - ``original``: ``model.roi_align = "grid_sample"``, Adam's per-parameter loop;
-- ``current``: the defaults (``"gather"`` ROI align, fused Adam).
+- ``current``: the fast path, ``"gather"`` ROI align and fused Adam (opt-in settings: the
+  defaults stay the original until Table I is re-measured with them).
 
 Printed (Markdown table): eval forward of 1 frame and of the training batch, the training
 step (forward + backward + Adam), the step's cost in eval forwards of its batch, and the
@@ -112,7 +113,8 @@ def main() -> None:
     setups = [
         Setup("original", replace(cfg, roi_align="grid_sample"), replace(train_cfg, fused_adam=False),
               grid, state, bev, device),
-        Setup("current", cfg, train_cfg, grid, state, bev, device),
+        Setup("current", replace(cfg, roi_align="gather"), replace(train_cfg, fused_adam=True),
+              grid, state, bev, device),
     ]
     run(setups, args.repeat)
 

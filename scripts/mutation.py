@@ -39,6 +39,8 @@ MODULE_TESTS: dict[str, list[str]] = {
     "alwork/strategies.py": ["tests/test_strategies.py"],
     "alwork/model/losses.py": ["tests/test_losses.py", "tests/test_model.py"],
     "alwork/eval/metrics.py": ["tests/test_metrics.py", "tests/test_eval_labels.py"],
+    "alwork/backend.py": ["tests/test_backend.py"],
+    "alwork/eval/run.py": ["tests/test_eval_labels.py", "tests/test_metrics.py", "tests/test_backend.py"],
 }
 
 
@@ -64,6 +66,11 @@ def toml_list(items: list[str]) -> str:
 
 def mutmut(workdir: Path, *args: str, quiet: bool = False) -> str:
     env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
+    # The copy lives elsewhere, so the real KITTI frames beside the repository (tests/conftest.py)
+    # must be named, or the tests that read them would skip and kill nothing.
+    kitti = ROOT.parent / "shared" / "data" / "kitti" / "training"
+    if "ALWORK_KITTI_DIR" not in env and kitti.is_dir():
+        env["ALWORK_KITTI_DIR"] = str(kitti)
     proc = subprocess.run(
         [sys.executable, "-m", "mutmut", *args], cwd=workdir, env=env, text=True,
         # mutmut's progress goes to stderr so that stdout carries only the table.

@@ -9,7 +9,7 @@ import pytest
 # kitti_dir with it, far faster than a pytest subprocess).
 pytest_plugins = ["pytester"]
 
-# DESIGN.md section 6: the frames live in the shared folder beside the repository, which
+# docs/conventions.md section 7: the frames live in the shared folder beside the repository, which
 # CI provides on its fresh clone as ../shared.
 DEFAULT_KITTI_DIR = Path(__file__).resolve().parents[2] / "shared/data/kitti/training"
 
@@ -29,3 +29,12 @@ def kitti_dir() -> Path:
             pytest.fail(f"{message}; CI is set, and CI must run the real-data tests", pytrace=False)
         pytest.skip(message)
     return path
+
+
+@pytest.fixture(scope="session")
+def finished_tiny_study(tmp_path_factory):
+    """The tiny study of ``tests/test_study.py`` run once per session with one worker: the
+    reference that the resumed, the parallel and the rerun studies are compared with."""
+    from test_study import run_tiny_study
+
+    return run_tiny_study(tmp_path_factory.mktemp("study"))

@@ -338,7 +338,7 @@ def test_distance_correlation_table_by_hand():
 
 def test_sensor_facing_corners():
     ahead = sensor_facing_corners([box(10.0, 0.0, -1.0, 4.0, 1.8, 1.5, 0.0)])
-    # Rear-left 1, rear-right 2 and their top twins 5, 6 (DESIGN.md corner order).
+    # Rear-left 1, rear-right 2 and their top twins 5, 6 (docs/conventions.md corner order).
     assert np.flatnonzero(ahead[0]).tolist() == [1, 2, 5, 6]
     behind = sensor_facing_corners([box(-10.0)])
     assert np.flatnonzero(behind[0]).tolist() == [0, 3, 4, 7]  # the front faces the sensor

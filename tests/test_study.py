@@ -94,15 +94,19 @@ def _spreads_by_hand(path: Path) -> dict[tuple[str, int, int], float]:
     return out
 
 
-@pytest.fixture(scope="module")
-def finished(tmp_path_factory):
-    tmp = tmp_path_factory.mktemp("study")
+def run_tiny_study(tmp: Path) -> tuple[Path, Path, str, str]:
+    """The tiny study with one worker under ``tmp``: ``(tmp, config, db url, stdout)``."""
     cfg, db = _setup(tmp, "a")
     env = dict(os.environ, ALWORK_RUNS=str(tmp / "a" / "runs"))
     out = subprocess.run([sys.executable, "-m", "alwork", "study", str(cfg), "--db", db],
                          capture_output=True, text=True, env=env, cwd=tmp)
     assert out.returncode == 0, out.stderr[-2000:]
     return tmp, cfg, db, out.stdout
+
+
+@pytest.fixture
+def finished(finished_tiny_study):
+    return finished_tiny_study
 
 
 def test_every_run_finishes_and_the_report_holds_its_rows(finished):

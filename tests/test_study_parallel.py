@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pandas as pd
 
-from test_study import _selections, _setup, finished  # noqa: F401 - the sequential reference
+from test_study import _selections, _setup
 
 
 class _Watcher:
@@ -52,8 +52,8 @@ class _Watcher:
             t.join()
 
 
-def test_two_workers_killed_then_resumed_under_readers_select_what_one_worker_did(finished, tmp_path):  # noqa: F811
-    _, _, db_ref, _ = finished
+def test_two_workers_killed_then_resumed_under_readers_select_what_one_worker_did(finished_tiny_study, tmp_path):
+    _, _, db_ref, _ = finished_tiny_study
     cfg, db = _setup(tmp_path, "p")
     cfg.write_text(cfg.read_text().replace("workers = 1", "workers = 2"))
     env = dict(os.environ, ALWORK_RUNS=str(tmp_path / "p" / "runs"))

@@ -99,6 +99,25 @@ def test_checkpoint_with_another_config_is_refused(tmp_path):
         train(samples, GRID, replace(MODEL, dropout=0.5), FAST, RULES, 0, tmp_path / "a.pt")
 
 
+def test_checkpoint_from_before_a_setting_existed_resumes_at_its_default(tmp_path):
+    """A checkpoint written before ``model.roi_align`` and ``train.fused_adam`` existed was
+    trained the way their defaults train: it resumes instead of being refused, but a
+    checkpoint whose config names another value is still refused."""
+    from alwork.checkpoint import save_checkpoint
+
+    samples = _samples(2)
+    ckpt = tmp_path / "a.pt"
+    cfg = replace(FAST, steps=2, checkpoint_every=2)
+    first = train(samples, GRID, MODEL, cfg, RULES, 0, ckpt)
+    payload = load_checkpoint(ckpt)
+    del payload["config"]["model"]["roi_align"], payload["config"]["train"]["fused_adam"]
+    save_checkpoint(ckpt, payload)
+    again = train(samples, GRID, MODEL, cfg, RULES, 0, ckpt)  # resumed: nothing left to train
+    assert again["step"] == 2 and weights_hash(again["model_state"]) == weights_hash(first["model_state"])
+    with pytest.raises(AlworkError, match=r"first difference: model.roi_align"):
+        train(samples, GRID, replace(MODEL, roi_align="gather"), cfg, RULES, 0, ckpt)
+
+
 def test_nan_loss_stops_naming_the_step_and_keeps_last_good_checkpoint(tmp_path, monkeypatch):
     samples = _samples(2)
     ckpt = tmp_path / "a.pt"

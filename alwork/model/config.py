@@ -67,9 +67,11 @@ class ModelConfig:
     # ROI head.
     roi_size: int = 7
     roi_sampling_ratio: int = 2  # bilinear samples per bin side, averaged
-    # ROI align implementation (alwork/model/roi_align.py): "gather" (fast backward) or
-    # "grid_sample" (the original; same values to float rounding).
-    roi_align: Literal["gather", "grid_sample"] = "gather"
+    # ROI align implementation (alwork/model/roi_align.py): "grid_sample" (the original)
+    # or "gather" (same values to float rounding, ~5x cheaper forward + backward, training
+    # steps ~1.6x faster on the default grid). The default stays the original until Table I
+    # is re-measured with "gather": rounding moves a short training run by points, not 1e-6.
+    roi_align: Literal["gather", "grid_sample"] = "grid_sample"
     fc_width: int = 512
     dropout: float = 0.5
     head_fg_iou: float = 0.5
