@@ -74,7 +74,10 @@ def _round(s, exp_id: int, index: int, strategy: str, status: str = "done") -> R
     rnd = Round(experiment_id=exp_id, round_index=index, strategy=strategy, status=status,
                 budget_unit=None if index == 0 else "frames", budget=None if index == 0 else 2,
                 label_source="oracle", finetune=False, strategy_options={}, pool_size=None,
-                pool_mi_mean=None, timings={}, started=utcnow())
+                pool_mi_mean=None, started=utcnow(),
+                # Stage seconds a real round would store; round 0 neither scores nor selects.
+                timings={"train": 60.0 * (index + 1), "evaluate": 6.0,
+                         **({"score": 30.0, "select": 0.6} if index else {})})
     s.add(rnd)
     s.flush()
     return rnd
@@ -292,6 +295,30 @@ def test_final_table_uses_the_last_round_all_seeds_evaluated(table):
     assert final.loc["random", "acquired_frames"] == 4
 
 
+# --- where the time went -------------------------------------------------------------------------
+
+
+def test_stage_seconds_and_where_the_time_went(study_db, table):
+    from alwork.study.tables import STAGES, stage_seconds, time_summary
+
+    seconds = stage_seconds(study_db[0], STUDY)
+    assert len(seconds) == len(table)  # one row per round of the study
+    own = seconds[seconds["experiment"] == f"{STUDY}-random-s{SEEDS[0]}"].set_index("round")
+    assert own["train"].tolist() == [60.0, 120.0, 180.0] and own["score"].tolist() == [0.0, 30.0, 30.0]
+    assert (own["label"] == 0).all() and (own["other"] == 0).all()
+    times = time_summary(seconds).set_index("strategy")
+    assert list(times.index) == ["random", "mi", "full", "all"]
+    # random: 2 seeds x rounds 0..2 -> train 2 x 360 s, score 2 x 60 s, select 2 x 1.2 s,
+    # evaluate 2 x 18 s, in minutes.
+    rnd = times.loc["random"]
+    assert (rnd["train"], rnd["score"], rnd["evaluate"]) == pytest.approx((12.0, 2.0, 0.6))
+    assert rnd["total"] == pytest.approx(12.0 + 2.0 + 0.04 + 0.6)
+    assert times.loc["all", "total"] == pytest.approx(times.loc[["random", "mi", "full"], "total"].sum())
+    assert times.loc["all", "share"] == pytest.approx(1.0)
+    assert rnd["share"] == pytest.approx(rnd["total"] / times.loc["all", "total"])
+    assert set(STAGES) < set(times.columns)
+
+
 # --- picks ----------------------------------------------------------------------------------------
 
 
@@ -359,6 +386,9 @@ def test_write_report_writes_tables_figures_and_markdown(study_db):
 
     rounds = pd.read_csv(out / "rounds.csv")
     assert len(rounds) == 17 and "test_urban f1@0.5" in rounds.columns
+    times = pd.read_csv(out / "timings.csv")
+    assert times["strategy"].tolist() == ["random", "mi", "full", "all"]
+    assert "## Where the time went" in path.read_text()
     saved = pd.read_csv(out / "labels_saved.csv")
     assert list(saved["strategy"]) == ["random", "random", "mi", "mi"]
     assert saved["frames"].iloc[2] == pytest.approx(1.55)

@@ -60,9 +60,11 @@ from alwork.study.tables import (
     acquired_frames,
     metric_columns,
     rounds_table,
+    stage_seconds,
     stored_config,
     strategies_in,
     study_experiments,
+    time_summary,
 )
 
 __all__ = [
@@ -193,7 +195,8 @@ def write_report(
     acquired frames / boxes), ``urban_f1.png`` (urban F1@0.5 alone, for the README),
     ``forgetting.png`` (highway test F1@0.5 over rounds), ``mi_before.png`` (from
     ``mi_before_csv``, default ``out_dir/mi_before.csv``; skipped with a note when absent),
-    ``picks.png``; then ``report.md`` linking them by relative path.
+    ``picks.png``, ``timings.csv`` (minutes per round stage and strategy); then
+    ``report.md`` linking them by relative path.
 
     ``config_text`` (the study TOML) is embedded as given; without it the report embeds
     the resolved config stored with the study's first experiment.
@@ -203,6 +206,8 @@ def write_report(
     out.mkdir(parents=True, exist_ok=True)
     table = rounds_table(engine, study)
     _write_csv(out / "rounds.csv", table)
+    times = time_summary(stage_seconds(engine, study))
+    _write_csv(out / "timings.csv", times)
     notes: list[str] = []
     if not len(table):
         notes.append("no experiment of the study has started a round yet")
@@ -267,7 +272,7 @@ def write_report(
     elif len(picked):
         notes.append("the acquired frames have no sim_gt files (not simulated data): no picks figure")
 
-    report = _render(study, exps, table, saved, figures, picks, mi_summary, notes, config_text, engine)
+    report = _render(study, exps, table, saved, figures, picks, mi_summary, notes, config_text, engine, times)
     path = out / "report.md"
     atomic_write(path, report)
     return path
@@ -284,6 +289,7 @@ def _render(
     notes: Sequence[str],
     config_text: str | None,
     engine: Engine,
+    times: pd.DataFrame,
 ) -> str:
     seeds = sorted(exps["seed"].unique())
     strategies = strategies_in(exps)
@@ -351,12 +357,19 @@ def _render(
             lines += ["Pooled over seeds; the `full` row is the whole pool. Shares of the "
                       "objects in the acquired frames; distance and occlusion over vehicles.", "",
                       markdown_table(picks), ""]
+    if len(times) > 1:
+        lines += ["## Where the time went", "", "Minutes of each round stage (`rounds.timings`), "
+                  "summed over each strategy's seeds and rounds; `share` is of the whole study. Each "
+                  "seed's round-0 model is trained once, by its first run, and counted there; "
+                  "simulating the data is not a round stage and is left out.", "",
+                  markdown_table(times, digits=2), ""]
     if notes:
         lines += ["## Notes", ""] + [f"- {n}" for n in notes] + [""]
     lines += [
         "## Files", "",
         "- `rounds.csv`: every round of every experiment (labels, every metric on every test split)",
         "- `labels_saved.csv`: the labels-saved table, unrounded",
+        "- `timings.csv`: minutes per round stage and strategy",
     ]
     if len(picks):
         lines.append("- `picks.csv`: what each strategy picked")

@@ -225,3 +225,51 @@ def stored_config(engine: Engine, experiment: str) -> dict[str, Any]:
     with transaction(engine, read_only=True) as s:
         exp = s.execute(select(Experiment).where(Experiment.name == experiment)).scalar_one()
         return stored_config_of(exp)
+
+
+STAGES = ("score", "select", "label", "train", "evaluate")
+
+
+def stage_seconds(engine: Engine, study: str) -> pd.DataFrame:
+    """Wall time of every round of the study by stage, from ``rounds.timings``.
+
+    One row per (experiment, round): ``experiment, strategy, seed, round`` and one column
+    per stage of :data:`STAGES` in seconds (0.0 where the stage did not run, e.g. scoring
+    in round 0); stages a backend adds beyond these are summed into ``other``.
+    """
+    exps = study_experiments(engine, study)
+    ids = [int(i) for i in exps["experiment_id"]]
+    with transaction(engine, read_only=True) as s:
+        rows = s.execute(
+            select(Round.experiment_id, Round.round_index, Round.timings).where(Round.experiment_id.in_(ids))
+        ).all()
+    records = []
+    for experiment_id, index, timings in rows:
+        if isinstance(timings, str):  # a backend without a JSON type hands back text
+            timings = json.loads(timings)
+        timings = timings if isinstance(timings, dict) else {}
+        record: dict[str, Any] = {"experiment_id": experiment_id, "round": index}
+        for stage in STAGES:
+            record[stage] = float(timings.get(stage, 0.0))
+        record["other"] = float(sum(v for k, v in timings.items() if k not in STAGES))
+        records.append(record)
+    table = pd.DataFrame(records, columns=["experiment_id", "round", *STAGES, "other"])
+    table = exps.merge(table, on="experiment_id", how="inner").drop(columns="experiment_id")
+    return table.sort_values(["experiment", "round"]).reset_index(drop=True)
+
+
+def time_summary(seconds: pd.DataFrame) -> pd.DataFrame:
+    """Where a study's wall time went: per strategy (display order) the minutes of each
+    stage summed over its seeds and rounds, their total, and the total's share of the
+    whole study; a last ``all`` row sums the strategies."""
+    stages = [*STAGES, "other"]
+    rows = []
+    for strategy in strategies_in(seconds) if len(seconds) else []:
+        own = seconds[seconds["strategy"] == strategy]
+        rows.append({"strategy": strategy, **{s: float(own[s].sum()) / 60 for s in stages}})
+    out = pd.DataFrame(rows, columns=["strategy", *stages])
+    out.loc[len(out)] = {"strategy": "all", **{s: float(out[s].sum()) for s in stages}}
+    out["total"] = out[stages].sum(axis=1)
+    whole = float(out["total"].iloc[-1])
+    out["share"] = out["total"] / whole if whole > 0 else float("nan")
+    return out
