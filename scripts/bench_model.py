@@ -9,7 +9,7 @@ interleaved so load from other processes hits both alike; each time is the best 
 
 - ``original``: ``model.roi_align = "grid_sample"``, Adam's per-parameter loop;
 - ``current``: the fast path, ``"gather"`` ROI align and fused Adam (opt-in settings: the
-  defaults stay the original until Table I is re-measured with them).
+  defaults stay the original: trained with them, Table I fell by 6.7 points; see docs/model.md).
 
 Printed (Markdown table): eval forward of 1 frame and of the training batch, the training
 step (forward + backward + Adam), the step's cost in eval forwards of its batch, and the

@@ -69,8 +69,8 @@ class ModelConfig:
     roi_sampling_ratio: int = 2  # bilinear samples per bin side, averaged
     # ROI align implementation (alwork/model/roi_align.py): "grid_sample" (the original)
     # or "gather" (same values to float rounding, ~5x cheaper forward + backward, training
-    # steps ~1.6x faster on the default grid). The default stays the original until Table I
-    # is re-measured with "gather": rounding moves a short training run by points, not 1e-6.
+    # steps ~1.6x faster on the default grid). The default stays the original: with it and
+    # fused Adam, Table I's baseline 3D F1@0.5 fell from 0.813 to 0.746 (one seed), unexplained.
     roi_align: Literal["gather", "grid_sample"] = "grid_sample"
     fc_width: int = 512
     dropout: float = 0.5
