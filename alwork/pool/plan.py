@@ -9,7 +9,7 @@ check that can refuse the plan runs here, before any step writes.
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Literal
 
@@ -137,13 +137,13 @@ def _create_initial_round(session: Session, exp: Experiment, lock: ExperimentLoc
 @dataclass(frozen=True)
 class OpenedRound:
     """The round a call works on: its id, the status an interrupted one was found in (None
-    for a new round), notes for the user, and the previous round's checkpoint when this
-    call has already verified it (a new round r >= 1)."""
+    for a new round), notes for the user, and the checkpoints this call has already
+    verified, by round id (the previous round's, for a new round r >= 1)."""
 
     round_id: int
     resumed_from: str | None
     notes: list[str]
-    previous_checkpoint: Path | None = None
+    verified: Mapping[int, Path] = field(default_factory=dict)
 
 
 def open_round(
@@ -185,7 +185,7 @@ def open_round(
         s.add(rnd)
         lock.set_round(s, rnd.round_index)
         s.flush()
-        return OpenedRound(rnd.id, None, [], previous_checkpoint=previous)
+        return OpenedRound(rnd.id, None, [], verified={last.id: previous})
 
 
 def _reconcile_plan(s: Session, experiment: str, rnd: Round, plan: RoundPlan) -> list[str]:

@@ -140,7 +140,7 @@ def run_round(
         notes = list(opened.notes)
         if lock.taken_over:
             notes.insert(0, lock.taken_over)
-        runner = RoundSteps(engine, lock, backend, opened.round_id, plan, progress, opened.previous_checkpoint)
+        runner = RoundSteps(engine, lock, backend, opened.round_id, plan, progress, opened.verified)
         steps = {
             "scoring": lambda: (runner.score(), runner.select()),
             "selected": runner.label,

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Mapping
 from pathlib import Path
 
 from sqlalchemy import Engine, bindparam, delete, exists, func, insert, select, update
@@ -54,7 +54,7 @@ class RoundSteps:
         round_id: int,
         plan: RoundPlan,
         progress: Progress | None = None,
-        previous_checkpoint: Path | None = None,
+        verified: Mapping[int, Path] | None = None,
     ) -> None:
         self.engine = engine
         self.lock = lock
@@ -62,14 +62,10 @@ class RoundSteps:
         self.round_id = round_id
         self.plan = plan
         self.progress = progress
-        # Checkpoints verified by this call, by round index: a file is hashed once per call
+        # Checkpoints verified by this call, by round id: a file is hashed once per call
         # (the lock keeps anyone else from replacing it meanwhile).
-        self._verified: dict[int, Path] = {}
+        self._verified: dict[int, Path] = dict(verified or {})
         self._strategy: Strategy | None = None
-        if previous_checkpoint is not None:
-            with transaction(engine, read_only=True) as s:
-                index = self._round(s).round_index
-            self._verified[index - 1] = previous_checkpoint
 
     def _advance(self, stage: str, total: int) -> Callable[..., None]:
         return self.progress(stage, total) if self.progress is not None else _no_progress
@@ -80,11 +76,11 @@ class RoundSteps:
             self._strategy = get_strategy(rnd.strategy)
         return self._strategy
 
-    def _checkpoint(self, s: Session, rnd: Round) -> Path:
+    def _checkpoint(self, rnd: Round) -> Path:
         """``rnd``'s checkpoint, verified against its stored hash once per call."""
-        if rnd.round_index not in self._verified:
-            self._verified[rnd.round_index] = verify_checkpoint(rnd)
-        return self._verified[rnd.round_index]
+        if rnd.id not in self._verified:
+            self._verified[rnd.id] = verify_checkpoint(rnd)
+        return self._verified[rnd.id]
 
     def _round(self, s: Session) -> Round:
         return s.get_one(Round, self.round_id, populate_existing=True)
@@ -131,7 +127,7 @@ class RoundSteps:
         crash_point("score:before")
         with transaction(self.engine) as s:
             rnd = self._round(s)
-            checkpoint = self._checkpoint(s, self._previous(s, rnd))
+            checkpoint = self._checkpoint(self._previous(s, rnd))
             strategy = self._strategy_of(rnd)
         page = max(1, int(self.plan.score_chunk))
         total = self._count_missing(rnd, "pool", Score)
@@ -262,7 +258,7 @@ class RoundSteps:
             rnd = self._round(s)
             init = None
             if rnd.round_index > 0 and rnd.finetune:
-                init = self._checkpoint(s, self._previous(s, rnd))
+                init = self._checkpoint(self._previous(s, rnd))
             labeled = frame_refs(s, rnd.experiment_id, "labeled")
         t0 = time.perf_counter()
         path = self.backend.train(labeled, init, rnd.round_index)
@@ -277,7 +273,7 @@ class RoundSteps:
             rnd.checkpoint_path = str(path)
             rnd.checkpoint_sha256 = digest
             rnd.status = "trained"
-            self._verified[rnd.round_index] = path  # hashed just now
+            self._verified[rnd.id] = path  # hashed just now
             _merge_timing(rnd, "train", seconds)
             s.flush()
             crash_point("train:inside")
@@ -289,7 +285,7 @@ class RoundSteps:
         crash_point("evaluate:before")
         with transaction(self.engine) as s:
             rnd = self._round(s)
-            checkpoint = self._checkpoint(s, rnd)
+            checkpoint = self._checkpoint(rnd)
             done = set(
                 s.execute(select(Metric.split).where(Metric.round_id == rnd.id).distinct()).scalars()
             )
