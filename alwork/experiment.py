@@ -26,6 +26,7 @@ from alwork.pool import (
     split_counts,
     transaction,
 )
+from alwork.pool.store import json_value
 from alwork.seeding import derive_seed
 from alwork.settings import Settings, settings_from_dict
 
@@ -136,5 +137,5 @@ def experiment_settings(engine: Engine, name: str) -> Settings:
     """The resolved config stored with the experiment (the source of truth for its rounds)."""
     with transaction(engine, read_only=True) as s:
         exp = get_experiment(s, name)
-        config = exp.config if isinstance(exp.config, dict) else json.loads(exp.config)
+        config = json_value(exp.config)
     return settings_from_dict(config, f"experiment {name}")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -226,3 +227,9 @@ def get_round(session: Session, experiment: Experiment, round_index: int) -> Rou
         have = f"rounds 0..{last.round_index}" if last else "no rounds yet"
         raise AlworkError(f"experiment {experiment.name!r} has no round {round_index} ({have})")
     return rnd
+
+
+def json_value(value: Any) -> Any:
+    """A JSON column's value as stored: text is decoded (a backend without a JSON type, or
+    SQLite read without SQLAlchemy's type, hands it back as a string)."""
+    return json.loads(value) if isinstance(value, str) else value

@@ -19,7 +19,6 @@ Counting conventions (the same in every table and figure):
 
 from __future__ import annotations
 
-import json
 import re
 from typing import Any
 
@@ -30,6 +29,7 @@ from sqlalchemy import Engine, func, select
 from alwork.errors import AlworkError
 from alwork.pool.db import transaction
 from alwork.pool.schema import Acquisition, Experiment, Frame, Metric, Round
+from alwork.pool.store import json_value
 from alwork.study.run import FULL
 
 BASELINE = "random"
@@ -57,9 +57,7 @@ def _name_pattern(study: str) -> re.Pattern[str]:
 
 def stored_config_of(exp: Experiment) -> dict[str, Any]:
     """The resolved config stored with an experiment, as a dict."""
-    config = exp.config
-    if isinstance(config, str):  # a backend without a JSON type hands back text
-        config = json.loads(config)
+    config = json_value(exp.config)
     return config if isinstance(config, dict) else {}
 
 
@@ -245,8 +243,7 @@ def stage_seconds(engine: Engine, study: str) -> pd.DataFrame:
         ).all()
     records = []
     for experiment_id, index, timings in rows:
-        if isinstance(timings, str):  # a backend without a JSON type hands back text
-            timings = json.loads(timings)
+        timings = json_value(timings)
         timings = timings if isinstance(timings, dict) else {}
         record: dict[str, Any] = {"experiment_id": experiment_id, "round": index}
         for stage in STAGES:
