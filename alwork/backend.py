@@ -15,14 +15,16 @@ import numpy as np
 import pandas as pd
 
 from alwork.dataset import KittiDataset
-from alwork.eval.run import evaluate_detections, headline, predict
+from alwork.eval.metrics import table_i
+from alwork.eval.run import frame_counts, frame_results, headline, predict
 from alwork.mc import as_detections, mc_over_samples
+from alwork.pool.backend import Evaluation
 from alwork.pool.store import FrameRef
 from alwork.samples import Sample, load_sample
 from alwork.scoring import frame_scores
 from alwork.seeding import derive_seed
 from alwork.settings import Settings
-from alwork.train import load_detector, train
+from alwork.train import Mix, load_detector, train
 
 
 def frame_id_of(ref: FrameRef) -> str:
@@ -72,18 +74,35 @@ class DetectorBackend:
     # ---- the Backend protocol -------------------------------------------------------
 
     def train(self, labeled: list[FrameRef], init_checkpoint: Path | None, round_index: int) -> Path:
-        """Round 0 trains from scratch for ``train.steps``; later rounds fine-tune from
-        ``init_checkpoint`` for ``al.finetune_steps`` (or retrain from scratch when None)."""
+        """Round 0 trains from scratch for ``train.steps`` on the initial labeled set; a
+        later round trains by the ``[al]`` rule (:class:`alwork.settings.ALSettings`)
+        from ``init_checkpoint`` (at ``al.finetune_lr``), or from scratch when None (at
+        ``train.lr``)."""
         s = self.settings
         ckpt = self.run_dir / f"round_{round_index:03d}.pt"
-        cfg = s.train
-        if init_checkpoint is not None:
-            cfg = replace(cfg, steps=s.al.finetune_steps, lr=s.al.finetune_lr)
-        samples = self.samples(labeled)
+        cfg, mix, ordered = s.train, None, labeled
+        if round_index > 0:
+            initial = [f for f in labeled if f.labeled_round == 0]
+            acquired = [f for f in labeled if f.labeled_round != 0]
+            steps = self.planned_steps(labeled, round_index, init_checkpoint is not None)
+            lr = s.al.finetune_lr if init_checkpoint is not None else s.train.lr
+            cfg = replace(cfg, steps=steps, lr=lr)
+            if s.al.epochs > 0 and acquired:
+                ordered = initial + acquired
+                mix = Mix(len(initial), s.al.target_per_batch(cfg.batch_size, len(initial)))
+        samples = self.samples(ordered)
         seed = derive_seed(s.seed, "round", round_index)
         train(samples, s.grid, s.model, cfg, s.labels, seed, ckpt, init_from=init_checkpoint,
-              progress=self._advance("train", cfg.steps))
+              progress=self._advance("train", cfg.steps), mix=mix)
         return ckpt
+
+    def planned_steps(self, labeled: list[FrameRef], round_index: int, from_checkpoint: bool) -> int:
+        """Optimiser steps :meth:`train` takes for this labeled set and round."""
+        s = self.settings
+        if round_index == 0 or (s.al.epochs == 0 and not from_checkpoint):
+            return s.train.steps  # version 1 retrained from scratch for the full schedule
+        n_initial = sum(1 for f in labeled if f.labeled_round == 0)
+        return s.al.round_steps(len(labeled) - n_initial, n_initial, s.train.batch_size)
 
     def score(self, checkpoint: Path, frames: list[FrameRef]) -> pd.DataFrame:
         """MC-dropout scores of every heuristic per frame, plus pooled backbone features."""
@@ -103,8 +122,9 @@ class DetectorBackend:
             rows.append(row)
         return pd.DataFrame(rows)
 
-    def evaluate(self, checkpoint: Path, split: str, frames: list[FrameRef]) -> dict[str, float]:
-        """Headline metrics on a test split; epistemic variants use fused MC detections."""
+    def evaluate(self, checkpoint: Path, split: str, frames: list[FrameRef]) -> Evaluation:
+        """Headline metrics on a test split and each frame's counts at 3D IoU 0.5 / 0.7;
+        epistemic variants use fused MC detections."""
         model = self._detector(checkpoint)
         samples = self.samples(frames)
         adv = self._advance(f"eval {split}", len(samples))
@@ -114,7 +134,10 @@ class DetectorBackend:
             dets = as_detections(mc)
         else:
             dets = predict(model, samples, score_floor=0.05, progress=adv)
-        table = evaluate_detections(samples, dets, model.config.score_threshold)
-        return headline(table)
+        results = frame_results(samples, dets)
+        threshold = model.config.score_threshold
+        counts = frame_counts(results, score_threshold=threshold)
+        counts.insert(0, "frame_id", [frames[i].id for i in counts.pop("frame")])
+        return Evaluation(headline(table_i(results, score_threshold=threshold)), counts)
 
 

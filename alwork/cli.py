@@ -11,6 +11,7 @@ import sys
 import typer
 
 from alwork import __version__
+from alwork.commands import db as db_cmd
 from alwork.commands import pool as pool_cmd
 from alwork.commands import sim as sim_cmd
 from alwork.commands import study as study_cmd
@@ -35,6 +36,7 @@ app.command("export")(pool_cmd.export)
 app.command("import-labels")(pool_cmd.import_labels)
 app.command("study")(study_cmd.study)
 app.command("report")(study_cmd.report)
+app.add_typer(db_cmd.app, name="db")
 
 
 @app.callback()

@@ -28,7 +28,7 @@ from alwork.pool import (
 )
 from alwork.pool.store import json_value
 from alwork.seeding import derive_seed
-from alwork.settings import Settings, settings_from_dict
+from alwork.settings import Settings, stored_settings
 
 
 @dataclass(frozen=True)
@@ -138,4 +138,4 @@ def experiment_settings(engine: Engine, name: str) -> Settings:
     with transaction(engine, read_only=True) as s:
         exp = get_experiment(s, name)
         config = json_value(exp.config)
-    return settings_from_dict(config, f"experiment {name}")
+    return stored_settings(config, f"experiment {name}")

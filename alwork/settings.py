@@ -12,7 +12,7 @@ Sections and the dataclass that owns each::
     [train]                  # alwork.train.TrainConfig
     [scoring]                # alwork.scoring.ScoringConfig (MC samples, frame aggregation)
     [data]                   # DataSettings: which frames form the labeled set, pool, tests
-    [al]                     # ALSettings: strategy, budget per round, rounds, retraining
+    [al]                     # ALSettings: strategy, budget per round, training per round
 
 A missing section keeps its defaults; an unknown section or key is refused by name, and
 so is a value out of its range (each section's dataclass checks its own). Everything is
@@ -22,6 +22,7 @@ reads ``configs/x.toml: train.steps: must be >= 1, got -5``.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -98,7 +99,20 @@ class DataSettings:
 
 @dataclass(frozen=True)
 class ALSettings:
-    """One acquisition round: strategy, budget (frames or boxes), retraining."""
+    """One acquisition round: strategy, budget (frames or boxes), and how it retrains.
+
+    Training per round (``epochs`` > 0): start from the weights ``init`` names, then take
+
+        steps = max(min_steps, ceil(epochs * n_acquired / k)),  k = target frames per batch,
+
+    where ``n_acquired`` counts the frames acquired from the pool so far and each batch of
+    ``train.batch_size`` holds ``k = max(1, round(batch_size * target_share))`` of them
+    (all of it when the initial labeled set is empty); the initial labeled set fills the
+    rest. So every acquired frame is seen ``epochs`` times, however many there are, and
+    the highway frames cannot dilute them. ``epochs = 0`` is version 1's rule (kept for
+    the experiments it stored): ``finetune_steps`` steps drawn uniformly from the whole
+    labeled set, starting from the previous round (``finetune``) or from scratch.
+    """
 
     strategy: str = "mi"
     batch_frames: int = 20
@@ -106,9 +120,13 @@ class ALSettings:
     # Read by nothing (a study's [study] rounds and `alwork run --rounds` decide), but kept:
     # the configs stored in existing databases carry it, and reading is strict.
     rounds: int = 4
-    finetune: bool = True  # fine-tune from the last round; False: retrain from scratch
-    finetune_steps: int = 300
-    finetune_lr: float = 5e-4
+    init: Literal["round0", "previous", "scratch"] = "round0"
+    epochs: float = 8.0  # the pilot in the README chose it (random only, before any comparison)
+    target_share: float = 0.5
+    min_steps: int = 50
+    finetune_lr: float = 5e-4  # for init 'round0' / 'previous'; 'scratch' uses train.lr
+    finetune: bool = True  # epochs = 0 only: fine-tune from the last round, else from scratch
+    finetune_steps: int = 300  # epochs = 0 only
     label_source: Literal["oracle", "people"] = "oracle"
     strategy_options: dict[str, Any] = field(default_factory=dict)
 
@@ -121,14 +139,42 @@ class ALSettings:
         check_range("al", self, "batch_frames", 1)
         check_range("al", self, "batch_boxes", 0)
         check_range("al", self, "rounds", 1)
+        check_range("al", self, "epochs", 0)
+        check_range("al", self, "target_share", 0, 1, lo_open=True)
+        check_range("al", self, "min_steps", 1)
         check_range("al", self, "finetune_steps", 1)
         check_range("al", self, "finetune_lr", 0, lo_open=True)
+        if self.epochs > 0 and not self.finetune:
+            raise ConfigError(
+                "al.finetune: false is version 1's spelling of init = 'scratch' and only "
+                "applies with epochs = 0; set al.init instead"
+            )
 
     def budget(self) -> Budget:
         """The round budget: ``batch_boxes`` boxes when set (> 0), else ``batch_frames``."""
         if self.batch_boxes > 0:
             return Budget("boxes", self.batch_boxes)
         return Budget("frames", self.batch_frames)
+
+    def round_init(self) -> str:
+        """Where a round's training starts (a value of ``pool.schema.INIT_POLICIES``)."""
+        if self.epochs > 0:
+            return self.init
+        return "previous" if self.finetune else "scratch"
+
+    def target_per_batch(self, batch_size: int, n_initial: int) -> int:
+        """Acquired frames in each training batch of ``batch_size`` (the rule above)."""
+        if n_initial == 0:
+            return batch_size
+        return min(batch_size, max(1, round(batch_size * self.target_share)))
+
+    def round_steps(self, n_acquired: int, n_initial: int, batch_size: int) -> int:
+        """Optimiser steps of a round whose labeled set holds ``n_initial`` initial and
+        ``n_acquired`` acquired frames (the rule above)."""
+        if self.epochs == 0:
+            return self.finetune_steps
+        k = self.target_per_batch(batch_size, n_initial)
+        return max(self.min_steps, math.ceil(self.epochs * n_acquired / k))
 
 
 @dataclass
@@ -172,6 +218,16 @@ def settings_from_dict(data: dict[str, Any], where: str = "config") -> Settings:
     ``where: section.key: why``.
     """
     return from_dict(Settings, data, f"{where}: ")
+
+
+def stored_settings(config: dict[str, Any], where: str) -> Settings:
+    """The settings an experiment stored in the database. A config written before
+    ``[al] epochs`` existed trained each round by version 1's rule, which ``epochs = 0``
+    keeps (see :class:`ALSettings`), so its rounds resume as they were started."""
+    al = config.get("al")
+    if isinstance(al, dict) and "epochs" not in al:
+        config = {**config, "al": {**al, "epochs": 0}}
+    return settings_from_dict(config, where)
 
 
 def load_settings(path: str | Path | None) -> Settings:

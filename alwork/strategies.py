@@ -8,7 +8,9 @@ or global random state, so a selection is a function of its inputs alone, bit fo
 
 - ranking is by score descending, ties broken by ascending frame id;
 - ``random`` draws its keys from ``numpy_rng(seed, 'select', round_index)`` over the
-  candidates in frame-id order, so the input's row order never matters;
+  candidates in frame-id order, so the input's row order never matters; ``random_aa``
+  (the A/A control of a study) is the same rule with keys from
+  ``numpy_rng(seed, 'select', 'aa', round_index)``: another draw, nothing else changed;
 - a budget is never exceeded. In frames, the first ``amount`` in rank order; in boxes,
   greedy in rank order, skipping a frame whose boxes would exceed what is left, until the
   budget is spent (a frame with zero boxes costs nothing and is taken when reached).
@@ -315,6 +317,14 @@ def select_random(cands: Candidates, budget: Budget, ctx: SelectContext) -> Sele
     return select_by_score(cands, keys, budget)
 
 
+def select_random_aa(cands: Candidates, budget: Budget, ctx: SelectContext) -> Selection:
+    """Uniformly random, a second independent draw: keys from numpy_rng(seed, 'select',
+    'aa', round_index). Two random runs differ only by chance, so their difference is
+    the noise floor every other difference is read against."""
+    keys = numpy_rng(ctx.seed, "select", "aa", ctx.round_index).random(len(cands))
+    return select_by_score(cands, keys, budget)
+
+
 def select_mi_tv(cands: Candidates, budget: Budget, ctx: SelectContext) -> Selection:
     """Rank fusion of MI and TV: mean of the two ranks (1 = most uncertain), smallest first.
 
@@ -401,6 +411,7 @@ STRATEGIES: dict[str, Strategy] = {
     s.name: s
     for s in (
         Strategy("random", select_random, "uniformly random (seeded per round)"),
+        Strategy("random_aa", select_random_aa, "random with another draw (the A/A control)"),
         _col("entropy", "se", "Shannon entropy of the MC-mean softmax (SE)"),
         _col("mi", "mi", "mutual information (epistemic, BALD)"),
         _col("tv", "tv", "total variance of the MC corner samples"),

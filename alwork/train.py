@@ -13,7 +13,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch
@@ -101,14 +101,44 @@ def _with_new_keys(stored: dict[str, Any], current: dict[str, Any]) -> dict[str,
     return out
 
 
+def _stream(n: int, start: int, count: int, seed: int, purpose: str) -> list[int]:
+    """Positions ``start .. start + count - 1`` of an endless sequence of seeded
+    permutations of ``range(n)`` (one permutation per epoch)."""
+    out = []
+    for pos in range(start, start + count):
+        epoch, offset = divmod(pos, n)
+        out.append(int(numpy_rng(seed, "train", purpose, epoch).permutation(n)[offset]))
+    return out
+
+
 def batch_indices(n_samples: int, batch_size: int, step: int, seed: int) -> np.ndarray:
     """Indices of step ``step``'s batch: epochs are fresh seeded permutations, concatenated."""
-    start = step * batch_size
-    out = []
-    for pos in range(start, start + batch_size):
-        epoch, offset = divmod(pos, n_samples)
-        out.append(numpy_rng(seed, "train", "epoch", epoch).permutation(n_samples)[offset])
-    return np.asarray(out)
+    return np.asarray(_stream(n_samples, step * batch_size, batch_size, seed, "epoch"))
+
+
+class Mix(NamedTuple):
+    """Batches drawn from two sets: the first ``n_initial`` samples (the initial labeled
+    set) and the rest (frames acquired from the pool), ``target_per_batch`` of those in
+    every batch. Each set is its own stream of epochs, so every acquired frame is seen
+    once per epoch of acquired frames, whatever the initial set's size."""
+
+    n_initial: int
+    target_per_batch: int
+
+
+def mixed_batch_indices(n_samples: int, mix: Mix, batch_size: int, step: int, seed: int) -> np.ndarray:
+    """Step ``step``'s batch under ``mix``: ``[batch_size]`` indices into the samples,
+    the acquired frames first (offset by ``mix.n_initial``)."""
+    k, n_target = mix.target_per_batch, n_samples - mix.n_initial
+    if not 1 <= k <= batch_size or n_target < 1 or (k < batch_size and mix.n_initial < 1):
+        raise AlworkError(
+            f"cannot draw {k} of {batch_size} batch slots from {n_target} acquired and "
+            f"{mix.n_initial} initial frames"
+        )
+    target = [mix.n_initial + i for i in _stream(n_target, step * k, k, seed, "target")]
+    rest = batch_size - k
+    initial = _stream(mix.n_initial, step * rest, rest, seed, "initial") if rest else []
+    return np.asarray(target + initial)
 
 
 def make_batch(
@@ -143,8 +173,11 @@ def train(
     checkpoint: Path,
     init_from: Path | None = None,
     progress: Callable[..., None] | None = None,
+    mix: Mix | None = None,
 ) -> dict[str, Any]:
     """Train (or resume training) and write ``checkpoint``; returns the final payload.
+
+    Batches are drawn uniformly from ``samples``, or by ``mix`` when given.
 
     If ``checkpoint`` exists it is resumed, provided its config matches; otherwise the
     weights start from ``init_from`` (fine-tuning) or from the seeded initialisation.
@@ -153,6 +186,8 @@ def train(
     if not samples:
         raise AlworkError("no training frames: the labeled set is empty")
     config = resolved_config(grid, model_cfg, train_cfg, labels, seed)
+    if mix is not None:
+        config["mix"] = mix._asdict()
     model = build_detector(model_cfg, grid, seed)
     optim = make_optimizer(model, train_cfg)
     start, history = 0, []
@@ -187,7 +222,10 @@ def train(
     model.train()
     t0 = time.perf_counter()
     for step in range(start, train_cfg.steps):
-        idx = batch_indices(len(samples), train_cfg.batch_size, step, seed)
+        if mix is None:
+            idx = batch_indices(len(samples), train_cfg.batch_size, step, seed)
+        else:
+            idx = mixed_batch_indices(len(samples), mix, train_cfg.batch_size, step, seed)
         flips = numpy_rng(seed, "train", "flip", step).random(len(idx)) < 0.5
         flips &= can_flip
         bev, targets = make_batch(samples, idx, flips)

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 import torch
 
+import alwork.train
 from alwork.backend import DetectorBackend, frame_id_of
 from alwork.bev import BevGrid
 from alwork.checkpoint import load_checkpoint, save_checkpoint
@@ -152,11 +153,19 @@ def _designed_metrics(n_valid: int) -> dict[str, float]:
 
 def test_evaluate_of_a_deterministic_model_scores_one_pass_under_the_logged_names(world, monkeypatch):
     w = world
-    got = w.backend.evaluate(w.ckpts["baseline"], "test_urban", w.refs)
+    result = w.backend.evaluate(w.ckpts["baseline"], "test_urban", w.refs)
+    got = result.metrics
     assert set(got) == METRIC_KEYS
     model, _ = load_detector(w.ckpts["baseline"])
     dets = predict(model, w.samples, score_floor=0.05)
     assert got == pytest.approx((headline(evaluate_detections(w.samples, dets, 0.5))))
+    # Per-frame counts: one row per frame and 3D IoU, summing to the logged F1s exactly.
+    per_frame = result.per_frame
+    assert sorted(per_frame["frame_id"].unique()) == [r.id for r in w.refs]
+    assert sorted(per_frame["iou"].unique()) == [0.5, 0.7]
+    for iou in (0.5, 0.7):
+        tp, fp, fn = per_frame[per_frame["iou"] == iou][["tp", "fp", "fn"]].sum()
+        assert (2 * tp / (2 * tp + fp + fn) if tp else 0.0) == got[f"f1@{iou}"]
 
     # With detections of known quality every name holds its own, distinct number.
     n_valid = sum(len(s.targets) for s in w.samples)
@@ -164,7 +173,13 @@ def test_evaluate_of_a_deterministic_model_scores_one_pass_under_the_logged_name
     monkeypatch.setattr("alwork.backend.predict", lambda model, samples, **kw: _designed_detections(samples))
     expected = _designed_metrics(n_valid)
     assert len(set(expected.values())) == 6
-    assert w.backend.evaluate(w.ckpts["baseline"], "test_urban", w.refs) == pytest.approx(expected)
+    designed = w.backend.evaluate(w.ckpts["baseline"], "test_urban", w.refs)
+    assert designed.metrics == pytest.approx(expected)
+    # The designed detections' counts, by hand: at 0.5 one miss and two false alarms in
+    # all, at 0.7 two misses and three false alarms (see _designed_detections).
+    at = designed.per_frame.groupby("iou")[["tp", "fp", "fn"]].sum()
+    assert at.loc[0.5].tolist() == [n_valid - 1, 2, 1]
+    assert at.loc[0.7].tolist() == [n_valid - 2, 3, 2]
 
 
 def test_ap_counts_detections_below_the_f1_threshold(world, monkeypatch):
@@ -182,7 +197,7 @@ def test_ap_counts_detections_below_the_f1_threshold(world, monkeypatch):
         return out
 
     monkeypatch.setattr("alwork.backend.predict", low)
-    got = w.backend.evaluate(w.ckpts["baseline"], "test_urban", w.refs)
+    got = w.backend.evaluate(w.ckpts["baseline"], "test_urban", w.refs).metrics
     assert got == pytest.approx({"f1@0.5": 0.0, "f1@0.7": 0.0, "f1_bev@0.5": 0.0,
                                  "ap": 1.0, "ap@0.7": 1.0, "ap_bev@0.7": 1.0})
 
@@ -197,7 +212,7 @@ def test_perfect_detections_score_one_and_ignored_vehicles_do_not_count(world, m
         return [ScoredBoxes(s.boxes.astype(np.float64), np.full(len(s.boxes), 0.9)) for s in samples]
 
     monkeypatch.setattr("alwork.backend.predict", perfect)
-    got = w.backend.evaluate(w.ckpts["baseline"], "test_urban", w.refs)
+    got = w.backend.evaluate(w.ckpts["baseline"], "test_urban", w.refs).metrics
     assert got == pytest.approx(dict.fromkeys(METRIC_KEYS, 1.0))
 
 
@@ -220,7 +235,7 @@ def test_evaluate_of_an_epistemic_model_scores_the_fused_mc_detections(world, mo
         return evaluated[-len(frames):]
 
     monkeypatch.setattr("alwork.backend.as_detections", spy)
-    assert w.backend.evaluate(w.ckpts["epistemic"], "test_urban", w.refs) == pytest.approx(want)
+    assert w.backend.evaluate(w.ckpts["epistemic"], "test_urban", w.refs).metrics == pytest.approx(want)
     # AP sees fused detections below the model's 0.5 threshold (this untrained model's
     # probabilities lie just under 0.5), down to a low floor.
     scores = np.concatenate([d.scores for d in evaluated])
@@ -238,7 +253,7 @@ def test_evaluate_of_an_epistemic_model_scores_the_fused_mc_detections(world, mo
         return _designed_detections(w.samples)
 
     monkeypatch.setattr("alwork.backend.as_detections", designed)
-    got = w.backend.evaluate(w.ckpts["epistemic"], "test_urban", w.refs)
+    got = w.backend.evaluate(w.ckpts["epistemic"], "test_urban", w.refs).metrics
     assert len(seen) == 1 and len(seen[0]) == 3
     assert got == pytest.approx(_designed_metrics(sum(len(s.targets) for s in w.samples)))
     assert not any(math.isnan(v) for v in got.values())
@@ -253,7 +268,7 @@ def test_f1_counts_detections_at_the_model_threshold(world, monkeypatch):
         return [ScoredBoxes(s.targets.astype(np.float64), np.full(len(s.targets), 0.3)) for s in samples]
 
     monkeypatch.setattr("alwork.backend.predict", exact)
-    got = w.backend.evaluate(w.ckpts["lenient"], "test_urban", w.refs)
+    got = w.backend.evaluate(w.ckpts["lenient"], "test_urban", w.refs).metrics
     assert got == pytest.approx(dict.fromkeys(METRIC_KEYS, 1.0))
 
 
@@ -302,14 +317,15 @@ def test_frames_of_a_folder_with_unlabeled_frames_are_served(world, tmp_path):
 
 def test_train_from_scratch_then_fine_tune_from_the_previous_round(world, tmp_path):
     """Round 0 trains ``train.steps`` from the seeded initialisation; a later round
-    fine-tunes the given checkpoint for ``al.finetune_steps`` at ``al.finetune_lr``; the
-    same round trains to the same weights (a crashed round is trained again)."""
+    fine-tunes the given checkpoint for ``al.finetune_steps`` at ``al.finetune_lr`` under
+    version 1's rule (``al.epochs = 0``); the same round trains to the same weights (a
+    crashed round is trained again)."""
     w = world
     cheap = SMALL | {"rpn_pre_nms_top_n_train": 200, "rpn_post_nms_top_n_train": 16, "rpn_batch_size": 32,
                      "head_batch_size": 16}
     s = replace(w.settings, model=ModelConfig(variant="baseline", **cheap),
                 train=TrainConfig(steps=2, batch_size=1, lr=1e-3, checkpoint_every=2),
-                al=replace(w.settings.al, finetune_steps=1, finetune_lr=1e-12))
+                al=replace(w.settings.al, epochs=0, finetune_steps=1, finetune_lr=1e-12))
     progress = Progress()
     backend = DetectorBackend(s, tmp_path / "run", progress=progress)
     c0 = backend.train(w.refs[:2], None, 0)
@@ -334,3 +350,41 @@ def test_train_from_scratch_then_fine_tune_from_the_previous_round(world, tmp_pa
 
     again = DetectorBackend(s, tmp_path / "rerun").train(w.refs[:2], None, 0)
     assert load_checkpoint(again)["weights_hash"] == p0["weights_hash"]
+
+
+def test_a_round_trains_by_the_epochs_rule_with_acquired_frames_in_every_batch(world, tmp_path, monkeypatch):
+    """``[al] epochs``: steps = max(min_steps, ceil(epochs * n_acquired / k)) with k
+    acquired frames per batch; batches hold k acquired frames (labeled_round > 0) and the
+    rest from the initial set (labeled_round 0), and the rule is in the checkpoint."""
+    w = world
+    s = replace(w.settings, model=ModelConfig(variant="baseline", **SMALL),
+                train=TrainConfig(steps=1, batch_size=2, lr=1e-3, checkpoint_every=50),
+                al=replace(w.settings.al, epochs=3.5, target_share=0.5, min_steps=4, finetune_lr=1e-12))
+    initial = [r._replace(labeled_round=0) for r in w.refs[1:2]]
+    acquired = [r._replace(labeled_round=r.id - 9) for r in (w.refs[0], w.refs[2])]
+    labeled = [acquired[0], initial[0], acquired[1]]  # in id order the sets interleave
+    backend = DetectorBackend(s, tmp_path / "run")
+    # ceil(3.5 * 2 / 1) = 7 steps (one acquired frame per batch of 2).
+    assert backend.planned_steps(labeled, 1, True) == 7
+    assert backend.planned_steps(labeled[:2], 1, True) == 4  # ceil(3.5 * 1) = 4 = min_steps
+    assert backend.planned_steps(labeled, 0, False) == 1  # round 0: train.steps
+    batches = []
+    make = alwork.train.make_batch
+
+    def spy_batch(samples, idx, flips):
+        batches.append([samples[int(i)].frame_id for i in idx])
+        return make(samples, idx, flips)
+
+    monkeypatch.setattr("alwork.train.make_batch", spy_batch)
+    c0 = backend.train(initial, None, 0)
+    batches.clear()
+    c1 = backend.train(labeled, c0, 1)
+    payload = load_checkpoint(c1)
+    assert payload["step"] == 7 and payload["config"]["mix"] == {"n_initial": 1, "target_per_batch": 1}
+    ids = {r.id: frame_id_of(r) for r in w.refs}
+    acquired_ids = [ids[r.id] for r in acquired]
+    assert len(batches) == 7
+    assert all(b[0] in acquired_ids and b[1] == ids[initial[0].id] for b in batches)
+    # Each epoch over the acquired frames sees every one of them once.
+    seen = [b[0] for b in batches]
+    assert all(sorted(seen[i:i + 2]) == sorted(acquired_ids) for i in (0, 2, 4))

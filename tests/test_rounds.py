@@ -155,7 +155,7 @@ def test_training_fine_tunes_from_the_previous_round_unless_told_not_to(exp):
     url, db, work = exp
     engine = open_db(url)
     r1 = run_round(engine, "e", DeterministicBackend(work), RoundPlan("mi", Budget("frames", 2)))
-    r2 = run_round(engine, "e", DeterministicBackend(work), RoundPlan("mi", Budget("frames", 2), finetune=False))
+    r2 = run_round(engine, "e", DeterministicBackend(work), RoundPlan("mi", Budget("frames", 2), init="scratch"))
     assert "from 0" in r1.checkpoint.read_text()
     assert "from none" in r2.checkpoint.read_text()
     engine.dispose()
@@ -516,7 +516,7 @@ def test_round_awaiting_people_can_be_finished_by_the_oracle(exp, tmp_path):
 
 def test_config_defaults_fill_new_rounds_but_never_change_an_interrupted_one(exp):
     url, db, work = exp
-    config = RoundPlan("mi", Budget("frames", 3), label_source="oracle", finetune=True, strategy_options={})
+    config = RoundPlan("mi", Budget("frames", 3), label_source="oracle", init="round0", strategy_options={})
     for point in ("score:chunk", "select:after"):
         crashed = drive(url, work, "--strategy", "tv", "--batch", "4", env={"ALWORK_CRASH_AT": point})
         assert crashed.returncode == -9

@@ -165,7 +165,7 @@ def test_random_is_seeded_by_experiment_seed_and_round():
 
 
 def test_unknown_strategy_lists_the_known_ones():
-    with pytest.raises(AlworkError, match=r"unknown strategy 'bald' \(known: random, entropy, mi, "):
+    with pytest.raises(AlworkError, match=r"unknown strategy 'bald' \(known: random, random_aa, entropy, mi, "):
         _sel("bald", Candidates.build([1], [1]))
 
 

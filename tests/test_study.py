@@ -21,6 +21,8 @@ name = "tiny"
 strategies = ["random", "mi"]
 seeds = [0, 1]
 rounds = 2
+random_rounds = 3
+aa_control = true
 workers = 1
 out = "{root}/reports"
 [grid]
@@ -44,7 +46,8 @@ test_highway = 2
 test_urban = 2
 [al]
 batch_frames = 2
-finetune_steps = 2
+epochs = 1
+min_steps = 2
 """
 
 
@@ -113,21 +116,70 @@ def test_every_run_finishes_and_the_report_holds_its_rows(finished):
     tmp, _, db, stdout = finished
     assert "report:" in stdout
     report = tmp / "a" / "reports" / "tiny"
-    for name in ("report.md", "rounds.csv", "labels_saved.csv", "curves_frames.png", "mi_before.csv"):
+    for name in ("report.md", "rounds.csv", "labels_saved.csv", "paired.csv", "curves_frames.png",
+                 "mi_before.csv"):
         assert (report / name).exists(), name
     rounds = pd.read_csv(report / "rounds.csv")
-    # 2 strategies x 2 seeds x (round 0 + 2 rounds) + 2 full references x (round 0 + 1).
-    assert len(rounds) == 2 * 2 * 3 + 2 * 2
-    assert set(rounds["strategy"]) == {"random", "mi", "full"}
+    # Per seed: random (round 0 + random_rounds 3), mi and the A/A control (round 0 + 2
+    # rounds), the full reference (round 0 + 1).
+    assert len(rounds) == 2 * (4 + 3 + 3 + 2)
+    assert set(rounds["strategy"]) == {"random", "random_aa", "mi", "full"}
     sel = _selections(db)
     acquired = sel[sel.round_index > 0].groupby("name").size()
-    assert acquired.loc["tiny-mi-s0"] == 4 and acquired.loc["tiny-random-s1"] == 4
+    assert acquired.loc["tiny-mi-s0"] == 4 and acquired.loc["tiny-random_aa-s0"] == 4
+    assert acquired.loc["tiny-random-s1"] == 6
     assert acquired.loc["tiny-full-s0"] == 6  # the whole urban pool
     assert not sel.duplicated(["name", "key"]).any()  # no frame labeled twice
     # MI before adaptation covers the whole pool, including the frames acquired since
     mi = pd.read_csv(report / "mi_before.csv")
     assert mi.groupby("seed").size().to_dict() == {0: 6 + 2, 1: 6 + 2}
     assert (mi["split"] == "test_highway").sum() == 2 * 2
+
+
+def test_the_paired_table_and_the_per_frame_results_of_the_finished_study(finished):
+    """paired.csv has a row per strategy and metric (random's diff 0); per-frame results
+    sum to every stored urban F1 exactly; the highway split is evaluated after round 0
+    and a run's last round only; the random-vs-random_aa pair is the only difference in
+    selection, so the A/A rows exist; with 2 seeds the report draws no verdict."""
+    tmp, _, db, _ = finished
+    report = tmp / "a" / "reports" / "tiny"
+    paired = pd.read_csv(report / "paired.csv")
+    assert list(paired.columns) == ["strategy", "metric", "n_seeds", "aubc", "aubc_diff", "ci_low", "ci_high"]
+    assert sorted(zip(paired["strategy"], paired["metric"])) == sorted(
+        (s, m) for s in ("random", "random_aa", "mi") for m in ("f1@0.5", "f1@0.7"))
+    assert (paired["n_seeds"] == 2).all()
+    base = paired[paired["strategy"] == "random"]
+    assert (base[["aubc_diff", "ci_low", "ci_high"]] == 0).all().all()
+    assert (paired["ci_low"] <= paired["aubc_diff"]).all() and (paired["aubc_diff"] <= paired["ci_high"]).all()
+    text = (report / "report.md").read_text()
+    assert "fewer than 3 seeds, no verdict is possible" in text
+    assert "Goal met" not in text
+
+    path = tmp / "a" / "alwork.sqlite"
+    stored = _sql(path, """
+        SELECT m.round_id, m.value, SUM(x.tp), SUM(x.fp), SUM(x.fn), COUNT(*)
+        FROM metrics m JOIN frame_results x ON x.round_id = m.round_id AND x.iou = 0.5
+        JOIN frames f ON f.id = x.frame_id AND f.split = m.split
+        WHERE m.split = 'test_urban' AND m.name = 'f1@0.5' GROUP BY m.round_id, m.value""")
+    n_rounds = _sql(path, "SELECT COUNT(DISTINCT round_id) FROM metrics WHERE split = 'test_urban'")[0][0]
+    assert len(stored) == n_rounds == 24
+    for _, f1, tp, fp, fn, n in stored:
+        assert n == 2  # test_urban has 2 frames
+        assert f1 == (2 * tp / (2 * tp + fp + fn) if tp else 0.0)
+    highway = _sql(path, """
+        SELECT e.name, r.round_index FROM metrics m JOIN rounds r ON r.id = m.round_id
+        JOIN experiments e ON e.id = r.experiment_id
+        WHERE m.split = 'test_highway' AND m.name = 'f1@0.5' ORDER BY e.name, r.round_index""")
+    rounds_of = {}
+    for name, idx in highway:
+        rounds_of.setdefault(name, []).append(idx)
+    assert rounds_of["tiny-mi-s0"] == [0, 2] and rounds_of["tiny-random-s0"] == [0, 3]
+    assert rounds_of["tiny-full-s1"] == [0, 1]
+    steps = _sql(path, """
+        SELECT r.round_index, r.init, r.train_steps FROM rounds r JOIN experiments e ON e.id = r.experiment_id
+        WHERE e.name = 'tiny-random-s0' ORDER BY r.round_index""")
+    # [al] epochs = 1, min_steps = 2, batch 2 of which 1 acquired: max(2, 2r) steps.
+    assert steps == [(0, "scratch", 3), (1, "round0", 2), (2, "round0", 4), (3, "round0", 6)]
 
 
 def test_running_a_finished_study_again_changes_nothing(finished):
@@ -183,10 +235,10 @@ def test_diagnostics_read_the_finished_study(finished, monkeypatch):
     path = tmp / "a" / "alwork.sqlite"
     engine = open_db(db)
     spread = redundancy_table(engine, "tiny")
-    # 2 strategies x 2 seeds x rounds 1 and 2, each picking 2 of the pool's frames
-    assert len(spread) == 8 and set(spread["round"]) == {1, 2}
+    # 2 seeds x (random's rounds 1..3, mi's and random_aa's 1..2), each picking 2 frames
+    assert len(spread) == 2 * (3 + 2 + 2) and set(spread["round"]) == {1, 2, 3}
     by_hand = _spreads_by_hand(path)
-    assert len(by_hand) == 8
+    assert len(by_hand) == 14
     assert spread.set_index(["strategy", "seed", "round"])["spread"].to_dict() == pytest.approx(by_hand)
 
     # Round 1 of every strategy of a seed is scored by the same round-0 model.

@@ -66,9 +66,9 @@ def test_two_workers_killed_then_resumed_under_readers_select_what_one_worker_di
         resumed = subprocess.run(study, capture_output=True, text=True, cwd=tmp_path, env=env)
 
     # Round 0 has no labeling step, so the seeds' round-0 models are trained and every run
-    # dies in its round 1; a dead worker breaks the pool, so all six runs stop. One line
+    # dies in its round 1; a dead worker breaks the pool, so all eight runs stop. One line
     # each, no traceback, and a last line that says how to go on.
-    runs = sorted(f"tiny-{s}-s{seed}" for s in ("random", "mi", "full") for seed in (0, 1))
+    runs = sorted(f"tiny-{s}-s{seed}" for s in ("random", "random_aa", "mi", "full") for seed in (0, 1))
     assert killed.returncode == 1, killed.stderr[-2000:]
     assert "Traceback" not in killed.stderr
     errors = [line for line in killed.stderr.splitlines() if line.startswith("error: ")]
@@ -76,7 +76,7 @@ def test_two_workers_killed_then_resumed_under_readers_select_what_one_worker_di
         f"error: {run} failed: its worker process died (killed, or out of memory); "
         "what it committed is kept" for run in runs
     ]
-    assert errors[-1] == (f"error: 6 of 6 runs failed ({', '.join(runs)}); "
+    assert errors[-1] == (f"error: 8 of 8 runs failed ({', '.join(runs)}); "
                           "run the same study command again to resume them")
 
     assert resumed.returncode == 0, resumed.stderr[-2000:]

@@ -200,37 +200,55 @@ def test_labels_saved_interpolates_between_rounds(table):
     saved = rep.labels_saved(table).set_index(["strategy", "fraction"])
     assert list(saved.index) == [("random", 0.9), ("random", 0.95), ("mi", 0.9), ("mi", 0.95)]
     # Full pool: 0.80 (seed 0), 0.60 (seed 1). Thresholds 0.72 / 0.54 and 0.76 / 0.57.
-    # random s0 0.60 -> 0.80 over frames 2 -> 4, boxes 2 -> 6: t = 0.6 at 90 %, 0.8 at 95 %;
-    # random s1 0.50 -> 0.55: t = 0.8 at 90 %, never 0.57.
+    # random s0 0.60 -> 0.80 over frames 2 -> 4: t = 0.6 at 90 %, 0.8 at 95 %, on log
+    # frames: 2 * 2^t; random s1 0.50 -> 0.55: t = 0.8 at 90 %, never 0.57. Boxes are read
+    # off each run's frames-to-boxes line (boxes = 2 frames - 2 here).
+    f = {0.6: 2 * 2 ** 0.6, 0.8: 2 * 2 ** 0.8}
     r90 = saved.loc[("random", 0.9)]
     assert r90["reference"] == pytest.approx(0.70)
-    assert r90["frames"] == pytest.approx((3.2 + 3.6) / 2)
-    assert r90["boxes"] == pytest.approx((4.4 + 5.2) / 2)
+    assert r90["frames"] == pytest.approx((f[0.6] + f[0.8]) / 2)
+    assert r90["boxes"] == pytest.approx(2 * (f[0.6] + f[0.8]) / 2 - 2)
     assert (r90["seeds"], r90["seeds_reached"]) == (2, 2)
     assert r90["frames_vs_random"] == pytest.approx(1.0)
     r95 = saved.loc[("random", 0.95)]
     assert math.isnan(r95["frames"]) and math.isnan(r95["boxes"]) and r95["seeds_reached"] == 1
-    # Lower bounds: seed 0's crossing (3.6 frames, 5.2 boxes), seed 1's last round (4, 6).
-    assert (r95["frames_at_least"], r95["boxes_at_least"]) == (pytest.approx(3.8), pytest.approx(5.6))
-    assert (r90["frames_at_least"], r90["boxes_at_least"]) == (pytest.approx(3.4), pytest.approx(4.8))
+    # Lower bounds: seed 0's crossing, seed 1's last round (4 frames, 6 boxes).
+    assert r95["frames_at_least"] == pytest.approx((f[0.8] + 4) / 2)
+    assert r95["boxes_at_least"] == pytest.approx((2 * f[0.8] - 2 + 6) / 2)
+    assert r90["frames_at_least"] == pytest.approx(r90["frames"])
     assert math.isnan(r90["frames_vs_random_below"])  # random got there: the exact share applies
     # mi s0 0.40 -> 0.80 over frames 0 -> 2, boxes 0 -> 6: t = 0.8 (90 %), 0.9 (95 %);
-    # mi s1 0.30 -> 0.62: t = 0.75 (90 %), 0.84375 (95 %).
+    # mi s1 0.30 -> 0.62: t = 0.75 (90 %), 0.84375 (95 %); from 0 frames, linear in frames.
     m90 = saved.loc[("mi", 0.9)]
     assert m90["frames"] == pytest.approx((1.6 + 1.5) / 2)
     assert m90["boxes"] == pytest.approx((4.8 + 4.5) / 2)
-    assert m90["frames_vs_random"] == pytest.approx(1.55 / 3.4)
-    assert m90["boxes_vs_random"] == pytest.approx(4.65 / 4.8)
+    assert m90["frames_vs_random"] == pytest.approx(1.55 / r90["frames"])
+    assert m90["boxes_vs_random"] == pytest.approx(4.65 / r90["boxes"])
     m95 = saved.loc[("mi", 0.95)]
     assert m95["frames"] == pytest.approx((1.8 + 1.6875) / 2)
     assert m95["boxes"] == pytest.approx((5.4 + 5.0625) / 2)
     assert m95["seeds_reached"] == 2
     assert math.isnan(m95["frames_vs_random"])  # random never got there ...
-    assert m95["frames_vs_random_below"] == pytest.approx(1.74375 / 3.8)  # ... so a bound
-    assert m95["boxes_vs_random_below"] == pytest.approx(5.23125 / 5.6)
-    verdict = rep.goal_verdict(rep.labels_saved(table))
-    assert verdict.startswith("Goal met: the best uncertainty strategy, mi, reaches 95% of the full-pool")
-    assert "needs more than 3.8), so that is under 46% of random's need" in verdict
+    assert m95["frames_vs_random_below"] == pytest.approx(1.74375 / r95["frames_at_least"])  # ... so a bound
+    assert m95["boxes_vs_random_below"] == pytest.approx(5.23125 / r95["boxes_at_least"])
+    # Two seeds: no verdict, whatever the numbers say.
+    assert rep.goal_verdict(rep.labels_saved(table)).startswith("No verdict is possible: 2 seeds per strategy")
+
+
+def test_goal_met_needs_three_seeds_and_an_interval_above_zero(table):
+    """The same saving, from 3 seeds: "Goal met" only with the paired interval above 0."""
+    saved = rep.labels_saved(table)
+    saved["seeds"] = 3
+    above = pd.DataFrame([{"strategy": "mi", "metric": "f1@0.5", "ci_low": 0.01, "ci_high": 0.05}])
+    met = rep.goal_verdict(saved, above)
+    assert met.startswith("Goal met: the best uncertainty strategy, mi, reaches 95% of the full-pool")
+    assert "so that is under 47% of random's need" in met
+    assert met.endswith("Its AUBC difference to random is above zero (95 % CI [+0.010, +0.050]).")
+    across = above.assign(ci_low=-0.01)
+    not_met = rep.goal_verdict(saved, across)
+    assert not_met.startswith("Goal not met: the best uncertainty strategy, mi,")
+    assert "includes zero" in not_met
+    assert rep.goal_verdict(saved).startswith("Goal not settled")  # no interval at all
 
 
 def _curve(strategy: str, seed: int, f1: list[float], frames: list[int]) -> list[dict]:
@@ -248,14 +266,15 @@ def test_labels_saved_round_zero_fallback_reference_and_goal():
         + _curve("mi", 1, [0.5, 1.0], [0, 10])
     )
     saved = rep.labels_saved(pd.DataFrame(rows), fractions=(0.95,)).set_index("strategy")
-    # Threshold 0.95 for both seeds (seed 1 falls back to the mean reference, 1.0).
-    assert saved.loc["random", "frames"] == pytest.approx((20 + 5 + 20 + 7.5) / 2)
-    assert saved.loc["random", "boxes"] == pytest.approx(2 * 26.25)
-    assert saved.loc["mi", "frames"] == pytest.approx((0 + 9) / 2)
-    assert saved.loc["mi", "frames_vs_random"] == pytest.approx(4.5 / 26.25)
+    # Threshold 0.95 for both seeds (seed 1 falls back to the mean reference, 1.0); on log
+    # frames between 20 and 30: seed 0 t = 0.5, seed 1 t = 0.75.
+    random = (20 * 1.5 ** 0.5 + 20 * 1.5 ** 0.75) / 2
+    assert saved.loc["random", "frames"] == pytest.approx(random)
+    assert saved.loc["random", "boxes"] == pytest.approx(2 * random)
+    assert saved.loc["mi", "frames"] == pytest.approx((0 + 9) / 2)  # from 0 frames: linear
+    assert saved.loc["mi", "frames_vs_random"] == pytest.approx(4.5 / random)
     verdict = rep.goal_verdict(saved.reset_index())
-    assert verdict.startswith("Goal met: the best uncertainty strategy, mi,") and "17%" in verdict
-    assert verdict.endswith("run 3 or more before reading this as evidence.") and "Only 2 seeds" in verdict
+    assert verdict.startswith("No verdict is possible: 2 seeds per strategy, and a verdict needs at least 3")
 
 
 def test_goal_undecided_when_random_falls_short_early():
@@ -264,14 +283,15 @@ def test_goal_undecided_when_random_falls_short_early():
     saved = rep.labels_saved(pd.DataFrame(rows), fractions=(0.95,)).set_index("strategy")
     assert saved.loc["mi", "frames"] == pytest.approx(9.0)  # t = 0.45 / 0.5
     assert saved.loc["mi", "frames_vs_random_below"] == pytest.approx(0.9)  # random needs > 10
-    assert rep.goal_verdict(saved.reset_index()).startswith("Goal undecided:")
+    assert rep.goal_verdict(saved.reset_index().assign(seeds=3)).startswith("Goal undecided:")
 
 
 def test_labels_saved_without_a_reference_reaches_nothing():
     table = pd.DataFrame(_curve("random", 0, [0.5, 0.9], [0, 10]) + _curve("mi", 0, [0.5, 0.9], [0, 10]))
     saved = rep.labels_saved(table)
     assert len(saved) == 4 and saved["frames"].isna().all() and (saved["seeds_reached"] == 0).all()
-    assert rep.goal_verdict(saved) == "Goal not measurable: the study has no evaluated full-pool reference run."
+    assert rep.goal_verdict(saved.assign(seeds=3)) == (
+        "Goal not measurable: the study has no evaluated full-pool reference run.")
     with pytest.raises(AlworkError, match="no metric 'test_urban ap'"):
         rep.labels_saved(table, target_metric="test_urban ap")
 
@@ -399,12 +419,13 @@ def test_write_report_writes_tables_figures_and_markdown(study_db):
     text = path.read_text()
     for name in (*PNGS, "mi_before.png"):
         assert f"]({name})" in text
-    # Thresholds are 90 % / 95 % of the mean reference 0.70; shares 1.55 / 3.4 and 4.65 / 4.8.
-    assert "| mi | 90% = 0.630 | 1.6 | 4.7 | 46% | 97% | 2/2 |" in text
-    assert "| mi | 95% = 0.665 | 1.7 | 5.2 | < 46% | < 93% | 2/2 |" in text
-    assert "| random | 95% = 0.665 | not reached (> 3.8) | not reached (> 5.6) | n/a | n/a | 1/2 |" in text
+    # Thresholds are 90 % / 95 % of the mean reference 0.70; random's needs on log frames
+    # (test_labels_saved_interpolates_between_rounds): 3.26 frames / 4.51 boxes at 90 %.
+    assert "| mi | 90% = 0.630 | 1.6 | 4.7 | 48% | 103% | 2/2 |" in text
+    assert "| mi | 95% = 0.665 | 1.7 | 5.2 | < 47% | < 95% | 2/2 |" in text
+    assert "| random | 95% = 0.665 | not reached (> 3.7) | not reached (> 5.5) | n/a | n/a | 1/2 |" in text
     assert "reach 90% and 95% of the full-pool `test_urban f1@0.5`" in text
-    assert "Goal met: the best uncertainty strategy, mi," in text
+    assert "No verdict is possible: 2 seeds per strategy" in text and "Goal met" not in text
     assert config.strip() in text
     assert "| numpy |" in text and "| torch |" in text and "| alwork |" in text
     assert "| pool_urban | 3 | 0.200 | 0.200 |" in text  # MI summary (count, mean, median)

@@ -35,7 +35,7 @@ def _defaults(settings):
     al = settings.al
     return RoundPlan(
         strategy=al.strategy, budget=al.budget(), label_source=al.label_source,
-        finetune=al.finetune, strategy_options=dict(al.strategy_options),
+        init=al.round_init(), strategy_options=dict(al.strategy_options),
     )
 
 

@@ -14,7 +14,7 @@ import numpy as np
 import pandas as pd
 import torch
 
-from alwork.eval.metrics import FrameResult, pairwise_iou, table_i
+from alwork.eval.metrics import FrameResult, match_from_iou, pairwise_iou, table_i
 from alwork.model import Detector
 from alwork.samples import Sample
 
@@ -84,6 +84,30 @@ def frame_results(samples: Sequence[Sample], detections: Sequence[ScoredBoxes]) 
             boxes, scores = boxes[~drop], scores[~drop]
         out.append(FrameResult(boxes, scores, s.boxes, s.ignore, s.frame_id))
     return out
+
+
+# The 3D IoU thresholds whose per-frame counts a round stores (the F1s its curves show).
+FRAME_COUNT_THRESHOLDS: tuple[float, ...] = (0.5, 0.7)
+
+
+def frame_counts(
+    results: Sequence[FrameResult],
+    thresholds: Sequence[float] = FRAME_COUNT_THRESHOLDS,
+    score_threshold: float = 0.5,
+) -> pd.DataFrame:
+    """Per frame and 3D IoU threshold: ``frame, iou, tp, fp, fn`` (``frame`` = its index in
+    ``results``), matched as :func:`alwork.eval.metrics.table_i` matches (all detections,
+    then those scoring >= ``score_threshold`` counted), so the sums over frames are
+    exactly that table's counts."""
+    rows = []
+    for i, r in enumerate(results):
+        ious = pairwise_iou(r.det_boxes, r.gt_boxes, "3d")
+        kept = r.det_scores >= score_threshold
+        for t in thresholds:
+            m = match_from_iou(ious, r.det_scores, t, r.gt_ignore)
+            tp = int(m.tp[kept].sum())
+            rows.append((i, float(t), tp, int(m.fp[kept].sum()), m.n_gt - tp))
+    return pd.DataFrame(rows, columns=["frame", "iou", "tp", "fp", "fn"])
 
 
 def evaluate_detections(

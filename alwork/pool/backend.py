@@ -9,15 +9,24 @@ frame-id order.
 from __future__ import annotations
 
 import itertools
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any, Protocol, runtime_checkable
+from typing import Any, NamedTuple, Protocol, runtime_checkable
 
 import numpy as np
 import pandas as pd
 
 from alwork.pool.schema import SCORE_COLUMNS
 from alwork.pool.store import FrameRef
+
+
+class Evaluation(NamedTuple):
+    """What ``Backend.evaluate`` may return instead of a bare metrics dict: the metrics
+    and each test frame's counts, a table with columns ``frame_id`` (:attr:`FrameRef.id`),
+    ``iou`` (3D IoU threshold), ``tp``, ``fp``, ``fn``."""
+
+    metrics: Mapping[str, float]
+    per_frame: pd.DataFrame
 
 
 @runtime_checkable
@@ -43,8 +52,9 @@ class Backend(Protocol):
         """
         ...
 
-    def evaluate(self, checkpoint: Path, split: str, frames: list[FrameRef]) -> dict[str, float]:
-        """Metrics of ``checkpoint`` on test split ``split``: name -> value.
+    def evaluate(self, checkpoint: Path, split: str, frames: list[FrameRef]) -> Mapping[str, float] | Evaluation:
+        """Metrics of ``checkpoint`` on test split ``split``: name -> value, or an
+        :class:`Evaluation` that adds per-frame counts (stored in ``frame_results``).
 
         ``alwork status`` shows ``f1@0.5``, ``f1@0.7`` and ``ap``; any other names are
         stored too. A NaN (an undefined metric) is not stored.

@@ -156,7 +156,9 @@ def make_engine(url: str) -> Engine:
     return create_engine(parsed, pool_pre_ping=True)
 
 
-def _check_schema(engine: Engine, where: str, create: bool) -> None:
+def _check_schema(engine: Engine, where: str, create: bool, upgrade: bool = False) -> list[str]:
+    """Refuse what is not a current alwork database (or create / upgrade it, when asked);
+    returns the upgrade steps taken."""
     try:
         with engine.connect() as conn:
             names = set(inspect(conn).get_table_names())
@@ -189,16 +191,19 @@ def _check_schema(engine: Engine, where: str, create: bool) -> None:
                 f"database was written by a newer alwork (schema {version} > {SCHEMA_VERSION}); "
                 "upgrade alwork to open it"
             )
+        if version < SCHEMA_VERSION and upgrade:
+            from alwork.pool.migrate import upgrade as run_upgrade
+
+            return run_upgrade(engine)
         if version < SCHEMA_VERSION:
-            # No migrations exist yet: schema 1 is the first.
             raise AlworkError(
-                f"{where} has schema {version}, older than {SCHEMA_VERSION}, and no migration "
-                "exists for it"
+                f"{where} has schema {version}, older than this alwork's {SCHEMA_VERSION}; "
+                "run `alwork db upgrade` (with the same --db) to migrate it in place"
             )
         missing = sorted({t.name for t in ALL_TABLES} - names)
         if missing:
             raise AlworkError(f"{where} is damaged: tables {', '.join(missing)} are missing")
-        return
+        return []
 
     with engine.begin() as conn:
         Base.metadata.create_all(conn)
@@ -207,6 +212,7 @@ def _check_schema(engine: Engine, where: str, create: bool) -> None:
                 id=1, version=SCHEMA_VERSION, alwork_version=__version__, created=utcnow()
             )
         )
+    return []
 
 
 def _ensure_wal(engine: Engine) -> None:
@@ -220,13 +226,15 @@ def _ensure_wal(engine: Engine) -> None:
         cur.close()
 
 
-def open_db(url: str | None = None, *, create: bool = False) -> Engine:
+def open_db(url: str | None = None, *, create: bool = False, upgrade: bool = False) -> Engine:
     """Open (and with ``create``, make) the alwork database at ``url``.
 
     Args:
         url: a SQLAlchemy URL; None resolves through :func:`resolve_url`.
         create: create the file and the schema when the database does not exist or is
             empty (``alwork init``); otherwise a missing database is an error.
+        upgrade: migrate a database of an older schema in place (``alwork db upgrade``,
+            :mod:`alwork.pool.migrate`) instead of refusing it.
 
     Returns:
         An engine whose database holds alwork's current schema.
@@ -235,19 +243,31 @@ def open_db(url: str | None = None, *, create: bool = False) -> Engine:
         AlworkError: not an alwork database, not SQLite, read-only, from a newer alwork;
             nothing is written in any of these cases.
     """
+    return _open(url, create, upgrade)[0]
+
+
+def upgrade_db(url: str | None = None) -> list[str]:
+    """Migrate the database at ``url`` to the current schema; returns the steps taken
+    (empty when it was current already)."""
+    engine, steps = _open(url, create=False, upgrade=True)
+    engine.dispose()
+    return steps
+
+
+def _open(url: str | None, create: bool, upgrade: bool) -> tuple[Engine, list[str]]:
     parsed = _parse(resolve_url(url))
     path = sqlite_file(parsed)
     if path is not None:
         _check_sqlite_file(path, create)
     engine = make_engine(parsed.render_as_string(hide_password=False))
     try:
-        _check_schema(engine, _where(parsed), create)
+        steps = _check_schema(engine, _where(parsed), create, upgrade)
         if path is not None:
             _ensure_wal(engine)
     except BaseException:
         engine.dispose()
         raise
-    return engine
+    return engine, steps
 
 
 def _operational_error(exc: OperationalError) -> AlworkError | None:

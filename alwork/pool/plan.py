@@ -20,7 +20,7 @@ from alwork.errors import AlworkError, ConfigError
 from alwork.pool.acquire import update_label_counts
 from alwork.pool.db import transaction
 from alwork.pool.lock import DEFAULT_STALE_AFTER_S, ExperimentLock
-from alwork.pool.schema import Acquisition, Experiment, Frame, Round, Score, utcnow
+from alwork.pool.schema import INIT_POLICIES, Acquisition, Experiment, Frame, Round, Score, utcnow
 from alwork.pool.store import get_experiment, latest_round, verify_checkpoint
 from alwork.strategies import Budget, check_options, get_strategy
 
@@ -36,8 +36,11 @@ class RoundPlan:
         strategy: a name from ``alwork.strategies.STRATEGIES``.
         budget: frames or boxes to label this round.
         label_source: 'oracle' (the data set's labels) or 'people' (export / import).
-        finetune: train from the previous round's checkpoint (else from scratch).
+        init: where training starts: 'round0' (round 0's weights), 'previous' (the
+            previous round's) or 'scratch' (the seeded initialisation).
         strategy_options: e.g. ``{"candidate_factor": 3}`` for ``mi_diverse``.
+        eval_splits: the test splits this call evaluates (None: all of them). Not stored:
+            a split left out has no metrics for the round (the curves skip it there).
         score_chunk: frames per ``backend.score`` call and per committed transaction.
         stale_after_s: heartbeat age after which the experiment lock may be taken over.
     """
@@ -45,8 +48,9 @@ class RoundPlan:
     strategy: str | None = None
     budget: Budget | None = None
     label_source: LabelSource | None = None
-    finetune: bool | None = None
+    init: str | None = None
     strategy_options: Mapping[str, Any] | None = None
+    eval_splits: tuple[str, ...] | None = None
     score_chunk: int = 256
     stale_after_s: float = DEFAULT_STALE_AFTER_S
 
@@ -57,7 +61,7 @@ def with_defaults(plan: RoundPlan, defaults: RoundPlan | None) -> RoundPlan:
         return plan
     filled = {
         f: getattr(defaults, f)
-        for f in ("strategy", "budget", "label_source", "finetune", "strategy_options")
+        for f in ("strategy", "budget", "label_source", "init", "strategy_options")
         if getattr(plan, f) is None
     }
     return replace(plan, **filled)
@@ -112,7 +116,7 @@ def _create_initial_round(session: Session, exp: Experiment, lock: ExperimentLoc
         raise AlworkError(f"experiment {exp.name!r} has no labeled frames to train round 0 on")
     rnd = Round(
         experiment_id=exp.id, round_index=0, strategy=INITIAL_STRATEGY, status="labeled",
-        budget_unit=None, budget=None, label_source="oracle", finetune=False,
+        budget_unit=None, budget=None, label_source="oracle", finetune=False, init="scratch",
         strategy_options={}, pool_size=_pool_stats(session, exp.id)[0], timings={},
         started=utcnow(),
     )
@@ -172,13 +176,14 @@ def open_round(
         label_source = new_plan.label_source or "oracle"
         if label_source not in ("oracle", "people"):
             raise ConfigError(f"label source must be 'oracle' or 'people', got {label_source!r}")
+        init = _check_init(new_plan.init or "round0")
         previous = verify_checkpoint(last)
         stats = _pool_stats(s, exp.id)
         _check_budget(experiment, new_plan.budget, stats)
         rnd = Round(
             experiment_id=exp.id, round_index=last.round_index + 1, strategy=strategy.name,
             status="scoring", budget_unit=new_plan.budget.unit, budget=int(new_plan.budget.amount),
-            label_source=label_source, finetune=True if new_plan.finetune is None else bool(new_plan.finetune),
+            label_source=label_source, finetune=init != "scratch", init=init,
             strategy_options=options, pool_size=stats[0], timings={}, started=utcnow(),
             frames_labeled=last.frames_labeled, boxes_labeled=last.boxes_labeled,
         )
@@ -237,9 +242,16 @@ def _reconcile_plan(s: Session, experiment: str, rnd: Round, plan: RoundPlan) ->
             notes.append(
                 f"round {rnd.round_index} keeps labels from {rnd.label_source} (it is '{rnd.status}')"
             )
-    if plan.finetune is not None and bool(plan.finetune) != rnd.finetune:
+    if plan.init is not None and plan.init != rnd.init:
         if rnd.status in ("scoring", "selected", "awaiting_labels", "labeled"):
-            rnd.finetune = bool(plan.finetune)
+            rnd.init = _check_init(plan.init)
+            rnd.finetune = rnd.init != "scratch"
         else:
-            notes.append(f"round {rnd.round_index} is already trained; the fine-tune setting is kept")
+            notes.append(f"round {rnd.round_index} is already trained; it started from {rnd.init}")
     return notes
+
+
+def _check_init(init: str) -> str:
+    if init not in INIT_POLICIES:
+        raise ConfigError(f"init must be one of {', '.join(INIT_POLICIES)}, got {init!r}")
+    return init

@@ -1,7 +1,7 @@
 """The pool database's tables (SQLAlchemy 2.0 typed ORM).
 
 One experiment owns its frames, rounds and lock; a round owns its scores, features,
-queries, acquisitions and metrics. The tables keep to portable types (no SQLite-only
+queries, acquisitions, metrics and per-frame test results. The tables keep to portable types (no SQLite-only
 SQL), so the same schema runs on SQLite and PostgreSQL.
 
 Invariants the round engine keeps (and the crash tests check with plain SQL):
@@ -37,7 +37,7 @@ from sqlalchemy import (
 )
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 2: rounds.init, rounds.train_steps, frame_results (alwork.pool.migrate)
 
 # Round statuses in the order a round passes through them. A round whose labels come
 # from people stops in 'awaiting_labels' between 'selected' and 'labeled'; round 0 (the
@@ -54,6 +54,10 @@ ROUND_STATUSES = (
 
 # Per-frame uncertainty columns every round stores for every pool frame.
 SCORE_COLUMNS = ("se", "mi", "tv", "aleatoric", "softmax_entropy")
+
+# Where a round's training starts: round 0's (highway) weights, the previous round's, or
+# the seeded initialisation.
+INIT_POLICIES = ("round0", "previous", "scratch")
 
 # Splits a frame can be in; any other split must start with 'test' (a test set).
 TRAIN_SPLITS = ("labeled", "pool")
@@ -156,7 +160,10 @@ class Round(Base):
     budget_unit: Mapped[str | None] = mapped_column(String(16))  # 'frames' | 'boxes'
     budget: Mapped[int | None]
     label_source: Mapped[str] = mapped_column(String(16))  # 'oracle' | 'people'
-    finetune: Mapped[bool]  # train from the previous round's checkpoint
+    finetune: Mapped[bool]  # training starts from a checkpoint (init != 'scratch')
+    # The weights training starts from: 'round0' | 'previous' | 'scratch' (INIT_POLICIES).
+    init: Mapped[str | None] = mapped_column(String(16))
+    train_steps: Mapped[int | None]  # optimiser steps the round's training took
     strategy_options: Mapped[dict[str, Any]]
     pool_size: Mapped[int | None]  # unlabeled frames when the round began
     pool_mi_mean: Mapped[float | None]  # mean MI over the pool as scored this round
@@ -271,6 +278,28 @@ class Metric(Base):
     __table_args__ = (
         UniqueConstraint("round_id", "split", "name", name="uq_metrics_round_split_name"),
     )
+
+
+class FrameResult(Base):
+    """One test frame's detection counts at one 3D IoU threshold, after one round.
+
+    Detections with probability >= the model's score threshold, matched as
+    :mod:`alwork.eval.metrics` does; summing a split's rows gives its stored F1 exactly,
+    and any subset of frames (a bootstrap resample) can be scored without the model.
+    """
+
+    __tablename__ = "frame_results"
+
+    round_id: Mapped[int] = mapped_column(
+        ForeignKey("rounds.id", ondelete="CASCADE"), primary_key=True
+    )
+    frame_id: Mapped[int] = mapped_column(
+        ForeignKey("frames.id", ondelete="CASCADE"), primary_key=True
+    )
+    iou: Mapped[float] = mapped_column(primary_key=True)  # 3D IoU threshold, 0.5 or 0.7
+    tp: Mapped[int]
+    fp: Mapped[int]
+    fn: Mapped[int]
 
 
 class Lock(Base):

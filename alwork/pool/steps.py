@@ -18,12 +18,12 @@ from sqlalchemy.orm import Session
 from alwork.errors import AlworkError
 from alwork.fileio import sha256_file
 from alwork.pool.acquire import pending_queries, record_labeling, update_label_counts
-from alwork.pool.backend import Backend, score_rows
+from alwork.pool.backend import Backend, Evaluation, score_rows
 from alwork.pool.crash import crash_point
 from alwork.pool.db import transaction
 from alwork.pool.lock import ExperimentLock
 from alwork.pool.plan import RoundPlan
-from alwork.pool.schema import Experiment, Feature, Frame, Metric, Query, Round, Score, utcnow
+from alwork.pool.schema import Experiment, Feature, Frame, FrameResult, Metric, Query, Round, Score, utcnow
 from alwork.pool.selection import load_candidates, pool_mi_mean, select_by_column_sql
 from alwork.pool.store import FRAME_REF_COLUMNS, FrameRef, eval_splits, frame_refs, get_round, verify_checkpoint
 from alwork.strategies import Budget, SelectContext, Strategy, get_strategy
@@ -256,10 +256,10 @@ class RoundSteps:
         crash_point("train:before")
         with transaction(self.engine) as s:
             rnd = self._round(s)
-            init = None
-            if rnd.round_index > 0 and rnd.finetune:
-                init = self._checkpoint(self._previous(s, rnd))
+            init = self._init_checkpoint(s, rnd)
             labeled = frame_refs(s, rnd.experiment_id, "labeled")
+        planned = getattr(self.backend, "planned_steps", None)
+        steps = planned(labeled, rnd.round_index, init is not None) if planned else None
         t0 = time.perf_counter()
         path = self.backend.train(labeled, init, rnd.round_index)
         seconds = time.perf_counter() - t0
@@ -272,12 +272,22 @@ class RoundSteps:
             rnd = self._round(s)
             rnd.checkpoint_path = str(path)
             rnd.checkpoint_sha256 = digest
+            rnd.train_steps = steps
             rnd.status = "trained"
             self._verified[rnd.id] = path  # hashed just now
             _merge_timing(rnd, "train", seconds)
             s.flush()
             crash_point("train:inside")
         crash_point("train:after")
+
+    def _init_checkpoint(self, s: Session, rnd: Round) -> Path | None:
+        """The checkpoint round ``rnd`` trains from (None: from scratch), by ``rnd.init``."""
+        init = rnd.init or ("previous" if rnd.finetune else "scratch")  # rows of schema 1
+        if rnd.round_index == 0 or init == "scratch":
+            return None
+        exp = s.get_one(Experiment, rnd.experiment_id)
+        start = get_round(s, exp, 0) if init == "round0" else self._previous(s, rnd)
+        return self._checkpoint(start)
 
     # evaluation ------------------------------------------------------------------------
 
@@ -289,14 +299,17 @@ class RoundSteps:
             done = set(
                 s.execute(select(Metric.split).where(Metric.round_id == rnd.id).distinct()).scalars()
             )
-            todo = [sp for sp in eval_splits(s, rnd.experiment_id) if sp not in done]
+            wanted = self.plan.eval_splits
+            todo = [sp for sp in eval_splits(s, rnd.experiment_id)
+                    if sp not in done and (wanted is None or sp in wanted)]
         first = True
         for split in todo:
             with transaction(self.engine) as s:
                 frames = frame_refs(s, rnd.experiment_id, split)
             t0 = time.perf_counter()
-            metrics = self.backend.evaluate(checkpoint, split, frames)
+            result = self.backend.evaluate(checkpoint, split, frames)
             seconds = time.perf_counter() - t0
+            metrics, per_frame = (result.metrics, result.per_frame) if isinstance(result, Evaluation) else (result, None)
             # An undefined metric (NaN, e.g. AP of a split without vehicles) is left out:
             # status shows it as missing, the same as a metric never computed.
             rows = [
@@ -304,11 +317,17 @@ class RoundSteps:
                 for name, value in dict(metrics).items()
                 if not math.isnan(float(value))
             ]
+            counts = _frame_result_rows(per_frame, rnd.id, frames)
             with transaction(self.engine) as s:
                 self.lock.assert_held(s)
                 s.execute(delete(Metric).where(Metric.round_id == rnd.id, Metric.split == split))
                 if rows:
                     s.execute(insert(Metric.__table__), rows)
+                if counts:
+                    ids = [f.id for f in frames]
+                    s.execute(delete(FrameResult).where(FrameResult.round_id == rnd.id,
+                                                        FrameResult.frame_id.in_(ids)))
+                    s.execute(insert(FrameResult.__table__), counts)
                 _merge_timing(self._round(s), "evaluate", seconds)
                 s.flush()
                 if first:
@@ -333,9 +352,29 @@ class RoundSteps:
         crash_point("done:after")
 
 
-def _finite_or_none(v: float) -> float | None:
-    v = float(v)
-    return v if math.isfinite(v) else None
+def _frame_result_rows(per_frame: object, round_id: int, frames: list[FrameRef]) -> list[dict]:
+    """``frame_results`` rows from a backend's per-frame table (checked: a backend that
+    breaks the protocol is a bug, so ValueError)."""
+    if per_frame is None:
+        return []
+    import pandas as pd
+
+    if not isinstance(per_frame, pd.DataFrame):
+        raise TypeError(f"Evaluation.per_frame must be a DataFrame, got {type(per_frame).__name__}")
+    missing = {"frame_id", "iou", "tp", "fp", "fn"} - set(per_frame.columns)
+    if missing:
+        raise ValueError(f"Evaluation.per_frame lacks columns {sorted(missing)}")
+    known = {f.id for f in frames}
+    rows = []
+    for r in per_frame.itertuples(index=False):
+        if int(r.frame_id) not in known:
+            raise ValueError(f"Evaluation.per_frame names frame {r.frame_id}, not one of the split's")
+        counts = (int(r.tp), int(r.fp), int(r.fn))
+        if min(counts) < 0:
+            raise ValueError(f"Evaluation.per_frame: negative count for frame {r.frame_id}")
+        rows.append({"round_id": round_id, "frame_id": int(r.frame_id), "iou": float(r.iou),
+                     "tp": counts[0], "fp": counts[1], "fn": counts[2]})
+    return rows
 
 
 def _finite_or_none(v: float) -> float | None:

@@ -35,11 +35,14 @@ class FrameRef(NamedTuple):
     split: str
     n_boxes: int | None
     label_path: str | None
+    # The round that labeled it (0: the initial labeled set); None while unlabeled.
+    labeled_round: int | None = None
 
     @classmethod
     def from_row(cls, row: Any) -> FrameRef:
         """From a row of :data:`FRAME_REF_COLUMNS` (or anything with those attributes)."""
-        return cls(row.id, row.key, row.path, row.source, row.domain, row.split, row.n_boxes, row.label_path)
+        return cls(row.id, row.key, row.path, row.source, row.domain, row.split, row.n_boxes,
+                   row.label_path, row.labeled_round)
 
 
 def check_split(split: str) -> str:
@@ -142,7 +145,7 @@ def add_frames(
 # Plain columns, not ORM entities: building a million Frame objects would cost seconds.
 FRAME_REF_COLUMNS = (
     Frame.id, Frame.key, Frame.path, Frame.source, Frame.domain, Frame.split, Frame.n_boxes,
-    Frame.label_path,
+    Frame.label_path, Frame.labeled_round,
 )
 
 

@@ -16,6 +16,7 @@ import numpy as np
 import pandas as pd
 
 from alwork.errors import AlworkError
+from alwork.study.paired import labels_needed
 from alwork.study.run import FULL
 from alwork.study.tables import (
     BASELINE,
@@ -36,7 +37,7 @@ LABELS_SAVED_COLUMNS = [
 ]  # fmt: skip
 
 # Strategies that rank by an uncertainty score: the ones the issue's goal is about.
-NOT_UNCERTAINTY = (BASELINE, "coreset", FULL)
+NOT_UNCERTAINTY = (BASELINE, "random_aa", "coreset", FULL)
 GOAL_FRACTION = 0.95
 MIN_SEEDS = 3  # fewer seeds than this: a goal verdict is flagged as anecdotal
 GOAL_SHARE = 0.5
@@ -59,21 +60,16 @@ def reference_values(table: pd.DataFrame, metric: str = TARGET_METRIC) -> pd.Ser
 
 
 def _crossing(curve: pd.DataFrame, metric: str, threshold: float) -> tuple[float, float] | None:
-    """Acquired ``(frames, boxes)`` where ``curve`` (one run, rounds in order) first reaches
-    ``threshold``, linearly interpolated between the round below it and the round at or
-    above it; None where no round reaches it."""
-    y = curve[metric].to_numpy(dtype=float)
+    """Acquired ``(frames, boxes)`` where ``curve`` (one run) first reaches ``threshold``:
+    frames by :func:`alwork.study.paired.labels_needed` (monotone, interpolated on log
+    frames), boxes read off the run's frames-to-boxes line at those frames; None where no
+    round reaches it."""
+    curve = curve.sort_values("acquired_frames")
     x = curve["acquired_frames"].to_numpy(dtype=float)
-    b = curve["acquired_boxes"].to_numpy(dtype=float)
-    hits = np.flatnonzero(y >= threshold)
-    if not len(hits):
+    frames, censored = labels_needed(x, curve[metric].to_numpy(dtype=float), threshold)
+    if censored:
         return None
-    i = int(hits[0])
-    if i == 0:
-        return float(x[0]), float(b[0])
-    # y[i - 1] < threshold <= y[i], so the step is positive and t lies in (0, 1].
-    t = (threshold - y[i - 1]) / (y[i] - y[i - 1])
-    return float(x[i - 1] + t * (x[i] - x[i - 1])), float(b[i - 1] + t * (b[i] - b[i - 1]))
+    return frames, float(np.interp(frames, x, curve["acquired_boxes"].to_numpy(dtype=float)))
 
 
 def labels_saved(
@@ -87,8 +83,9 @@ def labels_saved(
     For each run (strategy, seed) the threshold is ``fraction`` times the full-pool
     reference of the same seed (seeds simulate different data, so each run is held to its
     own ceiling; a seed without a full run uses the mean of the others). The run's
-    acquired frames and boxes at its first round reaching the threshold are interpolated
-    linearly from the round before it (a run already there at round 0 needs 0). A
+    acquired frames where its curve, made monotone by a running maximum, first reaches
+    the threshold are interpolated on log frames (:func:`_crossing`; a run already there
+    at round 0 needs 0). A
     strategy's ``frames`` / ``boxes`` are the mean over its seeds, and NaN (not reached)
     unless every seed reached the threshold; ``seeds_reached`` says how many did.
 
@@ -164,55 +161,83 @@ def labels_saved(
     return out[LABELS_SAVED_COLUMNS]
 
 
-def goal_verdict(saved: pd.DataFrame, fraction: float = GOAL_FRACTION, share: float = GOAL_SHARE) -> str:
-    """One sentence on the issue's goal: the best uncertainty strategy reaches ``fraction``
-    of the full-pool value with at most ``share`` of the frames random needs.
+def goal_verdict(
+    saved: pd.DataFrame,
+    paired: pd.DataFrame | None = None,
+    fraction: float = GOAL_FRACTION,
+    share: float = GOAL_SHARE,
+) -> str:
+    """One sentence on the goal: the best uncertainty strategy reaches ``fraction`` of the
+    full-pool value with at most ``share`` of the frames random needs.
 
-    Where random never got there, a strategy that did is compared with random's lower
-    bound (its labels at the last round): the share is then an upper bound, enough to
-    call the goal met when it is at most ``share``, and undecided otherwise. A verdict
-    from fewer than :data:`MIN_SEEDS` seeds says that it is not evidence."""
-    verdict = _verdict(saved, fraction, share)
+    "Goal met" needs all of: every seed of that strategy reached the target, at least
+    :data:`MIN_SEEDS` seeds, and its paired AUBC interval (``paired``, rows of
+    :func:`alwork.study.paired.paired_aubc` with a ``metric`` column; the target's
+    metric is used) lying above zero. Where random never got there, a strategy that did
+    is compared with random's lower bound (its labels at the last round): the share is
+    then an upper bound."""
     seeds = int(saved["seeds"].min()) if "seeds" in saved and len(saved) else 0
-    if verdict.startswith(("Goal met", "Goal missed")) and seeds < MIN_SEEDS:
-        verdict += (f" Only {seeds} seed{'s' if seeds != 1 else ''} per strategy: one seed's curve moves by"
-                    f" more than strategies differ, so run {MIN_SEEDS} or more before reading this as evidence.")
-    return verdict
+    if seeds < MIN_SEEDS:
+        return (f"No verdict is possible: {seeds} seed{'s' if seeds != 1 else ''} per strategy, and a "
+                f"verdict needs at least {MIN_SEEDS} (one seed's curve moves by more than "
+                "strategies differ).")
+    verdict, best = _verdict(saved, fraction, share)
+    if not verdict.startswith("Goal met"):
+        return verdict
+    interval = _interval_of(paired, best, saved)
+    if interval is None:
+        return verdict.replace("Goal met", "Goal not settled", 1) + " No paired interval to back it."
+    lo, hi = interval
+    if lo > 0:
+        return verdict + f" Its AUBC difference to random is above zero (95 % CI [{lo:+.3f}, {hi:+.3f}])."
+    return (verdict.replace("Goal met", "Goal not met", 1)
+            + f" But its AUBC difference to random, 95 % CI [{lo:+.3f}, {hi:+.3f}], includes zero:"
+            " the saving is not distinguishable from noise.")
 
 
-def _verdict(saved: pd.DataFrame, fraction: float, share: float) -> str:
+def _interval_of(paired: pd.DataFrame | None, strategy: str | None, saved: pd.DataFrame) -> tuple[float, float] | None:
+    if paired is None or strategy is None or not len(paired):
+        return None
+    metric = str(saved["metric"].iloc[0]).split(" ")[-1]
+    rows = paired[(paired["strategy"] == strategy) & (paired["metric"] == metric)]
+    if not len(rows) or not np.isfinite(rows["ci_low"].iloc[0]):
+        return None
+    return float(rows["ci_low"].iloc[0]), float(rows["ci_high"].iloc[0])
+
+
+def _verdict(saved: pd.DataFrame, fraction: float, share: float) -> tuple[str, str | None]:
     at = saved[np.isclose(saved["fraction"], fraction)]
     if not len(at):
-        return f"The goal ({fraction:.0%} of the full-pool value) was not evaluated."
+        return f"The goal ({fraction:.0%} of the full-pool value) was not evaluated.", None
     target = f"{fraction:.0%} of the full-pool {at['metric'].iloc[0]}"
     if at["reference"].isna().all():
-        return "Goal not measurable: the study has no evaluated full-pool reference run."
+        return "Goal not measurable: the study has no evaluated full-pool reference run.", None
     rnd = at[at["strategy"] == BASELINE]
     if not len(rnd):
-        return f"Goal not measurable: no {BASELINE!r} runs to compare with."
+        return f"Goal not measurable: no {BASELINE!r} runs to compare with.", None
     random_reached = not rnd["frames"].isna().all()
     cands = at[~at["strategy"].isin(NOT_UNCERTAINTY) & at["frames"].notna()]
     if not len(cands):
-        return f"Goal missed: no uncertainty strategy reached {target} within the rounds run."
+        return f"Goal missed: no uncertainty strategy reached {target} within the rounds run.", None
     column = "frames_vs_random" if random_reached else "frames_vs_random_below"
     cands = cands[cands[column].notna()]
     if not len(cands):
-        return f"Goal not measurable: random needed no pool labels to reach {target}."
+        return f"Goal not measurable: random needed no pool labels to reach {target}.", None
     best = cands.loc[cands[column].idxmin()]
     ratio = float(best[column])
     head = f"the best uncertainty strategy, {best['strategy']}, reaches {target} with {best['frames']:.1f} acquired frames"
     if random_reached:
         verdict = "met" if ratio <= share else "missed"
         return (f"Goal {verdict}: {head}, {ratio:.0%} of random's "
-                f"{float(rnd['frames'].iloc[0]):.1f} (goal: at most {share:.0%}).")
+                f"{float(rnd['frames'].iloc[0]):.1f} (goal: at most {share:.0%}).", best["strategy"])
     bound = float(rnd["frames_at_least"].iloc[0])
     if ratio <= share:
         return (f"Goal met: {head}; random did not get there within its rounds (it needs more "
                 f"than {bound:.1f}), so that is under {ratio:.0%} of random's need "
-                f"(goal: at most {share:.0%}).")
+                f"(goal: at most {share:.0%}).", best["strategy"])
     return (f"Goal undecided: {head}; random did not get there within its rounds (it needs "
             f"more than {bound:.1f}), so the share is under {ratio:.0%}, which does not settle "
-            f"the goal of at most {share:.0%} (run more rounds).")
+            f"the goal of at most {share:.0%} (run more rounds).", best["strategy"])
 
 
 def curve_summary(table: pd.DataFrame, metric: str, x: str = "acquired_frames") -> pd.DataFrame:

@@ -51,13 +51,16 @@ from alwork.study.figures import (
     plot_mi_before,
     plot_picks,
 )
+from alwork.study.paired import paired_table, verdict_lines
 from alwork.study.picks import picks_table, sim_objects
 from alwork.study.run import FULL
 from alwork.study.tables import (
     BASE_COLUMNS,
     HIGHWAY_SPLIT,
     TARGET_METRIC,
+    URBAN_SPLIT,
     acquired_frames,
+    frame_counts,
     metric_columns,
     rounds_table,
     stage_seconds,
@@ -94,6 +97,9 @@ __all__ = [
 ]
 
 FIGURE_DPI = 120
+# The metrics of the paired table: name -> 3D IoU of the stored per-frame counts.
+PAIRED_METRICS = {"f1@0.5": 0.5, "f1@0.7": 0.7}
+BOOTSTRAP_REPLICATES = 2000
 
 
 def _save(fig: Figure, path: Path) -> None:
@@ -168,6 +174,44 @@ def _curve_markdown(table: pd.DataFrame, metric: str) -> pd.DataFrame:
     return wide.reset_index()
 
 
+def _paired_section(paired: pd.DataFrame) -> list[str]:
+    shown = paired.copy()
+    shown["aubc"] = shown["aubc"].map(lambda v: f"{v:.4f}")
+    for col in ("aubc_diff", "ci_low", "ci_high"):  # signed: they are differences
+        shown[col] = shown[col].map(lambda v: f"{v:+.4f}" if math.isfinite(v) else "n/a")
+    lines = [
+        "## Which rule saves labels: paired comparison with random", "",
+        "AUBC is the area under a run's urban test F1 curve against acquired frames "
+        "(trapezoid, over the rounds every strategy ran), divided by the budget range: the "
+        "mean F1 over the budget. Each strategy is compared with random seed by seed (a seed "
+        "fixes the data, the round-0 model and the test frames); `aubc_diff` is the mean of "
+        "the per-seed differences, and its 95 % interval a hierarchical bootstrap (seeds "
+        "resampled, then each drawn seed's test frames, the same resample for both strategies "
+        "of a pair). `random_aa` is random run again with another selection seed: its "
+        "interval is the noise floor every other difference is read against.", "",
+        markdown_table(shown), "",
+    ]
+    for metric in dict.fromkeys(paired["metric"]):
+        lines += [f"Verdicts on urban `{metric}`:", ""]
+        lines += [f"- {line}" for line in verdict_lines(paired, metric, min_seeds=MIN_SEEDS)] + [""]
+    return lines
+
+
+def _training_section(table: pd.DataFrame) -> list[str]:
+    """The steps each round trained for (mean over seeds), by strategy and round."""
+    rows = table[table["train_steps"].notna()]
+    if not len(rows):
+        return []
+    steps = rows.pivot_table(index="round", columns="strategy", values="train_steps", aggfunc="mean")
+    steps = steps.reindex(columns=strategies_in(rows)).reset_index()
+    inits = ", ".join(sorted({str(i) for i in rows.loc[rows["round"] > 0, "init"].dropna()})) or "n/a"
+    return ["## Training per round", "",
+            f"Rounds >= 1 start from: {inits}. Optimiser steps each round trained for (mean "
+            "over seeds); the rule is the config's `[al]` (steps = max(min_steps, ceil(epochs x "
+            "acquired frames / acquired frames per batch))).", "",
+            markdown_table(steps, digits=0), ""]
+
+
 def versions() -> dict[str, str]:
     """Versions of alwork, python and the libraries the results depend on. Read from the
     installed package metadata, so torch is not imported just to name its version."""
@@ -231,6 +275,18 @@ def write_report(
         saved = pd.DataFrame(columns=LABELS_SAVED_COLUMNS)
         notes.append(f"no round has {TARGET_METRIC!r} yet: no labels-saved table, no urban curves")
     _write_csv(out / "labels_saved.csv", saved)
+    counts = {}
+    for metric, iou in PAIRED_METRICS.items():
+        c = frame_counts(engine, study, URBAN_SPLIT, iou)
+        counts[metric] = c[c["strategy"] != FULL]
+    try:
+        paired = paired_table(counts, n_boot=BOOTSTRAP_REPLICATES, seed=0)
+    except AlworkError as exc:
+        paired = paired_table({})
+        notes.append(f"no paired comparison: {exc}")
+    if not len(paired) and len(table):
+        notes.append("no per-frame test results stored (rounds from before schema 2?): no paired table")
+    _write_csv(out / "paired.csv", paired)
     if has_target:
         figure("curves_frames.png", "Urban test F1 @ 0.5, F1 @ 0.7 and AP against the pool frames labeled",
                lambda: plot_learning_curves(table, "acquired_frames"))
@@ -272,7 +328,8 @@ def write_report(
     elif len(picked):
         notes.append("the acquired frames have no sim_gt files (not simulated data): no picks figure")
 
-    report = _render(study, exps, table, saved, figures, picks, mi_summary, notes, config_text, engine, times)
+    report = _render(study, exps, table, saved, paired, figures, picks, mi_summary, notes, config_text,
+                     engine, times)
     path = out / "report.md"
     atomic_write(path, report)
     return path
@@ -283,6 +340,7 @@ def _render(
     exps: pd.DataFrame,
     table: pd.DataFrame,
     saved: pd.DataFrame,
+    paired: pd.DataFrame,
     figures: Mapping[str, str],
     picks: pd.DataFrame,
     mi_summary: pd.DataFrame | None,
@@ -310,21 +368,25 @@ def _render(
         "is the full-pool reference (every pool frame labeled), the mean over seeds.",
         "",
     ]
+    if len(paired):
+        lines += _paired_section(paired)
+    lines += _training_section(table)
     if len(saved):
         lines += [
             "## Labels saved",
             "",
             f"Pool labels needed to reach {_fractions(saved)} of the full-pool "
             f"`{saved['metric'].iloc[0]}`. "
-            "Each run is held to its own seed's full-pool value; its frames and boxes at the first "
-            "round reaching the threshold are interpolated linearly from the round before. A "
+            "Each run is held to its own seed's full-pool value; the frames where its curve, made "
+            "monotone by a running maximum, first reaches the threshold are interpolated on log "
+            "frames (boxes read off the run's frames-to-boxes line there). A "
             "strategy's number is the mean over its seeds, and 'not reached' unless every seed got "
             "there within the rounds run; '(> n)' is then the lower bound (a seed short of it "
             "counts its last round's labels), and '< p%' the share of random's need it bounds.",
             "",
             markdown_table(_saved_markdown(saved)),
             "",
-            goal_verdict(saved),
+            goal_verdict(saved, paired),
             "",
         ]
     final = final_table(table)
@@ -368,6 +430,7 @@ def _render(
     lines += [
         "## Files", "",
         "- `rounds.csv`: every round of every experiment (labels, every metric on every test split)",
+        "- `paired.csv`: AUBC per strategy and metric, the paired difference to random and its 95 % interval",
         "- `labels_saved.csv`: the labels-saved table, unrounded",
         "- `timings.csv`: minutes per round stage and strategy",
     ]

@@ -12,6 +12,8 @@ thread each.
 
 from __future__ import annotations
 
+import hashlib
+import json
 import os
 import re
 import shutil
@@ -20,7 +22,7 @@ import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from concurrent.futures.process import BrokenProcessPool
 from multiprocessing import get_context
-from dataclasses import dataclass, field, replace
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -46,6 +48,14 @@ class StudyConfig:
     workers: int = 1
     full_reference: bool = True
     out: str = "reports"  # the report goes to out/<name>/
+    # The A/A control: random a second time with another selection seed ('random_aa').
+    aa_control: bool = False
+    # Rounds random runs, so that its need for labels is measured, not censored (0: twice
+    # ``rounds``). Other strategies are compared with it over their common rounds.
+    random_rounds: int = 0
+    # Test splits evaluated after every round; every other test split (highway
+    # forgetting) only after round 0 and a run's last round.
+    eval_every_round: tuple[str, ...] = ("test_urban",)
 
     def __post_init__(self) -> None:
         # The name becomes experiment names and folder names: keep it to one path part.
@@ -62,6 +72,14 @@ class StudyConfig:
                 raise ConfigError(f"study.{key}: {repeated[0]!r} is listed twice")
         check_range("study", self, "rounds", 1)
         check_range("study", self, "workers", 1)
+        check_range("study", self, "random_rounds", 0)
+        if 0 < self.random_rounds < self.rounds:
+            raise ConfigError(
+                f"study.random_rounds: must be 0 (twice rounds) or >= rounds ({self.rounds}), "
+                f"got {self.random_rounds}"
+            )
+        if "random_aa" in self.strategies and self.aa_control:
+            raise ConfigError("study.strategies: list 'random_aa' or set aa_control = true, not both")
         if not self.out:
             raise ConfigError("study.out: must name a folder, got ''")
 
@@ -75,6 +93,21 @@ class Run:
     seed: int
     rounds: int
     settings: Settings = field(compare=False)
+    eval_every_round: tuple[str, ...] | None = None  # None: every test split, every round
+
+
+def strategies_of(study: StudyConfig) -> tuple[str, ...]:
+    """The study's strategies, the A/A control included when asked for."""
+    return (*study.strategies, *(("random_aa",) if study.aa_control else ()))
+
+
+def rounds_of(study: StudyConfig, strategy: str) -> int:
+    """AL rounds (after round 0) a strategy's runs take."""
+    if strategy == FULL:
+        return 1
+    if strategy == "random":
+        return study.random_rounds or 2 * study.rounds
+    return study.rounds
 
 
 def load_study(path: str | Path) -> tuple[StudyConfig, Settings]:
@@ -87,21 +120,37 @@ def plan_runs(study: StudyConfig, base: Settings) -> list[Run]:
     """The study's experiments; data of one seed shared under ``data.root/<study>-s<seed>``."""
     from alwork.strategies import get_strategy
 
-    for s in study.strategies:
+    for s in strategies_of(study):
         get_strategy(s)  # an unknown strategy fails before anything runs
+    _check_pool_budget(study, base)
     runs = []
     for seed in study.seeds:
         data = replace(base.data, root=str(Path(base.data.root) / f"{study.name}-s{seed}"))
-        for strategy in (*study.strategies, *((FULL,) if study.full_reference else ())):
+        for strategy in (*strategies_of(study), *((FULL,) if study.full_reference else ())):
             al = replace(base.al, strategy=strategy)
-            if strategy == FULL:
-                # The ceiling gets as many fine-tuning steps as a whole strategy run, else
-                # it would be undertrained next to the runs it bounds.
+            if strategy == FULL and al.epochs == 0:
+                # Version 1's fixed steps: the ceiling gets as many as a whole strategy run.
+                # (With epochs > 0 it is trained by the same rule as every round.)
                 al = replace(al, finetune_steps=al.finetune_steps * study.rounds)
             settings = replace(base, seed=seed, data=data, al=al)
-            rounds = 1 if strategy == FULL else study.rounds
-            runs.append(Run(f"{study.name}-{strategy}-s{seed}", strategy, seed, rounds, settings))
+            runs.append(Run(f"{study.name}-{strategy}-s{seed}", strategy, seed,
+                            rounds_of(study, strategy), settings, study.eval_every_round))
     return runs
+
+
+def _check_pool_budget(study: StudyConfig, base: Settings) -> None:
+    """Refuse, before anything runs, a study whose longest run would empty a simulated pool
+    before its last round (a frame budget only; box budgets depend on the frames)."""
+    if base.data.source != "sim" or base.al.batch_boxes > 0:
+        return
+    pool = base.data.pool_urban + base.data.pool_highway
+    longest = max(rounds_of(study, s) for s in strategies_of(study))
+    if longest * base.al.batch_frames > pool:
+        raise ConfigError(
+            f"study: {longest} rounds of {base.al.batch_frames} frames need "
+            f"{longest * base.al.batch_frames} pool frames and data.pool_urban + pool_highway "
+            f"is {pool}; lower study.random_rounds / rounds or al.batch_frames"
+        )
 
 
 def _done_rounds(engine, name: str) -> int | None:
@@ -117,9 +166,18 @@ def _done_rounds(engine, name: str) -> int | None:
 
 
 def _round0_paths(run: Run, runs_dir: Path) -> tuple[Path, Path]:
-    """``(this run's round-0 checkpoint, the copy shared by every run of its seed)``."""
-    study = run.name.rsplit("-", 2)[0]
-    return runs_dir / run.name / "round_000.pt", runs_dir / f"_round0-{study}-s{run.seed}.pt"
+    """``(this run's round-0 checkpoint, the copy shared by every run with the same round 0)``.
+
+    The shared copy is keyed by what decides round 0's weights (the seed, the simulated
+    initial labeled set, and the grid, model, label and training settings), not by the
+    study: a pilot that varies only ``[al]`` trains round 0 once per seed.
+    """
+    s = run.settings
+    key = {"seed": run.seed, "data": {**asdict(s.data), "root": None}, "sim": asdict(s.sim),
+           "grid": asdict(s.grid), "model": asdict(s.model), "train": asdict(s.train),
+           "labels": asdict(s.labels)}
+    digest = hashlib.sha256(json.dumps(key, sort_keys=True, default=str).encode()).hexdigest()[:16]
+    return runs_dir / run.name / "round_000.pt", runs_dir / f"_round0-s{run.seed}-{digest}.pt"
 
 
 def _copy_atomically(src: Path, dst: Path) -> None:
@@ -179,21 +237,30 @@ def _run_one(run: Run, engine, only_round0: bool) -> str:
         if run.strategy == FULL:
             # The whole pool of round 1: after that round the 'pool' split is empty.
             pool = pool_size_at(engine, run.name, 1)
-            plan = RoundPlan(strategy="random", budget=Budget("frames", pool), finetune=al.finetune)
+            plan = RoundPlan(strategy="random", budget=Budget("frames", pool), init=al.round_init())
         else:
-            plan = RoundPlan(strategy=run.strategy, budget=al.budget(), finetune=al.finetune,
+            plan = RoundPlan(strategy=run.strategy, budget=al.budget(), init=al.round_init(),
                              strategy_options=dict(al.strategy_options))
         table = status_table(engine, run.name)
         if table.empty or table["status"].iloc[0] != "done":
-            run_round(engine, run.name, backend, plan, progress=shown)  # round 0, or the rest of it
+            # round 0, or the rest of it
+            run_round(engine, run.name, backend, _eval_plan(plan, run, 0), progress=shown)
         _publish_round0(run, root)
-        while not only_round0 and (_done_rounds(engine, run.name) or 0) < run.rounds:
-            run_round(engine, run.name, backend, plan, progress=shown)
+        while not only_round0 and (done := _done_rounds(engine, run.name) or 0) < run.rounds:
+            run_round(engine, run.name, backend, _eval_plan(plan, run, done + 1), progress=shown)
     table = status_table(engine, run.name, metrics={"f1@0.5": "f1@0.5"})  # the stored name
     last = table.iloc[-1]
     f1 = last.get("test_urban f1@0.5", float("nan"))
     return (f"{run.name}: {int(last['round'])} rounds, {int(last['frames'])} frames labeled, "
             f"urban F1@0.5 {f1:.3f} ({time.perf_counter() - t0:.0f} s)")
+
+
+def _eval_plan(plan, run: Run, round_index: int):
+    """``plan`` with the test splits round ``round_index`` evaluates: all after round 0
+    and the last round, else ``run.eval_every_round``."""
+    if run.eval_every_round is None or round_index in (0, run.rounds):
+        return replace(plan, eval_splits=None)
+    return replace(plan, eval_splits=tuple(run.eval_every_round))
 
 
 def _prefixed(progress, name: str):
@@ -203,6 +270,12 @@ def _prefixed(progress, name: str):
 def run_study(path: str | Path, db: str | None = None, workers: int | None = None) -> tuple[StudyConfig, list[str]]:
     """Run (or resume) every experiment of the study; returns the study config and summaries."""
     study, base = load_study(path)
+    return study, run_study_config(study, base, db, workers)
+
+
+def run_study_config(study: StudyConfig, base: Settings, db: str | None = None,
+                     workers: int | None = None) -> list[str]:
+    """:func:`run_study` for a study already read; returns the runs' summaries."""
     runs = plan_runs(study, base)
     workers = workers or study.workers
     from alwork.pool import open_db
@@ -223,7 +296,7 @@ def run_study(path: str | Path, db: str | None = None, workers: int | None = Non
             lines += results
             for line in results:
                 print(line, file=sys.stderr, flush=True)
-    return study, sorted(lines)
+    return sorted(lines)
 
 
 def _run_batch(batch: list[Run], db: str | None, n: int, threads: int, only_round0: bool) -> list[str]:

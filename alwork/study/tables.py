@@ -45,7 +45,7 @@ METRIC_ORDER = ("f1@0.5", "f1@0.7", "ap", "ap@0.7", "f1_bev@0.5", "ap_bev@0.7")
 BASE_COLUMNS = [
     "study", "experiment", "strategy", "seed", "round", "round_strategy", "status",
     "budget_unit", "budget", "labeled_frames", "labeled_boxes", "acquired_frames",
-    "acquired_boxes", "urban_frames_labeled", "pool_mi_mean",
+    "acquired_boxes", "urban_frames_labeled", "pool_mi_mean", "init", "train_steps",
 ]  # fmt: skip
 
 
@@ -135,7 +135,7 @@ def rounds_table(engine: Engine, study: str) -> pd.DataFrame:
         rounds = s.execute(
             select(
                 Round.id, Round.experiment_id, Round.round_index, Round.strategy, Round.status,
-                Round.budget_unit, Round.budget, Round.pool_mi_mean,
+                Round.budget_unit, Round.budget, Round.pool_mi_mean, Round.init, Round.train_steps,
             ).where(Round.experiment_id.in_(ids))
         ).all()
         boxes = func.coalesce(Frame.n_boxes, Acquisition.n_boxes, 0)
@@ -158,7 +158,7 @@ def rounds_table(engine: Engine, study: str) -> pd.DataFrame:
     table = pd.DataFrame(
         rounds,
         columns=["round_id", "experiment_id", "round", "round_strategy", "status",
-                 "budget_unit", "budget", "pool_mi_mean"],
+                 "budget_unit", "budget", "pool_mi_mean", "init", "train_steps"],
     )
     table = exps.merge(table, on="experiment_id", how="inner")
     table["study"] = study
@@ -193,7 +193,33 @@ def rounds_table(engine: Engine, study: str) -> pd.DataFrame:
     table["_order"] = table["strategy"].map(strategy_key)
     table = table.sort_values(["_order", "seed", "experiment", "round"]).reset_index(drop=True)
     table["budget"] = table["budget"].astype("Int64")
+    table["train_steps"] = table["train_steps"].astype("Int64")
     return table[BASE_COLUMNS + metric_cols]
+
+
+def frame_counts(engine: Engine, study: str, split: str = URBAN_SPLIT, iou: float = 0.5) -> pd.DataFrame:
+    """Per-frame test counts of every evaluated round (``frame_results``): columns
+    ``strategy, seed, round, acquired_frames, frame_key, tp, fp, fn`` at 3D IoU ``iou`` on
+    ``split``, the input of :mod:`alwork.study.paired` (empty where rounds stored none:
+    a database from before schema 2)."""
+    from alwork.pool.schema import FrameResult
+
+    exps = study_experiments(engine, study)
+    ids = [int(i) for i in exps["experiment_id"]]
+    with transaction(engine, read_only=True) as s:
+        rows = s.execute(
+            select(Round.experiment_id, Round.round_index, Frame.key, FrameResult.tp, FrameResult.fp,
+                   FrameResult.fn)
+            .join(Round, Round.id == FrameResult.round_id)
+            .join(Frame, Frame.id == FrameResult.frame_id)
+            .where(Round.experiment_id.in_(ids), Frame.split == split, FrameResult.iou == iou)
+        ).all()
+    counts = pd.DataFrame(rows, columns=["experiment_id", "round", "frame_key", "tp", "fp", "fn"])
+    counts = exps.merge(counts, on="experiment_id", how="inner")
+    acquired = rounds_table(engine, study)[["experiment", "round", "acquired_frames"]]
+    counts = counts.merge(acquired, on=["experiment", "round"], how="left")
+    columns = ["strategy", "seed", "round", "acquired_frames", "frame_key", "tp", "fp", "fn"]
+    return counts[columns].sort_values(columns[:5], key=None).reset_index(drop=True)
 
 
 def acquired_frames(engine: Engine, study: str, include_initial: bool = False) -> pd.DataFrame:
