@@ -13,23 +13,10 @@ app = typer.Typer(help="The pool database's schema: show its version, migrate it
 @app.command("current")
 def current(db: DbOption = None) -> None:
     """Print the database's schema version and the one this alwork writes."""
-    from sqlalchemy import create_engine
-
-    from alwork.pool.db import resolve_url
-    from alwork.pool.migrate import schema_version
+    from alwork.pool.db import stored_schema_version
     from alwork.pool.schema import SCHEMA_VERSION
 
-    # Not open_db: that refuses an old schema, and reading the version is all this does.
-    url = resolve_url(db)
-    engine = create_engine(url)
-    try:
-        version = schema_version(engine)
-    except Exception as exc:  # noqa: BLE001 - any failure to read is one line
-        from alwork.errors import AlworkError
-
-        raise AlworkError(f"cannot read the schema version of {url}: {str(exc).splitlines()[0]}") from None
-    finally:
-        engine.dispose()
+    version = stored_schema_version(db)
     state = "current" if version == SCHEMA_VERSION else (
         "older: run `alwork db upgrade`" if version < SCHEMA_VERSION else "newer than this alwork")
     typer.echo(f"schema {version} ({state}; this alwork writes schema {SCHEMA_VERSION})")

@@ -62,6 +62,8 @@ def _summary(result) -> None:
                    + (f" from a pool of {r.pool_size}" if r.pool_size is not None else "")
                    + (f", pool mean MI {r.pool_mi_mean:.4f}" if r.pool_mi_mean is not None else ""))
     typer.echo(f"  labeled so far: {r.frames_labeled} frames, {r.boxes_labeled} boxes")
+    if r.train_steps is not None:
+        typer.echo(f"  trained {r.train_steps} steps from {'the seeded initialisation' if r.init == 'scratch' else r.init}")
     for split, metrics in sorted(r.metrics.items()):
         shown = ", ".join(f"{k} {v:.3f}" for k, v in sorted(metrics.items()))
         typer.echo(f"  {split}: {shown}")

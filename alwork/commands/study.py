@@ -28,8 +28,24 @@ def study(
     for line in lines:
         typer.echo(line)
     report = write_report(open_db(db), study_cfg.name, out, config_text=Path(config).read_text())
+    _echo_verdicts(out)
     typer.echo(f"report: {report}")
     typer.echo(f"figures and tables: {out}/")
+
+
+def _echo_verdicts(out: Path) -> None:
+    """The report's verdicts on urban F1@0.5, each with its interval and seeds."""
+    import pandas as pd
+
+    from alwork.study.budget import MIN_SEEDS
+    from alwork.study.paired import verdict_lines
+
+    path = out / "paired.csv"
+    paired = pd.read_csv(path) if path.is_file() else pd.DataFrame()
+    if len(paired):
+        typer.echo("AUBC of urban F1@0.5 against random (paired by seed):")
+        for line in verdict_lines(paired, "f1@0.5", min_seeds=MIN_SEEDS):
+            typer.echo(f"  {line}")
 
 
 def report(

@@ -246,6 +246,29 @@ def open_db(url: str | None = None, *, create: bool = False, upgrade: bool = Fal
     return _open(url, create, upgrade)[0]
 
 
+def stored_schema_version(url: str | None = None) -> int:
+    """The schema version the database at ``url`` holds, read without checking or
+    changing anything (``alwork db current``: it must work on an old database too)."""
+    parsed = _parse(resolve_url(url))
+    path = sqlite_file(parsed)
+    if path is not None and not path.is_file():
+        raise AlworkError(f"no alwork database at {path}")
+    engine = make_engine(parsed.render_as_string(hide_password=False))
+    try:
+        with engine.connect() as conn:
+            if SchemaInfo.__tablename__ not in inspect(conn).get_table_names():
+                raise AlworkError(f"{_where(parsed)} is not an alwork database (no {SchemaInfo.__tablename__} table)")
+            version = conn.execute(select(SchemaInfo.version)).scalars().first()
+    except DBAPIError as exc:
+        reason = str(exc.orig).splitlines()[0] if exc.orig else str(exc)
+        raise AlworkError(f"cannot read the schema version of {_where(parsed)}: {reason}") from None
+    finally:
+        engine.dispose()
+    if version is None:
+        raise AlworkError(f"{_where(parsed)} is damaged: its {SchemaInfo.__tablename__} table is empty")
+    return int(version)
+
+
 def upgrade_db(url: str | None = None) -> list[str]:
     """Migrate the database at ``url`` to the current schema; returns the steps taken
     (empty when it was current already)."""

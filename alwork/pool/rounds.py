@@ -63,6 +63,8 @@ class RoundResult:
     timings: dict[str, float]  # stage -> seconds
     waiting_for: int = 0  # queries still without labels (label_source 'people')
     notes: list[str] = field(default_factory=list)
+    init: str | None = None  # where training started: 'round0', 'previous', 'scratch'
+    train_steps: int | None = None  # optimiser steps it trained, when the backend says
 
 
 def round_result(engine: Engine, round_id: int, resumed_from: str | None, notes: list[str]) -> RoundResult:
@@ -95,6 +97,8 @@ def round_result(engine: Engine, round_id: int, resumed_from: str | None, notes:
             timings=dict(rnd.timings or {}),
             waiting_for=waiting,
             notes=notes,
+            init=rnd.init,
+            train_steps=rnd.train_steps,
         )
 
 

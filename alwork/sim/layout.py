@@ -53,24 +53,55 @@ def overlaps_any(box: np.ndarray, placed: np.ndarray, gap: float = 0.0) -> bool:
 class Placer:
     """Accumulates non-overlapping boxes; ``try_add`` is the rejection step of a sampler.
 
-    ``keep_out`` boxes (the ego vehicle) block placement but are not part of the scene.
+    ``keep_out`` boxes (the ego vehicle, a ramp's corridor) block placement but are not
+    part of the scene. ``tags`` holds, per placed box, what the sampler said the object
+    does (``None`` for static structure and parked vehicles; a drive reads the others to
+    know what moves and along which lane).
     """
 
     def __init__(self, gap: float, keep_out: np.ndarray | None = None) -> None:
         self.gap = gap
-        self._blockers: list[np.ndarray] = [] if keep_out is None else list(np.atleast_2d(keep_out))
+        blockers = np.zeros((0, 7)) if keep_out is None else np.atleast_2d(keep_out)
+        # A growing array (doubling) rather than a list converted on every proposal: a
+        # drive's world holds hundreds of boxes and is proposed into thousands of times.
+        self._blockers = np.zeros((max(16, 2 * len(blockers)), 7), dtype=np.float64)
+        self._blockers[: len(blockers)] = blockers
+        self._radius = np.zeros(len(self._blockers), dtype=np.float64)
+        self._radius[: len(blockers)] = _grown_radius(blockers, gap)
+        self._count = len(blockers)
         self.boxes: list[np.ndarray] = []
         self.names: list[str] = []
         self.materials: list[int] = []
+        self.tags: list[object] = []
 
-    def try_add(self, name: str, box: np.ndarray, material: int) -> bool:
+    def blocked(self, box: np.ndarray) -> bool:
+        """Whether ``box`` [7] would overlap something placed (or kept out)."""
+        placed = self._blockers[: self._count]
+        # Boxes farther apart than their grown circumradii cannot overlap: skipping them
+        # changes no answer, only the cost, which grows with the world otherwise.
+        dist = np.hypot(placed[:, 0] - box[0], placed[:, 1] - box[1])
+        near = dist <= self._radius[: self._count] + _grown_radius(box[None], self.gap)[0] + 1e-6
+        return overlaps_any(box, placed[near], self.gap)
+
+    def try_add(self, name: str, box: np.ndarray, material: int, tag: object = None) -> bool:
         """Add ``box`` [7] unless it overlaps something placed; returns whether it was added."""
         box = np.asarray(box, dtype=np.float64)
-        placed = np.array(self._blockers) if self._blockers else np.zeros((0, 7))
-        if overlaps_any(box, placed, self.gap):
+        if self.blocked(box):
             return False
-        self._blockers.append(box)
+        if self._count == len(self._blockers):
+            self._blockers = np.concatenate([self._blockers, np.zeros_like(self._blockers)])
+            self._radius = np.concatenate([self._radius, np.zeros_like(self._radius)])
+        self._blockers[self._count] = box
+        self._radius[self._count] = _grown_radius(box[None], self.gap)[0]
+        self._count += 1
         self.boxes.append(box)
         self.names.append(name)
         self.materials.append(material)
+        self.tags.append(tag)
         return True
+
+
+def _grown_radius(boxes: np.ndarray, gap: float) -> np.ndarray:
+    """[N] half diagonals (m) of boxes [N, 7] grown by ``gap`` in length and width."""
+    boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 7)
+    return np.hypot(boxes[:, 3] + gap, boxes[:, 4] + gap) / 2

@@ -76,14 +76,16 @@ def place_object(
     propose,
     ground_z: float,
     tries: int,
+    tag: object = None,
 ) -> bool:
     """Draw a size and material for class ``name`` and try ``tries`` poses from
-    ``propose(lwh) -> (x, y, yaw)`` until one fits; returns whether one was placed."""
+    ``propose(lwh) -> (x, y, yaw)`` until one fits; returns whether one was placed.
+    ``tag`` goes to :attr:`Placer.tags` with the box (what the object does in a drive)."""
     lwh = sample_size(name, rng)
     material = sample_material(name, rng)
     for _ in range(tries):
         x, y, yaw = propose(lwh)
-        if placer.try_add(name, box_on_ground(x, y, lwh, yaw, ground_z), material):
+        if placer.try_add(name, box_on_ground(x, y, lwh, yaw, ground_z), material, tag):
             return True
     return False
 

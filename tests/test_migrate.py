@@ -1,0 +1,313 @@
+"""Schema upgrades in place: a version-1 database (as alwork 1 left it) is refused until
+``alwork db upgrade`` migrates it, keeps every row, and can run rounds afterwards; a
+database from a newer alwork is refused by everything.
+
+The version-1 database is made the way the engine writes one today, then stripped of what
+schema 2 added, with plain sqlite3 (not through the package).
+"""
+
+from __future__ import annotations
+
+import sqlite3
+from contextlib import closing
+from pathlib import Path
+
+import pytest
+
+from alwork import __version__
+from alwork.cli import main
+from alwork.errors import AlworkError
+from alwork.pool import (
+    Budget,
+    RoundPlan,
+    add_frames,
+    create_experiment,
+    import_labels,
+    open_db,
+    run_round,
+)
+from alwork.pool.db import make_engine, upgrade_db
+from alwork.pool.migrate import upgrade
+
+from pool_driver import DeterministicBackend, frame_rows
+
+NEW_ROUND_COLUMNS = ("init", "train_steps")
+# Round index -> (strategy, init asked for, finetune that today's engine stores for it).
+ROUNDS_OF_E = {
+    0: ("initial", None, 0),  # round 0 always starts from the seeded initialisation
+    1: ("mi", "round0", 1),
+    2: ("random", "scratch", 0),
+    3: ("tv", "previous", 1),
+    4: ("entropy", "scratch", 0),  # left waiting for people's labels
+}
+
+
+def q(db: Path, sql: str, *args) -> list[tuple]:
+    with closing(sqlite3.connect(db)) as con:
+        return con.execute(sql, args).fetchall()
+
+
+def columns(db: Path, table: str) -> list[str]:
+    return [r[1] for r in q(db, f"PRAGMA table_info({table})")]
+
+
+def dump(db: Path, skip_round_columns: tuple[str, ...] = ()) -> dict[str, list[dict]]:
+    """Every row of every table (alwork_schema aside) as column -> value, in rowid order;
+    the rounds table without ``skip_round_columns``."""
+    with closing(sqlite3.connect(db)) as con:
+        con.row_factory = sqlite3.Row
+        tables = [r[0] for r in con.execute(
+            "SELECT name FROM sqlite_master WHERE type = 'table' AND name != 'alwork_schema' ORDER BY name")]
+        out = {}
+        for t in tables:
+            rows = [dict(r) for r in con.execute(f"SELECT * FROM {t} ORDER BY rowid")]
+            if t == "rounds":
+                rows = [{k: v for k, v in r.items() if k not in skip_round_columns} for r in rows]
+            out[t] = rows
+        return out
+
+
+def schema_objects(db: Path) -> set[tuple[str, str, str]]:
+    """(type, name, table) of every table and index: the schema, whatever the column order."""
+    return set(q(db, "SELECT type, name, tbl_name FROM sqlite_master WHERE type IN ('table', 'index')"))
+
+
+def make_v1(db: Path, work: Path) -> None:
+    """Experiment 'e' with rounds 0..3 done and round 4 waiting for labels, experiment 'f'
+    with round 0; then schema 2's additions removed and the version set to 1."""
+    url = f"sqlite:///{db}"
+    engine = open_db(url, create=True)
+    try:
+        create_experiment(engine, "e", 7, {"test": True})
+        add_frames(engine, "e", frame_rows())
+        backend = DeterministicBackend(work / "e")
+        run_round(engine, "e", backend)
+        run_round(engine, "e", backend, RoundPlan("mi", Budget("frames", 3)))
+        run_round(engine, "e", backend, RoundPlan("random", Budget("frames", 2), init="scratch"))
+        run_round(engine, "e", backend, RoundPlan("tv", Budget("boxes", 6), init="previous"))
+        waiting = run_round(engine, "e", backend,
+                            RoundPlan("entropy", Budget("frames", 2), init="scratch", label_source="people"))
+        assert waiting.status == "awaiting_labels"
+        create_experiment(engine, "f", 3, {"test": True})
+        add_frames(engine, "f", frame_rows(n_labeled=2, n_pool=4, n_test=1))
+        run_round(engine, "f", DeterministicBackend(work / "f"))
+    finally:
+        engine.dispose()
+    with closing(sqlite3.connect(db)) as con:
+        con.executescript(
+            "ALTER TABLE rounds DROP COLUMN init;"
+            "ALTER TABLE rounds DROP COLUMN train_steps;"
+            "DROP TABLE frame_results;"
+            "UPDATE alwork_schema SET version = 1;"
+        )
+
+
+@pytest.fixture
+def v1(tmp_path):
+    """(url, db path, workdir) of the version-1 database."""
+    db, work = tmp_path / "old.sqlite", tmp_path / "work"
+    make_v1(db, work)
+    assert q(db, "SELECT version FROM alwork_schema") == [(1,)]
+    assert not set(NEW_ROUND_COLUMNS) & set(columns(db, "rounds"))
+    return f"sqlite:///{db}", db, work
+
+
+@pytest.fixture
+def fresh(tmp_path) -> Path:
+    """A database created by this alwork (the schema an upgrade must arrive at)."""
+    db = tmp_path / "fresh.sqlite"
+    open_db(f"sqlite:///{db}", create=True).dispose()
+    return db
+
+
+def cli(capsys, *argv) -> tuple[int, str, str]:
+    code = main(list(argv))
+    out = capsys.readouterr()
+    return code, out.out, out.err
+
+
+# -- an old database is refused until upgraded ---------------------------------------------
+
+
+def test_open_db_refuses_schema_1_with_one_line_and_changes_nothing(v1, capsys):
+    url, db, _ = v1
+    before, raw = dump(db), db.read_bytes()
+    for create in (False, True):
+        with pytest.raises(AlworkError) as info:
+            open_db(url, create=create)
+        message = str(info.value)
+        assert "\n" not in message
+        assert f"{db} has schema 1, older than this alwork's 2" in message
+        assert "run `alwork db upgrade`" in message
+    # A command that opens the database says the same in one line, exit status 1.
+    code, out, err = cli(capsys, "status", "e", "--db", url)
+    assert (code, out) == (1, "")
+    assert err.count("\n") == 1 and "alwork db upgrade" in err and "Traceback" not in err
+    assert dump(db) == before and db.read_bytes() == raw
+    assert q(db, "SELECT version FROM alwork_schema") == [(1,)]
+
+
+def test_db_current_reports_schema_1_as_older_and_writes_nothing(v1, capsys):
+    url, db, _ = v1
+    raw = db.read_bytes()
+    code, out, err = cli(capsys, "db", "current", "--db", url)
+    assert (code, err) == (0, "")
+    assert out == "schema 1 (older: run `alwork db upgrade`; this alwork writes schema 2)\n"
+    assert db.read_bytes() == raw
+
+
+# -- the upgrade ---------------------------------------------------------------------------
+
+
+def test_db_upgrade_migrates_schema_1_in_place_keeping_every_row(v1, fresh, capsys):
+    url, db, _ = v1
+    before = dump(db)
+    [(created,)] = q(db, "SELECT created FROM alwork_schema")
+    assert len(before["experiments"]) == 2 and len(before["rounds"]) == 6
+    assert before["scores"] and before["acquisitions"] and before["metrics"] and before["queries"]
+
+    code, out, err = cli(capsys, "db", "upgrade", "--db", url)
+    assert (code, out, err) == (0, "upgraded: schema 1 -> 2\n", "")
+
+    # Every table of schema 1 holds the same rows, column for column (new ones aside).
+    after = dump(db, skip_round_columns=NEW_ROUND_COLUMNS)
+    assert after.pop("frame_results") == []
+    assert after == before
+    # The schema is the one a new database gets: same tables, indexes and columns.
+    assert schema_objects(db) == schema_objects(fresh)
+    for table in ("rounds", "frame_results"):
+        assert sorted(columns(db, table)) == sorted(columns(fresh, table))
+    assert q(db, "SELECT id, version, alwork_version, created FROM alwork_schema") == [
+        (1, 2, __version__, created)]
+
+    # init says where version 1 trained from: the previous round when it fine-tuned,
+    # else from scratch; nobody knows the steps old rounds took.
+    rows = q(db, "SELECT r.round_index, r.strategy, r.finetune, r.init, r.train_steps FROM rounds r "
+                 "JOIN experiments e ON e.id = r.experiment_id WHERE e.name = 'e' ORDER BY r.round_index")
+    assert rows == [
+        (0, "initial", 0, "scratch", None),
+        (1, "mi", 1, "previous", None),
+        (2, "random", 0, "scratch", None),
+        (3, "tv", 1, "previous", None),
+        (4, "entropy", 0, "scratch", None),
+    ]
+    assert q(db, "SELECT r.round_index, r.init FROM rounds r JOIN experiments e "
+                 "ON e.id = r.experiment_id WHERE e.name = 'f'") == [(0, "scratch")]
+
+    # Current now: reported so, opened without complaint, and a second upgrade does nothing.
+    assert cli(capsys, "db", "current", "--db", url) == (
+        0, "schema 2 (current; this alwork writes schema 2)\n", "")
+    raw = db.read_bytes()
+    assert cli(capsys, "db", "upgrade", "--db", url) == (0, "already at schema 2; nothing to do\n", "")
+    assert upgrade_db(url) == []
+    assert db.read_bytes() == raw
+    open_db(url).dispose()
+
+
+def test_rounds_continue_on_the_upgraded_database(v1, tmp_path):
+    url, db, work = v1
+    assert upgrade_db(url) == ["schema 1 -> 2"]
+    engine = open_db(url)
+    backend = DeterministicBackend(work / "e")
+    try:
+        # Round 4 was waiting for labels under version 1 (finetune false: from scratch).
+        keys = [k for (k,) in q(db, "SELECT f.key FROM queries x JOIN frames f ON f.id = x.frame_id "
+                                    "JOIN rounds r ON r.id = x.round_id WHERE r.round_index = 4 "
+                                    "ORDER BY x.rank")]
+        assert len(keys) == 2
+        labels = tmp_path / "labels"
+        labels.mkdir()
+        car = "Car 0.00 0 -1.57 100.0 150.0 200.0 250.0 1.50 1.60 3.90 1.00 1.70 20.00 -1.57\n"
+        for k in keys:
+            (labels / f"{k}.txt").write_text(car)
+        assert import_labels(engine, "e", labels).status == "labeled"
+        r4 = run_round(engine, "e", backend)
+        assert (r4.round_index, r4.status, r4.frames_acquired) == (4, "done", 2)
+        assert " from none " in r4.checkpoint.read_text()  # trained from scratch, as stored
+
+        # New rounds start where init says: the previous round's weights, or round 0's.
+        r5 = run_round(engine, "e", backend, RoundPlan("mi", Budget("frames", 2), init="previous"))
+        r6 = run_round(engine, "e", backend, RoundPlan("random", Budget("frames", 3), init="round0"))
+        assert (r5.round_index, r5.status, r6.round_index, r6.status) == (5, "done", 6, "done")
+        assert " from 4 " in r5.checkpoint.read_text()
+        assert " from 0 " in r6.checkpoint.read_text()
+    finally:
+        engine.dispose()
+    assert q(db, "SELECT round_index, finetune, init FROM rounds r JOIN experiments e "
+                 "ON e.id = r.experiment_id WHERE e.name = 'e' AND round_index >= 4 ORDER BY 1") == [
+        (4, 0, "scratch"), (5, 1, "previous"), (6, 1, "round0")]
+    # 8 initial frames + 3 + 2 (round 2) + round 3's box budget + 2 + 2 + 3, each labeled once.
+    (labeled,) = q(db, "SELECT COUNT(*) FROM frames f JOIN experiments e ON e.id = f.experiment_id "
+                       "WHERE e.name = 'e' AND f.split = 'labeled'")[0]
+    (r3,) = q(db, "SELECT frames_acquired FROM rounds r JOIN experiments e ON e.id = r.experiment_id "
+                  "WHERE e.name = 'e' AND round_index = 3")[0]
+    assert labeled == 8 + 3 + 2 + r3 + 2 + 2 + 3
+    assert q(db, "SELECT COUNT(*) FROM acquisitions a JOIN experiments e ON e.id = a.experiment_id "
+                 "WHERE e.name = 'e'") == [(labeled,)]
+
+
+def test_an_upgrade_that_fails_half_way_leaves_schema_1(v1, monkeypatch):
+    url, db, _ = v1
+    before, schema = dump(db), schema_objects(db)
+
+    from alwork.pool import migrate
+
+    real = migrate.STEPS[1]
+
+    def broken(conn):
+        real(conn)  # every change of the step made, then a failure before the commit
+        raise RuntimeError("disk full")
+
+    monkeypatch.setitem(migrate.STEPS, 1, broken)
+    with pytest.raises(RuntimeError, match="disk full"):
+        upgrade_db(url)
+    assert q(db, "SELECT version FROM alwork_schema") == [(1,)]
+    assert not set(NEW_ROUND_COLUMNS) & set(columns(db, "rounds"))
+    assert schema_objects(db) == schema and dump(db) == before
+    monkeypatch.undo()
+    assert upgrade_db(url) == ["schema 1 -> 2"]
+
+
+# -- a database from a newer alwork --------------------------------------------------------
+
+
+def test_a_newer_schema_is_refused_by_open_db_and_by_upgrade(fresh, capsys):
+    url = f"sqlite:///{fresh}"
+    with closing(sqlite3.connect(fresh)) as con:
+        con.executescript("UPDATE alwork_schema SET version = 99;")
+    before, raw = dump(fresh), fresh.read_bytes()
+
+    with pytest.raises(AlworkError, match=r"written by a newer alwork \(schema 99 > 2\); upgrade alwork"):
+        open_db(url)
+    with pytest.raises(AlworkError, match=r"schema 99 > 2"):
+        upgrade_db(url)
+    engine = make_engine(url)  # the migration itself refuses too, whoever calls it
+    try:
+        with pytest.raises(AlworkError, match=r"schema 99, newer than this alwork's 2"):
+            upgrade(engine)
+    finally:
+        engine.dispose()
+
+    code, out, err = cli(capsys, "db", "upgrade", "--db", url)
+    assert (code, out) == (1, "")
+    assert err.count("\n") == 1 and "schema 99 > 2" in err and "Traceback" not in err
+    assert cli(capsys, "db", "current", "--db", url) == (
+        0, "schema 99 (newer than this alwork; this alwork writes schema 2)\n", "")
+    assert dump(fresh) == before and fresh.read_bytes() == raw
+    assert q(fresh, "SELECT version FROM alwork_schema") == [(99,)]
+
+
+# -- `alwork db current` on what is no database --------------------------------------------
+
+
+def test_db_current_on_a_missing_file_creates_nothing(tmp_path, capsys):
+    missing = tmp_path / "nothere.sqlite"
+    code, _, err = cli(capsys, "db", "current", "--db", f"sqlite:///{missing}")
+    assert code == 1 and err.count("\n") == 1
+    assert not missing.exists() and "no alwork database at" in err
+
+
+def test_db_current_on_a_bad_url_gives_one_line(capsys):
+    code, _, err = cli(capsys, "db", "current", "--db", "nonsense")
+    assert code == 1
+    assert err.count("\n") == 1 and "not a database URL" in err
