@@ -61,7 +61,7 @@ def test_every_shipped_config_loads_and_is_complete():
     from pathlib import Path
 
     from alwork.settings import load_settings
-    from alwork.study.run import load_study, plan_runs
+    from alwork.study.run import load_study, plan_runs, strategies_of
 
     configs = sorted((Path(__file__).resolve().parents[1] / "configs").glob("*.toml"))
     assert {p.name for p in configs} >= {"demo.toml", "highway_to_urban.toml", "paper.toml", "table1.toml"}
@@ -71,6 +71,8 @@ def test_every_shipped_config_loads_and_is_complete():
             continue
         study, base = load_study(path)
         runs = plan_runs(study, base)
-        assert len(runs) == len(study.seeds) * (len(study.strategies) + int(study.full_reference))
+        # The A/A control (aa_control) adds random_aa to the listed strategies.
+        assert len(runs) == len(study.seeds) * (len(strategies_of(study)) + int(study.full_reference))
+        assert len(strategies_of(study)) == len(study.strategies) + int(study.aa_control)
     _, paper = load_study(configs[[p.name for p in configs].index("paper.toml")])
     assert paper.grid.shape == (6, 1000, 600) and paper.model.widths == (64, 128, 256, 512)
