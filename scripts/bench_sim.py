@@ -1,11 +1,15 @@
 """Speed and point statistics of the simulator, per domain, at the default sensor.
 
-    python scripts/bench_sim.py [--frames 40]
+    python scripts/bench_sim.py [--frames 40] [--drives 12] [--frames-per-drive 20]
 
 Prints frames per second, rays per second, points per frame, and the mean points per
 car in 10 m bands around 10, 30 and 50 m (all cars, and cars less than 10% occluded);
-then a table of BEV encoding time on the default and the paper grid and of rotated BEV
-IoU pairs per second.
+then drive frames per second beside i.i.d. frames per second and their ratio, measured
+in this run, interleaved drive by drive so that a change in the machine's load hits
+both alike (a drive's time includes laying out its world and its warm-up), and per
+scenario type against one-frame drives of that type (each frame its own world); then a
+table of BEV encoding time on the default and the paper grid and of rotated BEV IoU
+pairs per second. ``scripts/drive_stats.py`` prints the drives' redundancy and long tail.
 """
 
 from __future__ import annotations
@@ -17,7 +21,17 @@ import numpy as np
 
 from alwork.bev import BevGrid, encode_bev
 from alwork.geometry import iou_bev
-from alwork.sim import LidarConfig, domain_config, sample_scene, simulate_frame, trace
+from alwork.sim import (
+    SCENARIOS,
+    DriveConfig,
+    LidarConfig,
+    domain_config,
+    sample_scenario,
+    sample_scene,
+    simulate_drive,
+    simulate_frame,
+    trace,
+)
 from alwork.seeding import numpy_rng
 
 
@@ -25,6 +39,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--frames", type=int, default=40)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--drives", type=int, default=12, help="drives per domain (default mix)")
+    parser.add_argument("--frames-per-drive", type=int, default=20)
     args = parser.parse_args()
     lidar = LidarConfig()
     bands = (10.0, 30.0, 50.0)
@@ -68,7 +84,53 @@ def main() -> None:
                   f" | <10% occluded n={clear.sum():3d} mean pts "
                   f"{npts[clear].mean() if clear.any() else float('nan'):7.1f}")
 
+    print_drive_table(lidar, args.seed, args.drives, args.frames_per_drive)
     print_encoder_and_iou_table(frames[0].points, args.seed)
+
+
+def print_drive_table(lidar: LidarConfig, seed: int, drives: int, per_drive: int) -> None:
+    """Drive frames/s against i.i.d. frames/s, one i.i.d. batch of ``per_drive`` frames
+    timed right before each drive; then, per scenario type, one drive against as many
+    one-frame drives (a fresh world for every frame, nothing reused)."""
+    dcfg = DriveConfig(frames_per_drive=per_drive)
+    single = DriveConfig(frames_per_drive=1)
+    print(f"\ndrives of {per_drive} frames, {dcfg.frame_interval} s apart, default scenario "
+          f"shares; i.i.d. frames timed in between\n")
+    print("| domain | i.i.d. frames/s | drive frames/s | drive / i.i.d. | drives by scenario |")
+    print("| --- | --- | --- | --- | --- |")
+    per_type = []
+    for domain in ("urban", "highway"):
+        cfg = domain_config(domain, {})
+        t_iid = t_drive = 0.0
+        kinds: dict[str, int] = {}
+        for d in range(drives):
+            start = time.perf_counter()
+            for i in range(per_drive):
+                simulate_frame(cfg, lidar, seed, d * per_drive + i)
+            t_iid += time.perf_counter() - start
+            start = time.perf_counter()
+            for _ in simulate_drive(cfg, dcfg, lidar, seed, d):
+                pass
+            t_drive += time.perf_counter() - start
+            kind = sample_scenario(dcfg, domain, seed, d)
+            kinds[kind] = kinds.get(kind, 0) + 1
+        n = drives * per_drive
+        mix = ", ".join(f"{k} {v}" for k, v in sorted(kinds.items()))
+        print(f"| {domain} | {n / t_iid:.1f} | {n / t_drive:.1f} | {t_iid / t_drive:.2f} | {mix} |")
+        for kind in SCENARIOS[domain]:
+            start = time.perf_counter()
+            for i in range(per_drive):
+                list(simulate_drive(cfg, single, lidar, seed, 10_000 + i, kind))
+            t_single = time.perf_counter() - start
+            start = time.perf_counter()
+            objects = [len(f.frame.scene.names) for f in simulate_drive(cfg, dcfg, lidar, seed, 0, kind)]
+            t_kind = time.perf_counter() - start
+            per_type.append((domain, kind, per_drive / t_single, per_drive / t_kind,
+                             t_single / t_kind, np.mean(objects)))
+    print("\n| domain | scenario | one-frame drives frames/s | drive frames/s | ratio "
+          "| boxes traced per frame |\n| --- | --- | --- | --- | --- | --- |")
+    for domain, kind, fps_single, fps, ratio, objects in per_type:
+        print(f"| {domain} | {kind} | {fps_single:.1f} | {fps:.1f} | {ratio:.2f} | {objects:.0f} |")
 
 
 def _best_of(fn, repeats: int = 20) -> float:

@@ -9,14 +9,21 @@ always runs along the x axis.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import ClassVar
+from typing import Callable, ClassVar, Optional
 
 import numpy as np
 
 from alwork.errors import ConfigError
 from alwork.sim.classes import VEHICLE_CLASSES, sample_material
 from alwork.sim.layout import Placer
-from alwork.sim.objects import Scene, check_intervals, draw_class, ego_box, place_object
+from alwork.sim.objects import (
+    Motion,
+    Scene,
+    check_intervals,
+    draw_class,
+    ego_box,
+    place_object,
+)
 
 
 def _default_mix() -> dict[str, float]:
@@ -76,12 +83,18 @@ class HighwayConfig:
 
 
 def _add_rails(placer: Placer, cfg: HighwayConfig, ys: list[float], ground_z: float,
-               rng: np.random.Generator) -> None:
+               rng: np.random.Generator, right_gap: Optional[tuple[float, float]] = None) -> None:
+    """Rails along x at each y; the first (the right edge) is open over ``right_gap``."""
     x0, x1 = cfg.rail_x_range
-    for y in ys:
-        box = np.array([(x0 + x1) / 2, y, ground_z + cfg.rail_height / 2, x1 - x0,
-                        cfg.rail_width, cfg.rail_height, 0.0])
-        placer.try_add("Rail", box, sample_material("Rail", rng))
+    for k, y in enumerate(ys):
+        spans = [(x0, x1)]
+        if k == 0 and right_gap is not None:
+            spans = [(a, b) for a, b in ((x0, right_gap[0]), (right_gap[1], x1)) if b > a]
+        material = sample_material("Rail", rng)  # one draw per rail, open or not
+        for a, b in spans:
+            box = np.array([(a + b) / 2, y, ground_z + cfg.rail_height / 2, b - a,
+                            cfg.rail_width, cfg.rail_height, 0.0])
+            placer.try_add("Rail", box, material)
 
 
 def _add_clutter(placer: Placer, cfg: HighwayConfig, right_rail: float, left_rail: float,
@@ -104,30 +117,78 @@ def _add_clutter(placer: Placer, cfg: HighwayConfig, right_rail: float, left_rai
                        sample_material(name, rng))
 
 
-def sample_highway(cfg: HighwayConfig, rng: np.random.Generator, ground_z: float) -> Scene:
-    """One highway scene; ``ground_z`` is the ground height in the sensor frame (m)."""
+@dataclass(frozen=True)
+class Section:
+    """Cross-section of a highway: lane centres (y, m) and the road edges."""
+
+    forward: list[float]  # lane centres heading +x, from the median outwards (-y)
+    oncoming: list[float]  # lane centres heading -x
+    right_edge: float  # y of the outer edge of the right shoulder
+    left_edge: float
+
+
+@dataclass(frozen=True)
+class Ramp:
+    """An on-ramp joining from the right: boxes kept free of clutter ``corridor`` [K, 7],
+    the x interval ``rail_gap`` where the right rail is open, extra ``rails`` [R, 7] and
+    the lane polyline ``path`` [M, 2] (world x, y in metres) its vehicles follow."""
+
+    corridor: np.ndarray
+    rail_gap: tuple[float, float]
+    rails: np.ndarray
+    path: np.ndarray
+
+
+@dataclass
+class HighwayLayout:
+    """A highway world being built: the placer, its lanes ``(y, heading)`` and the ramp."""
+
+    placer: Placer
+    section: Section
+    lanes: list[tuple[float, float]]
+    ramp: Optional[Ramp] = None
+
+
+def _section(cfg: HighwayConfig, rng: np.random.Generator) -> Section:
     lw = cfg.lane_width
     ego_lane = int(rng.integers(cfg.lanes_forward))
     ego_offset = rng.uniform(-cfg.ego_lateral_jitter, cfg.ego_lateral_jitter)
     # Lane centres (y): forward lanes step right (-y) away from the median.
     forward = [(ego_lane - k) * lw - ego_offset for k in range(cfg.lanes_forward)]
-    median_right = forward[0] + lw / 2
-    median_left = median_right + cfg.median_width
+    median_left = forward[0] + lw / 2 + cfg.median_width
     oncoming = [median_left + (j + 0.5) * lw for j in range(cfg.lanes_oncoming)]
     right_edge = forward[-1] - lw / 2 - cfg.shoulder_width
     left_edge = (oncoming[-1] + lw / 2 if oncoming else median_left) + cfg.shoulder_width
+    return Section(forward, oncoming, right_edge, left_edge)
 
-    placer = Placer(cfg.min_gap, keep_out=ego_box(cfg.ego_length, cfg.ego_width, cfg.ego_x_centre))
-    right_rail = right_edge - cfg.rail_width / 2
-    left_rail = left_edge + cfg.rail_width / 2
+
+def highway_layout(cfg: HighwayConfig, rng: np.random.Generator, ground_z: float,
+                   ramp: Optional[Callable[[Section], Ramp]] = None) -> HighwayLayout:
+    """The highway scene as a layout; ``ramp(section)`` adds an on-ramp. Without one it
+    draws exactly what :func:`sample_highway` draws (same generator calls, same order)."""
+    sec = _section(cfg, rng)
+    lw = cfg.lane_width
+    median_right = sec.forward[0] + lw / 2
+    median_left = median_right + cfg.median_width
+    on_ramp = ramp(sec) if ramp is not None else None
+    keep_out = ego_box(cfg.ego_length, cfg.ego_width, cfg.ego_x_centre)[None]
+    if on_ramp is not None:
+        keep_out = np.concatenate([keep_out, on_ramp.corridor])
+    placer = Placer(cfg.min_gap, keep_out=keep_out)
+    right_rail = sec.right_edge - cfg.rail_width / 2
+    left_rail = sec.left_edge + cfg.rail_width / 2
     rails = [right_rail, left_rail]
-    if cfg.median_width > cfg.rail_width and oncoming:
+    if cfg.median_width > cfg.rail_width and sec.oncoming:
         rails.append((median_right + median_left) / 2)
-    _add_rails(placer, cfg, rails, ground_z, rng)
+    _add_rails(placer, cfg, rails, ground_z, rng,
+               on_ramp.rail_gap if on_ramp is not None else None)
+    if on_ramp is not None:
+        for box in on_ramp.rails:
+            placer.try_add("Rail", box, sample_material("Rail", rng))
 
     jitter = np.deg2rad(cfg.heading_jitter_deg)
-    lanes = [(y, 0.0) for y in forward] + [(y, np.pi) for y in oncoming]
-    for lane_y, heading in lanes:
+    lanes = [(y, 0.0) for y in sec.forward] + [(y, np.pi) for y in sec.oncoming]
+    for lane, (lane_y, heading) in enumerate(lanes):
         count = int(rng.integers(cfg.vehicles_per_lane[0], cfg.vehicles_per_lane[1] + 1))
         for _ in range(count):
             def propose(lwh, lane_y=lane_y, heading=heading):
@@ -136,8 +197,13 @@ def sample_highway(cfg: HighwayConfig, rng: np.random.Generator, ground_z: float
                 return x, y, heading + rng.normal(0.0, jitter)
 
             place_object(placer, draw_class(cfg.class_mix, rng), rng, propose, ground_z,
-                         cfg.max_tries)
+                         cfg.max_tries, Motion("vehicle", lane))
 
     _add_clutter(placer, cfg, right_rail - cfg.rail_width / 2, left_rail + cfg.rail_width / 2,
                  ground_z, rng)
-    return Scene.from_placer(placer, ground_z)
+    return HighwayLayout(placer, sec, lanes, on_ramp)
+
+
+def sample_highway(cfg: HighwayConfig, rng: np.random.Generator, ground_z: float) -> Scene:
+    """One highway scene; ``ground_z`` is the ground height in the sensor frame (m)."""
+    return Scene.from_placer(highway_layout(cfg, rng, ground_z).placer, ground_z)

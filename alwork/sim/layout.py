@@ -7,6 +7,8 @@ rectangles count as separate, so a zero gap allows bumper-to-bumper parking.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 
@@ -48,6 +50,46 @@ def overlaps_any(box: np.ndarray, placed: np.ndarray, gap: float = 0.0) -> bool:
     tol = 1e-9 * (1.0 + np.abs(proj_a).max())
     separated = (proj_a.max(-1) <= proj_b.min(-1) + tol) | (proj_b.max(-1) <= proj_a.min(-1) + tol)
     return bool((~separated.any(axis=1)).any())
+
+
+def overlaps_any_centred(box: np.ndarray, others: np.ndarray) -> bool:
+    """Whether BEV rectangle ``box`` [7] overlaps any of ``others`` [K, 7] (no gap).
+
+    The same test as :func:`overlaps_any` written with centre distances and half sizes
+    (a rectangle's projection on a unit axis is its centre's +- a radius), a handful of
+    operations where a drive asks it thousands of times a frame; for the few boxes a
+    probe usually meets, plain floats are faster than arrays. Touching (up to a relative
+    1e-9) counts as separate.
+    """
+    if len(others) == 0:
+        return False
+    x, y, _, l, w, _, yaw = (float(v) for v in box)
+    ca, sa = math.cos(yaw), math.sin(yaw)
+    hl, hw = l / 2, w / 2
+    if len(others) > 4:
+        o = np.asarray(others, dtype=np.float64)
+        return bool((~_separated(x, y, hl, hw, ca, sa, o[:, 0], o[:, 1], o[:, 3] / 2,
+                                 o[:, 4] / 2, np.cos(o[:, 6]), np.sin(o[:, 6]), np.abs)).any())
+    for ox, oy, _, ol, ow, _, oyaw in np.asarray(others, dtype=np.float64).tolist():
+        if not _separated(x, y, hl, hw, ca, sa, ox, oy, ol / 2, ow / 2, math.cos(oyaw),
+                          math.sin(oyaw), abs):
+            return True
+    return False
+
+
+def _separated(x, y, hl, hw, ca, sa, ox, oy, ol, ow, cb, sb, absf):
+    """Separating-axis test of a rectangle (centre x, y; half sizes hl, hw; heading cos,
+    sin ca, sa) against others (the same with o-names and cb, sb), floats or arrays
+    alike (``absf`` is ``abs`` or ``np.abs``): whether some edge axis separates them."""
+    c = absf(ca * cb + sa * sb)  # |cos| and |sin| of the yaw difference
+    s = absf(sa * cb - ca * sb)
+    dx, dy = ox - x, oy - y
+    tol = 1e-9 * (1.0 + absf(dx) + absf(dy) + hl + hw + ol + ow)
+    separated = (absf(dx * ca + dy * sa) >= hl + ol * c + ow * s - tol) \
+        | (absf(-dx * sa + dy * ca) >= hw + ol * s + ow * c - tol) \
+        | (absf(dx * cb + dy * sb) >= ol + hl * c + hw * s - tol) \
+        | (absf(-dx * sb + dy * cb) >= ow + hl * s + hw * c - tol)
+    return separated
 
 
 class Placer:

@@ -55,6 +55,18 @@ class Scene:
         )
 
 
+@dataclass(frozen=True)
+class Motion:
+    """What a placed object does in a drive (the tag a sampler gives it).
+
+    kind: ``"vehicle"`` (drives along lane ``lane`` of its layout), ``"pedestrian"`` or
+    ``"cyclist"``. Objects without a tag (structure, parked vehicles) never move.
+    """
+
+    kind: str
+    lane: int = -1
+
+
 def box_on_ground(x: float, y: float, lwh: np.ndarray, yaw: float, ground_z: float) -> np.ndarray:
     """A box [7] standing on the ground (its z is the geometric centre, h/2 above ground)."""
     l, w, h = (float(v) for v in lwh)

@@ -82,6 +82,8 @@ class RayGrid:
     azimuth: np.ndarray
     cos_el: np.ndarray
     sin_el: np.ndarray
+    cos_az: np.ndarray
+    sin_az: np.ndarray
 
     def directions(self) -> np.ndarray:
         """Unit directions [E, A, 3]."""
@@ -100,7 +102,7 @@ def ray_grid(cfg: LidarConfig) -> RayGrid:
     el = np.deg2rad(np.linspace(cfg.elevation_bottom_deg, cfg.elevation_top_deg, cfg.beams))
     fov = np.deg2rad(cfg.horizontal_fov_deg)
     az = -fov / 2 + (np.arange(cfg.columns) + 0.5) * (fov / cfg.columns)
-    arrays = [el, az, np.cos(el), np.sin(el)]
+    arrays = [el, az, np.cos(el), np.sin(el), np.cos(az), np.sin(az)]
     for a in arrays:
         a.setflags(write=False)
     return RayGrid(*arrays)
@@ -155,12 +157,6 @@ def ray_box_hits(box: np.ndarray, cos_el: np.ndarray, sin_el: np.ndarray,
     return t_near, cos_inc, hit
 
 
-def _slices(lo: float, hi: float, axis: np.ndarray) -> slice | None:
-    start = int(np.searchsorted(axis, lo - _EPS, side="left"))
-    stop = int(np.searchsorted(axis, hi + _EPS, side="right"))
-    return slice(start, stop) if stop > start else None
-
-
 def ray_blocks(box: np.ndarray, grid: RayGrid, max_range: float) -> list[tuple[slice, slice]]:
     """The (rows, columns) blocks of the ray grid that can hit ``box`` [7].
 
@@ -168,32 +164,45 @@ def ray_blocks(box: np.ndarray, grid: RayGrid, max_range: float) -> list[tuple[s
     its corners; the elevation extremes lie at the nearest or farthest footprint point at
     the top or bottom height. An interval crossing +-pi yields two column blocks.
     """
-    x, y, z, l, w, h, yaw = (float(v) for v in box)
+    return ray_blocks_all(np.asarray(box, dtype=np.float64)[None], grid, max_range)[0]
+
+
+def ray_blocks_all(boxes: np.ndarray, grid: RayGrid,
+                   max_range: float) -> list[list[tuple[slice, slice]]]:
+    """:func:`ray_blocks` of every box [N, 7] at once (the bounds as arrays: a scene's
+    boxes cost a few vector operations instead of a few dozen each)."""
+    b = np.asarray(boxes, dtype=np.float64).reshape(-1, 7)
+    x, y, z, l, w, h, yaw = b.T
     c, s = np.cos(yaw), np.sin(yaw)
-    u, v = c * x + s * y, -s * x + c * y  # box centre seen from the sensor, box frame
-    rho_min = float(np.hypot(max(abs(u) - l / 2, 0.0), max(abs(v) - w / 2, 0.0)))
-    if rho_min > max_range:
-        return []
-    corners = bev_corners(np.asarray(box, dtype=np.float64))
-    rho_max = float(np.hypot(corners[:, 0], corners[:, 1]).max())
+    u, v = c * x + s * y, -s * x + c * y  # box centres seen from the sensor, box frames
+    rho_min = np.hypot(np.maximum(np.abs(u) - l / 2, 0.0), np.maximum(np.abs(v) - w / 2, 0.0))
+    corners = bev_corners(b)  # [N, 4, 2]
+    rho_max = np.hypot(corners[..., 0], corners[..., 1]).max(axis=-1)
     top, bottom = z + h / 2, z - h / 2
-    el_hi = np.arctan2(top, rho_min if top >= 0 else rho_max)
-    el_lo = np.arctan2(bottom, rho_min if bottom < 0 else rho_max)
-    rows = _slices(el_lo, el_hi, grid.elevation)
-    if rows is None:
-        return []
-    if rho_min == 0.0:  # sensor above or inside the footprint: every azimuth
-        return [(rows, slice(0, len(grid.azimuth)))]
+    el_hi = np.arctan2(top, np.where(top >= 0, rho_min, rho_max))
+    el_lo = np.arctan2(bottom, np.where(bottom < 0, rho_min, rho_max))
+    row0 = np.searchsorted(grid.elevation, el_lo - _EPS, side="left")
+    row1 = np.searchsorted(grid.elevation, el_hi + _EPS, side="right")
     centre = np.arctan2(y, x)
-    rel = np.arctan2(corners[:, 1], corners[:, 0]) - centre
+    rel = np.arctan2(corners[..., 1], corners[..., 0]) - centre[:, None]
     rel = (rel + np.pi) % (2 * np.pi) - np.pi
-    lo, hi = centre + rel.min(), centre + rel.max()
-    blocks = []
-    for shift in (-2 * np.pi, 0.0, 2 * np.pi):
-        cols = _slices(lo + shift, hi + shift, grid.azimuth)
-        if cols is not None:
-            blocks.append((rows, cols))
-    return blocks
+    lo, hi = centre + rel.min(axis=-1), centre + rel.max(axis=-1)
+    shifts = (-2 * np.pi, 0.0, 2 * np.pi)
+    col0 = [np.searchsorted(grid.azimuth, lo + d - _EPS, side="left") for d in shifts]
+    col1 = [np.searchsorted(grid.azimuth, hi + d + _EPS, side="right") for d in shifts]
+    n_az = len(grid.azimuth)
+    out: list[list[tuple[slice, slice]]] = []
+    for k in range(len(b)):
+        if rho_min[k] > max_range or row1[k] <= row0[k]:
+            out.append([])
+            continue
+        rows = slice(int(row0[k]), int(row1[k]))
+        if rho_min[k] == 0.0:  # sensor above or inside the footprint: every azimuth
+            out.append([(rows, slice(0, n_az))])
+            continue
+        out.append([(rows, slice(int(a[k]), int(e[k]))) for a, e in zip(col0, col1)
+                    if e[k] > a[k]])
+    return out
 
 
 def trace(scene: Scene, cfg: LidarConfig, wedges: bool = True) -> Trace:
@@ -212,8 +221,9 @@ def trace(scene: Scene, cfg: LidarConfig, wedges: bool = True) -> Trace:
     cos_buf = np.repeat(-grid.sin_el[:, None], n_az, axis=1)
     unobstructed = np.zeros(len(scene.names), dtype=np.int64)
     everything = [(slice(0, n_el), slice(0, n_az))]
+    all_blocks = ray_blocks_all(scene.boxes, grid, cfg.max_range) if wedges else None
     for i, box in enumerate(scene.boxes):
-        blocks = ray_blocks(box, grid, cfg.max_range) if wedges else everything
+        blocks = all_blocks[i] if all_blocks is not None else everything
         for rows, cols in blocks:
             t, cos_inc, hit = ray_box_hits(box, grid.cos_el[rows], grid.sin_el[rows],
                                            grid.azimuth[cols])
@@ -247,7 +257,9 @@ def sample_returns(tr: Trace, scene: Scene, cfg: LidarConfig,
     rows, cols = np.nonzero(keep)
     r = tr.range[keep] + cfg.range_noise * range_noise[keep]
     ce = grid.cos_el[rows]
-    xyz = np.stack([r * ce * np.cos(grid.azimuth[cols]), r * ce * np.sin(grid.azimuth[cols]),
+    # The columns' trig from the grid's table: the same values as computing them per
+    # return, at a thirtieth of the cost.
+    xyz = np.stack([r * ce * grid.cos_az[cols], r * ce * grid.sin_az[cols],
                     r * grid.sin_el[rows]], axis=1)
     index = tr.index[keep]
     # Appending the ground material lets index -1 pick it.

@@ -11,7 +11,7 @@ lanes at x below the street centre.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import ClassVar
+from typing import ClassVar, Optional
 
 import numpy as np
 
@@ -19,6 +19,7 @@ from alwork.errors import ConfigError
 from alwork.sim.classes import VEHICLE_CLASSES, sample_material, sample_size
 from alwork.sim.layout import Placer
 from alwork.sim.objects import (
+    Motion,
     Scene,
     box_on_ground,
     check_intervals,
@@ -117,7 +118,7 @@ class UrbanConfig:
 
 
 @dataclass(frozen=True)
-class _Street:
+class Street:
     """Cross-section of the main street (y of each boundary) and the cross street."""
 
     forward: list[float]  # lane centres heading +x
@@ -128,7 +129,7 @@ class _Street:
     cross_half: float  # half width of the cross street's driving lanes
 
 
-def _street(cfg: UrbanConfig, rng: np.random.Generator) -> _Street:
+def _street(cfg: UrbanConfig, rng: np.random.Generator) -> Street:
     lw, n = cfg.lane_width, cfg.lanes_per_direction
     ego_lane = int(rng.integers(n))
     offset = rng.uniform(-cfg.ego_lateral_jitter, cfg.ego_lateral_jitter)
@@ -137,7 +138,7 @@ def _street(cfg: UrbanConfig, rng: np.random.Generator) -> _Street:
     oncoming = [centre + (j + 0.5) * lw for j in range(n)]
     right_curb = centre - n * lw - cfg.parking_width
     left_curb = centre + n * lw + cfg.parking_width
-    return _Street(
+    return Street(
         forward=forward,
         oncoming=oncoming,
         curb=(right_curb, left_curb),
@@ -154,7 +155,7 @@ def _wall(placer: Placer, x0: float, x1: float, y0: float, y1: float, height: fl
     placer.try_add("Wall", box, sample_material("Wall", rng))
 
 
-def _add_buildings(placer: Placer, cfg: UrbanConfig, st: _Street, ground_z: float,
+def _add_buildings(placer: Placer, cfg: UrbanConfig, st: Street, ground_z: float,
                    rng: np.random.Generator) -> None:
     # Along the main street, leaving the cross street (with its sidewalks) open.
     corridor = st.cross_half + cfg.parking_width + cfg.sidewalk_width
@@ -190,7 +191,7 @@ def _add_buildings(placer: Placer, cfg: UrbanConfig, st: _Street, ground_z: floa
                 y = y_end + rng.uniform(*cfg.building_gap)
 
 
-def _add_poles(placer: Placer, cfg: UrbanConfig, st: _Street, ground_z: float,
+def _add_poles(placer: Placer, cfg: UrbanConfig, st: Street, ground_z: float,
                rng: np.random.Generator) -> None:
     for side, curb in ((-1.0, st.curb[0]), (1.0, st.curb[1])):
         x = cfg.parked_x_range[0] + rng.uniform(0.0, cfg.pole_spacing[1])
@@ -221,7 +222,7 @@ def _parked_pose(cfg: UrbanConfig, style: str, side: float, rng: np.random.Gener
     return yaw + jitter, l * np.cos(a) + w * np.sin(a), l * np.sin(a) + w * np.cos(a)
 
 
-def _add_parked(placer: Placer, cfg: UrbanConfig, st: _Street, ground_z: float,
+def _add_parked(placer: Placer, cfg: UrbanConfig, st: Street, ground_z: float,
                 rng: np.random.Generator) -> None:
     styles = sorted(cfg.parking_styles)
     weights = np.array([cfg.parking_styles[s] for s in styles])
@@ -246,16 +247,29 @@ def _add_parked(placer: Placer, cfg: UrbanConfig, st: _Street, ground_z: float,
             x += along + rng.uniform(*cfg.parked_gap)
 
 
-def _add_moving(placer: Placer, cfg: UrbanConfig, st: _Street, ground_z: float,
-                rng: np.random.Generator) -> None:
-    jitter = np.deg2rad(cfg.heading_jitter_deg)
+Lane = tuple[float, float, str]
+"""A straight lane of an urban layout: (centre across its axis (m), heading (rad), axis
+``"x"`` for the main street or ``"y"`` for the cross street)."""
+
+
+def street_lanes(cfg: UrbanConfig, st: Street) -> list[Lane]:
+    """The lanes of both streets: main forward, main oncoming, cross +y, cross -y."""
     lw = cfg.lane_width
     lanes = [(y, 0.0, "x") for y in st.forward] + [(y, np.pi, "x") for y in st.oncoming]
     n = cfg.lanes_per_direction
     lanes += [(st.cross_x - (k + 0.5) * lw, np.pi / 2, "y") for k in range(n)]
     lanes += [(st.cross_x + (k + 0.5) * lw, -np.pi / 2, "y") for k in range(n)]
-    for centre, heading, axis in lanes:
-        for _ in range(int(rng.integers(cfg.moving_per_lane[0], cfg.moving_per_lane[1] + 1))):
+    return lanes
+
+
+def _add_moving(placer: Placer, cfg: UrbanConfig, st: Street, ground_z: float,
+                rng: np.random.Generator,
+                cross_per_lane: Optional[tuple[int, int]] = None) -> None:
+    """Vehicles in every lane; ``cross_per_lane`` overrides the count on the cross street."""
+    jitter = np.deg2rad(cfg.heading_jitter_deg)
+    for lane, (centre, heading, axis) in enumerate(street_lanes(cfg, st)):
+        counts = cfg.moving_per_lane if axis == "x" or cross_per_lane is None else cross_per_lane
+        for _ in range(int(rng.integers(counts[0], counts[1] + 1))):
             def propose(lwh, centre=centre, heading=heading, axis=axis):
                 along = rng.uniform(*(cfg.moving_x_range if axis == "x" else cfg.cross_y_range))
                 across = centre + rng.normal(0.0, cfg.lane_offset_sigma)
@@ -263,10 +277,10 @@ def _add_moving(placer: Placer, cfg: UrbanConfig, st: _Street, ground_z: float,
                 return (along, across, yaw) if axis == "x" else (across, along, yaw)
 
             place_object(placer, draw_class(cfg.class_mix, rng), rng, propose, ground_z,
-                         cfg.max_tries)
+                         cfg.max_tries, Motion("vehicle", lane))
 
 
-def _add_vrus(placer: Placer, cfg: UrbanConfig, st: _Street, ground_z: float,
+def _add_vrus(placer: Placer, cfg: UrbanConfig, st: Street, ground_z: float,
               rng: np.random.Generator) -> None:
     """Pedestrians (any heading, some crossing) and cyclists (along the sidewalk)."""
     def on_sidewalk(lwh):
@@ -292,16 +306,37 @@ def _add_vrus(placer: Placer, cfg: UrbanConfig, st: _Street, ground_z: float,
     for name, count, propose in (("Pedestrian", cfg.pedestrians, pedestrian),
                                  ("Cyclist", cfg.cyclists, cyclist)):
         for _ in range(int(rng.integers(count[0], count[1] + 1))):
-            place_object(placer, name, rng, propose, ground_z, cfg.max_tries)
+            place_object(placer, name, rng, propose, ground_z, cfg.max_tries,
+                         Motion(name.lower()))
 
 
-def sample_urban(cfg: UrbanConfig, rng: np.random.Generator, ground_z: float) -> Scene:
-    """One urban scene; ``ground_z`` is the ground height in the sensor frame (m)."""
+@dataclass
+class UrbanLayout:
+    """An urban world being built: the placer (boxes, their tags), the street and its lanes.
+
+    A drive keeps placing into ``placer`` (a scenario's extra objects) before it takes
+    the scene with :meth:`Scene.from_placer`.
+    """
+
+    placer: Placer
+    street: Street
+    lanes: list[Lane]
+
+
+def urban_layout(cfg: UrbanConfig, rng: np.random.Generator, ground_z: float,
+                 cross_per_lane: Optional[tuple[int, int]] = None) -> UrbanLayout:
+    """The urban scene as a layout; with the defaults it draws exactly what
+    :func:`sample_urban` draws (same generator calls in the same order)."""
     st = _street(cfg, rng)
     placer = Placer(cfg.min_gap, keep_out=ego_box(cfg.ego_length, cfg.ego_width, cfg.ego_x_centre))
     _add_buildings(placer, cfg, st, ground_z, rng)
     _add_poles(placer, cfg, st, ground_z, rng)
     _add_parked(placer, cfg, st, ground_z, rng)
-    _add_moving(placer, cfg, st, ground_z, rng)
+    _add_moving(placer, cfg, st, ground_z, rng, cross_per_lane)
     _add_vrus(placer, cfg, st, ground_z, rng)
-    return Scene.from_placer(placer, ground_z)
+    return UrbanLayout(placer, st, street_lanes(cfg, st))
+
+
+def sample_urban(cfg: UrbanConfig, rng: np.random.Generator, ground_z: float) -> Scene:
+    """One urban scene; ``ground_z`` is the ground height in the sensor frame (m)."""
+    return Scene.from_placer(urban_layout(cfg, rng, ground_z).placer, ground_z)

@@ -13,6 +13,9 @@ Ground truth per labeled object (Car, Van, Truck, Pedestrian, Cyclist):
   no ray reaches even unobstructed (out of the field of view, or slipping between beams
   far away) has occlusion 0 and, necessarily, 0 points.
 - ``in_fov``: the centre projects into the front camera image (KITTI default calib).
+- ``track_id``: the object's identity within its drive (``alwork.sim.drive``): the same
+  object has the same id in every frame of a drive. An i.i.d. frame is a drive of one
+  frame, so its ids are simply ``0 .. K-1``.
 
 Objects with 0 points stay labeled, as KITTI labels occluded objects; consumers (the
 detector's target builder) filter on ``num_points``.
@@ -40,7 +43,8 @@ class SimFrame:
     ``scene`` objects (-1 ground). Per labeled object K: names, boxes [K, 7],
     scene_index [K] (position in ``scene``), num_points [K], distance [K] (m),
     occlusion [K] in [0, 1], in_fov [K] bool, unobstructed_rays [K] (rays that would hit
-    the object were it alone; 0 means the sensor cannot see it at all).
+    the object were it alone; 0 means the sensor cannot see it at all), track_ids [K] int
+    (None: ``0 .. K-1``, the ids of a frame that is its own drive).
     """
 
     scene: Scene
@@ -54,10 +58,12 @@ class SimFrame:
     occlusion: np.ndarray
     in_fov: np.ndarray
     unobstructed_rays: np.ndarray
+    track_ids: np.ndarray | None = None
 
     def ground_truth(self) -> list[dict[str, Any]]:
-        """Per labeled object ``{name, box, num_points, distance, occlusion, in_fov}`` as
-        plain JSON types (the ``sim_gt`` file of a frame)."""
+        """Per labeled object ``{name, box, num_points, distance, occlusion, in_fov,
+        track_id}`` as plain JSON types (the ``sim_gt`` file of a frame)."""
+        ids = np.arange(len(self.names)) if self.track_ids is None else self.track_ids
         return [
             {
                 "name": name,
@@ -66,13 +72,16 @@ class SimFrame:
                 "distance": float(self.distance[k]),
                 "occlusion": float(self.occlusion[k]),
                 "in_fov": bool(self.in_fov[k]),
+                "track_id": int(ids[k]),
             }
             for k, name in enumerate(self.names)
         ]
 
 
-def render(scene: Scene, lidar_cfg: LidarConfig, rng: np.random.Generator) -> SimFrame:
-    """Scan ``scene`` with the sensor and derive the ground truth of its labeled objects."""
+def render(scene: Scene, lidar_cfg: LidarConfig, rng: np.random.Generator,
+           track_ids: np.ndarray | None = None) -> SimFrame:
+    """Scan ``scene`` with the sensor and derive the ground truth of its labeled objects;
+    ``track_ids`` [N] gives every scene object's id (only the labeled ones are kept)."""
     tr = trace(scene, lidar_cfg)
     points, point_object = sample_returns(tr, scene, lidar_cfg, rng)
     labeled = np.flatnonzero(scene.labeled)
@@ -93,6 +102,7 @@ def render(scene: Scene, lidar_cfg: LidarConfig, rng: np.random.Generator) -> Si
         occlusion=np.clip(occlusion, 0.0, 1.0),
         in_fov=kitti.in_camera_fov(boxes, kitti.default_calib()),
         unobstructed_rays=seen,
+        track_ids=None if track_ids is None else np.asarray(track_ids, dtype=np.int64)[labeled],
     )
 
 
