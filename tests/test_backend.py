@@ -388,3 +388,6 @@ def test_a_round_trains_by_the_epochs_rule_with_acquired_frames_in_every_batch(w
     # Each epoch over the acquired frames sees every one of them once.
     seen = [b[0] for b in batches]
     assert all(sorted(seen[i:i + 2]) == sorted(acquired_ids) for i in (0, 2, 4))
+    # The same round trained again (a crashed round is) gives the same weights, bit for bit.
+    again = DetectorBackend(s, tmp_path / "rerun").train(labeled, c0, 1)
+    assert load_checkpoint(again)["weights_hash"] == payload["weights_hash"]
