@@ -51,7 +51,7 @@ from alwork.study.figures import (
     plot_mi_before,
     plot_picks,
 )
-from alwork.study.paired import paired_table, verdict_lines
+from alwork.study.paired import common_rounds, paired_table, verdict_lines
 from alwork.study.picks import picks_table, sim_objects
 from alwork.study.run import FULL
 from alwork.study.tables import (
@@ -174,7 +174,19 @@ def _curve_markdown(table: pd.DataFrame, metric: str) -> pd.DataFrame:
     return wide.reset_index()
 
 
-def _paired_section(paired: pd.DataFrame) -> list[str]:
+def _aubc_span(counts: pd.DataFrame) -> str:
+    """Which rounds (and acquired frames) the AUBC spans, in words."""
+    if not len(counts):
+        return ""
+    rounds = common_rounds(counts)
+    frames = counts[counts["round"].isin(rounds)].groupby("round")["acquired_frames"].mean()
+    if not rounds:
+        return ""
+    return (f"rounds {rounds[0]} to {rounds[-1]} ({frames.iloc[0]:.0f} to {frames.iloc[-1]:.0f} "
+            "acquired frames), the rounds every run has finished")
+
+
+def _paired_section(paired: pd.DataFrame, span: str) -> list[str]:
     shown = paired.copy()
     shown["aubc"] = shown["aubc"].map(lambda v: f"{v:.4f}")
     for col in ("aubc_diff", "ci_low", "ci_high"):  # signed: they are differences
@@ -182,7 +194,7 @@ def _paired_section(paired: pd.DataFrame) -> list[str]:
     lines = [
         "## Which rule saves labels: paired comparison with random", "",
         "AUBC is the area under a run's urban test F1 curve against acquired frames "
-        "(trapezoid, over the rounds every strategy ran), divided by the budget range: the "
+        f"(trapezoid, over {span or 'the rounds every run has finished'}), divided by the budget range: the "
         "mean F1 over the budget. Each strategy is compared with random seed by seed (a seed "
         "fixes the data, the round-0 model and the test frames); `aubc_diff` is the mean of "
         "the per-seed differences, and its 95 % interval a hierarchical bootstrap (seeds "
@@ -281,8 +293,9 @@ def write_report(
         counts[metric] = c[c["strategy"] != FULL]
     try:
         paired = paired_table(counts, n_boot=BOOTSTRAP_REPLICATES, seed=0)
+        span = _aubc_span(counts["f1@0.5"])
     except AlworkError as exc:
-        paired = paired_table({})
+        paired, span = paired_table({}), ""
         notes.append(f"no paired comparison: {exc}")
     if not len(paired) and len(table):
         notes.append("no per-frame test results stored (rounds from before schema 2?): no paired table")
@@ -328,8 +341,8 @@ def write_report(
     elif len(picked):
         notes.append("the acquired frames have no sim_gt files (not simulated data): no picks figure")
 
-    report = _render(study, exps, table, saved, paired, figures, picks, mi_summary, notes, config_text,
-                     engine, times)
+    report = _render(study, exps, table, saved, paired, span, figures, picks, mi_summary, notes,
+                     config_text, engine, times)
     path = out / "report.md"
     atomic_write(path, report)
     return path
@@ -341,6 +354,7 @@ def _render(
     table: pd.DataFrame,
     saved: pd.DataFrame,
     paired: pd.DataFrame,
+    span: str,
     figures: Mapping[str, str],
     picks: pd.DataFrame,
     mi_summary: pd.DataFrame | None,
@@ -369,7 +383,7 @@ def _render(
         "",
     ]
     if len(paired):
-        lines += _paired_section(paired)
+        lines += _paired_section(paired, span)
     lines += _training_section(table)
     if len(saved):
         lines += [
