@@ -3,10 +3,18 @@
 Simulated experiments write their splits under ``data.root/<name>/<split>`` (KITTI
 layout), each split seeded from ``(seed, "data", split)``, so the same config and seed
 give the same frames; a split already on disk with a matching manifest is reused.
+
+With ``data.pool_drives`` > 0 the urban pool and the urban test set are drives
+(``alwork.sim.write_drives``), both from one seed ``(seed, "data", "urban_drives")``:
+the pool is drives ``0 .. pool_drives - 1`` and the test set the drives after them, so no
+test frame comes from a pool drive. Each frame's ``drive_id`` (the drive number, as text)
+and ``scenario`` go into the database from the manifest's ``frame_info``; an i.i.d. frame
+gets ``drive_id`` NULL (it is its own drive) and its domain's base scenario.
 """
 
 from __future__ import annotations
 
+import csv
 import json
 import os
 from dataclasses import dataclass
@@ -17,7 +25,7 @@ from sqlalchemy import Engine
 
 from alwork.config import to_dict
 from alwork.dataset import KittiDataset
-from alwork.errors import AlworkError
+from alwork.errors import AlworkError, ConfigError
 from alwork.pool import (
     add_frames,
     count_kitti_boxes,
@@ -33,12 +41,18 @@ from alwork.settings import Settings, stored_settings
 
 @dataclass(frozen=True)
 class SplitSpec:
-    """One simulated split: its folder name, pool split, domain and size."""
+    """One simulated split: its folder name, pool split, domain and size (frames); for
+    a split of drives, ``drives`` (> 0) drives from ``first_drive`` on."""
 
     name: str
     split: str
     domain: str
     frames: int
+    drives: int = 0
+    first_drive: int = 0
+
+
+DRIVE_SEED = "urban_drives"  # the seed purpose shared by the pool's and the test drives
 
 
 def sim_splits(settings: Settings) -> list[SplitSpec]:
@@ -50,7 +64,27 @@ def sim_splits(settings: Settings) -> list[SplitSpec]:
         SplitSpec("test_highway", "test_highway", "highway", d.test_highway),
         SplitSpec("test_urban", "test_urban", "urban", d.test_urban),
     ]
+    if d.pool_drives:
+        n_test = d.test_urban_drives()
+        specs[1] = SplitSpec("pool_urban", "pool", "urban", d.urban_pool_frames(), d.pool_drives, 0)
+        specs[4] = SplitSpec("test_urban", "test_urban", "urban", n_test * d.frames_per_drive,
+                             n_test, d.pool_drives)
     return [s for s in specs if s.frames > 0]
+
+
+def _split_seed(settings: Settings, spec: SplitSpec) -> int:
+    return derive_seed(settings.seed, "data", DRIVE_SEED if spec.drives else spec.name)
+
+
+def _matches(m: dict[str, Any], spec: SplitSpec, seed: int, drive_cfg: dict[str, Any]) -> bool:
+    """Whether manifest ``m`` is the split ``spec`` asks for: same seed, frames and domain,
+    and drives with the same numbers and config, or i.i.d. frames for an i.i.d. split."""
+    if (m.get("seed"), m.get("frames"), m.get("domain")) != (seed, spec.frames, spec.domain):
+        return False
+    if not spec.drives:
+        return "drives" not in m
+    return (m.get("drives"), m.get("first_drive"), m.get("drive_config")) == (
+        spec.drives, spec.first_drive, drive_cfg)
 
 
 def runs_root() -> Path:
@@ -64,22 +98,27 @@ def runs_dir(name: str) -> Path:
 
 
 def _simulate(settings: Settings, name: str, progress=None) -> list[tuple[SplitSpec, Path]]:
-    from alwork.sim import write_dataset
+    from alwork.sim import write_dataset, write_drives
 
     root = Path(settings.data.root).resolve() / name
+    drive_cfg = settings.drive_config()
+    drive_dict = json.loads(json.dumps(to_dict(drive_cfg)))  # as a manifest holds it
     out = []
     for spec in sim_splits(settings):
         folder = root / spec.name
-        seed = derive_seed(settings.seed, "data", spec.name)
+        seed = _split_seed(settings, spec)
         manifest = folder / "manifest.json"
-        reuse = False
-        if manifest.exists():
-            m = json.loads(manifest.read_text())
-            reuse = m.get("seed") == seed and m.get("frames") == spec.frames and m.get("domain") == spec.domain
+        reuse = manifest.exists() and _matches(json.loads(manifest.read_text()), spec, seed, drive_dict)
         if not reuse:
             adv = progress(f"sim {spec.name}", spec.frames) if progress else None
-            write_dataset(folder, spec.domain, spec.frames, seed, settings.sim.domain(spec.domain),
-                          settings.sim.lidar, progress=(lambda _n, adv=adv: adv()) if adv else None, overwrite=True)
+            tick = (lambda _n, adv=adv: adv()) if adv else None
+            if spec.drives:
+                write_drives(folder, spec.domain, spec.drives, seed, settings.sim.domain(spec.domain),
+                             drive_cfg, settings.sim.lidar, progress=tick, first_drive=spec.first_drive,
+                             overwrite=True)
+            else:
+                write_dataset(folder, spec.domain, spec.frames, seed, settings.sim.domain(spec.domain),
+                              settings.sim.lidar, progress=tick, overwrite=True)
         out.append((spec, folder))
     return out
 
@@ -91,17 +130,75 @@ def _kitti_splits(settings: Settings) -> list[tuple[SplitSpec, Path]]:
     return [(SplitSpec(n, split, "kitti", 0), Path(p)) for n, split, p in named]
 
 
+def frame_tags(folder: Path) -> dict[str, tuple[str | None, str | None]]:
+    """Frame id -> ``(drive_id, scenario)`` from ``folder/manifest.json``'s
+    ``frame_info``: the drive as text for a data set of drives, None for i.i.d. frames
+    (each its own drive); empty without a manifest or ``frame_info`` (KITTI data)."""
+    manifest = folder / "manifest.json"
+    if not manifest.is_file():
+        return {}
+    m = json.loads(manifest.read_text())
+    drives = "drives" in m
+    return {e["frame_id"]: (str(e["drive_id"]) if drives else None, e.get("scenario"))
+            for e in m.get("frame_info", [])}
+
+
 def frame_rows(spec: SplitSpec, folder: Path, source: str) -> list[dict[str, Any]]:
     ds = KittiDataset(folder, require_labels=True)
+    tags = frame_tags(folder)
     rows = []
     for fid in ds.frame_ids:
         label = ds.split_dir / "label_2" / f"{fid}.txt"
+        drive_id, scenario = tags.get(fid, (None, None))
         rows.append({
             "key": f"{spec.name}/{fid}", "path": str(ds.split_dir), "source": source,
             "domain": spec.domain, "split": spec.split, "n_boxes": count_kitti_boxes(label),
-            "label_path": str(label),
+            "label_path": str(label), "drive_id": drive_id, "scenario": scenario,
         })
     return rows
+
+
+def apply_drive_ids(rows: list[dict[str, Any]], path: str | Path) -> int:
+    """Set ``drive_id`` of ``rows`` from the CSV ``path`` (``frame_key`` or ``frame_id``,
+    and ``drive_id``); returns how many frames got one. A row naming a frame the
+    experiment does not have, a ``frame_id`` held by several splits, an empty drive id or
+    a frame given two drives is a one-line ConfigError; ``rows`` are then unchanged."""
+    where = f"data.kitti_drive_ids: {path}"
+    try:
+        with open(path, newline="") as fh:
+            table = list(csv.DictReader(fh))
+            header = set(table[0]) if table else set()
+    except OSError as exc:
+        raise ConfigError(f"{where}: cannot read it ({exc.strerror})") from None
+    by = "frame_key" if "frame_key" in header else "frame_id"
+    if by not in header or "drive_id" not in header:
+        raise ConfigError(f"{where}: needs the columns frame_key (or frame_id) and drive_id")
+    index: dict[str, list[int]] = {}
+    for i, r in enumerate(rows):
+        index.setdefault(r["key"] if by == "frame_key" else r["key"].rsplit("/", 1)[-1], []).append(i)
+    drive_of: dict[int, str] = {}
+    unknown = []
+    for line, entry in enumerate(table, start=2):
+        name, drive = (entry.get(by) or "").strip(), (entry.get("drive_id") or "").strip()
+        if name not in index:
+            unknown.append(name)
+            continue
+        if not drive or len(drive) > 64:
+            raise ConfigError(f"{where}: line {line}: drive_id must be 1 to 64 characters, got {drive!r}")
+        if len(index[name]) > 1:
+            raise ConfigError(f"{where}: line {line}: frame_id {name!r} is in several splits; "
+                              "name frames by frame_key (<split>/<frame id>)")
+        i = index[name][0]
+        if drive_of.setdefault(i, drive) != drive:
+            raise ConfigError(f"{where}: line {line}: frame {name!r} given two drives "
+                              f"({drive_of[i]!r} and {drive!r})")
+    if unknown:
+        known = next(iter(index), "none")
+        raise ConfigError(f"{where}: {len(unknown)} rows name frames the experiment does not "
+                          f"have (first: {unknown[0]!r}; a {by} it has: {known!r})")
+    for i, drive in drive_of.items():
+        rows[i]["drive_id"] = drive
+    return len(drive_of)
 
 
 def init_experiment(engine: Engine, name: str, settings: Settings, progress=None) -> dict[str, int]:
@@ -124,6 +221,8 @@ def init_experiment(engine: Engine, name: str, settings: Settings, progress=None
     else:
         splits, source = _kitti_splits(settings), "kitti"
     rows = [r for spec, folder in splits for r in frame_rows(spec, folder, source)]
+    if settings.data.kitti_drive_ids:
+        apply_drive_ids(rows, settings.data.kitti_drive_ids)  # refused here: nothing written
     if not exists:
         create_experiment(engine, name, settings.seed, to_dict(settings))
     add_frames(engine, name, rows)

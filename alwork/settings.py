@@ -7,6 +7,7 @@ Sections and the dataclass that owns each::
     [sim.highway]            # alwork.sim.HighwayConfig
     [sim.urban]              # alwork.sim.UrbanConfig
     [sim.lidar]              # alwork.sim.LidarConfig
+    [sim.drives]             # alwork.sim.DriveConfig (drive pools: interval, scenario shares)
     [labels]                 # alwork.samples.LabelRules
     [model]                  # alwork.model.ModelConfig
     [train]                  # alwork.train.TrainConfig
@@ -23,7 +24,7 @@ reads ``configs/x.toml: train.steps: must be >= 1, got -5``.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Literal
 
@@ -33,18 +34,20 @@ from alwork.errors import AlworkError, ConfigError
 from alwork.model import ModelConfig, check_grid
 from alwork.samples import LabelRules
 from alwork.scoring import ScoringConfig
-from alwork.sim import HighwayConfig, LidarConfig, UrbanConfig
+from alwork.sim import DriveConfig, HighwayConfig, LidarConfig, UrbanConfig
 from alwork.strategies import Budget
 from alwork.train import TrainConfig
 
 
 @dataclass
 class SimSettings:
-    """Simulator: the two domains and the sensor."""
+    """Simulator: the two domains, the sensor, and drives (used when ``data.pool_drives``
+    > 0; ``data.frames_per_drive`` sets their length)."""
 
     highway: HighwayConfig = field(default_factory=HighwayConfig)
     urban: UrbanConfig = field(default_factory=UrbanConfig)
     lidar: LidarConfig = field(default_factory=LidarConfig)
+    drives: DriveConfig = field(default_factory=DriveConfig)
 
     def domain(self, name: str) -> HighwayConfig | UrbanConfig:
         from alwork.sim import domain_config
@@ -62,6 +65,18 @@ class DataSettings:
     highway scenes"), an urban pool (optionally mixed with highway frames), and highway and
     urban test sets. ``source = "kitti"``: the named KITTI-layout folders instead (any may
     be omitted except ``labeled`` and ``pool``).
+
+    Drives (``pool_drives`` > 0, simulated only): the urban pool is ``pool_drives`` drives
+    of ``frames_per_drive`` frames each (``pool_urban`` is then not read), scenario types
+    and frame interval from ``[sim.drives]``; the urban test set is
+    ``ceil(test_urban / frames_per_drive)`` further drives of the same length (so it may
+    hold up to ``frames_per_drive - 1`` frames more than ``test_urban``), other drives
+    of the same worlds' stream than the pool's. ``pool_drives = 0``: i.i.d. frames.
+
+    ``kitti_drive_ids`` (``source = "kitti"``): a CSV with columns ``frame_key`` (the
+    database key, ``<split>/<frame id>``) or ``frame_id`` (the KITTI frame id, in
+    whichever split holds it), and ``drive_id`` (the sequence), applied when the frames
+    are added; a frame it does not name has no drive.
     """
 
     source: Literal["sim", "kitti"] = "sim"
@@ -74,16 +89,24 @@ class DataSettings:
     kitti_labeled: str = ""
     kitti_pool: str = ""
     kitti_tests: dict[str, str] = field(default_factory=dict)
+    pool_drives: int = 0
+    frames_per_drive: int = 20
+    kitti_drive_ids: str = ""
 
     def __post_init__(self) -> None:
         if not self.root:
             raise ConfigError("data.root: must name a folder, got ''")
-        for name in ("labeled_highway", "pool_urban", "pool_highway", "test_highway", "test_urban"):
+        for name in ("labeled_highway", "pool_urban", "pool_highway", "test_highway", "test_urban",
+                     "pool_drives"):
             check_range("data", self, name, 0)
+        check_range("data", self, "frames_per_drive", 1)
         if self.source == "sim":
             # Round 0 trains on the labeled set and every later round draws from the pool.
             check_range("data", self, "labeled_highway", 1)
-            if self.pool_urban + self.pool_highway < 1:
+            if self.kitti_drive_ids:
+                raise ConfigError("data.kitti_drive_ids: only for source = 'kitti' (simulated "
+                                  "frames carry their drives)")
+            if self.urban_pool_frames() + self.pool_highway < 1:
                 raise ConfigError(
                     "data.pool_urban: the pool is empty (pool_urban + pool_highway = 0); "
                     "give it at least one frame"
@@ -95,6 +118,15 @@ class DataSettings:
         for split, folder in self.kitti_tests.items():
             if not split or not folder:
                 raise ConfigError(f"data.kitti_tests: needs a name and a folder per split, got {split!r} = {folder!r}")
+
+    def urban_pool_frames(self) -> int:
+        """Frames of the urban pool: ``pool_drives * frames_per_drive`` for drives, else
+        ``pool_urban``."""
+        return self.pool_drives * self.frames_per_drive if self.pool_drives else self.pool_urban
+
+    def test_urban_drives(self) -> int:
+        """Drives of the urban test set (0 for an i.i.d. one)."""
+        return math.ceil(self.test_urban / self.frames_per_drive) if self.pool_drives else 0
 
 
 @dataclass(frozen=True)
@@ -195,6 +227,16 @@ class Settings:
         # Sections that must agree: a grid the backbone cannot tile would otherwise only
         # fail when the first detector is built, after the data are simulated.
         check_grid(self.model, self.grid)
+        fpd = self.sim.drives.frames_per_drive
+        if self.data.pool_drives and fpd not in (DriveConfig().frames_per_drive, self.data.frames_per_drive):
+            # Two places for one number: refuse the one experiments do not read rather
+            # than ignore it.
+            raise ConfigError(f"sim.drives.frames_per_drive: experiments take it from "
+                              f"data.frames_per_drive ({self.data.frames_per_drive}), got {fpd}")
+
+    def drive_config(self) -> DriveConfig:
+        """``[sim.drives]`` with ``data.frames_per_drive``: what a drive split is built with."""
+        return replace(self.sim.drives, frames_per_drive=self.data.frames_per_drive)
 
 
 def check_strategy(al: ALSettings) -> None:

@@ -18,6 +18,12 @@ or global random state, so a selection is a function of its inputs alone, bit fo
 Strategies with a ``column`` rank by one stored score alone; the round engine runs those
 as an indexed ``ORDER BY <column> DESC, frame_id LIMIT k`` instead of loading the pool
 (same result as the function here, which the tests check).
+
+Every strategy takes the option ``max_per_drive`` (:data:`COMMON_OPTIONS`; absent: no
+cap): at most that many frames of one drive per round. The budget fill (and k-center's
+picks) skips a frame whose drive has its share already and goes on down the ranking, so
+the cap costs no budget while other drives have frames left. A candidate without a drive
+(``Candidates.drive`` -1, an i.i.d. frame) is its own drive and never capped.
 """
 
 from __future__ import annotations
@@ -29,7 +35,10 @@ from typing import Any, Literal
 import numpy as np
 
 from alwork.errors import AlworkError, ConfigError
+from alwork.kcenter import _sq_dist_to_rows, box_count_error, kcenter_greedy
 from alwork.seeding import numpy_rng
+
+__all__ = ["_sq_dist_to_rows", "kcenter_greedy"]  # re-exported: they lived here before
 
 BudgetUnit = Literal["frames", "boxes"]
 
@@ -62,6 +71,8 @@ class Candidates:
         features: ``[N, D]`` pooled backbone features, or None.
         labeled_features: ``[M, D]`` features of the labeled set (initial k-center
             centres), or None.
+        drive: ``[N]`` int64 drive codes (equal code, same drive), -1 where a frame has
+            no drive (each such frame its own); None: no frame has one.
     """
 
     frame_id: np.ndarray
@@ -69,6 +80,7 @@ class Candidates:
     scores: Mapping[str, np.ndarray] = field(default_factory=dict)
     features: np.ndarray | None = None
     labeled_features: np.ndarray | None = None
+    drive: np.ndarray | None = None
 
     @classmethod
     def build(
@@ -78,8 +90,10 @@ class Candidates:
         scores: Mapping[str, Any] | None = None,
         features: Any = None,
         labeled_features: Any = None,
+        drive: Any = None,
     ) -> Candidates:
-        """Validate shapes and sort everything by frame id (``n_boxes`` None: all unknown)."""
+        """Validate shapes and sort everything by frame id (``n_boxes`` None: all unknown;
+        ``drive``: ``[N]`` drive ids, any hashable, None for a frame without a drive)."""
         fid = np.asarray(frame_id, dtype=np.int64).reshape(-1)
         order = np.argsort(fid, kind="stable")
         fid = fid[order]
@@ -108,7 +122,7 @@ class Candidates:
             lab = np.asarray(labeled_features, dtype=np.float64)
             if lab.ndim != 2 or (feats is not None and lab.shape[0] and lab.shape[1] != feats.shape[1]):
                 raise ValueError(f"labeled features must be [M, D], got {lab.shape}")
-        return cls(fid, boxes, cols, feats, lab)
+        return cls(fid, boxes, cols, feats, lab, _drive_codes(drive, order))
 
     def __len__(self) -> int:
         return int(self.frame_id.size)
@@ -154,6 +168,39 @@ class Selection:
     frame_score: np.ndarray
 
 
+def _drive_codes(drive: Any, order: np.ndarray) -> np.ndarray | None:
+    """``[N]`` int64 codes of ``drive`` (ids in input order) after ``order``: codes by
+    first appearance in frame-id order, so they do not depend on the input's row order;
+    None -> -1."""
+    if drive is None:
+        return None
+    ids = list(drive)
+    if len(ids) != order.size:
+        raise ValueError(f"drive has {len(ids)} values for {order.size} frames")
+    codes: dict[Any, int] = {}
+    out = np.full(order.size, -1, dtype=np.int64)
+    for j, i in enumerate(order):
+        d = ids[int(i)]
+        if d is not None:
+            out[j] = codes.setdefault(d, len(codes))
+    return out
+
+
+COMMON_OPTIONS = ("max_per_drive",)
+"""Options every strategy accepts (on top of its own ``Strategy.options``)."""
+
+
+def drive_cap(options: Mapping[str, Any]) -> int | None:
+    """The ``max_per_drive`` option (frames per drive per round), None when absent;
+    anything but an integer >= 1 is a ConfigError."""
+    cap = options.get("max_per_drive")
+    if cap is None:
+        return None
+    if isinstance(cap, bool) or not isinstance(cap, (int, np.integer)) or cap < 1:
+        raise ConfigError(f"max_per_drive must be an integer >= 1, got {cap!r}")
+    return int(cap)
+
+
 # -- building blocks ---------------------------------------------------------------------
 
 
@@ -162,29 +209,42 @@ def rank_order(values: np.ndarray, frame_id: np.ndarray) -> np.ndarray:
     return np.lexsort((frame_id, -np.asarray(values, dtype=np.float64)))
 
 
-def fill_budget(costs: Iterable[int], budget: Budget, *, min_cost: int = 0) -> list[int]:
+def fill_budget(costs: Iterable[int], budget: Budget, *, min_cost: int = 0,
+                drives: Iterable[int] | None = None, max_per_drive: int | None = None) -> list[int]:
     """Positions (into ``costs``, taken in rank order) that fill ``budget``.
 
     Frames: the first ``amount``. Boxes: greedy, skipping a frame whose cost exceeds what
     is left; stops when nothing is left or less is left than ``min_cost`` (the smallest
     cost still to come, if the caller knows it). ``costs`` may be a lazy iterator: it is
-    read only as far as needed.
+    read only as far as needed. With ``max_per_drive``, ``drives`` (drive codes aligned
+    with ``costs``, -1: no drive) caps the frames taken per drive: a frame of a full
+    drive is skipped as if it were not there.
     """
     chosen: list[int] = []
-    if budget.unit == "frames":
+    capped = max_per_drive is not None and drives is not None
+    if budget.unit == "frames" and not capped:
         for pos, _ in zip(range(budget.amount), costs):
             chosen.append(pos)
         return chosen
+    taken: dict[int, int] = {}  # drive code -> frames chosen of it
+    drive_of = iter(drives) if capped else None
     left = int(budget.amount)
     for pos, cost in enumerate(costs):
+        d = int(next(drive_of)) if drive_of is not None else -1
+        if d >= 0 and taken.get(d, 0) >= max_per_drive:  # type: ignore[operator]
+            continue
+        if budget.unit == "frames":
+            chosen.append(pos)
+            taken[d] = taken.get(d, 0) + 1
+            if len(chosen) == budget.amount:
+                break
+            continue
         cost = int(cost)
         if cost < 0:
-            raise AlworkError(
-                "a box budget needs each frame's box count, and some pool frames have none "
-                "(labels from people?); use a frame budget (--batch)"
-            )
+            raise box_count_error()
         if cost <= left:
             chosen.append(pos)
+            taken[d] = taken.get(d, 0) + 1
             left -= cost
             if left == 0:
                 break
@@ -201,99 +261,26 @@ def average_ranks(values: np.ndarray) -> np.ndarray:
     return (last - (counts - 1) / 2.0)[inverse]
 
 
-def _sq_dist_to_rows(x: np.ndarray, rows: np.ndarray, block_bytes: int = 64 << 20) -> np.ndarray:
-    """``[N]`` smallest squared Euclidean distance from each ``x`` to any of ``rows``.
-
-    Direct differences rather than ``|x|^2 + |c|^2 - 2 x.c``: that expansion rounds
-    differently from run to run of BLAS and breaks exact ties.
-    """
-    n, d = x.shape
-    m = rows.shape[0]
-    best = np.full(n, np.inf)
-    if m == 0 or n == 0:
-        return best
-    per_pair = 8 * max(1, d)
-    bc = max(1, min(m, block_bytes // (per_pair * min(n, 4096))))
-    bx = max(1, block_bytes // (per_pair * bc))
-    for xs in range(0, n, bx):
-        xb = x[xs : xs + bx]
-        for cs in range(0, m, bc):
-            diff = xb[:, None, :] - rows[None, cs : cs + bc, :]
-            np.minimum(
-                best[xs : xs + bx],
-                np.einsum("nmd,nmd->nm", diff, diff).min(axis=1),
-                out=best[xs : xs + bx],
-            )
-    return best
-
-
-def kcenter_greedy(
-    features: np.ndarray,
-    centres: np.ndarray | None,
-    costs: np.ndarray,
-    budget: Budget,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Farthest-first (k-center greedy) picks within a budget.
-
-    Each step picks the candidate farthest (Euclidean) from every centre so far, the
-    labeled set's features being the first centres; ties go to the lower position (the
-    lower frame id, candidates being sorted by it). Under a box budget a candidate that
-    no longer fits is dropped and the next farthest taken. With no centres at all, the
-    first pick is the candidate farthest from the candidates' mean.
-
-    Args:
-        features: ``[N, D]`` candidate features.
-        centres: ``[M, D]`` initial centres, or None.
-        costs: ``[N]`` box counts (used for a box budget).
-        budget: frames or boxes.
-
-    Returns:
-        ``(positions [K], pick_distance [K], initial_distance [N])``; the initial distance
-        is each candidate's distance to the nearest initial centre (inf if none).
-    """
-    x = np.asarray(features, dtype=np.float64)
-    n = x.shape[0]
-    c = np.zeros((0, x.shape[1])) if centres is None else np.asarray(centres, dtype=np.float64)
-    d2 = _sq_dist_to_rows(x, c)
-    initial = np.sqrt(d2)
-    if c.shape[0] == 0 and n:
-        mean = x.mean(axis=0, keepdims=True)
-        d2 = _sq_dist_to_rows(x, mean)  # only to choose the first pick
-    eligible = np.ones(n, dtype=bool)
-    left = int(budget.amount)
-    if budget.unit == "boxes":
-        if n and np.any(costs < 0):
-            fill_budget(iter(costs), budget)  # raises the box-count message
-        eligible &= costs <= left
-    picks: list[int] = []
-    dists: list[float] = []
-    first_without_centres = c.shape[0] == 0
-    while eligible.any() and left > 0:
-        i = int(np.argmax(np.where(eligible, d2, -np.inf)))
-        picks.append(i)
-        dists.append(float(np.sqrt(d2[i])) if not first_without_centres else float("inf"))
-        eligible[i] = False
-        if budget.unit == "frames":
-            left -= 1
-        else:
-            left -= int(costs[i])
-            eligible &= costs <= left
-        diff = x - x[i]
-        step = np.einsum("nd,nd->n", diff, diff)
-        d2 = step if first_without_centres else np.minimum(d2, step)
-        first_without_centres = False
-    return np.asarray(picks, dtype=np.int64), np.asarray(dists), initial
-
-
 def _selection(cands: Candidates, positions: Any, score: Any, frame_score: np.ndarray) -> Selection:
     pos = np.asarray(positions, dtype=np.int64)
     return Selection(pos, cands.frame_id[pos], np.asarray(score, dtype=np.float64), frame_score)
 
 
-def select_by_score(cands: Candidates, frame_score: np.ndarray, budget: Budget) -> Selection:
-    """The budget's worth of candidates by ``frame_score`` descending (ties: frame id)."""
+def fill_in_order(cands: Candidates, order: np.ndarray, budget: Budget,
+                  max_per_drive: int | None = None) -> np.ndarray:
+    """Positions of ``order`` (candidate positions, rank order) that fill ``budget``,
+    at most ``max_per_drive`` per drive when given."""
+    drives = None if cands.drive is None or max_per_drive is None else cands.drive[order]
+    picked = fill_budget(iter(cands.n_boxes[order]), budget, drives=drives, max_per_drive=max_per_drive)
+    return order[np.asarray(picked, dtype=np.int64)]
+
+
+def select_by_score(cands: Candidates, frame_score: np.ndarray, budget: Budget,
+                    max_per_drive: int | None = None) -> Selection:
+    """The budget's worth of candidates by ``frame_score`` descending (ties: frame id),
+    at most ``max_per_drive`` per drive when given."""
     order = rank_order(frame_score, cands.frame_id)
-    chosen = order[fill_budget(iter(cands.n_boxes[order]), budget)]
+    chosen = fill_in_order(cands, order, budget, max_per_drive)
     return _selection(cands, chosen, frame_score[chosen], frame_score)
 
 
@@ -304,7 +291,7 @@ StrategyFn = Callable[[Candidates, Budget, SelectContext], Selection]
 
 def _column_strategy(column: str) -> StrategyFn:
     def select(cands: Candidates, budget: Budget, ctx: SelectContext) -> Selection:
-        return select_by_score(cands, cands.column(column), budget)
+        return select_by_score(cands, cands.column(column), budget, drive_cap(ctx.options))
 
     select.__name__ = f"select_{column}"
     select.__doc__ = f"Top of the pool by stored {column!r}, descending."
@@ -314,7 +301,7 @@ def _column_strategy(column: str) -> StrategyFn:
 def select_random(cands: Candidates, budget: Budget, ctx: SelectContext) -> Selection:
     """Uniformly random: keys from numpy_rng(seed, 'select', round_index), frame-id order."""
     keys = numpy_rng(ctx.seed, "select", ctx.round_index).random(len(cands))
-    return select_by_score(cands, keys, budget)
+    return select_by_score(cands, keys, budget, drive_cap(ctx.options))
 
 
 def select_random_aa(cands: Candidates, budget: Budget, ctx: SelectContext) -> Selection:
@@ -322,7 +309,7 @@ def select_random_aa(cands: Candidates, budget: Budget, ctx: SelectContext) -> S
     'aa', round_index). Two random runs differ only by chance, so their difference is
     the noise floor every other difference is read against."""
     keys = numpy_rng(ctx.seed, "select", "aa", ctx.round_index).random(len(cands))
-    return select_by_score(cands, keys, budget)
+    return select_by_score(cands, keys, budget, drive_cap(ctx.options))
 
 
 def select_mi_tv(cands: Candidates, budget: Budget, ctx: SelectContext) -> Selection:
@@ -335,7 +322,7 @@ def select_mi_tv(cands: Candidates, budget: Budget, ctx: SelectContext) -> Selec
     fused = (average_ranks(cands.column("mi")) + average_ranks(cands.column("tv"))) / 2.0
     frame_score = (n - fused) / (n - 1) if n > 1 else np.ones(n)
     order = np.lexsort((cands.frame_id, fused))
-    chosen = order[fill_budget(iter(cands.n_boxes[order]), budget)]
+    chosen = fill_in_order(cands, order, budget, drive_cap(ctx.options))
     return _selection(cands, chosen, frame_score[chosen], frame_score)
 
 
@@ -357,7 +344,8 @@ def select_coreset(cands: Candidates, budget: Budget, ctx: SelectContext) -> Sel
     nearest centre when picked. Cost O(K N D) for K picks over N candidates.
     """
     feats, centres = _need_features(cands, "coreset")
-    pos, dist, initial = kcenter_greedy(feats, centres, cands.n_boxes, budget)
+    pos, dist, initial = kcenter_greedy(feats, centres, cands.n_boxes, budget, drives=cands.drive,
+                                        max_per_drive=drive_cap(ctx.options))
     return _selection(cands, pos, dist, initial)
 
 
@@ -372,10 +360,13 @@ def select_mi_diverse(cands: Candidates, budget: Budget, ctx: SelectContext) -> 
         raise ConfigError(f"mi_diverse candidate_factor must be a number >= 1, got {factor!r}")
     mi = cands.column("mi")
     feats, centres = _need_features(cands, "mi_diverse")
+    cap = drive_cap(ctx.options)
     order = rank_order(mi, cands.frame_id)
-    batch = len(fill_budget(iter(cands.n_boxes[order]), budget))
+    batch = len(fill_in_order(cands, order, budget, cap))
     top = np.sort(order[: min(len(cands), int(np.ceil(factor * max(batch, 1))))])
-    pos, dist, _ = kcenter_greedy(feats[top], centres, cands.n_boxes[top], budget)
+    drives = None if cands.drive is None else cands.drive[top]
+    pos, dist, _ = kcenter_greedy(feats[top], centres, cands.n_boxes[top], budget, drives=drives,
+                                  max_per_drive=cap)
     return _selection(cands, top[pos], dist, mi)
 
 
@@ -437,10 +428,16 @@ def get_strategy(name: str) -> Strategy:
 
 
 def check_options(strategy: Strategy, options: Mapping[str, Any]) -> None:
-    unknown = sorted(set(options) - set(strategy.options))
+    """Refuse an option ``strategy`` does not take, and a bad ``max_per_drive``."""
+    known_options = strategy.options + COMMON_OPTIONS
+    unknown = sorted(set(options) - set(known_options))
     if unknown:
-        known = ", ".join(strategy.options) or "none"
+        known = ", ".join(known_options)
         raise ConfigError(f"strategy {strategy.name!r}: unknown option {unknown[0]!r} (known: {known})")
+    try:
+        drive_cap(options)
+    except ConfigError as exc:
+        raise ConfigError(f"strategy {strategy.name!r}: {exc}") from None
 
 
 def select(

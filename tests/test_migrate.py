@@ -1,9 +1,9 @@
-"""Schema upgrades in place: a version-1 database (as alwork 1 left it) is refused until
+"""Schema upgrades in place: a version-1 or version-2 database is refused until
 ``alwork db upgrade`` migrates it, keeps every row, and can run rounds afterwards; a
 database from a newer alwork is refused by everything.
 
-The version-1 database is made the way the engine writes one today, then stripped of what
-schema 2 added, with plain sqlite3 (not through the package).
+The old databases are made the way the engine writes one today, then stripped of what
+schemas 2 and 3 added, with plain sqlite3 (not through the package).
 """
 
 from __future__ import annotations
@@ -31,7 +31,8 @@ from alwork.pool.migrate import upgrade
 
 from pool_driver import DeterministicBackend, frame_rows
 
-NEW_ROUND_COLUMNS = ("init", "train_steps")
+NEW_ROUND_COLUMNS = ("init", "train_steps")  # schema 2
+NEW_FRAME_COLUMNS = ("drive_id", "scenario")  # schema 3
 # Round index -> (strategy, init asked for, finetune that today's engine stores for it).
 ROUNDS_OF_E = {
     0: ("initial", None, 0),  # round 0 always starts from the seeded initialisation
@@ -51,9 +52,11 @@ def columns(db: Path, table: str) -> list[str]:
     return [r[1] for r in q(db, f"PRAGMA table_info({table})")]
 
 
-def dump(db: Path, skip_round_columns: tuple[str, ...] = ()) -> dict[str, list[dict]]:
+def dump(db: Path, skip_round_columns: tuple[str, ...] = (),
+         skip_frame_columns: tuple[str, ...] = ()) -> dict[str, list[dict]]:
     """Every row of every table (alwork_schema aside) as column -> value, in rowid order;
-    the rounds table without ``skip_round_columns``."""
+    the rounds table without ``skip_round_columns``, frames without ``skip_frame_columns``."""
+    skip = {"rounds": skip_round_columns, "frames": skip_frame_columns}
     with closing(sqlite3.connect(db)) as con:
         con.row_factory = sqlite3.Row
         tables = [r[0] for r in con.execute(
@@ -61,8 +64,7 @@ def dump(db: Path, skip_round_columns: tuple[str, ...] = ()) -> dict[str, list[d
         out = {}
         for t in tables:
             rows = [dict(r) for r in con.execute(f"SELECT * FROM {t} ORDER BY rowid")]
-            if t == "rounds":
-                rows = [{k: v for k, v in r.items() if k not in skip_round_columns} for r in rows]
+            rows = [{k: v for k, v in r.items() if k not in skip.get(t, ())} for r in rows]
             out[t] = rows
         return out
 
@@ -72,9 +74,10 @@ def schema_objects(db: Path) -> set[tuple[str, str, str]]:
     return set(q(db, "SELECT type, name, tbl_name FROM sqlite_master WHERE type IN ('table', 'index')"))
 
 
-def make_v1(db: Path, work: Path) -> None:
+def make_v2(db: Path, work: Path) -> None:
     """Experiment 'e' with rounds 0..3 done and round 4 waiting for labels, experiment 'f'
-    with round 0; then schema 2's additions removed and the version set to 1."""
+    with round 0; then schema 3's additions (frames.drive_id, frames.scenario) removed and
+    the version set to 2."""
     url = f"sqlite:///{db}"
     engine = open_db(url, create=True)
     try:
@@ -95,11 +98,35 @@ def make_v1(db: Path, work: Path) -> None:
         engine.dispose()
     with closing(sqlite3.connect(db)) as con:
         con.executescript(
+            "ALTER TABLE frames DROP COLUMN drive_id;"
+            "ALTER TABLE frames DROP COLUMN scenario;"
+            "UPDATE alwork_schema SET version = 2;"
+        )
+
+
+def make_v1(db: Path, work: Path) -> None:
+    """The database of :func:`make_v2`, also stripped of schema 2's additions, version 1."""
+    make_v2(db, work)
+    with closing(sqlite3.connect(db)) as con:
+        con.executescript(
             "ALTER TABLE rounds DROP COLUMN init;"
             "ALTER TABLE rounds DROP COLUMN train_steps;"
             "DROP TABLE frame_results;"
             "UPDATE alwork_schema SET version = 1;"
         )
+
+
+def break_step(monkeypatch, version: int) -> None:
+    """Make migration step ``version`` do all its changes, then fail before the commit."""
+    from alwork.pool import migrate
+
+    real = migrate.STEPS[version]
+
+    def broken(conn):
+        real(conn)
+        raise RuntimeError("disk full")
+
+    monkeypatch.setitem(migrate.STEPS, version, broken)
 
 
 @pytest.fixture
@@ -109,6 +136,18 @@ def v1(tmp_path):
     make_v1(db, work)
     assert q(db, "SELECT version FROM alwork_schema") == [(1,)]
     assert not set(NEW_ROUND_COLUMNS) & set(columns(db, "rounds"))
+    assert not set(NEW_FRAME_COLUMNS) & set(columns(db, "frames"))
+    return f"sqlite:///{db}", db, work
+
+
+@pytest.fixture
+def v2(tmp_path):
+    """(url, db path, workdir) of the version-2 database."""
+    db, work = tmp_path / "old2.sqlite", tmp_path / "work"
+    make_v2(db, work)
+    assert q(db, "SELECT version FROM alwork_schema") == [(2,)]
+    assert set(NEW_ROUND_COLUMNS) <= set(columns(db, "rounds"))
+    assert not set(NEW_FRAME_COLUMNS) & set(columns(db, "frames"))
     return f"sqlite:///{db}", db, work
 
 
@@ -137,7 +176,7 @@ def test_open_db_refuses_schema_1_with_one_line_and_changes_nothing(v1, capsys):
             open_db(url, create=create)
         message = str(info.value)
         assert "\n" not in message
-        assert f"{db} has schema 1, older than this alwork's 2" in message
+        assert f"{db} has schema 1, older than this alwork's 3" in message
         assert "run `alwork db upgrade`" in message
     # A command that opens the database says the same in one line, exit status 1.
     code, out, err = cli(capsys, "status", "e", "--db", url)
@@ -152,7 +191,7 @@ def test_db_current_reports_schema_1_as_older_and_writes_nothing(v1, capsys):
     raw = db.read_bytes()
     code, out, err = cli(capsys, "db", "current", "--db", url)
     assert (code, err) == (0, "")
-    assert out == "schema 1 (older: run `alwork db upgrade`; this alwork writes schema 2)\n"
+    assert out == "schema 1 (older: run `alwork db upgrade`; this alwork writes schema 3)\n"
     assert db.read_bytes() == raw
 
 
@@ -167,18 +206,20 @@ def test_db_upgrade_migrates_schema_1_in_place_keeping_every_row(v1, fresh, caps
     assert before["scores"] and before["acquisitions"] and before["metrics"] and before["queries"]
 
     code, out, err = cli(capsys, "db", "upgrade", "--db", url)
-    assert (code, out, err) == (0, "upgraded: schema 1 -> 2\n", "")
+    assert (code, out, err) == (0, "upgraded: schema 1 -> 2\nupgraded: schema 2 -> 3\n", "")
 
     # Every table of schema 1 holds the same rows, column for column (new ones aside).
-    after = dump(db, skip_round_columns=NEW_ROUND_COLUMNS)
+    after = dump(db, skip_round_columns=NEW_ROUND_COLUMNS, skip_frame_columns=NEW_FRAME_COLUMNS)
     assert after.pop("frame_results") == []
     assert after == before
     # The schema is the one a new database gets: same tables, indexes and columns.
     assert schema_objects(db) == schema_objects(fresh)
-    for table in ("rounds", "frame_results"):
+    for table in ("rounds", "frame_results", "frames"):
         assert sorted(columns(db, table)) == sorted(columns(fresh, table))
     assert q(db, "SELECT id, version, alwork_version, created FROM alwork_schema") == [
-        (1, 2, __version__, created)]
+        (1, 3, __version__, created)]
+    # Old frames have no drive and no scenario on record: each is its own drive.
+    assert q(db, "SELECT COUNT(*) FROM frames WHERE drive_id IS NOT NULL OR scenario IS NOT NULL") == [(0,)]
 
     # init says where version 1 trained from: the previous round when it fine-tuned,
     # else from scratch; nobody knows the steps old rounds took.
@@ -196,9 +237,9 @@ def test_db_upgrade_migrates_schema_1_in_place_keeping_every_row(v1, fresh, caps
 
     # Current now: reported so, opened without complaint, and a second upgrade does nothing.
     assert cli(capsys, "db", "current", "--db", url) == (
-        0, "schema 2 (current; this alwork writes schema 2)\n", "")
+        0, "schema 3 (current; this alwork writes schema 3)\n", "")
     raw = db.read_bytes()
-    assert cli(capsys, "db", "upgrade", "--db", url) == (0, "already at schema 2; nothing to do\n", "")
+    assert cli(capsys, "db", "upgrade", "--db", url) == (0, "already at schema 3; nothing to do\n", "")
     assert upgrade_db(url) == []
     assert db.read_bytes() == raw
     open_db(url).dispose()
@@ -206,7 +247,7 @@ def test_db_upgrade_migrates_schema_1_in_place_keeping_every_row(v1, fresh, caps
 
 def test_rounds_continue_on_the_upgraded_database(v1, tmp_path):
     url, db, work = v1
-    assert upgrade_db(url) == ["schema 1 -> 2"]
+    assert upgrade_db(url) == ["schema 1 -> 2", "schema 2 -> 3"]
     engine = open_db(url)
     backend = DeterministicBackend(work / "e")
     try:
@@ -246,26 +287,50 @@ def test_rounds_continue_on_the_upgraded_database(v1, tmp_path):
                  "WHERE e.name = 'e'") == [(labeled,)]
 
 
-def test_an_upgrade_that_fails_half_way_leaves_schema_1(v1, monkeypatch):
-    url, db, _ = v1
+@pytest.mark.parametrize(("old", "version", "table", "new_columns"), [
+    ("v1", 1, "rounds", NEW_ROUND_COLUMNS), ("v2", 2, "frames", NEW_FRAME_COLUMNS)])
+def test_an_upgrade_that_fails_half_way_leaves_the_old_schema(old, version, table, new_columns,
+                                                             request, monkeypatch):
+    url, db, _ = request.getfixturevalue(old)
     before, schema = dump(db), schema_objects(db)
 
-    from alwork.pool import migrate
-
-    real = migrate.STEPS[1]
-
-    def broken(conn):
-        real(conn)  # every change of the step made, then a failure before the commit
-        raise RuntimeError("disk full")
-
-    monkeypatch.setitem(migrate.STEPS, 1, broken)
+    break_step(monkeypatch, version)
     with pytest.raises(RuntimeError, match="disk full"):
         upgrade_db(url)
-    assert q(db, "SELECT version FROM alwork_schema") == [(1,)]
-    assert not set(NEW_ROUND_COLUMNS) & set(columns(db, "rounds"))
+    assert q(db, "SELECT version FROM alwork_schema") == [(version,)]
+    assert not set(new_columns) & set(columns(db, table))
     assert schema_objects(db) == schema and dump(db) == before
     monkeypatch.undo()
-    assert upgrade_db(url) == ["schema 1 -> 2"]
+    assert upgrade_db(url) == [f"schema {v} -> {v + 1}" for v in range(version, 3)]
+
+
+def test_db_upgrade_migrates_schema_2_keeping_every_row_and_frames_take_drives(v2, fresh, capsys):
+    url, db, work = v2
+    before = dump(db)
+    assert len(before["frames"]) == (8 + 60 + 5 + 5) + (2 + 4 + 1 + 1)
+    with pytest.raises(AlworkError, match=f"{db} has schema 2, older than this alwork's 3"):
+        open_db(url)
+
+    assert cli(capsys, "db", "upgrade", "--db", url) == (0, "upgraded: schema 2 -> 3\n", "")
+    assert dump(db, skip_frame_columns=NEW_FRAME_COLUMNS) == before
+    assert schema_objects(db) == schema_objects(fresh)
+    assert sorted(columns(db, "frames")) == sorted(columns(fresh, "frames"))
+    assert q(db, "SELECT DISTINCT drive_id, scenario FROM frames") == [(None, None)]
+    assert q(db, "SELECT version FROM alwork_schema") == [(3,)]
+
+    # New frames carry their drive; rounds go on.
+    engine = open_db(url)
+    try:
+        add_frames(engine, "f", [{"key": "900000", "path": "/d/900000.bin", "source": "sim",
+                                  "domain": "urban", "split": "pool", "n_boxes": 2,
+                                  "drive_id": "2011_09_26_drive_0005", "scenario": "queue"}])
+        r = run_round(engine, "f", DeterministicBackend(work / "f"),
+                      RoundPlan("mi", Budget("frames", 2), strategy_options={"max_per_drive": 1}))
+        assert (r.round_index, r.status, r.frames_acquired) == (1, "done", 2)
+    finally:
+        engine.dispose()
+    assert q(db, "SELECT drive_id, scenario FROM frames WHERE key = '900000'") == [
+        ("2011_09_26_drive_0005", "queue")]
 
 
 # -- a database from a newer alwork --------------------------------------------------------
@@ -277,22 +342,22 @@ def test_a_newer_schema_is_refused_by_open_db_and_by_upgrade(fresh, capsys):
         con.executescript("UPDATE alwork_schema SET version = 99;")
     before, raw = dump(fresh), fresh.read_bytes()
 
-    with pytest.raises(AlworkError, match=r"written by a newer alwork \(schema 99 > 2\); upgrade alwork"):
+    with pytest.raises(AlworkError, match=r"written by a newer alwork \(schema 99 > 3\); upgrade alwork"):
         open_db(url)
-    with pytest.raises(AlworkError, match=r"schema 99 > 2"):
+    with pytest.raises(AlworkError, match=r"schema 99 > 3"):
         upgrade_db(url)
     engine = make_engine(url)  # the migration itself refuses too, whoever calls it
     try:
-        with pytest.raises(AlworkError, match=r"schema 99, newer than this alwork's 2"):
+        with pytest.raises(AlworkError, match=r"schema 99, newer than this alwork's 3"):
             upgrade(engine)
     finally:
         engine.dispose()
 
     code, out, err = cli(capsys, "db", "upgrade", "--db", url)
     assert (code, out) == (1, "")
-    assert err.count("\n") == 1 and "schema 99 > 2" in err and "Traceback" not in err
+    assert err.count("\n") == 1 and "schema 99 > 3" in err and "Traceback" not in err
     assert cli(capsys, "db", "current", "--db", url) == (
-        0, "schema 99 (newer than this alwork; this alwork writes schema 2)\n", "")
+        0, "schema 99 (newer than this alwork; this alwork writes schema 3)\n", "")
     assert dump(fresh) == before and fresh.read_bytes() == raw
     assert q(fresh, "SELECT version FROM alwork_schema") == [(99,)]
 

@@ -359,6 +359,9 @@ def test_sim_classes_match_the_simulator():
 def test_picks_table_from_sim_gt(study_db):
     frames = rep.acquired_frames(study_db[0], STUDY)
     assert len(frames) == 2 * (4 + 4 + 6) and (frames["round"] >= 1).all()
+    # The study's frames were added without drives or scenarios: each its own drive.
+    assert list(frames.columns[-2:]) == ["drive_id", "scenario"]
+    assert frames["drive_id"].isna().all() and frames["scenario"].isna().all()
     objects = rep.sim_objects(frames)
     assert len(objects) == 2 * (6 + 8 + 12)
     picks = rep.picks_table(frames, objects).set_index("strategy")

@@ -39,14 +39,20 @@ def _defaults(settings):
     )
 
 
-def _plan(strategy: str | None, batch: int | None, boxes: int | None):
-    """Only what the user typed."""
+def _plan(strategy: str | None, batch: int | None, boxes: int | None,
+          max_per_drive: int | None = None, settings=None):
+    """Only what the user typed. ``--max-per-drive`` is added to the config's strategy
+    options (``[al] strategy_options``), so it is stored with the round like them."""
     from alwork.pool import Budget, RoundPlan
 
     if batch is not None and boxes is not None:
         raise AlworkError("give either --batch (frames) or --boxes, not both")
     budget = Budget("boxes", boxes) if boxes is not None else Budget("frames", batch) if batch is not None else None
-    return RoundPlan(strategy=strategy, budget=budget)
+    options = None
+    if max_per_drive is not None:
+        base = dict(settings.al.strategy_options) if settings is not None else {}
+        options = {**base, "max_per_drive": max_per_drive}
+    return RoundPlan(strategy=strategy, budget=budget, strategy_options=options)
 
 
 def _summary(result) -> None:
@@ -112,6 +118,7 @@ def round_(
     strategy: Annotated[Optional[str], typer.Option(help="random, entropy, mi, tv, aleatoric, mi_tv, softmax_entropy, coreset, mi_diverse.")] = None,
     batch: Annotated[Optional[int], typer.Option(min=1, help="Frames to label this round.")] = None,
     boxes: Annotated[Optional[int], typer.Option(min=1, help="Boxes to label this round (instead of --batch).")] = None,
+    max_per_drive: Annotated[Optional[int], typer.Option(min=1, help="At most this many frames per drive this round (default: the config's strategy_options, else no cap).")] = None,
     db: DbOption = None,
 ) -> None:
     """Run exactly one round: MC-score the pool, store every heuristic, select within the
@@ -122,7 +129,8 @@ def round_(
     engine = _engine(db)
     with StageProgress() as progress:
         settings, backend = _backend(engine, name, progress)
-        result = run_round(engine, name, backend, _plan(strategy, batch, boxes), defaults=_defaults(settings),
+        result = run_round(engine, name, backend, _plan(strategy, batch, boxes, max_per_drive, settings),
+                           defaults=_defaults(settings),
                            progress=progress)
     _summary(result)
 
@@ -133,6 +141,7 @@ def run(
     strategy: Annotated[Optional[str], typer.Option(help="Acquisition strategy (default: the config's).")] = None,
     batch: Annotated[Optional[int], typer.Option(min=1, help="Frames per round.")] = None,
     boxes: Annotated[Optional[int], typer.Option(min=1, help="Boxes per round.")] = None,
+    max_per_drive: Annotated[Optional[int], typer.Option(min=1, help="At most this many frames per drive per round.")] = None,
     db: DbOption = None,
 ) -> None:
     """Run several rounds in a row (stops early at a round waiting for human labels)."""
@@ -142,7 +151,8 @@ def run(
     engine = _engine(db)
     with StageProgress() as progress:
         settings, backend = _backend(engine, name, progress)
-        run_rounds(engine, name, backend, rounds, _plan(strategy, batch, boxes), defaults=_defaults(settings),
+        run_rounds(engine, name, backend, rounds, _plan(strategy, batch, boxes, max_per_drive, settings),
+                   defaults=_defaults(settings),
                    progress=progress, on_result=_summary)
 
 

@@ -8,6 +8,8 @@ upgrade that fails half-way leaves the database as it was. Only additive changes
   'scratch' for the others, which is what version 1 did) and ``rounds.train_steps``
   (unknown for old rounds: NULL); the ``frame_results`` table (empty: old rounds have
   no per-frame results, and reports say so).
+- 2 -> 3: ``frames.drive_id`` and ``frames.scenario`` (NULL for existing frames: nothing
+  recorded which drive or scenario they came from, so each is its own drive).
 """
 
 from __future__ import annotations
@@ -34,8 +36,15 @@ def _v1_to_v2(conn: Connection) -> None:
     FrameResult.__table__.create(conn, checkfirst=True)
 
 
+def _v2_to_v3(conn: Connection) -> None:
+    columns = {c["name"] for c in inspect(conn).get_columns("frames")}
+    for name in ("drive_id", "scenario"):
+        if name not in columns:
+            conn.execute(text(f"ALTER TABLE frames ADD COLUMN {name} VARCHAR(64)"))
+
+
 # version v -> the step that upgrades it to v + 1
-STEPS: dict[int, Callable[[Connection], None]] = {1: _v1_to_v2}
+STEPS: dict[int, Callable[[Connection], None]] = {1: _v1_to_v2, 2: _v2_to_v3}
 
 
 def schema_version(engine: Engine) -> int:

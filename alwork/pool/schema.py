@@ -37,7 +37,7 @@ from sqlalchemy import (
 )
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
 
-SCHEMA_VERSION = 2  # 2: rounds.init, rounds.train_steps, frame_results (alwork.pool.migrate)
+SCHEMA_VERSION = 3  # 2: rounds.init, rounds.train_steps, frame_results; 3: frames.drive_id, frames.scenario
 
 # Round statuses in the order a round passes through them. A round whose labels come
 # from people stops in 'awaiting_labels' between 'selected' and 'labeled'; round 0 (the
@@ -138,6 +138,11 @@ class Frame(Base):
     # Boxes a labeler draws in this frame; None when unknown until people label it.
     n_boxes: Mapped[int | None]
     labeled_round: Mapped[int | None]  # round index that labeled it (0 = initial set)
+    # The recording (drive / KITTI sequence) the frame belongs to; NULL for an i.i.d.
+    # frame, which is its own drive (schema 3).
+    drive_id: Mapped[str | None] = mapped_column(String(64))
+    # The simulated scenario type ('urban_street', 'parking_lot', ...); NULL if unknown.
+    scenario: Mapped[str | None] = mapped_column(String(64))
 
     __table_args__ = (
         UniqueConstraint("experiment_id", "key", name="uq_frames_experiment_key"),

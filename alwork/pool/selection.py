@@ -82,10 +82,11 @@ def select_by_column_sql(
 
 
 def load_candidates(session: Session, rnd: Round, strategy: Strategy) -> Candidates:
-    """The round's scored pool frames with the columns (and features) ``strategy`` reads."""
+    """The round's scored pool frames with the columns (and features) ``strategy`` reads,
+    and each frame's drive (``frames.drive_id``; NULL: its own drive)."""
     cols = [Score.__table__.c[c] for c in strategy.needs]
     rows = session.execute(
-        select(Score.frame_id, Frame.n_boxes, *cols)
+        select(Score.frame_id, Frame.n_boxes, Frame.drive_id, *cols)
         .join(Frame, Frame.id == Score.frame_id)
         .where(Score.round_id == rnd.id, Frame.split == "pool")
         .order_by(Score.frame_id)
@@ -93,7 +94,7 @@ def load_candidates(session: Session, rnd: Round, strategy: Strategy) -> Candida
     fid = np.array([r[0] for r in rows], dtype=np.int64)
     n_boxes = np.array([-1 if r[1] is None else r[1] for r in rows], dtype=np.int64)
     scores = {
-        name: np.array([np.nan if r[2 + j] is None else r[2 + j] for r in rows], dtype=np.float64)
+        name: np.array([np.nan if r[3 + j] is None else r[3 + j] for r in rows], dtype=np.float64)
         for j, name in enumerate(strategy.needs)
     }
     features = labeled = None
@@ -107,7 +108,8 @@ def load_candidates(session: Session, rnd: Round, strategy: Strategy) -> Candida
         features = np.stack([vecs[int(f)] for f in fid]) if len(fid) else None
         lab = feature_vectors(session, rnd.id, Frame.experiment_id == rnd.experiment_id, Frame.split == "labeled")
         labeled = np.stack([lab[k] for k in sorted(lab)]) if lab else None
-    return Candidates.build(fid, n_boxes, scores, features, labeled)
+    drive = [r[2] for r in rows]
+    return Candidates.build(fid, n_boxes, scores, features, labeled, drive=drive)
 
 
 def feature_vectors(session: Session, round_id: int, *where: Any) -> dict[int, np.ndarray]:

@@ -26,7 +26,7 @@ from alwork.pool.plan import RoundPlan
 from alwork.pool.schema import Experiment, Feature, Frame, FrameResult, Metric, Query, Round, Score, utcnow
 from alwork.pool.selection import load_candidates, pool_mi_mean, select_by_column_sql
 from alwork.pool.store import FRAME_REF_COLUMNS, FrameRef, eval_splits, frame_refs, get_round, verify_checkpoint
-from alwork.strategies import Budget, SelectContext, Strategy, get_strategy
+from alwork.strategies import Budget, SelectContext, Strategy, drive_cap, get_strategy
 
 # progress(stage, total) -> advance(n=1, info=""), as for the backend; None draws nothing.
 Progress = Callable[[str, int], Callable[..., None]]
@@ -188,12 +188,15 @@ class RoundSteps:
             exp = s.get_one(Experiment, rnd.experiment_id)
             strategy = self._strategy_of(rnd)
             budget = Budget(rnd.budget_unit, int(rnd.budget))  # type: ignore[arg-type]
-            if strategy.column is not None:
+            options = dict(rnd.strategy_options or {})
+            # The SQL top-k knows nothing of drives: a per-drive cap takes the array path
+            # (the same ranking, tested equal without the cap).
+            if strategy.column is not None and drive_cap(options) is None:
                 chosen = select_by_column_sql(s, rnd.id, strategy.column, budget)
                 frame_scores = None
             else:
                 cands = load_candidates(s, rnd, strategy)
-                ctx = SelectContext(int(exp.seed), rnd.round_index, dict(rnd.strategy_options or {}))
+                ctx = SelectContext(int(exp.seed), rnd.round_index, options)
                 sel = strategy.select(cands, budget, ctx)
                 chosen = [(int(f), float(v)) for f, v in zip(sel.frame_id, sel.score)]
                 frame_scores = (cands.frame_id, sel.frame_score)

@@ -17,7 +17,7 @@ from alwork.fileio import sha256_file
 from alwork.pool.db import transaction
 from alwork.pool.schema import TRAIN_SPLITS, Experiment, Frame, Round, is_test_split, utcnow
 
-FRAME_FIELDS = ("key", "path", "source", "domain", "split", "n_boxes", "label_path")
+FRAME_FIELDS = ("key", "path", "source", "domain", "split", "n_boxes", "label_path", "drive_id", "scenario")
 
 
 class FrameRef(NamedTuple):
@@ -84,7 +84,9 @@ def add_frames(
     """Bulk-insert frames (Core executemany); returns how many were added.
 
     Each frame is a mapping (or DataFrame row) with ``key``, ``path``, ``source``,
-    ``domain``, ``split`` and optionally ``n_boxes`` and ``label_path``. Frames in split
+    ``domain``, ``split`` and optionally ``n_boxes``, ``label_path``, ``drive_id`` (the
+    drive or sequence it was recorded in, at most 64 characters; None: its own drive) and
+    ``scenario`` (at most 64 characters). Frames in split
     'labeled' form the initial labeled set and may only be added before round 0; pool and
     test frames may be added at any time. All frames are added in one transaction, or none.
     """
@@ -119,6 +121,7 @@ def add_frames(
             if n_boxes is not None and int(n_boxes) < 0:
                 raise AlworkError(f"frame {key!r}: n_boxes must be >= 0, got {n_boxes}")
             label_path = row.get("label_path")
+            tags = {f: _optional_text(row.get(f), key, f) for f in ("drive_id", "scenario")}
             batch.append(
                 {
                     "experiment_id": exp.id,
@@ -130,6 +133,7 @@ def add_frames(
                     "split": split,
                     "n_boxes": None if n_boxes is None else int(n_boxes),
                     "labeled_round": 0 if split == "labeled" else None,
+                    **tags,
                 }
             )
         try:
@@ -140,6 +144,16 @@ def add_frames(
                 f"experiment {experiment!r} already has a frame with one of these keys"
             ) from None
     return len(batch)
+
+
+def _optional_text(value: Any, key: str, name: str) -> str | None:
+    """A nullable String(64) frame field as stored (None / NaN: NULL)."""
+    if value is None or (isinstance(value, float) and pd.isna(value)):
+        return None
+    text = str(value)
+    if not text or len(text) > 64:
+        raise AlworkError(f"frame {key!r}: {name} must be 1 to 64 characters, got {text!r}")
+    return text
 
 
 # Plain columns, not ORM entities: building a million Frame objects would cost seconds.

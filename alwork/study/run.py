@@ -143,7 +143,7 @@ def _check_pool_budget(study: StudyConfig, base: Settings) -> None:
     before its last round (a frame budget only; box budgets depend on the frames)."""
     if base.data.source != "sim" or base.al.batch_boxes > 0:
         return
-    pool = base.data.pool_urban + base.data.pool_highway
+    pool = base.data.urban_pool_frames() + base.data.pool_highway  # drives: pool_drives x frames_per_drive
     longest = max(rounds_of(study, s) for s in strategies_of(study))
     if longest * base.al.batch_frames > pool:
         raise ConfigError(

@@ -224,14 +224,15 @@ def frame_counts(engine: Engine, study: str, split: str = URBAN_SPLIT, iou: floa
 
 def acquired_frames(engine: Engine, study: str, include_initial: bool = False) -> pd.DataFrame:
     """One row per frame a study's rounds acquired: ``experiment, strategy, seed, round,
-    frame_key, path, domain, n_boxes`` (round 0's initial set only with
-    ``include_initial``)."""
+    frame_key, path, domain, n_boxes, drive_id, scenario`` (round 0's initial set only
+    with ``include_initial``). ``drive_id`` is None for a frame without a drive (i.i.d.:
+    its own), ``scenario`` None where unknown (KITTI, databases before schema 3)."""
     exps = study_experiments(engine, study)
     ids = [int(i) for i in exps["experiment_id"]]
     with transaction(engine, read_only=True) as s:
         q = (
             select(Acquisition.experiment_id, Round.round_index, Frame.key, Frame.path, Frame.domain,
-                   func.coalesce(Frame.n_boxes, Acquisition.n_boxes))
+                   func.coalesce(Frame.n_boxes, Acquisition.n_boxes), Frame.drive_id, Frame.scenario)
             .join(Round, Round.id == Acquisition.round_id)
             .join(Frame, Frame.id == Acquisition.frame_id)
             .where(Acquisition.experiment_id.in_(ids))
@@ -239,9 +240,10 @@ def acquired_frames(engine: Engine, study: str, include_initial: bool = False) -
         if not include_initial:
             q = q.where(Round.round_index >= 1)
         rows = s.execute(q.order_by(Acquisition.experiment_id, Round.round_index, Acquisition.rank)).all()
-    frames = pd.DataFrame(rows, columns=["experiment_id", "round", "frame_key", "path", "domain", "n_boxes"])
+    columns = ["frame_key", "path", "domain", "n_boxes", "drive_id", "scenario"]
+    frames = pd.DataFrame(rows, columns=["experiment_id", "round", *columns])
     frames = exps.merge(frames, on="experiment_id", how="inner").drop(columns="experiment_id")
-    return frames[["experiment", "strategy", "seed", "round", "frame_key", "path", "domain", "n_boxes"]]
+    return frames[["experiment", "strategy", "seed", "round", *columns]]
 
 
 def stored_config(engine: Engine, experiment: str) -> dict[str, Any]:
