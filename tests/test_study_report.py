@@ -457,3 +457,30 @@ def test_write_report_of_a_study_without_rounds(study_db):
     with pytest.raises(AlworkError, match="no experiments of study 'nope'"):
         rep.write_report(engine, "nope", tmp / "report4")
     assert not (tmp / "report4").exists()
+
+
+def test_scenario_shares_and_distinct_drives_per_round_by_hand():
+    from alwork.study.picks import drives_per_round, scenario_shares
+
+    rows = [
+        # strategy, seed, round, frame_key, drive_id, scenario
+        ("mi", 0, 1, "p/1", "3", "queue"), ("mi", 0, 1, "p/2", "3", "queue"),
+        ("mi", 0, 2, "p/3", "4", "urban_street"), ("mi", 1, 1, "p/1", "5", "queue"),
+        ("mi", 1, 1, "p/7", None, "urban_street"),
+        ("random", 0, 1, "p/8", "1", "urban_street"), ("random", 0, 1, "p/9", "2", "parking_lot"),
+        ("full", 0, 1, "p/1", "3", "queue"), ("full", 0, 1, "p/8", "1", "urban_street"),
+        ("full", 0, 1, "p/9", "2", "parking_lot"), ("full", 0, 1, "p/3", "4", "urban_street"),
+    ]
+    frames = pd.DataFrame(rows, columns=["strategy", "seed", "round", "frame_key", "drive_id", "scenario"])
+    shares = scenario_shares(frames).set_index("strategy")
+    assert list(shares.index) == ["random", "mi", "full"]
+    assert shares.loc["mi"].to_dict() == {"parking_lot": 0.0, "queue": 0.6, "urban_street": 0.4}
+    assert shares.loc["full"].to_dict() == {"parking_lot": 0.25, "queue": 0.25, "urban_street": 0.5}
+    drives = drives_per_round(frames).set_index("strategy")
+    # mi round 1: seed 0 picked 2 frames of drive 3 (1 drive), seed 1 one of drive 5 and one
+    # without a drive (2 drives): mean 1.5; round 2 only seed 0 (1 drive).
+    assert drives.loc["mi", "round 1"] == 1.5 and drives.loc["mi", "round 2"] == 1.0
+    assert drives.loc["random", "round 1"] == 2.0
+    assert math.isnan(drives.loc["random", "round 2"])
+    iid = frames.assign(drive_id=None, scenario=None)
+    assert scenario_shares(iid).empty and drives_per_round(iid).empty

@@ -99,3 +99,29 @@ def picks_table(frames: pd.DataFrame, objects: pd.DataFrame) -> pd.DataFrame:
         row["vehicles occluded >= 0.5"] = float((v["occlusion"] >= 0.5).mean()) if len(v) else math.nan
         rows.append(row)
     return pd.DataFrame(rows)
+
+
+def scenario_shares(frames: pd.DataFrame) -> pd.DataFrame:
+    """Share of each scenario type among each strategy's acquired frames, pooled over
+    seeds and rounds (:func:`acquired_frames` rows with a ``scenario``); the 'full' row is
+    the pool's own mix. Empty when no frame has a scenario."""
+    known = frames[frames["scenario"].notna()] if "scenario" in frames else frames.iloc[0:0]
+    if not len(known):
+        return pd.DataFrame()
+    shares = pd.crosstab(known["strategy"], known["scenario"], normalize="index")
+    shares = shares.reindex(strategies_in(known))
+    return shares.rename_axis(index="strategy", columns=None).reset_index()
+
+
+def drives_per_round(frames: pd.DataFrame) -> pd.DataFrame:
+    """Distinct drives among each round's acquired frames, mean over seeds: strategy down,
+    round across (a frame without a drive id counts as a drive of its own). Empty when no
+    frame has a drive id."""
+    if "drive_id" not in frames or not frames["drive_id"].notna().any():
+        return pd.DataFrame()
+    f = frames.assign(drive=frames["drive_id"].fillna("frame:" + frames["frame_key"].astype(str)))
+    per_run = f.groupby(["strategy", "seed", "round"])["drive"].nunique().reset_index()
+    table = per_run.pivot_table(index="strategy", columns="round", values="drive", aggfunc="mean")
+    table = table.reindex(strategies_in(per_run))
+    table.columns = [f"round {c}" for c in table.columns]
+    return table.reset_index()

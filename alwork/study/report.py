@@ -52,7 +52,7 @@ from alwork.study.figures import (
     plot_picks,
 )
 from alwork.study.paired import common_rounds, paired_table, verdict_lines
-from alwork.study.picks import picks_table, sim_objects
+from alwork.study.picks import drives_per_round, picks_table, scenario_shares, sim_objects
 from alwork.study.run import FULL
 from alwork.study.tables import (
     BASE_COLUMNS,
@@ -172,6 +172,19 @@ def _curve_markdown(table: pd.DataFrame, metric: str) -> pd.DataFrame:
     frames = runs.groupby("round")["x"].mean()
     wide.insert(0, "frames", frames.map(lambda v: f"{v:.1f}"))
     return wide.reset_index()
+
+
+def _drive_lines(picked: pd.DataFrame) -> list[str]:
+    """Scenario shares against the pool's and distinct drives per round (drive pools only)."""
+    lines = []
+    shares, drives = scenario_shares(picked), drives_per_round(picked)
+    if len(shares):
+        lines += ["Scenario types of the acquired frames (the `full` row: the pool's):", "",
+                  markdown_table(shares), ""]
+    if len(drives):
+        lines += ["Distinct drives among each round's acquired frames (mean over seeds):", "",
+                  markdown_table(drives, digits=1), ""]
+    return lines
 
 
 def _aubc_span(counts: pd.DataFrame) -> str:
@@ -341,8 +354,8 @@ def write_report(
     elif len(picked):
         notes.append("the acquired frames have no sim_gt files (not simulated data): no picks figure")
 
-    report = _render(study, exps, table, saved, paired, span, figures, picks, mi_summary, notes,
-                     config_text, engine, times)
+    report = _render(study, exps, table, saved, paired, span, figures, picks, _drive_lines(picked),
+                     mi_summary, notes, config_text, engine, times)
     path = out / "report.md"
     atomic_write(path, report)
     return path
@@ -357,6 +370,7 @@ def _render(
     span: str,
     figures: Mapping[str, str],
     picks: pd.DataFrame,
+    drive_lines: list[str],
     mi_summary: pd.DataFrame | None,
     notes: Sequence[str],
     config_text: str | None,
@@ -433,6 +447,7 @@ def _render(
             lines += ["Pooled over seeds; the `full` row is the whole pool. Shares of the "
                       "objects in the acquired frames; distance and occlusion over vehicles.", "",
                       markdown_table(picks), ""]
+            lines += drive_lines
     if len(times) > 1:
         lines += ["## Where the time went", "", "Minutes of each round stage (`rounds.timings`), "
                   "summed over each strategy's seeds and rounds; `share` is of the whole study. Each "
