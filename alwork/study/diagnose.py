@@ -23,7 +23,8 @@ from sqlalchemy import select
 from sqlalchemy.engine import Engine
 
 from alwork.analysis import spearman
-from alwork.eval.metrics import FrameResult, match_detections
+from alwork.eval.metrics import FrameResult
+from alwork.eval.run import frame_counts
 from alwork.pool import transaction
 from alwork.pool.schema import SCORE_COLUMNS, Acquisition, Frame, Round, Score
 from alwork.pool.selection import feature_vectors
@@ -37,14 +38,12 @@ def frame_errors(results: Sequence[FrameResult], iou_threshold: float = 0.5,
     """Per frame: ``n_gt, tp, fp, fn, errors (= fp + fn), one_minus_f1`` for detections
     with score >= ``score_threshold`` at 3D IoU ``iou_threshold`` (ignored GTs count for
     neither; a frame with no GT and no detection has ``one_minus_f1`` 0)."""
+    counts = frame_counts(results, (iou_threshold,), score_threshold)
     rows = []
-    for r in results:
-        keep = r.det_scores >= score_threshold
-        m = match_detections(r.det_boxes[keep], r.det_scores[keep], r.gt_boxes, iou_threshold,
-                             "3d", r.gt_ignore)
-        tp, fp = int(m.tp.sum()), int(m.fp.sum())
-        errors = fp + m.fn
-        rows.append({"frame_key": r.frame_id, "n_gt": m.n_gt, "tp": tp, "fp": fp, "fn": m.fn,
+    for r, c in zip(results, counts.itertuples(index=False)):
+        tp, fp, fn = int(c.tp), int(c.fp), int(c.fn)
+        errors = fp + fn
+        rows.append({"frame_key": r.frame_id, "n_gt": tp + fn, "tp": tp, "fp": fp, "fn": fn,
                      "errors": errors, "one_minus_f1": errors / (2 * tp + errors) if errors else 0.0})
     return pd.DataFrame(rows, columns=["frame_key", "n_gt", "tp", "fp", "fn", "errors", "one_minus_f1"])
 
