@@ -114,3 +114,24 @@ def kcenter_greedy(
         d2 = step if first_without_centres else np.minimum(d2, step)
         first_without_centres = False
     return np.asarray(picks, dtype=np.int64), np.asarray(dists), initial
+
+
+def within_across_distance(features: np.ndarray, groups: np.ndarray) -> tuple[float, float]:
+    """Mean pairwise Euclidean distance of ``features [N, D]`` within and across ``groups [N]``.
+
+    Every unordered pair of distinct rows counts once: pairs whose group is the same go into
+    the first mean, the others into the second (NaN where there is no such pair). Over the
+    frames of a drive pool, ``within / across`` well below 1 says a drive's frames look
+    alike to the detector, which is the redundancy a selection rule can exploit.
+    """
+    x = np.asarray(features, dtype=np.float64)
+    g = np.asarray(groups)
+    if x.ndim != 2 or g.shape != (x.shape[0],):
+        raise ValueError(f"features must be [N, D] and groups [N]; got {x.shape} and {g.shape}")
+    iu, ju = np.triu_indices(x.shape[0], k=1)
+    diff = x[iu] - x[ju]
+    dist = np.sqrt(np.einsum("pd,pd->p", diff, diff))
+    same = g[iu] == g[ju]
+    within = float(dist[same].mean()) if same.any() else float("nan")
+    across = float(dist[~same].mean()) if (~same).any() else float("nan")
+    return within, across

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from alwork.errors import ConfigError
+from alwork.kcenter import within_across_distance
 from alwork.strategies import (
     STRATEGIES,
     Budget,
@@ -231,3 +232,13 @@ def test_the_command_line_cap_joins_the_config_strategy_options():
     s = replace(s, al=replace(s.al, strategy="mi_diverse", strategy_options={"candidate_factor": 4}))
     assert _plan(None, 5, None, 2, s).strategy_options == {"candidate_factor": 4, "max_per_drive": 2}
     assert _plan(None, 5, None).strategy_options is None  # nothing typed: the config's, later
+
+
+def test_within_and_across_drive_distance_by_hand():
+    # Pairs: (0, 1) same drive, distance 1; (0, 3) and (1, 3) across, distances 3 and 2.
+    x = np.array([[0.0], [1.0], [3.0]])
+    within, across = within_across_distance(x, np.array([7, 7, 9]))
+    assert within == 1.0 and across == 2.5
+    # One drive only: no pair across, said as NaN rather than a made-up 0.
+    within, across = within_across_distance(x, np.array([1, 1, 1]))
+    assert within == pytest.approx(2.0) and np.isnan(across)
