@@ -24,10 +24,13 @@ cap): at most that many frames of one drive per round. The budget fill (and k-ce
 picks) skips a frame whose drive has its share already and goes on down the ranking, so
 the cap costs no budget while other drives have frames left. A candidate without a drive
 (``Candidates.drive`` -1, an i.i.d. frame) is its own drive and never capped.
+``<strategy>_cap<K>`` names the strategy with the cap K built in (:func:`get_strategy`),
+so that a study can compare ``mi`` with ``mi_cap2``.
 """
 
 from __future__ import annotations
 
+import re
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 from typing import Any, Literal
@@ -417,14 +420,44 @@ STRATEGIES: dict[str, Strategy] = {
 }
 
 
+_CAPPED = re.compile(r"^(?P<base>[a-z][a-z_]*?)_cap(?P<cap>[1-9][0-9]*)$")
+
+
+def _capped(base: Strategy, name: str, cap: int) -> Strategy:
+    """``base`` with ``max_per_drive = cap`` built in, under its own ``name``.
+
+    A study compares it with ``base`` as one more strategy (its own experiments, curves
+    and paired interval), which an option shared by every strategy of a config cannot do.
+    It never takes the SQL ORDER BY path: that path does not apply a per-drive cap.
+    """
+
+    def select_capped(cands: Candidates, budget: Budget, ctx: SelectContext) -> Selection:
+        given = ctx.options.get("max_per_drive", cap)
+        if given != cap:
+            raise ConfigError(f"strategy {name!r} caps drives at {cap}; drop max_per_drive={given!r}")
+        return base.select(cands, budget, SelectContext(ctx.seed, ctx.round_index,
+                                                        {**ctx.options, "max_per_drive": cap}))
+
+    needs = base.needs + ((base.column,) if base.column and base.column not in base.needs else ())
+    return Strategy(name, select_capped, f"{base.summary}, at most {cap} per drive per round",
+                    needs=needs, needs_features=base.needs_features, options=base.options)
+
+
 def get_strategy(name: str) -> Strategy:
-    """The strategy called ``name``; an unknown name lists the known ones."""
-    try:
+    """The strategy called ``name``; an unknown name lists the known ones.
+
+    ``<strategy>_cap<K>`` (for example ``mi_cap2``) is ``<strategy>`` with at most K frames
+    per drive per round (the ``max_per_drive`` option, built into the name).
+    """
+    if name in STRATEGIES:
         return STRATEGIES[name]
-    except KeyError:
-        raise AlworkError(
-            f"unknown strategy {name!r} (known: {', '.join(STRATEGIES)})"
-        ) from None
+    m = _CAPPED.match(name)
+    if m and m["base"] in STRATEGIES:
+        return _capped(STRATEGIES[m["base"]], name, int(m["cap"]))
+    raise AlworkError(
+        f"unknown strategy {name!r} (known: {', '.join(STRATEGIES)}; "
+        "<strategy>_cap<K> caps it at K frames per drive per round)"
+    )
 
 
 def check_options(strategy: Strategy, options: Mapping[str, Any]) -> None:

@@ -9,7 +9,7 @@ from collections import Counter
 import numpy as np
 import pytest
 
-from alwork.errors import ConfigError
+from alwork.errors import AlworkError, ConfigError
 from alwork.kcenter import within_across_distance
 from alwork.strategies import (
     STRATEGIES,
@@ -18,6 +18,7 @@ from alwork.strategies import (
     check_options,
     drive_cap,
     fill_budget,
+    get_strategy,
     kcenter_greedy,
     select,
 )
@@ -242,3 +243,27 @@ def test_within_and_across_drive_distance_by_hand():
     # One drive only: no pair across, said as NaN rather than a made-up 0.
     within, across = within_across_distance(x, np.array([1, 1, 1]))
     assert within == pytest.approx(2.0) and np.isnan(across)
+
+
+@pytest.mark.parametrize("name", sorted(STRATEGIES))
+def test_a_capped_name_selects_as_the_strategy_with_the_option(name):
+    cands = _pool()
+    budget = Budget("frames", 12)
+    capped = _sel(f"{name}_cap2", cands, budget)
+    with_option = _sel(name, cands, budget, max_per_drive=2)
+    assert capped.frame_id.tolist() == with_option.frame_id.tolist()
+    np.testing.assert_array_equal(capped.frame_score, with_option.frame_score)
+    assert get_strategy(f"{name}_cap2").column is None  # never the uncapped SQL path
+    # Its own cap given again is harmless; another cap contradicts the name.
+    assert _sel(f"{name}_cap2", cands, budget, max_per_drive=2).frame_id.tolist() == \
+        capped.frame_id.tolist()
+    with pytest.raises(ConfigError, match=rf"strategy '{name}_cap2' caps drives at 2"):
+        _sel(f"{name}_cap2", cands, budget, max_per_drive=3)
+
+
+def test_a_capped_name_needs_a_known_strategy_and_a_positive_cap():
+    for bad in ("bogus_cap2", "mi_cap0", "mi_cap", "mi_cap-1"):
+        with pytest.raises(AlworkError, match=rf"unknown strategy '{bad}'"):
+            get_strategy(bad)
+    assert get_strategy("mi_diverse_cap3").options == ("candidate_factor",)
+    assert get_strategy("mi_cap1").needs == ("mi",)
