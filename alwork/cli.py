@@ -12,6 +12,7 @@ import typer
 
 from alwork import __version__
 from alwork.commands import db as db_cmd
+from alwork.commands import plan as plan_cmd
 from alwork.commands import pool as pool_cmd
 from alwork.commands import sim as sim_cmd
 from alwork.commands import study as study_cmd
@@ -36,6 +37,7 @@ app.command("export")(pool_cmd.export)
 app.command("import-labels")(pool_cmd.import_labels)
 app.command("study")(study_cmd.study)
 app.command("report")(study_cmd.report)
+app.command("plan")(plan_cmd.plan)
 app.add_typer(db_cmd.app, name="db")
 
 
