@@ -136,6 +136,24 @@ def test_every_run_finishes_and_the_report_holds_its_rows(finished):
     assert (mi["split"] == "test_highway").sum() == 2 * 2
 
 
+def test_the_report_plans_the_runs_with_three_rounds_and_counts_the_others_short(finished):
+    tmp, _, _, _ = finished
+    report = tmp / "a" / "reports" / "tiny"
+    plan = pd.read_csv(report / "plan.csv")
+    assert sorted(plan["target"].unique()) == [0.9, 0.95]
+    at95 = plan[plan["target"] == 0.95].set_index("strategy")
+    assert list(at95.index) == ["random", "mi", "random_aa"]  # display order
+    assert (at95.loc["random", "seeds"], at95.loc["random", "seeds_short"]) == (2, 0)  # 3 rounds
+    for short in ("mi", "random_aa"):  # 2 rounds each: left out, counted
+        assert (at95.loc[short, "seeds"], at95.loc[short, "seeds_short"]) == (0, 2)
+        assert at95.loc[short, "status"] == "too few rounds"
+    text = (report / "report.md").read_text()
+    assert "## Label budget plan" in text
+    # Validation fits 3 rounds and predicts a fourth: random's 3 rounds leave none.
+    assert "planner not validated: validation needs a seed of 'random' with at least 4" in text
+    assert not (report / "plan_validation.csv").exists()
+
+
 def test_the_paired_table_and_the_per_frame_results_of_the_finished_study(finished):
     """paired.csv has a row per strategy and metric (random's diff 0); per-frame results
     sum to every stored urban F1 exactly; the highway split is evaluated after round 0

@@ -432,6 +432,9 @@ def test_write_report_writes_tables_figures_and_markdown(study_db):
     assert config.strip() in text
     assert "| numpy |" in text and "| torch |" in text and "| alwork |" in text
     assert "| pool_urban | 3 | 0.200 | 0.200 |" in text  # MI summary (count, mean, median)
+    # Two rounds per run cannot fix a three-parameter curve: a note, no plan, no plan.csv.
+    assert "no label budget plan: no run of the study has 3 evaluated rounds" in text
+    assert "## Label budget plan" not in text and not (out / "plan.csv").exists()
 
 
 def test_write_report_without_mi_before_notes_it_and_embeds_the_stored_config(study_db):

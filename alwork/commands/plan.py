@@ -6,7 +6,6 @@ Reads the study through :func:`alwork.study.tables.rounds_table` only; the maths
 
 from __future__ import annotations
 
-import math
 from typing import Annotated, Optional
 
 import typer
@@ -15,35 +14,6 @@ from alwork.commands.pool import DbOption
 
 # Importing alwork.study.* pulls in torch (through alwork.study.run), so those imports
 # wait inside the command: `alwork --help` stays fast.
-
-
-def _frames(v: float) -> str:
-    """Acquired frames for the table: one decimal, 'never' where unreachable."""
-    if isinstance(v, float) and math.isnan(v):
-        return "n/a"
-    return "never" if math.isinf(v) else f"{v:.1f}"
-
-
-def _count(k: int, noun: str) -> str:
-    return f"{k} {noun}" + ("" if k == 1 else "s")
-
-
-def _plan_markdown(plan):
-    """The plan table as shown: frames formatted by :func:`_frames`, seeds left out noted."""
-    import pandas as pd
-
-    return pd.DataFrame({
-        "strategy": plan["strategy"],
-        "seeds": [f"{s}" + (f" (+{k} short)" if k else "") for s, k in zip(plan["seeds"], plan["seeds_short"])],
-        "reached": plan["seeds_reached"],
-        "threshold": plan["threshold"],
-        "plateau a": plan["plateau"],
-        "n* median": plan["n_median"].map(_frames),
-        "n* mean": plan["n_mean"].map(_frames),
-        "n* min-max": [f"{_frames(lo)} - {_frames(hi)}" for lo, hi in zip(plan["n_low"], plan["n_high"])],
-        "measured to": plan["measured_to"].map(_frames),
-        "status": plan["status"],
-    })
 
 
 def plan(
@@ -67,7 +37,7 @@ def plan(
     fit on random (a target is then optional)."""
     from alwork.markdown import markdown_table
     from alwork.pool import open_db
-    from alwork.study import planner
+    from alwork.study import plan_report, planner
     from alwork.study.tables import TARGET_METRIC, rounds_table
 
     # Arguments first, so a mistyped target is refused before the database is opened.
@@ -79,19 +49,13 @@ def plan(
         result = planner.plan_table(table, target, target_f1, metric, anchor)
         goal = (f"{target:g} x each seed's full-pool {metric}" if target is not None
                 else f"{metric} = {target_f1:g}")
-        through = " and the seed's full-pool reference" if anchor else ""
         typer.echo(f"Acquired pool frames each strategy of study {study} needs to reach {goal}.")
-        typer.echo(f"Per seed, f(n) = a - b n^-c fitted by least squares to the rounds >= 1 "
-                   f"(at least {planner.MIN_ROUNDS}){through}; n* = (b / (a - target))^(1/c), never where a <= target. "
-                   "Across seeds: median, mean, min-max interval; status of the median "
-                   "(interpolated: within the measured frames).")
-        typer.echo(markdown_table(_plan_markdown(result)))
+        typer.echo(plan_report.method_line(anchor))
+        typer.echo(markdown_table(plan_report.plan_markdown(result)))
     if validate:
         errors = planner.validate(table, metric, anchor=anchor)
         shown = errors.drop(columns=["strategy"])
         typer.echo(f"Validation on random, {metric}: each seed fitted on its first rounds "
                    "(fitted_rounds), predicting the later ones.")
         typer.echo(markdown_table(shown))
-        typer.echo(f"absolute error: mean {errors['abs_error'].mean():.3f}, max {errors['abs_error'].max():.3f}; "
-                   f"relative error: mean {errors['rel_error'].mean():.1%}, max {errors['rel_error'].max():.1%} "
-                   f"({_count(len(errors), 'predicted round')}, {_count(errors['seed'].nunique(), 'seed')})")
+        typer.echo(plan_report.validation_summary(errors))

@@ -52,6 +52,8 @@ from alwork.study.figures import (
     plot_picks,
 )
 from alwork.study.paired import common_rounds, paired_table, verdict_lines
+from alwork.study.gallery import write_gallery
+from alwork.study.plan_report import plan_section
 from alwork.study.picks import drives_per_round, picks_table, scenario_shares, sim_objects
 from alwork.study.run import FULL
 from alwork.study.tables import (
@@ -264,7 +266,9 @@ def write_report(
     acquired frames / boxes), ``urban_f1.png`` (urban F1@0.5 alone, for the README),
     ``forgetting.png`` (highway test F1@0.5 over rounds), ``mi_before.png`` (from
     ``mi_before_csv``, default ``out_dir/mi_before.csv``; skipped with a note when absent),
-    ``picks.png``, ``timings.csv`` (minutes per round stage and strategy); then
+    ``picks.png``, ``timings.csv`` (minutes per round stage and strategy), ``plan.csv`` and
+    ``plan_validation.csv`` (:mod:`alwork.study.plan_report`), ``gallery_<strategy>.png``
+    (:func:`~alwork.study.gallery.write_gallery`); then
     ``report.md`` linking them by relative path.
 
     ``config_text`` (the study TOML) is embedded as given; without it the report embeds
@@ -354,8 +358,15 @@ def write_report(
     elif len(picked):
         notes.append("the acquired frames have no sim_gt files (not simulated data): no picks figure")
 
+    plan_lines = plan_section(table, out, notes) if has_target else []
+    try:
+        gallery = write_gallery(engine, study, out)
+        gallery_lines = gallery.markdown_lines(relative_to=out)
+    except AlworkError as exc:
+        gallery_lines = []
+        notes.append(f"no gallery: {exc}")
     report = _render(study, exps, table, saved, paired, span, figures, picks, _drive_lines(picked),
-                     mi_summary, notes, config_text, engine, times)
+                     mi_summary, notes, config_text, engine, times, plan_lines, gallery_lines)
     path = out / "report.md"
     atomic_write(path, report)
     return path
@@ -376,6 +387,8 @@ def _render(
     config_text: str | None,
     engine: Engine,
     times: pd.DataFrame,
+    plan_lines: Sequence[str] = (),
+    gallery_lines: Sequence[str] = (),
 ) -> str:
     seeds = sorted(exps["seed"].unique())
     strategies = strategies_in(exps)
@@ -417,6 +430,7 @@ def _render(
             goal_verdict(saved, paired),
             "",
         ]
+    lines += plan_lines
     final = final_table(table)
     if len(final):
         lines += ["## Last round", "", "Mean ± std over seeds at the last round every seed of the "
@@ -448,6 +462,8 @@ def _render(
                       "objects in the acquired frames; distance and occlusion over vehicles.", "",
                       markdown_table(picks), ""]
             lines += drive_lines
+    if gallery_lines:
+        lines += ["## Gallery: what the first round picked", "", *gallery_lines, ""]
     if len(times) > 1:
         lines += ["## Where the time went", "", "Minutes of each round stage (`rounds.timings`), "
                   "summed over each strategy's seeds and rounds; `share` is of the whole study. Each "
@@ -461,6 +477,7 @@ def _render(
         "- `rounds.csv`: every round of every experiment (labels, every metric on every test split)",
         "- `paired.csv`: AUBC per strategy and metric, the paired difference to random and its 95 % interval",
         "- `labels_saved.csv`: the labels-saved table, unrounded",
+        "- `plan.csv`, `plan_validation.csv`: the label budget planner's fits and its hold-out check",
         "- `timings.csv`: minutes per round stage and strategy",
     ]
     if len(picks):
