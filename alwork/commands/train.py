@@ -56,8 +56,32 @@ def evaluate(
     out: Annotated[Optional[Path], typer.Option(help="Write the table here (.csv or .json).")] = None,
     frames: Annotated[Optional[int], typer.Option(min=1, help="Use only the first N frames.")] = None,
     camera_fov: Annotated[bool, typer.Option(help="Score only vehicles in the front camera view (as the paper).")] = False,
+    uncertainty: Annotated[bool, typer.Option(
+        "--uncertainty",
+        help="Also report uncertainty quality: ECE before / after temperature scaling (deterministic pass and "
+             "MC-dropout fused), AUROC of SE / MI / TV / aleatoric variance for false vs true positives at 3D "
+             "IoU 0.5, sparsification areas; figures and CSVs go to --report-dir.")] = False,
+    val_data: Annotated[Optional[Path], typer.Option(
+        help="With --uncertainty: KITTI-layout set whose detections fit the temperature (all of its frames); "
+             "then every --data frame is a test frame. Without it, --data is split by --val-frames.")] = None,
+    val_frames: Annotated[Optional[int], typer.Option(
+        min=1, help="With --uncertainty and no --val-data: the first N frames of --data fit the temperature, "
+                    "the rest are the test frames (default: the first half). Contiguous, not interleaved, so at "
+                    "most one drive sequence is cut in two.")] = None,
+    mc_samples: Annotated[int, typer.Option(min=1, help="With --uncertainty: MC-dropout passes (the paper: 40).")] = 40,
+    seed: Annotated[int, typer.Option(help="With --uncertainty: seed of the MC-dropout masks.")] = 0,
+    score_floor: Annotated[Optional[float], typer.Option(
+        min=0.0, max=1.0, help="With --uncertainty: lowest vehicle probability a detection may have "
+                               "(default: the model's score threshold, 0.5).")] = None,
+    report_dir: Annotated[Path, typer.Option(
+        help="With --uncertainty: folder for the uncertainty_*.csv tables and the reliability and "
+             "sparsification figures (PNG).")] = Path("reports/paper"),
 ) -> None:
-    """Print precision, recall and F1 at 3D and BEV IoU 0.1..0.8 and AP_R40 at 0.5 / 0.7."""
+    """Print precision, recall and F1 at 3D and BEV IoU 0.1..0.8 and AP_R40 at 0.5 / 0.7.
+
+    With --uncertainty, also the uncertainty quality of the detections: calibration and
+    error detection (alwork/eval/quality.py describes every number and file).
+    """
     from dataclasses import replace
 
     from alwork.config import from_dict
@@ -68,6 +92,8 @@ def evaluate(
     model, payload = load_detector(checkpoint)
     rules = replace(from_dict(LabelRules, payload["config"]["labels"], "labels"), camera_fov_only=camera_fov)
     samples = _samples(data, model.grid, rules, frames, "test frames")
+    # The split is checked before anything is computed or written, so a refused one leaves nothing.
+    split = _uncertainty_split(samples, model.grid, rules, val_data, val_frames) if uncertainty else None
     with progress_bar(len(samples), "detect") as advance:
         dets = predict(model, samples, score_floor=0.05, progress=advance)
     table = evaluate_detections(samples, dets, model.config.score_threshold)
@@ -77,3 +103,38 @@ def evaluate(
 
         save_table(table, out)
         typer.echo(f"wrote {out}")
+    if split is not None:
+        _uncertainty_report(model, *split, mc_samples, seed, score_floor, report_dir)
+
+
+def _uncertainty_split(samples, grid, rules, val_data, val_frames):
+    """``(val samples, test samples, note)``: ``--val-data`` whole against every --data
+    frame, else the first ``--val-frames`` (half by default) of --data against the rest."""
+    from alwork.errors import ConfigError
+
+    if val_data is not None:
+        val = _samples(val_data, grid, rules, None, "val frames")
+        return val, list(samples), f"{val_data} ({len(val)} frames)"
+    n_val = len(samples) // 2 if val_frames is None else val_frames
+    if not 1 <= n_val < len(samples):
+        raise ConfigError(
+            f"--uncertainty: {len(samples)} frames cannot give {n_val} validation frames and at least one "
+            "test frame; give --val-data or a smaller --val-frames")
+    note = f"the first {n_val} of {len(samples)} frames, {len(samples) - n_val} test frames"
+    return list(samples[:n_val]), list(samples[n_val:]), note
+
+
+def _uncertainty_report(model, val_samples, test_samples, note, mc_samples, seed, score_floor, report_dir) -> None:
+    """``alwork eval --uncertainty``: gather the records of both splits, print and write the report."""
+    from alwork.eval.quality import summary_text, write_report
+    from alwork.eval.records import n_valid_gt, uncertainty_records
+
+    def records(part, what):
+        with progress_bar(len(part), f"MC{mc_samples} {what}") as advance:
+            return uncertainty_records(model, part, mc_samples, seed, score_floor=score_floor, progress=advance)
+
+    val, test = records(val_samples, "val"), records(test_samples, "test")
+    tables, paths = write_report(report_dir, val, test, n_valid_gt(test_samples))
+    typer.echo("")
+    typer.echo(summary_text(tables["calibration"], tables["error_detection"], note))
+    typer.echo(f"wrote {len(paths)} files to {report_dir}: " + ", ".join(p.name for p in paths))
