@@ -389,3 +389,22 @@ def test_frame_counts_sum_to_table_i(score_threshold):
         # 0.5: tp 1+1, fp 2+1, fn 1+1; 0.7: tp 1, fp 2+1+1, fn 1+1+1.
         assert [(row.tp, row.fp, row.fn) for row in table[table.iou_kind == "3d"].itertuples()
                 if math.isclose(row.threshold, 0.5) or math.isclose(row.threshold, 0.7)] == [(2, 3, 2), (1, 4, 3)]
+
+
+def test_round_0_is_shared_across_pools_but_not_across_initial_sets_or_training(tmp_path):
+    from pathlib import Path
+
+    from alwork.study.run import _round0_paths
+
+    def shared(study: str, rest: str = "") -> Path:
+        return _round0_paths(_plan(tmp_path, study, rest)[2][0], tmp_path)[1]
+
+    base = shared('strategies = ["mi"]\nrounds = 2')
+    # Another study, another pool (drives, another size), another AL protocol: same round 0.
+    assert shared('strategies = ["mi"]\nrounds = 2',
+                  "[data]\npool_drives = 10\nframes_per_drive = 4\ntest_urban = 8\n"
+                  "[al]\nepochs = 3\n[sim.drives]\nframe_interval = 1.0") == base
+    # The initial set or the round-0 training decide the weights: not shared.
+    assert shared('strategies = ["mi"]\nrounds = 2', "[data]\nlabeled_highway = 61") != base
+    assert shared('strategies = ["mi"]\nrounds = 2', "[train]\nsteps = 7") != base
+    assert base.name.startswith("_round0-s0-")

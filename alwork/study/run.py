@@ -168,14 +168,19 @@ def _done_rounds(engine, name: str) -> int | None:
 def _round0_paths(run: Run, runs_dir: Path) -> tuple[Path, Path]:
     """``(this run's round-0 checkpoint, the copy shared by every run with the same round 0)``.
 
-    The shared copy is keyed by what decides round 0's weights (the seed, the simulated
-    initial labeled set, and the grid, model, label and training settings), not by the
-    study: a pilot that varies only ``[al]`` trains round 0 once per seed.
+    The shared copy is keyed by what decides round 0's weights (the seed, the initial
+    labeled set's source and size, the simulator's scene settings, and the grid, model,
+    label and training settings), not by the study: a pilot that varies only ``[al]``, or
+    a study of another urban pool (drives instead of i.i.d. frames, another size), trains
+    round 0 once per seed. The labeled set is simulated from ``(seed, "data",
+    "labeled_highway")`` alone, so the pool and test settings do not change it.
     """
     s = run.settings
-    key = {"seed": run.seed, "data": {**asdict(s.data), "root": None}, "sim": asdict(s.sim),
-           "grid": asdict(s.grid), "model": asdict(s.model), "train": asdict(s.train),
-           "labels": asdict(s.labels)}
+    d = s.data
+    data = {"source": d.source, "labeled_highway": d.labeled_highway, "kitti_labeled": d.kitti_labeled}
+    sim = {k: v for k, v in asdict(s.sim).items() if k != "drives"}  # drives: pool and tests only
+    key = {"seed": run.seed, "data": data, "sim": sim, "grid": asdict(s.grid), "model": asdict(s.model),
+           "train": asdict(s.train), "labels": asdict(s.labels)}
     digest = hashlib.sha256(json.dumps(key, sort_keys=True, default=str).encode()).hexdigest()[:16]
     return runs_dir / run.name / "round_000.pt", runs_dir / f"_round0-s{run.seed}-{digest}.pt"
 
