@@ -8,6 +8,10 @@ set; ``evaluate`` derives metrics from that file. This exercises the engine, not
 Run as a script (the crash tests do)::
 
     python tests/pool_driver.py DB_URL NAME WORKDIR --strategy random --boxes 30
+
+:func:`at_crash_point` runs an action at one of the engine's step boundaries
+(``alwork.pool.crash``) instead of killing the process there; ``POOL_DRIVER_PAUSE_AT``
+makes the script pause at one, so a test can restart the database server mid-round.
 """
 
 from __future__ import annotations
@@ -18,6 +22,7 @@ import math
 import os
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import pandas as pd
@@ -29,6 +34,53 @@ from alwork.pool import Budget, FrameRef, RoundPlan, add_frames, create_experime
 BLOCK_ENV = "POOL_DRIVER_BLOCK_DIR"
 # Seconds each backend call sleeps, so that a kill from outside can land in any step.
 DELAY_ENV = "POOL_DRIVER_DELAY"
+# A crash point: there the script writes <POOL_DRIVER_BLOCK_DIR>/paused and waits for
+# <POOL_DRIVER_BLOCK_DIR>/go, then goes on (what the test did meanwhile hits the round).
+PAUSE_ENV = "POOL_DRIVER_PAUSE_AT"
+
+
+def at_crash_point(point: str, action: Callable[[], None]) -> Callable[[], None]:
+    """Run ``action`` (once) when a round passes crash point ``point``; returns the undo.
+
+    The engine's modules call ``crash_point`` through their own globals, so replacing it
+    there is enough; the original still runs after the action (``ALWORK_CRASH_AT``).
+    """
+    from alwork.pool import crash, rounds, steps
+
+    if point not in crash.CRASH_POINTS:
+        raise ValueError(f"unknown crash point {point!r}")
+    original = crash.crash_point
+    fired = False
+
+    def hooked(p: str) -> None:
+        nonlocal fired
+        if p == point and not fired:
+            fired = True
+            action()
+        original(p)
+
+    modules = (steps, rounds)
+    for module in modules:
+        module.crash_point = hooked  # type: ignore[attr-defined]
+
+    def undo() -> None:
+        for module in modules:
+            module.crash_point = original  # type: ignore[attr-defined]
+
+    return undo
+
+
+def _wait_for(path: Path, timeout: float = 60) -> None:
+    deadline = time.monotonic() + timeout
+    while not path.exists():
+        if time.monotonic() > deadline:
+            raise RuntimeError(f"nobody made {path}")
+        time.sleep(0.02)
+
+
+def _pause_here(gate: Path) -> None:
+    (gate / "paused").write_text(str(os.getpid()))
+    _wait_for(gate / "go")
 
 
 def _delay() -> None:
@@ -74,13 +126,9 @@ class DeterministicBackend:
         self.calls.append(("train", round_index))
         _delay()
         block = os.environ.get(BLOCK_ENV)
-        if block:
+        if block and not os.environ.get(PAUSE_ENV):
             Path(block, "ready").write_text(str(os.getpid()))
-            deadline = time.monotonic() + 60
-            while not Path(block, "go").exists():
-                if time.monotonic() > deadline:
-                    raise RuntimeError("nobody said go")
-                time.sleep(0.02)
+            _wait_for(Path(block, "go"))
         keys = ",".join(f.key for f in labeled)
         parent = "none" if init_checkpoint is None else str(checkpoint_round(init_checkpoint))
         self.workdir.mkdir(parents=True, exist_ok=True)
@@ -150,6 +198,9 @@ def main(argv: list[str] | None = None) -> int:
     plan = RoundPlan(
         strategy=args.strategy, budget=budget, score_chunk=args.chunk, stale_after_s=args.stale_after,
     )
+    pause = os.environ.get(PAUSE_ENV)
+    if pause:
+        at_crash_point(pause, lambda: _pause_here(Path(os.environ[BLOCK_ENV])))
     engine = open_db(args.db)
     try:
         result = run_round(engine, args.name, DeterministicBackend(args.workdir), plan)

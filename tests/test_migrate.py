@@ -3,7 +3,9 @@
 database from a newer alwork is refused by everything.
 
 The old databases are made the way the engine writes one today, then stripped of what
-schemas 2 and 3 added, with plain sqlite3 (not through the package).
+schemas 2 and 3 added, with plain sqlite3 (not through the package). The tests ending in
+``_on_either_backend`` do the same on SQLite and PostgreSQL (``db_url``; plain SQL
+through ``plain_sql``), so the migration's SQL is checked on both.
 """
 
 from __future__ import annotations
@@ -29,6 +31,7 @@ from alwork.pool import (
 from alwork.pool.db import make_engine, upgrade_db
 from alwork.pool.migrate import upgrade
 
+import plain_sql
 from pool_driver import DeterministicBackend, frame_rows
 
 NEW_ROUND_COLUMNS = ("init", "train_steps")  # schema 2
@@ -78,7 +81,17 @@ def make_v2(db: Path, work: Path) -> None:
     """Experiment 'e' with rounds 0..3 done and round 4 waiting for labels, experiment 'f'
     with round 0; then schema 3's additions (frames.drive_id, frames.scenario) removed and
     the version set to 2."""
-    url = f"sqlite:///{db}"
+    make_rounds(f"sqlite:///{db}", work)
+    with closing(sqlite3.connect(db)) as con:
+        con.executescript(
+            "ALTER TABLE frames DROP COLUMN drive_id;"
+            "ALTER TABLE frames DROP COLUMN scenario;"
+            "UPDATE alwork_schema SET version = 2;"
+        )
+
+
+def make_rounds(url: str, work: Path) -> None:
+    """The rows of :func:`make_v2`, written by today's engine at ``url`` (any backend)."""
     engine = open_db(url, create=True)
     try:
         create_experiment(engine, "e", 7, {"test": True})
@@ -96,12 +109,6 @@ def make_v2(db: Path, work: Path) -> None:
         run_round(engine, "f", DeterministicBackend(work / "f"))
     finally:
         engine.dispose()
-    with closing(sqlite3.connect(db)) as con:
-        con.executescript(
-            "ALTER TABLE frames DROP COLUMN drive_id;"
-            "ALTER TABLE frames DROP COLUMN scenario;"
-            "UPDATE alwork_schema SET version = 2;"
-        )
 
 
 def make_v1(db: Path, work: Path) -> None:
@@ -376,3 +383,83 @@ def test_db_current_on_a_bad_url_gives_one_line(capsys):
     code, _, err = cli(capsys, "db", "current", "--db", "nonsense")
     assert code == 1
     assert err.count("\n") == 1 and "not a database URL" in err
+
+
+# -- the same on either backend (SQLite, PostgreSQL) -------------------------------------------
+
+# What schema 1 lacked, as plain SQL both backends accept (DROP COLUMN: SQLite >= 3.35).
+TO_SCHEMA_1 = (
+    "ALTER TABLE frames DROP COLUMN drive_id",
+    "ALTER TABLE frames DROP COLUMN scenario",
+    "ALTER TABLE rounds DROP COLUMN init",
+    "ALTER TABLE rounds DROP COLUMN train_steps",
+    "DROP TABLE frame_results",
+    "UPDATE alwork_schema SET version = 1",
+)
+
+
+@pytest.fixture
+def v1_anywhere(db_url, tmp_path):
+    """(url, workdir) of a version-1 database on SQLite, then on PostgreSQL."""
+    work = tmp_path / "work"
+    make_rounds(db_url, work)
+    plain_sql.execute(db_url, TO_SCHEMA_1)
+    assert plain_sql.q(db_url, "SELECT version FROM alwork_schema") == [(1,)]
+    return db_url, work
+
+
+def _old_rows(url: str, upgraded: bool) -> dict[str, list[tuple]]:
+    """Every table's rows as schema 1 had them (alwork_schema aside). After the upgrade
+    the columns schemas 2 and 3 added are cut off: ADD COLUMN appends them, on both
+    backends, so they are the last ones."""
+    rows = plain_sql.dump(url)
+    rows.pop("alwork_schema")
+    if upgraded:
+        assert rows.pop("frame_results") == []
+        for table, new in (("rounds", NEW_ROUND_COLUMNS), ("frames", NEW_FRAME_COLUMNS)):
+            assert tuple(plain_sql.columns(url, table)[-len(new):]) == new
+            rows[table] = [r[:-len(new)] for r in rows[table]]
+    return rows
+
+
+def test_db_upgrade_from_schema_1_on_either_backend(v1_anywhere, new_database, capsys):
+    url, work = v1_anywhere
+    before = _old_rows(url, upgraded=False)
+    assert len(before["rounds"]) == 6 and before["scores"] and before["acquisitions"]
+    with pytest.raises(AlworkError, match="has schema 1, older than this alwork's 3"):
+        open_db(url)
+
+    assert cli(capsys, "db", "upgrade", "--db", url) == (
+        0, "upgraded: schema 1 -> 2\nupgraded: schema 2 -> 3\n", "")
+    assert _old_rows(url, upgraded=True) == before
+    # The schema a new database of the same kind gets: tables, columns, indexes.
+    fresh = new_database()
+    open_db(fresh, create=True).dispose()
+    assert plain_sql.tables(url) == plain_sql.tables(fresh)
+    for table in plain_sql.tables(fresh):
+        assert sorted(plain_sql.columns(url, table)) == sorted(plain_sql.columns(fresh, table)), table
+    assert plain_sql.indexes(url) == plain_sql.indexes(fresh)
+    assert plain_sql.q(url, "SELECT r.round_index, r.init FROM rounds r JOIN experiments e "
+                            "ON e.id = r.experiment_id WHERE e.name = 'e' ORDER BY r.round_index") == [
+        (0, "scratch"), (1, "previous"), (2, "scratch"), (3, "previous"), (4, "scratch")]
+    assert cli(capsys, "db", "current", "--db", url) == (0, "schema 3 (current; this alwork writes schema 3)\n", "")
+
+    # Rounds go on: experiment 'f' (round 0 only) takes a new round.
+    engine = open_db(url)
+    try:
+        r = run_round(engine, "f", DeterministicBackend(work / "f"), RoundPlan("mi", Budget("frames", 2)))
+    finally:
+        engine.dispose()
+    assert (r.round_index, r.status, r.frames_acquired) == (1, "done", 2)
+
+
+def test_an_upgrade_that_fails_half_way_changes_nothing_on_either_backend(v1_anywhere, monkeypatch):
+    url, _ = v1_anywhere
+    before, columns_before = plain_sql.dump(url), plain_sql.columns(url, "rounds")
+    break_step(monkeypatch, 1)
+    with pytest.raises(RuntimeError, match="disk full"):
+        upgrade_db(url)
+    # The step's ALTER TABLEs and CREATE TABLE are rolled back with it.
+    assert plain_sql.columns(url, "rounds") == columns_before
+    assert "frame_results" not in plain_sql.tables(url)
+    assert plain_sql.dump(url) == before

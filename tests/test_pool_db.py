@@ -1,12 +1,18 @@
-"""Opening the pool database, refusing what is not ours, experiments, frames, the lock."""
+"""Opening the pool database, refusing what is not ours, experiments, frames, the lock.
+
+The file checks are SQLite's own; experiments, frames and the lock run on SQLite and on
+PostgreSQL (``db_url``: the latter skipped unless ``ALWORK_TEST_PG`` names a server).
+"""
 
 from __future__ import annotations
 
 import hashlib
 import os
+import re
 import sqlite3
 import subprocess
 import sys
+import time
 from datetime import timedelta
 from pathlib import Path
 
@@ -132,8 +138,8 @@ def test_read_only_file_is_refused_before_any_change(tmp_path):
         os.chmod(path, 0o644)
 
 
-def test_experiment_names_are_unique_and_unknown_ones_listed(tmp_path):
-    engine = open_db(f"sqlite:///{tmp_path / 'a.sqlite'}", create=True)
+def test_experiment_names_are_unique_and_unknown_ones_listed(db_url):
+    engine = open_db(db_url, create=True)
     create_experiment(engine, "alpha", 1, {"a": 1})
     with pytest.raises(AlworkError, match="experiment 'alpha' already exists"):
         create_experiment(engine, "alpha", 2, {})
@@ -142,8 +148,8 @@ def test_experiment_names_are_unique_and_unknown_ones_listed(tmp_path):
     engine.dispose()
 
 
-def test_add_frames_is_all_or_nothing(tmp_path):
-    engine = open_db(f"sqlite:///{tmp_path / 'a.sqlite'}", create=True)
+def test_add_frames_is_all_or_nothing(db_url):
+    engine = open_db(db_url, create=True)
     create_experiment(engine, "e", 1, {})
     good = {"key": "1", "path": "p", "source": "sim", "domain": "urban", "split": "pool"}
     with pytest.raises(AlworkError, match="split 'train' is not 'labeled', 'pool' or a test split"):
@@ -161,8 +167,8 @@ def test_add_frames_is_all_or_nothing(tmp_path):
 # -- the experiment lock -------------------------------------------------------------------
 
 
-def _lock_engine(tmp_path):
-    engine = open_db(f"sqlite:///{tmp_path / 'lock.sqlite'}", create=True)
+def _lock_engine(url):
+    engine = open_db(url, create=True)
     create_experiment(engine, "e", 1, {})
     return engine
 
@@ -182,8 +188,8 @@ def _plant_lock(engine, pid, host, heartbeat_age_s, round_index=3):
         )
 
 
-def test_second_holder_is_refused_with_who_holds_it_and_nothing_changes(tmp_path):
-    engine = _lock_engine(tmp_path)
+def test_second_holder_is_refused_with_who_holds_it_and_nothing_changes(db_url):
+    engine = _lock_engine(db_url)
     with acquire_lock(engine, "e", round_index=4, heartbeat=False):
         before = _dump(engine)
         with pytest.raises(
@@ -196,8 +202,8 @@ def test_second_holder_is_refused_with_who_holds_it_and_nothing_changes(tmp_path
     engine.dispose()
 
 
-def test_lock_of_a_dead_pid_on_this_host_is_taken_over(tmp_path):
-    engine = _lock_engine(tmp_path)
+def test_lock_of_a_dead_pid_on_this_host_is_taken_over(db_url):
+    engine = _lock_engine(db_url)
     proc = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
     dead_pid = int(proc.stdout)
     from alwork.pool.lock import this_host
@@ -209,16 +215,30 @@ def test_lock_of_a_dead_pid_on_this_host_is_taken_over(tmp_path):
     engine.dispose()
 
 
-def test_lock_with_an_old_heartbeat_on_another_host_is_taken_over(tmp_path):
-    engine = _lock_engine(tmp_path)
+def test_lock_with_an_old_heartbeat_on_another_host_is_taken_over(db_url):
+    engine = _lock_engine(db_url)
     _plant_lock(engine, 12345, "elsewhere", heartbeat_age_s=120)
     with acquire_lock(engine, "e", stale_after_s=60, heartbeat=False) as lock:
-        assert "no heartbeat for 120 s" in lock.taken_over
+        assert lock.taken_over == "took over the lock of pid 12345 on elsewhere (no heartbeat for 120 s)"
     engine.dispose()
 
 
-def test_live_lock_on_another_host_is_respected(tmp_path):
-    engine = _lock_engine(tmp_path)
+def test_lock_left_behind_by_this_process_is_taken_back(db_url):
+    """A release that could not reach the database leaves the row; this process's pid is
+    alive, so only the token tells that no lock object of the process holds it now."""
+    from alwork.pool.lock import this_host
+
+    engine = _lock_engine(db_url)
+    _plant_lock(engine, os.getpid(), this_host(), heartbeat_age_s=1)
+    with acquire_lock(engine, "e", heartbeat=False) as lock:
+        assert lock.taken_over.endswith("(left behind by this process)")
+        with pytest.raises(AlworkError, match=rf"busy: round running in pid {os.getpid()} "):
+            acquire_lock(engine, "e")  # a lock this process does hold is respected
+    engine.dispose()
+
+
+def test_live_lock_on_another_host_is_respected(db_url):
+    engine = _lock_engine(db_url)
     _plant_lock(engine, 12345, "elsewhere", heartbeat_age_s=5)
     before = _dump(engine)
     with pytest.raises(AlworkError, match="busy: round 3 running in pid 12345 on host elsewhere"):
@@ -227,8 +247,8 @@ def test_live_lock_on_another_host_is_respected(tmp_path):
     engine.dispose()
 
 
-def test_holder_whose_lock_was_taken_over_cannot_write(tmp_path):
-    engine = _lock_engine(tmp_path)
+def test_holder_whose_lock_was_taken_over_cannot_write(db_url):
+    engine = _lock_engine(db_url)
     first = acquire_lock(engine, "e", heartbeat=False)
     # Age the first holder's heartbeat past the limit, as if it had been paused.
     with transaction(engine) as s:
@@ -243,16 +263,54 @@ def test_holder_whose_lock_was_taken_over_cannot_write(tmp_path):
     engine.dispose()
 
 
-def test_heartbeat_keeps_a_long_holder_fresh(tmp_path):
-    engine = _lock_engine(tmp_path)
+def test_heartbeat_keeps_a_long_holder_fresh(db_url):
+    engine = _lock_engine(db_url)
     with acquire_lock(engine, "e", stale_after_s=0.4) as lock:
         start = lock_holder(engine, "e").heartbeat
-        import time
-
         time.sleep(0.5)
         assert lock_holder(engine, "e").heartbeat > start
         with transaction(engine) as s:
             lock.assert_held(s)
+    engine.dispose()
+
+
+def test_processes_racing_for_a_stale_lock_leave_exactly_one_holder(db_url, tmp_path):
+    """The compare-and-swap under real concurrency: three processes, released together,
+    all read the same stale lock; one takes it over, the others are told who has it."""
+    engine = _lock_engine(db_url)
+    _plant_lock(engine, 12345, "elsewhere", heartbeat_age_s=600)
+    engine.dispose()
+    gate = tmp_path / "gate"
+    gate.mkdir()
+    race = Path(__file__).with_name("lock_race.py")
+    procs = [subprocess.Popen([sys.executable, str(race), db_url, "e", str(gate)],
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+             for _ in range(3)]
+    try:
+        deadline = time.monotonic() + 60
+        while len(list(gate.glob("ready-*"))) < len(procs):  # every racer has imported and connected
+            assert all(p.poll() is None for p in procs), [p.communicate() for p in procs]
+            assert time.monotonic() < deadline
+            time.sleep(0.02)
+        (gate / "go").touch()
+        while sum(p.poll() is not None for p in procs) < len(procs) - 1:  # the losers are done
+            assert time.monotonic() < deadline
+            time.sleep(0.02)
+    finally:
+        (gate / "release").touch()
+        outcomes = [p.communicate(timeout=60) for p in procs]
+    assert all(p.returncode == 0 for p in procs), outcomes
+    lines = sorted(out.strip() for out, _ in outcomes)
+    winners = [line for line in lines if line.startswith("took over")]
+    assert len(winners) == 1, lines
+    # The old holder is named (not the new one: a bug once reported the winner's own pid).
+    assert re.fullmatch(r"took over the lock of pid 12345 on elsewhere \(no heartbeat for 60\d s\) \d+", winners[0])
+    winner_pid = int(winners[0].rsplit(" ", 1)[1])
+    for line in lines:
+        if line not in winners:
+            assert line.startswith(f"busy: experiment 'e' is busy: round 5 running in pid {winner_pid} "), line
+    engine = open_db(db_url)
+    assert lock_holder(engine, "e") is None  # the winner released it
     engine.dispose()
 
 

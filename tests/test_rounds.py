@@ -1,14 +1,15 @@
 """The round engine: a full run, resuming after SIGKILL at every step boundary, refusal
 of a concurrent round, bad input leaving the database unchanged, labels from people.
 
-Invariants are checked with plain SQL (sqlite3), not through the package.
+Every test on the ``exp`` fixture runs twice, on SQLite and on PostgreSQL (the latter
+skipped unless ``ALWORK_TEST_PG`` names a server; see ``conftest.db_url``). Invariants
+are checked with plain SQL (``plain_sql``: sqlite3 / psycopg), not through the package.
 """
 
 from __future__ import annotations
 
 import hashlib
 import os
-import sqlite3
 import subprocess
 import sys
 import time
@@ -36,6 +37,7 @@ from alwork.pool.selection import load_candidates, select_by_column_sql
 from alwork.pool.schema import Round
 from alwork.strategies import SelectContext
 
+from plain_sql import dump, q
 from pool_driver import BLOCK_ENV, DELAY_ENV, DeterministicBackend, make_experiment
 
 DRIVER = Path(__file__).with_name("pool_driver.py")
@@ -44,28 +46,15 @@ BOX_BUDGET = 30
 
 
 @pytest.fixture
-def exp(tmp_path):
-    """A fresh database with experiment 'e' after round 0: (url, db path, workdir)."""
-    db = tmp_path / "pool.sqlite"
-    url = f"sqlite:///{db}"
+def exp(db_url, tmp_path):
+    """A fresh database (SQLite, then PostgreSQL) with experiment 'e' after round 0:
+    (url, db, workdir), where ``db`` is what :func:`plain_sql.q` reads (the URL)."""
     work = tmp_path / "work"
-    make_experiment(url, "e", work, seed=SEED)
-    return url, db, work
+    make_experiment(db_url, "e", work, seed=SEED)
+    return db_url, db_url, work
 
 
-def q(db: Path, sql: str, *args) -> list[tuple]:
-    with sqlite3.connect(db) as con:
-        return con.execute(sql, args).fetchall()
-
-
-def dump(db: Path) -> dict[str, list[tuple]]:
-    """Every row of every table, in a stable order."""
-    with sqlite3.connect(db) as con:
-        tables = [r[0] for r in con.execute("SELECT name FROM sqlite_master WHERE type='table' ORDER BY name")]
-        return {t: con.execute(f"SELECT * FROM {t} ORDER BY 1, 2").fetchall() for t in tables}
-
-
-def selection(db: Path, round_index: int) -> list[tuple]:
+def selection(db: str, round_index: int) -> list[tuple]:
     return q(
         db,
         "SELECT a.rank, f.key, a.score FROM acquisitions a JOIN frames f ON f.id = a.frame_id "
@@ -74,7 +63,7 @@ def selection(db: Path, round_index: int) -> list[tuple]:
     )
 
 
-def check_invariants(db: Path, box_budget: int | None = None) -> None:
+def check_invariants(db: str, box_budget: int | None = None) -> None:
     # Every labeled frame has exactly one acquisition, in the round that labeled it.
     assert q(db, "SELECT frame_id FROM acquisitions GROUP BY frame_id HAVING COUNT(*) > 1") == []
     n_labeled = q(db, "SELECT COUNT(*) FROM frames WHERE split = 'labeled'")[0][0]
@@ -210,26 +199,28 @@ ROUND1 = {
 
 @pytest.fixture(scope="module")
 def reference(tmp_path_factory):
-    """Round 1 of a plan run without interruption, as plain rows (cached per plan)."""
+    """Round 1 of a plan run without interruption, as plain rows, on the same kind of
+    database as the test's (an average or a float may differ in its last bit between
+    SQLite and PostgreSQL); cached per (kind, plan). Call as ``reference(spec, new_database)``."""
     cache: dict[tuple, dict] = {}
 
-    def get(spec: tuple) -> dict:
-        if spec not in cache:
+    def get(spec: tuple, new_database) -> dict:
+        key = (new_database.kind, spec)
+        if key not in cache:
             tmp = tmp_path_factory.mktemp("reference")
-            db = tmp / "ref.sqlite"
-            url = f"sqlite:///{db}"
+            url = new_database()
             # The checkpoint names its labeled set, so the same workdir name is not needed.
             make_experiment(url, "e", tmp / "work", seed=SEED)
             engine = open_db(url)
             run_round(engine, "e", DeterministicBackend(tmp / "work"), _plan(*spec))
             engine.dispose()
-            cache[spec] = {k: f(db) for k, f in ROUND1.items()}
-        return cache[spec]
+            cache[key] = {k: f(url) for k, f in ROUND1.items()}
+        return cache[key]
 
     return get
 
 
-def _crash_and_resume(exp, reference, point, spec=RANDOM_BOXES):
+def _crash_and_resume(exp, reference, new_database, point, spec=RANDOM_BOXES):
     url, db, work = exp
     strategy, flag, amount = spec
     args = ("--strategy", strategy, flag, str(amount), "--chunk", "7")
@@ -246,7 +237,7 @@ def _crash_and_resume(exp, reference, point, spec=RANDOM_BOXES):
     assert any("is gone" in n for n in resumed.notes)
 
     check_invariants(db, box_budget=amount if flag == "--boxes" else None)
-    expected = reference(spec)
+    expected = reference(spec, new_database)
     for name, read in ROUND1.items():
         assert read(db) == expected[name], name
     assert q(db, "SELECT COUNT(*) FROM locks")[0][0] == 0
@@ -258,12 +249,12 @@ def _crash_and_resume(exp, reference, point, spec=RANDOM_BOXES):
 # resume in this process (about a second), so all of them stay in the default run.
 @pytest.mark.parametrize("point", CRASH_POINTS)
 @pytest.mark.parametrize("spec", [RANDOM_BOXES, DIVERSE_FRAMES], ids=["random-boxes", "mi_diverse-frames"])
-def test_round_killed_at_a_step_boundary_resumes_to_the_same_result(exp, reference, spec, point):
-    _crash_and_resume(exp, reference, point, spec)
+def test_round_killed_at_a_step_boundary_resumes_to_the_same_result(exp, reference, new_database, spec, point):
+    _crash_and_resume(exp, reference, new_database, point, spec)
 
 
 @pytest.mark.slow
-def test_round_killed_at_random_moments_until_it_finishes(exp, reference):
+def test_round_killed_at_random_moments_until_it_finishes(exp, reference, new_database):
     """SIGKILL from outside at random times (the backend slowed down so kills land in
     every step), rerunning until a run gets through; then the same checks."""
     url, db, work = exp
@@ -292,7 +283,7 @@ def test_round_killed_at_random_moments_until_it_finishes(exp, reference):
         assert subprocess.run(args, env=env, capture_output=True, timeout=120).returncode == 0
     assert kills >= 1
     check_invariants(db, box_budget=amount)
-    expected = reference(RANDOM_BOXES)
+    expected = reference(RANDOM_BOXES, new_database)
     for name, read in ROUND1.items():
         assert read(db) == expected[name], name
 
@@ -412,7 +403,7 @@ def test_round_stuck_on_a_score_the_model_lacks_can_switch_strategy(exp):
     assert result.status == "done" and result.strategy == "mi"
     assert any("switched from aleatoric" in n for n in result.notes)
     # The stored frame score follows the new strategy.
-    assert q(db, "SELECT COUNT(*) FROM scores WHERE score IS NOT mi")[0][0] == 0
+    assert q(db, "SELECT COUNT(*) FROM scores WHERE NOT (score = mi OR (score IS NULL AND mi IS NULL))")[0][0] == 0
     engine.dispose()
 
 

@@ -3,6 +3,8 @@
 Where the database is, first match wins: an explicit URL (``--db``), the ``ALWORK_DB``
 environment variable, then ``sqlite:///db/alwork.sqlite`` relative to the working
 directory. Any SQLAlchemy URL works; the queries in this package avoid SQLite-only SQL.
+A plain ``postgresql://`` (or ``postgres://``) URL means the psycopg 3 driver (the
+``postgres`` extra), which is what the tests run PostgreSQL with.
 
 On SQLite every connection turns foreign keys on and waits for a busy database instead
 of failing; the file is switched to WAL once it is known to be alwork's, so readers
@@ -12,7 +14,12 @@ two processes (or the lock's heartbeat thread) never fail each other mid-transac
 
 Everything that can be refused is refused before anything is written: a file that is not
 SQLite, a SQLite file with someone else's tables, a read-only file, a database written by
-a newer alwork.
+a newer alwork; and on a server, one that cannot be reached, a refused login, a missing
+driver, a database with someone else's tables.
+
+A connection lost in the middle of a transaction (a server restarted or gone) rolls that
+transaction back and becomes one :class:`DatabaseUnavailable` line; every step of a round
+commits whole or not at all, so running the command again resumes where it stopped.
 """
 
 from __future__ import annotations
@@ -25,7 +32,7 @@ from pathlib import Path
 
 from sqlalchemy import Engine, create_engine, event, inspect, select
 from sqlalchemy.engine import URL, make_url
-from sqlalchemy.exc import ArgumentError, DBAPIError, OperationalError
+from sqlalchemy.exc import ArgumentError, DBAPIError, NoSuchModuleError, OperationalError
 from sqlalchemy.orm import Session
 from sqlalchemy.pool import StaticPool
 
@@ -37,6 +44,18 @@ ENV_VAR = "ALWORK_DB"
 DEFAULT_PATH = Path("db") / "alwork.sqlite"
 BUSY_TIMEOUT_MS = 30_000
 READ_ONLY_OPTION = "alwork_read_only"
+# How long a connection attempt to a server may take before it is an error, unless the
+# URL sets its own: a dropped packet should not hang a command for minutes.
+CONNECT_TIMEOUT_S = 10
+# The driver a plain postgresql:// URL gets, and where it comes from.
+POSTGRES_DRIVER = "psycopg"
+INSTALL_HINTS = {"postgresql": "pip install -e '.[postgres]'"}
+
+
+class DatabaseUnavailable(AlworkError):
+    """The database could not be used for a while: locked by another process past the
+    busy timeout, or the connection to its server was lost. The transaction was rolled
+    back; trying again later may succeed (the lock's heartbeat does exactly that)."""
 
 
 def resolve_url(url: str | None = None) -> str:
@@ -55,9 +74,14 @@ def resolve_url(url: str | None = None) -> str:
 
 def _parse(url: str) -> URL:
     try:
-        return make_url(url)
+        parsed = make_url(url)
     except ArgumentError:
         raise AlworkError(f"{url!r} is not a database URL (e.g. sqlite:///db/alwork.sqlite)") from None
+    # SQLAlchemy's default PostgreSQL driver is psycopg2, which alwork does not install;
+    # 'postgres' is the scheme libpq and many hosting services hand out.
+    if parsed.drivername in ("postgresql", "postgres"):
+        parsed = parsed.set(drivername=f"postgresql+{POSTGRES_DRIVER}")
+    return parsed
 
 
 def is_memory_sqlite(engine: Engine) -> bool:
@@ -80,6 +104,24 @@ def sqlite_file(url: URL) -> Path | None:
 def _where(url: URL) -> str:
     path = sqlite_file(url)
     return str(path) if path is not None else url.render_as_string(hide_password=True)
+
+
+def _reason(exc: DBAPIError) -> str:
+    """The driver's message in one line (psycopg adds hint lines and double spaces)."""
+    text = str(exc.orig) if exc.orig is not None else str(exc)
+    first = text.strip().splitlines()[0] if text.strip() else type(exc).__name__
+    first = first.removeprefix("connection failed: ")
+    return " ".join(first.split())
+
+
+def _connect_error(exc: DBAPIError, url: URL) -> AlworkError:
+    """A failed connection to a database server as one line (refused, unreachable,
+    login refused, no such database)."""
+    reason = _reason(exc)
+    hint = ""
+    if "does not exist" in reason and "database" in reason:
+        hint = f" (create it first, e.g. `createdb {url.database}` on the server; alwork makes the tables)"
+    return AlworkError(f"cannot connect to the database at {_where(url)}: {reason}{hint}")
 
 
 def _is_read_only(path: Path) -> bool:
@@ -142,6 +184,24 @@ def _install_sqlite_hooks(engine: Engine) -> None:
         conn.exec_driver_sql("BEGIN" if read_only else "BEGIN IMMEDIATE")
 
 
+def _create_engine(parsed: URL, **kwargs: object) -> Engine:
+    """``create_engine``, with a missing driver or an unknown dialect as one line."""
+    try:
+        return create_engine(parsed, **kwargs)
+    except NoSuchModuleError:
+        raise AlworkError(
+            f"{parsed.drivername!r} is not a kind of database SQLAlchemy knows "
+            "(e.g. sqlite:///db/alwork.sqlite, postgresql://user@host/dbname)"
+        ) from None
+    except ImportError as exc:
+        backend = parsed.get_backend_name()
+        hint = INSTALL_HINTS.get(backend) if parsed.get_driver_name() == POSTGRES_DRIVER else None
+        how = hint or f"install the Python package {exc.name or parsed.get_driver_name()!r}"
+        raise AlworkError(
+            f"the {backend} driver {parsed.get_driver_name()!r} is not installed; {how}"
+        ) from None
+
+
 def make_engine(url: str) -> Engine:
     """An engine for ``url`` with the SQLite hooks; does not check the schema."""
     parsed = _parse(url)
@@ -150,10 +210,15 @@ def make_engine(url: str) -> Engine:
         if sqlite_file(parsed) is None:
             # One shared connection, or every checkout would see a new empty database.
             kwargs = {"poolclass": StaticPool, "connect_args": {"check_same_thread": False}}
-        engine = create_engine(parsed, **kwargs)
+        engine = _create_engine(parsed, **kwargs)
         _install_sqlite_hooks(engine)
         return engine
-    return create_engine(parsed, pool_pre_ping=True)
+    connect_args: dict[str, object] = {}
+    if parsed.get_backend_name() == "postgresql" and "connect_timeout" not in parsed.query:
+        connect_args["connect_timeout"] = CONNECT_TIMEOUT_S
+    # pre_ping: a connection the server dropped while it sat in the pool (a restart between
+    # two transactions) is replaced on checkout instead of failing the next step.
+    return _create_engine(parsed, pool_pre_ping=True, connect_args=connect_args)
 
 
 def _check_schema(engine: Engine, where: str, create: bool, upgrade: bool = False) -> list[str]:
@@ -178,9 +243,11 @@ def _check_schema(engine: Engine, where: str, create: bool, upgrade: bool = Fals
             else:
                 version = conn.execute(select(SchemaInfo.version)).scalars().first()
     except DBAPIError as exc:
-        reason = str(exc.orig).splitlines()[0] if exc.orig else str(exc)
+        reason = _reason(exc)
         if "file is not a database" in reason:
             raise AlworkError(f"{where} is not an alwork database (not an SQLite file)") from None
+        if engine.dialect.name != "sqlite" and isinstance(exc, OperationalError):
+            raise _connect_error(exc, engine.url) from None
         raise AlworkError(f"{where} cannot be opened as an alwork database: {reason}") from None
 
     if version is None and SchemaInfo.__tablename__ in names:
@@ -205,13 +272,18 @@ def _check_schema(engine: Engine, where: str, create: bool, upgrade: bool = Fals
             raise AlworkError(f"{where} is damaged: tables {', '.join(missing)} are missing")
         return []
 
-    with engine.begin() as conn:
-        Base.metadata.create_all(conn)
-        conn.execute(
-            SchemaInfo.__table__.insert().values(
-                id=1, version=SCHEMA_VERSION, alwork_version=__version__, created=utcnow()
+    try:
+        with engine.begin() as conn:
+            Base.metadata.create_all(conn)
+            conn.execute(
+                SchemaInfo.__table__.insert().values(
+                    id=1, version=SCHEMA_VERSION, alwork_version=__version__, created=utcnow()
+                )
             )
-        )
+    except DBAPIError as exc:
+        # e.g. PostgreSQL 15+ lets only the database's owner create tables in 'public'.
+        # DDL is transactional there, so nothing is left half made.
+        raise AlworkError(f"cannot create alwork's tables in {where}: {_reason(exc)}") from None
     return []
 
 
@@ -260,8 +332,9 @@ def stored_schema_version(url: str | None = None) -> int:
                 raise AlworkError(f"{_where(parsed)} is not an alwork database (no {SchemaInfo.__tablename__} table)")
             version = conn.execute(select(SchemaInfo.version)).scalars().first()
     except DBAPIError as exc:
-        reason = str(exc.orig).splitlines()[0] if exc.orig else str(exc)
-        raise AlworkError(f"cannot read the schema version of {_where(parsed)}: {reason}") from None
+        if engine.dialect.name != "sqlite" and isinstance(exc, OperationalError):
+            raise _connect_error(exc, engine.url) from None
+        raise AlworkError(f"cannot read the schema version of {_where(parsed)}: {_reason(exc)}") from None
     finally:
         engine.dispose()
     if version is None:
@@ -293,10 +366,20 @@ def _open(url: str | None, create: bool, upgrade: bool) -> tuple[Engine, list[st
     return engine, steps
 
 
-def _operational_error(exc: OperationalError) -> AlworkError | None:
+def _database_error(engine: Engine, exc: DBAPIError) -> AlworkError | None:
+    """The one-line error a failed transaction means to a user, or None (a bug: re-raise)."""
+    if exc.connection_invalidated or (
+        engine.dialect.name != "sqlite" and isinstance(exc, OperationalError) and _is_disconnect(exc)
+    ):
+        return DatabaseUnavailable(
+            f"lost the connection to the database at {_where(engine.url)} ({_reason(exc)}); "
+            "each step is recorded whole or not at all, so run the command again to resume"
+        )
+    if not isinstance(exc, OperationalError):
+        return None
     text = str(exc.orig).lower() if exc.orig is not None else str(exc).lower()
-    if "locked" in text or "busy" in text:
-        return AlworkError(
+    if engine.dialect.name == "sqlite" and ("locked" in text or "busy" in text):
+        return DatabaseUnavailable(
             f"the database stayed locked by another process for {BUSY_TIMEOUT_MS // 1000} s; "
             "try again when it is done"
         )
@@ -305,20 +388,28 @@ def _operational_error(exc: OperationalError) -> AlworkError | None:
     return None
 
 
+def _is_disconnect(exc: OperationalError) -> bool:
+    # A checkout that cannot reconnect (the server still down) is an OperationalError
+    # from the driver's connect, which SQLAlchemy does not flag as an invalidation.
+    text = str(exc.orig).lower() if exc.orig is not None else str(exc).lower()
+    return text.startswith("connection failed") or "server closed the connection" in text
+
+
 @contextmanager
 def transaction(engine: Engine, *, read_only: bool = False) -> Iterator[Session]:
     """One short transaction: commits on success, rolls back on any exception.
 
     ``read_only`` starts a plain snapshot transaction on SQLite instead of taking the write
-    lock up front (for queries that only read). A database that stays locked, or turns
-    out read-only, becomes a one-line :class:`AlworkError`.
+    lock up front (for queries that only read). A database that stays locked or whose
+    connection is lost (:class:`DatabaseUnavailable`), or that turns out read-only,
+    becomes a one-line :class:`AlworkError`.
     """
     bind = engine.execution_options(**{READ_ONLY_OPTION: True}) if read_only else engine
     try:
         with Session(bind, expire_on_commit=False) as session, session.begin():
             yield session
-    except OperationalError as exc:
-        mapped = _operational_error(exc)
+    except DBAPIError as exc:
+        mapped = _database_error(engine, exc)
         if mapped is None:
             raise
         raise mapped from None

@@ -9,10 +9,18 @@ background thread. A lock may be taken over when it is stale:
 - its holder is on this host and its pid no longer runs (a killed ``alwork round``; the
   next run takes over at once instead of waiting for the heartbeat to age).
 
+- its holder is this very process, under a token no live :class:`ExperimentLock` of the
+  process holds (a release that failed because the database server was down: the process
+  runs on, so the pid rule cannot tell).
+
 Taking over is a compare-and-swap on the old holder's token, so of two processes racing
-for a stale lock exactly one wins. Every step of a round re-checks the token inside the
-transaction that records the step (:meth:`ExperimentLock.assert_held`), so a holder that
-was paused past the stale limit and then resumed cannot write over its successor.
+for a stale lock exactly one wins: SQLite lets one writer in at a time (``BEGIN
+IMMEDIATE``); on PostgreSQL (read committed) the second ``UPDATE ... WHERE token = old``
+waits for the first one's row lock, re-reads the row after that commits, finds another
+token and matches nothing; two first inserts of the row collide on its primary key.
+Every step of a round re-checks the token inside the transaction that records the step
+(:meth:`ExperimentLock.assert_held`), so a holder that was paused past the stale limit
+and then resumed cannot write over its successor.
 """
 
 from __future__ import annotations
@@ -29,11 +37,14 @@ from sqlalchemy.exc import IntegrityError, OperationalError
 from sqlalchemy.orm import Session
 
 from alwork.errors import AlworkError
-from alwork.pool.db import is_memory_sqlite, transaction
+from alwork.pool.db import DatabaseUnavailable, is_memory_sqlite, transaction
 from alwork.pool.schema import Lock, utcnow
 from alwork.pool.store import get_experiment
 
 DEFAULT_STALE_AFTER_S = 60.0
+
+# Tokens of the locks this process holds now (ExperimentLock objects not yet released).
+_HELD: set[str] = set()
 
 log = logging.getLogger(__name__)
 
@@ -72,6 +83,8 @@ def stale_reason(row: Lock, now: datetime, stale_after_s: float, host: str) -> s
         return f"no heartbeat for {age:.0f} s"
     if row.host == host and not pid_alive(row.pid):
         return f"pid {row.pid} is gone"
+    if row.host == host and row.pid == os.getpid() and row.token not in _HELD:
+        return "left behind by this process"
     return None
 
 
@@ -121,8 +134,9 @@ class ExperimentLock:
             try:
                 with transaction(self.engine) as s:
                     held = self._touch(s)
-            except OperationalError as exc:
-                # A busy database delays one beat; the stale limit allows for several.
+            except (OperationalError, DatabaseUnavailable) as exc:
+                # A busy database, or a server restarting, delays one beat; the stale limit
+                # allows for several.
                 log.debug("lock heartbeat skipped: %s", exc)
                 continue
             if not held:
@@ -160,17 +174,25 @@ class ExperimentLock:
         )
 
     def release(self) -> None:
-        """Stop the heartbeat and delete the lock row (if it is still ours)."""
+        """Stop the heartbeat and delete the lock row (if it is still ours).
+
+        Should the delete fail (the database unreachable), the row stays behind; the next
+        holder takes it over: from another process because this pid is gone, from this
+        one because the token is no longer held.
+        """
         self._stop.set()
         if self._thread is not None:
             self._thread.join()
             self._thread = None
-        with transaction(self.engine) as s:
-            s.execute(
-                delete(Lock).where(
-                    Lock.experiment_id == self.experiment_id, Lock.token == self.token
+        try:
+            with transaction(self.engine) as s:
+                s.execute(
+                    delete(Lock).where(
+                        Lock.experiment_id == self.experiment_id, Lock.token == self.token
+                    )
                 )
-            )
+        finally:
+            _HELD.discard(self.token)
 
     def __enter__(self) -> ExperimentLock:
         return self
@@ -196,6 +218,21 @@ def acquire_lock(
     """
     host, pid = this_host(), os.getpid()
     token = uuid.uuid4().hex
+    # Registered before the row can exist: another thread of this process that reads the
+    # row in between must not take it for one left behind.
+    _HELD.add(token)
+    try:
+        return _acquire(engine, experiment, token, host, pid, purpose, round_index,
+                        stale_after_s, heartbeat)
+    except BaseException:
+        _HELD.discard(token)
+        raise
+
+
+def _acquire(
+    engine: Engine, experiment: str, token: str, host: str, pid: int, purpose: str,
+    round_index: int | None, stale_after_s: float, heartbeat: bool,
+) -> ExperimentLock:
     for _attempt in range(3):
         taken_over = None
         try:
@@ -216,6 +253,9 @@ def acquire_lock(
                     reason = stale_reason(row, now, stale_after_s, host)
                     if reason is None:
                         raise AlworkError(busy_message(experiment, row, host))
+                    # Read before the UPDATE: it synchronises the session, so ``row`` then
+                    # holds the new holder's fields.
+                    old_pid, old_host = row.pid, row.host
                     swapped = s.execute(
                         update(Lock)
                         .where(Lock.experiment_id == exp.id, Lock.token == row.token)
@@ -223,7 +263,7 @@ def acquire_lock(
                     )
                     if swapped.rowcount != 1:
                         continue  # another process took it first: look again
-                    taken_over = f"took over the lock of pid {row.pid} on {row.host} ({reason})"
+                    taken_over = f"took over the lock of pid {old_pid} on {old_host} ({reason})"
                 exp_id = exp.id
         except IntegrityError:
             continue  # a concurrent insert won the race: look again, report it as busy
