@@ -35,17 +35,15 @@ import numpy as np
 import pandas as pd
 import torch
 
-from alwork.analysis import (
-    AXES,
+from alwork.analysis import AXES, markdown_table, spearman
+from alwork.localisation import (
     DISTANCE_BINS,
     binned_means,
     corner_error_columns,
     corner_residuals,
     correlation_table,
     loglog_slope,
-    markdown_table,
     pearson_with_reason,
-    spearman,
 )
 from alwork.config import from_dict
 from alwork.dataset import KittiDataset

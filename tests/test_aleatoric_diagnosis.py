@@ -10,7 +10,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from alwork.analysis import (
+from alwork.localisation import (
     DISTANCE_BINS,
     Correlation,
     binned_means,
