@@ -129,5 +129,9 @@ def indexes(target: Target) -> set[tuple[str, str]]:
 
 
 def dump(target: Target) -> dict[str, list[tuple]]:
-    """Every row of every table, in a stable order."""
-    return {t: q(target, f"SELECT * FROM {t} ORDER BY 1, 2") for t in tables(target)}
+    """Every row of every table, in a stable order (by its first two columns, or its one:
+    Alembic's ``alembic_version`` has a single column)."""
+    def ordered(table: str) -> str:
+        return "1, 2" if len(columns(target, table)) > 1 else "1"
+
+    return {t: q(target, f"SELECT * FROM {t} ORDER BY {ordered(t)}") for t in tables(target)}

@@ -1,20 +1,26 @@
-"""Schema upgrades in place: a version-1 or version-2 database is refused until
-``alwork db upgrade`` migrates it, keeps every row, and can run rounds afterwards; a
-database from a newer alwork is refused by everything.
+"""Schema migrations with Alembic: a database from before Alembic (schema 1, 2 or 3, only
+the ``alwork_schema.version`` marker) is recognised, refused while older than this
+alwork until ``alwork db upgrade`` stamps and migrates it in place keeping every row, and
+can run rounds afterwards; a new database is made at the head revision; a database from a
+newer alwork (a higher marker, an unknown revision) is refused by everything.
 
 The old databases are made the way the engine writes one today, then stripped of what
-schemas 2 and 3 added, with plain sqlite3 (not through the package). The tests ending in
-``_on_either_backend`` do the same on SQLite and PostgreSQL (``db_url``; plain SQL
-through ``plain_sql``), so the migration's SQL is checked on both.
+schemas 2 and 3 added and of Alembic's version table, with plain SQL (sqlite3, psycopg;
+not through the package). The tests ending in ``_on_either_backend`` run on SQLite and
+PostgreSQL (``db_url``), so the revisions' SQL is checked on both.
 """
 
 from __future__ import annotations
 
+import shutil
 import sqlite3
 from contextlib import closing
 from pathlib import Path
 
 import pytest
+from alembic import command
+from alembic.autogenerate import compare_metadata
+from alembic.runtime.migration import MigrationContext
 
 from alwork import __version__
 from alwork.cli import main
@@ -28,14 +34,31 @@ from alwork.pool import (
     open_db,
     run_round,
 )
-from alwork.pool.db import make_engine, upgrade_db
-from alwork.pool.migrate import upgrade
+from alwork.pool import migrate
+from alwork.pool.db import DatabaseUnavailable, make_engine, upgrade_db
+from alwork.pool.migrate import downgrade, history, upgrade
+from alwork.pool.schema import SCHEMA_VERSION, Base
 
 import plain_sql
 from pool_driver import DeterministicBackend, frame_rows
 
+REVISIONS = ("0001_base", "0002_frame_results", "0003_frame_drives")  # schema 1, 2, 3
+HEAD = REVISIONS[-1]
+VERSION_TABLE = "alembic_version"
 NEW_ROUND_COLUMNS = ("init", "train_steps")  # schema 2
 NEW_FRAME_COLUMNS = ("drive_id", "scenario")  # schema 3
+HEAD_IS = f"this alwork writes revision {HEAD} = schema 3"
+AT_HEAD = f"revision {HEAD} = schema 3 (current; {HEAD_IS})\n"
+NOTHING_TO_DO = f"already at revision {HEAD} = schema 3; nothing to do\n"
+UP_2 = "upgraded: schema 1 -> 2 (revision 0002_frame_results)"
+UP_3 = "upgraded: schema 2 -> 3 (revision 0003_frame_drives)"
+
+
+def stamped(schema: int) -> str:
+    """The line of an upgrade that recognised a database from before Alembic."""
+    return f"stamped: schema {schema}, from before Alembic, as revision {REVISIONS[schema - 1]}"
+
+
 # Round index -> (strategy, init asked for, finetune that today's engine stores for it).
 ROUNDS_OF_E = {
     0: ("initial", None, 0),  # round 0 always starts from the seeded initialisation
@@ -57,13 +80,15 @@ def columns(db: Path, table: str) -> list[str]:
 
 def dump(db: Path, skip_round_columns: tuple[str, ...] = (),
          skip_frame_columns: tuple[str, ...] = ()) -> dict[str, list[dict]]:
-    """Every row of every table (alwork_schema aside) as column -> value, in rowid order;
-    the rounds table without ``skip_round_columns``, frames without ``skip_frame_columns``."""
+    """Every row of every table (alwork_schema and Alembic's table aside) as column ->
+    value, in rowid order; the rounds table without ``skip_round_columns``, frames without
+    ``skip_frame_columns``."""
     skip = {"rounds": skip_round_columns, "frames": skip_frame_columns}
     with closing(sqlite3.connect(db)) as con:
         con.row_factory = sqlite3.Row
         tables = [r[0] for r in con.execute(
-            "SELECT name FROM sqlite_master WHERE type = 'table' AND name != 'alwork_schema' ORDER BY name")]
+            "SELECT name FROM sqlite_master WHERE type = 'table' "
+            "AND name NOT IN ('alwork_schema', 'alembic_version') ORDER BY name")]
         out = {}
         for t in tables:
             rows = [dict(r) for r in con.execute(f"SELECT * FROM {t} ORDER BY rowid")]
@@ -77,15 +102,27 @@ def schema_objects(db: Path) -> set[tuple[str, str, str]]:
     return set(q(db, "SELECT type, name, tbl_name FROM sqlite_master WHERE type IN ('table', 'index')"))
 
 
+def differences_from_models(url: str) -> list:
+    """What Alembic's autogenerate finds between the database and ``schema.py``: types,
+    nullability, keys, uniques, indexes (empty: the database is the models' schema)."""
+    engine = make_engine(url)
+    try:
+        with engine.connect() as conn:
+            return compare_metadata(MigrationContext.configure(conn), Base.metadata)
+    finally:
+        engine.dispose()
+
+
 def make_v2(db: Path, work: Path) -> None:
     """Experiment 'e' with rounds 0..3 done and round 4 waiting for labels, experiment 'f'
-    with round 0; then schema 3's additions (frames.drive_id, frames.scenario) removed and
-    the version set to 2."""
+    with round 0; then schema 3's additions (frames.drive_id, frames.scenario) and Alembic's
+    version table removed and the version set to 2."""
     make_rounds(f"sqlite:///{db}", work)
     with closing(sqlite3.connect(db)) as con:
         con.executescript(
             "ALTER TABLE frames DROP COLUMN drive_id;"
             "ALTER TABLE frames DROP COLUMN scenario;"
+            f"DROP TABLE {VERSION_TABLE};"
             "UPDATE alwork_schema SET version = 2;"
         )
 
@@ -123,17 +160,26 @@ def make_v1(db: Path, work: Path) -> None:
         )
 
 
-def break_step(monkeypatch, version: int) -> None:
-    """Make migration step ``version`` do all its changes, then fail before the commit."""
-    from alwork.pool import migrate
+def after_step(monkeypatch, revision: str, action) -> None:
+    """Run ``action`` inside the upgrade's transaction right after ``revision`` is applied
+    (its changes made and Alembic's version moved, nothing committed yet)."""
+    real = migrate._step_line
 
-    real = migrate.STEPS[version]
+    def hooked(step):
+        line = real(step)
+        if step.up_revision_id == revision:
+            action()
+        return line
 
-    def broken(conn):
-        real(conn)
+    monkeypatch.setattr(migrate, "_step_line", hooked)
+
+
+def break_step(monkeypatch, revision: str) -> None:
+    """Make the upgrade fail just after ``revision`` did all its changes, before the commit."""
+    def fail():
         raise RuntimeError("disk full")
 
-    monkeypatch.setitem(migrate.STEPS, version, broken)
+    after_step(monkeypatch, revision, fail)
 
 
 @pytest.fixture
@@ -144,6 +190,7 @@ def v1(tmp_path):
     assert q(db, "SELECT version FROM alwork_schema") == [(1,)]
     assert not set(NEW_ROUND_COLUMNS) & set(columns(db, "rounds"))
     assert not set(NEW_FRAME_COLUMNS) & set(columns(db, "frames"))
+    assert VERSION_TABLE not in plain_sql.tables(db)
     return f"sqlite:///{db}", db, work
 
 
@@ -172,6 +219,36 @@ def cli(capsys, *argv) -> tuple[int, str, str]:
     return code, out.out, out.err
 
 
+# -- the history ---------------------------------------------------------------------------
+
+
+def test_the_history_is_one_revision_per_schema_version():
+    hist = history()
+    assert hist.revisions == REVISIONS and hist.head == HEAD
+    assert [hist.schema_of(r) for r in REVISIONS] == [1, 2, 3] and hist.schema_of("0004_x") is None
+    assert [hist.revision_of(v) for v in (1, 2, 3)] == list(REVISIONS)
+    assert SCHEMA_VERSION == 3
+    with pytest.raises(AlworkError, match="schema 0, which no alwork ever wrote"):
+        hist.revision_of(0)
+
+
+def test_a_revision_that_miscounts_its_schema_is_reported(tmp_path, monkeypatch):
+    copy = tmp_path / "migrations"
+    shutil.copytree(migrate.MIGRATIONS, copy, ignore=shutil.ignore_patterns("__pycache__"))
+    path = copy / "versions" / "0003_frame_drives.py"
+    path.write_text(path.read_text().replace("schema_version = 3", "schema_version = 4"))
+    monkeypatch.setattr(migrate, "MIGRATIONS", copy)
+    history.cache_clear()
+    try:
+        with pytest.raises(RuntimeError, match="revision 0003_frame_drives declares schema_version = 4; "
+                                               "as revision 3 of the history it must be 3"):
+            history()
+    finally:
+        monkeypatch.undo()
+        history.cache_clear()
+    assert history().head == HEAD
+
+
 # -- an old database is refused until upgraded ---------------------------------------------
 
 
@@ -191,6 +268,7 @@ def test_open_db_refuses_schema_1_with_one_line_and_changes_nothing(v1, capsys):
     assert err.count("\n") == 1 and "alwork db upgrade" in err and "Traceback" not in err
     assert dump(db) == before and db.read_bytes() == raw
     assert q(db, "SELECT version FROM alwork_schema") == [(1,)]
+    assert VERSION_TABLE not in plain_sql.tables(db)  # not even stamped
 
 
 def test_db_current_reports_schema_1_as_older_and_writes_nothing(v1, capsys):
@@ -198,7 +276,7 @@ def test_db_current_reports_schema_1_as_older_and_writes_nothing(v1, capsys):
     raw = db.read_bytes()
     code, out, err = cli(capsys, "db", "current", "--db", url)
     assert (code, err) == (0, "")
-    assert out == "schema 1 (older: run `alwork db upgrade`; this alwork writes schema 3)\n"
+    assert out == f"no revision yet (from before Alembic), schema 1 (older: run `alwork db upgrade`; {HEAD_IS})\n"
     assert db.read_bytes() == raw
 
 
@@ -213,16 +291,19 @@ def test_db_upgrade_migrates_schema_1_in_place_keeping_every_row(v1, fresh, caps
     assert before["scores"] and before["acquisitions"] and before["metrics"] and before["queries"]
 
     code, out, err = cli(capsys, "db", "upgrade", "--db", url)
-    assert (code, out, err) == (0, "upgraded: schema 1 -> 2\nupgraded: schema 2 -> 3\n", "")
+    assert (code, out, err) == (0, "\n".join([stamped(1), UP_2, UP_3]) + "\n", "")
 
     # Every table of schema 1 holds the same rows, column for column (new ones aside).
     after = dump(db, skip_round_columns=NEW_ROUND_COLUMNS, skip_frame_columns=NEW_FRAME_COLUMNS)
     assert after.pop("frame_results") == []
     assert after == before
-    # The schema is the one a new database gets: same tables, indexes and columns.
+    # The schema is the one a new database gets: same tables, indexes and columns, and
+    # Alembic finds nothing between it and the models.
     assert schema_objects(db) == schema_objects(fresh)
     for table in ("rounds", "frame_results", "frames"):
         assert sorted(columns(db, table)) == sorted(columns(fresh, table))
+    assert differences_from_models(url) == []
+    assert q(db, f"SELECT version_num FROM {VERSION_TABLE}") == [(HEAD,)]
     assert q(db, "SELECT id, version, alwork_version, created FROM alwork_schema") == [
         (1, 3, __version__, created)]
     # Old frames have no drive and no scenario on record: each is its own drive.
@@ -243,18 +324,25 @@ def test_db_upgrade_migrates_schema_1_in_place_keeping_every_row(v1, fresh, caps
                  "ON e.id = r.experiment_id WHERE e.name = 'f'") == [(0, "scratch")]
 
     # Current now: reported so, opened without complaint, and a second upgrade does nothing.
-    assert cli(capsys, "db", "current", "--db", url) == (
-        0, "schema 3 (current; this alwork writes schema 3)\n", "")
+    assert cli(capsys, "db", "current", "--db", url) == (0, AT_HEAD, "")
     raw = db.read_bytes()
-    assert cli(capsys, "db", "upgrade", "--db", url) == (0, "already at schema 3; nothing to do\n", "")
+    assert cli(capsys, "db", "upgrade", "--db", url) == (0, NOTHING_TO_DO, "")
     assert upgrade_db(url) == []
     assert db.read_bytes() == raw
     open_db(url).dispose()
+    # The connections the upgrade used went back to the pool with foreign keys on again.
+    engine = make_engine(url)
+    try:
+        upgrade(engine)
+        with engine.connect() as conn:
+            assert conn.exec_driver_sql("PRAGMA foreign_keys").scalar() == 1
+    finally:
+        engine.dispose()
 
 
 def test_rounds_continue_on_the_upgraded_database(v1, tmp_path):
     url, db, work = v1
-    assert upgrade_db(url) == ["schema 1 -> 2", "schema 2 -> 3"]
+    assert upgrade_db(url) == [stamped(1), UP_2, UP_3]
     engine = open_db(url)
     backend = DeterministicBackend(work / "e")
     try:
@@ -294,21 +382,25 @@ def test_rounds_continue_on_the_upgraded_database(v1, tmp_path):
                  "WHERE e.name = 'e'") == [(labeled,)]
 
 
-@pytest.mark.parametrize(("old", "version", "table", "new_columns"), [
-    ("v1", 1, "rounds", NEW_ROUND_COLUMNS), ("v2", 2, "frames", NEW_FRAME_COLUMNS)])
-def test_an_upgrade_that_fails_half_way_leaves_the_old_schema(old, version, table, new_columns,
-                                                             request, monkeypatch):
+@pytest.mark.parametrize(("old", "version", "failing"), [
+    ("v1", 1, "0002_frame_results"),
+    ("v1", 1, "0003_frame_drives"),  # revision 0002's changes, already made, go too
+    ("v2", 2, "0003_frame_drives"),
+])
+def test_an_upgrade_that_fails_half_way_leaves_the_old_schema(old, version, failing, request, monkeypatch):
     url, db, _ = request.getfixturevalue(old)
-    before, schema = dump(db), schema_objects(db)
+    before, schema, rounds, frames = dump(db), schema_objects(db), columns(db, "rounds"), columns(db, "frames")
 
-    break_step(monkeypatch, version)
+    break_step(monkeypatch, failing)
     with pytest.raises(RuntimeError, match="disk full"):
         upgrade_db(url)
+    # One transaction: the stamp, every revision and its marker are rolled back together.
     assert q(db, "SELECT version FROM alwork_schema") == [(version,)]
-    assert not set(new_columns) & set(columns(db, table))
+    assert (columns(db, "rounds"), columns(db, "frames")) == (rounds, frames)
     assert schema_objects(db) == schema and dump(db) == before
+    assert VERSION_TABLE not in plain_sql.tables(db)
     monkeypatch.undo()
-    assert upgrade_db(url) == [f"schema {v} -> {v + 1}" for v in range(version, 3)]
+    assert upgrade_db(url) == [stamped(version)] + [UP_2, UP_3][version - 1:]
 
 
 def test_db_upgrade_migrates_schema_2_keeping_every_row_and_frames_take_drives(v2, fresh, capsys):
@@ -318,7 +410,7 @@ def test_db_upgrade_migrates_schema_2_keeping_every_row_and_frames_take_drives(v
     with pytest.raises(AlworkError, match=f"{db} has schema 2, older than this alwork's 3"):
         open_db(url)
 
-    assert cli(capsys, "db", "upgrade", "--db", url) == (0, "upgraded: schema 2 -> 3\n", "")
+    assert cli(capsys, "db", "upgrade", "--db", url) == (0, f"{stamped(2)}\n{UP_3}\n", "")
     assert dump(db, skip_frame_columns=NEW_FRAME_COLUMNS) == before
     assert schema_objects(db) == schema_objects(fresh)
     assert sorted(columns(db, "frames")) == sorted(columns(fresh, "frames"))
@@ -340,6 +432,35 @@ def test_db_upgrade_migrates_schema_2_keeping_every_row_and_frames_take_drives(v
         ("2011_09_26_drive_0005", "queue")]
 
 
+def test_a_current_database_from_before_alembic_opens_as_it_is_and_upgrade_only_stamps_it(fresh, capsys):
+    """What every database written before Alembic at schema 3 is (db/alwork.sqlite): it is
+    used as it is, never written to on opening, and its first upgrade only stamps it."""
+    url = f"sqlite:///{fresh}"
+    engine = open_db(url)
+    try:
+        create_experiment(engine, "e", 7, {"test": True})
+        add_frames(engine, "e", frame_rows(n_labeled=2, n_pool=4, n_test=1))
+    finally:
+        engine.dispose()
+    plain_sql.execute(fresh, [f"DROP TABLE {VERSION_TABLE}"])
+    before, schema, raw = dump(fresh), schema_objects(fresh), fresh.read_bytes()
+
+    open_db(url).dispose()
+    open_db(url, create=True).dispose()
+    assert cli(capsys, "status", "e", "--db", url)[0] == 0
+    assert cli(capsys, "db", "current", "--db", url) == (
+        0, f"no revision yet (from before Alembic), schema 3 (current; `alwork db upgrade` stamps its "
+           f"revision; {HEAD_IS})\n", "")
+    assert fresh.read_bytes() == raw
+
+    assert cli(capsys, "db", "upgrade", "--db", url) == (0, f"{stamped(3)}\n", "")
+    assert q(fresh, f"SELECT version_num FROM {VERSION_TABLE}") == [(HEAD,)]
+    assert dump(fresh) == before
+    assert schema_objects(fresh) - schema == {("table", VERSION_TABLE, VERSION_TABLE),
+                                              ("index", f"sqlite_autoindex_{VERSION_TABLE}_1", VERSION_TABLE)}
+    assert cli(capsys, "db", "current", "--db", url) == (0, AT_HEAD, "")
+
+
 # -- a database from a newer alwork --------------------------------------------------------
 
 
@@ -349,14 +470,17 @@ def test_a_newer_schema_is_refused_by_open_db_and_by_upgrade(fresh, capsys):
         con.executescript("UPDATE alwork_schema SET version = 99;")
     before, raw = dump(fresh), fresh.read_bytes()
 
-    with pytest.raises(AlworkError, match=r"written by a newer alwork \(schema 99 > 3\); upgrade alwork"):
+    newer = r"written by a newer alwork \(schema 99 > 3\); upgrade alwork"
+    with pytest.raises(AlworkError, match=newer):
         open_db(url)
-    with pytest.raises(AlworkError, match=r"schema 99 > 3"):
+    with pytest.raises(AlworkError, match=newer):
         upgrade_db(url)
     engine = make_engine(url)  # the migration itself refuses too, whoever calls it
     try:
-        with pytest.raises(AlworkError, match=r"schema 99, newer than this alwork's 3"):
+        with pytest.raises(AlworkError, match=newer):
             upgrade(engine)
+        with pytest.raises(AlworkError, match=newer):
+            downgrade(engine, "0001_base")
     finally:
         engine.dispose()
 
@@ -364,9 +488,35 @@ def test_a_newer_schema_is_refused_by_open_db_and_by_upgrade(fresh, capsys):
     assert (code, out) == (1, "")
     assert err.count("\n") == 1 and "schema 99 > 3" in err and "Traceback" not in err
     assert cli(capsys, "db", "current", "--db", url) == (
-        0, "schema 99 (newer than this alwork; this alwork writes schema 3)\n", "")
+        0, f"revision {HEAD} = schema 3, but alwork_schema says schema 99 (newer than this alwork; {HEAD_IS})\n", "")
     assert dump(fresh) == before and fresh.read_bytes() == raw
     assert q(fresh, "SELECT version FROM alwork_schema") == [(99,)]
+
+
+def test_an_unknown_revision_is_refused_unchanged_on_either_backend(db_url, capsys):
+    """A newer alwork's database: its head revision is not in this alwork's history."""
+    open_db(db_url, create=True).dispose()
+    plain_sql.execute(db_url, [f"UPDATE {VERSION_TABLE} SET version_num = '0004_from_the_future'",
+                               "UPDATE alwork_schema SET version = 4"])
+    before = plain_sql.dump(db_url)
+
+    newer = (r"written by a newer alwork \(revision 0004_from_the_future is not in this alwork's history, "
+             rf"whose newest is {HEAD} = schema 3\); upgrade alwork to open it")
+    with pytest.raises(AlworkError, match=newer):
+        open_db(db_url)
+    with pytest.raises(AlworkError, match=newer):
+        upgrade_db(db_url)
+    code, out, err = cli(capsys, "db", "upgrade", "--db", db_url)
+    assert (code, out) == (1, "") and err.count("\n") == 1 and "0004_from_the_future" in err
+    assert cli(capsys, "db", "current", "--db", db_url) == (
+        0, "revision 0004_from_the_future, which this alwork does not know, schema 4 "
+           f"(newer than this alwork; {HEAD_IS})\n", "")
+    # Even with the marker left at 3, the revision alone is enough to refuse it.
+    plain_sql.execute(db_url, ["UPDATE alwork_schema SET version = 3"])
+    with pytest.raises(AlworkError, match=newer):
+        open_db(db_url)
+    plain_sql.execute(db_url, ["UPDATE alwork_schema SET version = 4"])
+    assert plain_sql.dump(db_url) == before
 
 
 # -- `alwork db current` on what is no database --------------------------------------------
@@ -387,33 +537,40 @@ def test_db_current_on_a_bad_url_gives_one_line(capsys):
 
 # -- the same on either backend (SQLite, PostgreSQL) -------------------------------------------
 
-# What schema 1 lacked, as plain SQL both backends accept (DROP COLUMN: SQLite >= 3.35).
+# What schema 1 lacked, as plain SQL both backends accept (DROP COLUMN: SQLite >= 3.35),
+# and no Alembic: a schema-1 database as alwork wrote it before Alembic.
 TO_SCHEMA_1 = (
     "ALTER TABLE frames DROP COLUMN drive_id",
     "ALTER TABLE frames DROP COLUMN scenario",
     "ALTER TABLE rounds DROP COLUMN init",
     "ALTER TABLE rounds DROP COLUMN train_steps",
     "DROP TABLE frame_results",
+    f"DROP TABLE {VERSION_TABLE}",
     "UPDATE alwork_schema SET version = 1",
 )
+
+
+def make_v1_at(url: str, work: Path) -> None:
+    make_rounds(url, work)
+    plain_sql.execute(url, TO_SCHEMA_1)
+    assert plain_sql.q(url, "SELECT version FROM alwork_schema") == [(1,)]
 
 
 @pytest.fixture
 def v1_anywhere(db_url, tmp_path):
     """(url, workdir) of a version-1 database on SQLite, then on PostgreSQL."""
     work = tmp_path / "work"
-    make_rounds(db_url, work)
-    plain_sql.execute(db_url, TO_SCHEMA_1)
-    assert plain_sql.q(db_url, "SELECT version FROM alwork_schema") == [(1,)]
+    make_v1_at(db_url, work)
     return db_url, work
 
 
 def _old_rows(url: str, upgraded: bool) -> dict[str, list[tuple]]:
-    """Every table's rows as schema 1 had them (alwork_schema aside). After the upgrade
-    the columns schemas 2 and 3 added are cut off: ADD COLUMN appends them, on both
-    backends, so they are the last ones."""
+    """Every table's rows as schema 1 had them (alwork_schema and Alembic's table aside).
+    After the upgrade the columns schemas 2 and 3 added are cut off: ADD COLUMN appends
+    them, on both backends, so they are the last ones."""
     rows = plain_sql.dump(url)
     rows.pop("alwork_schema")
+    rows.pop(VERSION_TABLE, None)
     if upgraded:
         assert rows.pop("frame_results") == []
         for table, new in (("rounds", NEW_ROUND_COLUMNS), ("frames", NEW_FRAME_COLUMNS)):
@@ -422,27 +579,44 @@ def _old_rows(url: str, upgraded: bool) -> dict[str, list[tuple]]:
     return rows
 
 
+def _same_schema(url: str, other: str) -> None:
+    """``url`` has ``other``'s tables, columns (in any order) and indexes."""
+    assert plain_sql.tables(url) == plain_sql.tables(other)
+    for table in plain_sql.tables(other):
+        assert sorted(plain_sql.columns(url, table)) == sorted(plain_sql.columns(other, table)), table
+    assert plain_sql.indexes(url) == plain_sql.indexes(other)
+
+
 def test_db_upgrade_from_schema_1_on_either_backend(v1_anywhere, new_database, capsys):
     url, work = v1_anywhere
     before = _old_rows(url, upgraded=False)
     assert len(before["rounds"]) == 6 and before["scores"] and before["acquisitions"]
-    with pytest.raises(AlworkError, match="has schema 1, older than this alwork's 3"):
+    assert {t: len(r) for t, r in before.items()}["frames"] == (8 + 60 + 5 + 5) + (2 + 4 + 1 + 1)
+    with pytest.raises(AlworkError, match=r"has schema 1, older than this alwork's 3; run `alwork db upgrade`"):
         open_db(url)
+    assert cli(capsys, "db", "current", "--db", url) == (
+        0, f"no revision yet (from before Alembic), schema 1 (older: run `alwork db upgrade`; {HEAD_IS})\n", "")
 
-    assert cli(capsys, "db", "upgrade", "--db", url) == (
-        0, "upgraded: schema 1 -> 2\nupgraded: schema 2 -> 3\n", "")
+    assert cli(capsys, "db", "upgrade", "--db", url) == (0, "\n".join([stamped(1), UP_2, UP_3]) + "\n", "")
+    # Every row, value for value (and so every count), is still there.
     assert _old_rows(url, upgraded=True) == before
-    # The schema a new database of the same kind gets: tables, columns, indexes.
+    # The schema a new database of the same kind gets: tables, columns, indexes; and
+    # Alembic finds nothing between it and the models (types, nullability, keys).
     fresh = new_database()
     open_db(fresh, create=True).dispose()
-    assert plain_sql.tables(url) == plain_sql.tables(fresh)
-    for table in plain_sql.tables(fresh):
-        assert sorted(plain_sql.columns(url, table)) == sorted(plain_sql.columns(fresh, table)), table
-    assert plain_sql.indexes(url) == plain_sql.indexes(fresh)
+    _same_schema(url, fresh)
+    assert differences_from_models(url) == []
+    assert plain_sql.q(url, f"SELECT version_num FROM {VERSION_TABLE}") == [(HEAD,)]
+    assert plain_sql.q(url, "SELECT version, alwork_version FROM alwork_schema") == [(3, __version__)]
     assert plain_sql.q(url, "SELECT r.round_index, r.init FROM rounds r JOIN experiments e "
                             "ON e.id = r.experiment_id WHERE e.name = 'e' ORDER BY r.round_index") == [
         (0, "scratch"), (1, "previous"), (2, "scratch"), (3, "previous"), (4, "scratch")]
-    assert cli(capsys, "db", "current", "--db", url) == (0, "schema 3 (current; this alwork writes schema 3)\n", "")
+    assert cli(capsys, "db", "current", "--db", url) == (0, AT_HEAD, "")
+
+    # Idempotent: a second upgrade does nothing and changes nothing.
+    upgraded = plain_sql.dump(url)
+    assert cli(capsys, "db", "upgrade", "--db", url) == (0, NOTHING_TO_DO, "")
+    assert plain_sql.dump(url) == upgraded
 
     # Rounds go on: experiment 'f' (round 0 only) takes a new round.
     engine = open_db(url)
@@ -455,11 +629,102 @@ def test_db_upgrade_from_schema_1_on_either_backend(v1_anywhere, new_database, c
 
 def test_an_upgrade_that_fails_half_way_changes_nothing_on_either_backend(v1_anywhere, monkeypatch):
     url, _ = v1_anywhere
-    before, columns_before = plain_sql.dump(url), plain_sql.columns(url, "rounds")
-    break_step(monkeypatch, 1)
+    before = plain_sql.dump(url)
+    columns_before = {t: plain_sql.columns(url, t) for t in ("rounds", "frames")}
+    break_step(monkeypatch, "0003_frame_drives")
     with pytest.raises(RuntimeError, match="disk full"):
         upgrade_db(url)
-    # The step's ALTER TABLEs and CREATE TABLE are rolled back with it.
-    assert plain_sql.columns(url, "rounds") == columns_before
-    assert "frame_results" not in plain_sql.tables(url)
+    # Both revisions' ALTER TABLEs and CREATE TABLE, and the stamp, are rolled back.
+    assert {t: plain_sql.columns(url, t) for t in ("rounds", "frames")} == columns_before
+    assert "frame_results" not in plain_sql.tables(url) and VERSION_TABLE not in plain_sql.tables(url)
     assert plain_sql.dump(url) == before
+
+
+def test_a_new_database_is_made_at_the_head_on_either_backend(db_url, capsys):
+    open_db(db_url, create=True).dispose()
+    assert plain_sql.q(db_url, f"SELECT version_num FROM {VERSION_TABLE}") == [(HEAD,)]
+    assert plain_sql.q(db_url, "SELECT version FROM alwork_schema") == [(SCHEMA_VERSION,)]
+    assert differences_from_models(db_url) == []
+    assert cli(capsys, "db", "current", "--db", db_url) == (0, AT_HEAD, "")
+    before = plain_sql.dump(db_url)
+    assert cli(capsys, "db", "upgrade", "--db", db_url) == (0, NOTHING_TO_DO, "")
+    assert plain_sql.dump(db_url) == before
+
+
+def test_the_history_replayed_on_an_empty_database_builds_the_models_schema_on_either_backend(
+        db_url, new_database):
+    """Revision 0001 is schema 1 written out in full, so every revision together must
+    arrive where ``schema.py`` is: the check that the revisions say what the models say."""
+    engine = make_engine(db_url)
+    try:
+        with engine.begin() as conn:
+            command.upgrade(migrate.alembic_config(conn), "head")
+    finally:
+        engine.dispose()
+    fresh = new_database()
+    open_db(fresh, create=True).dispose()
+    _same_schema(db_url, fresh)
+    assert differences_from_models(db_url) == []
+    assert plain_sql.q(db_url, "SELECT id, version FROM alwork_schema") == [(1, 3)]
+    assert plain_sql.q(db_url, f"SELECT version_num FROM {VERSION_TABLE}") == [(HEAD,)]
+    engine = open_db(db_url)
+    try:
+        create_experiment(engine, "e", 7, {"test": True})
+        add_frames(engine, "e", frame_rows(n_labeled=2, n_pool=4, n_test=1))
+    finally:
+        engine.dispose()
+
+
+def test_downgrade_and_upgrade_again_keep_every_row_on_either_backend(v1_anywhere):
+    """Dropping a column rebuilds the table on SQLite (batch mode), with frames and
+    rounds referred to by every other table: the rows referring to them must survive."""
+    url, _ = v1_anywhere
+    schema_1 = _old_rows(url, upgraded=False)
+    columns_1 = {t: plain_sql.columns(url, t) for t in ("rounds", "frames")}
+    indexes_1 = plain_sql.indexes(url)
+    assert upgrade_db(url) == [stamped(1), UP_2, UP_3]
+    upgraded = _old_rows(url, upgraded=True)
+
+    engine = make_engine(url)
+    try:
+        assert downgrade(engine, "0001_base") == [
+            "downgraded: schema 3 -> 2 (to revision 0002_frame_results)",
+            "downgraded: schema 2 -> 1 (to revision 0001_base)"]
+        assert _old_rows(url, upgraded=False) == schema_1
+        assert {t: plain_sql.columns(url, t) for t in ("rounds", "frames")} == columns_1
+        assert plain_sql.indexes(url) == indexes_1
+        assert plain_sql.q(url, "SELECT version FROM alwork_schema") == [(1,)]
+        assert plain_sql.q(url, f"SELECT version_num FROM {VERSION_TABLE}") == [("0001_base",)]
+        assert upgrade(engine) == [UP_2, UP_3]
+    finally:
+        engine.dispose()
+    assert _old_rows(url, upgraded=True) == upgraded
+    assert differences_from_models(url) == []
+
+
+def test_a_lost_connection_during_the_upgrade_is_one_line_and_a_rerun_finishes(pg_databases, pg_url, tmp_path,
+                                                                                monkeypatch, capsys):
+    """The server ends the upgrade's connection after its first revision (as a restart
+    would): one line, the database as it was, and the command run again finishes."""
+    make_v1_at(pg_url, tmp_path / "work")
+    before, old = plain_sql.dump(pg_url), _old_rows(pg_url, upgraded=False)
+    database = pg_url.rsplit("/", 1)[1]
+
+    def cut_connection():
+        # The upgrade's connection is the one sitting inside a transaction.
+        killed = plain_sql.q(pg_databases.admin_url, "SELECT pg_terminate_backend(pid) FROM pg_stat_activity "
+                                                     "WHERE datname = ? AND state = 'idle in transaction'", database)
+        assert killed == [(True,)]
+
+    after_step(monkeypatch, "0002_frame_results", cut_connection)
+    with pytest.raises(DatabaseUnavailable, match="^lost the connection to the database at "):
+        upgrade_db(pg_url)
+    code, out, err = cli(capsys, "db", "upgrade", "--db", pg_url)
+    assert (code, out) == (1, "")
+    assert err.startswith("error: lost the connection to the database at ") and err.count("\n") == 1
+    assert "run the command again" in err and "Traceback" not in err
+    assert plain_sql.dump(pg_url) == before and VERSION_TABLE not in plain_sql.tables(pg_url)
+
+    monkeypatch.undo()
+    assert cli(capsys, "db", "upgrade", "--db", pg_url) == (0, "\n".join([stamped(1), UP_2, UP_3]) + "\n", "")
+    assert _old_rows(pg_url, upgraded=True) == old

@@ -24,6 +24,7 @@ from alwork.errors import AlworkError
 from alwork.pool import Budget, RoundPlan, SCHEMA_VERSION, open_db, run_round
 from alwork.pool import db as pool_db
 from alwork.pool.db import DatabaseUnavailable, make_engine
+from alwork.pool.migrate import history
 from alwork.pool.lock import this_host
 
 import plain_sql
@@ -145,7 +146,8 @@ def test_an_empty_database_is_made_alworks_only_when_asked(pg_url, monkeypatch, 
     open_db(pg_url, create=True).dispose()
     assert "alwork_schema" in plain_sql.tables(pg_url) and "locks" in plain_sql.tables(pg_url)
     assert main(["db", "current", "--db", pg_url]) == 0
-    assert capsys.readouterr().out == f"schema {SCHEMA_VERSION} (current; this alwork writes schema {SCHEMA_VERSION})\n"
+    head = f"revision {history().head} = schema {SCHEMA_VERSION}"
+    assert capsys.readouterr().out == f"{head} (current; this alwork writes {head})\n"
 
 
 def test_a_newer_schema_is_refused_unchanged(pg_url):

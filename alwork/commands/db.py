@@ -1,4 +1,5 @@
-"""``alwork db upgrade / current``: the database's schema version, and migrating it."""
+"""``alwork db upgrade / current``: where the database's schema stands (its Alembic
+revision and schema version), and migrating it in place (:mod:`alwork.pool.migrate`)."""
 
 from __future__ import annotations
 
@@ -6,30 +7,28 @@ import typer
 
 from alwork.commands.pool import DbOption
 
-app = typer.Typer(help="The pool database's schema: show its version, migrate it in place.",
+app = typer.Typer(help="The pool database's schema: show its revision, migrate it in place.",
                   no_args_is_help=True)
 
 
 @app.command("current")
 def current(db: DbOption = None) -> None:
-    """Print the database's schema version and the one this alwork writes."""
-    from alwork.pool.db import stored_schema_version
-    from alwork.pool.schema import SCHEMA_VERSION
+    """Print the database's Alembic revision and schema version, and this alwork's."""
+    from alwork.pool.db import stored_schema
 
-    version = stored_schema_version(db)
-    state = "current" if version == SCHEMA_VERSION else (
-        "older: run `alwork db upgrade`" if version < SCHEMA_VERSION else "newer than this alwork")
-    typer.echo(f"schema {version} ({state}; this alwork writes schema {SCHEMA_VERSION})")
+    typer.echo(stored_schema(db).describe())
 
 
 @app.command("upgrade")
 def upgrade(db: DbOption = None) -> None:
-    """Migrate the database to this alwork's schema, in place (one transaction per step)."""
+    """Migrate the database to this alwork's head revision, in place, in one transaction
+    (a database from before Alembic is first stamped with the revision of its schema)."""
     from alwork.pool.db import upgrade_db
+    from alwork.pool.migrate import history
     from alwork.pool.schema import SCHEMA_VERSION
 
     steps = upgrade_db(db)
     for step in steps:
-        typer.echo(f"upgraded: {step}")
+        typer.echo(step)
     if not steps:
-        typer.echo(f"already at schema {SCHEMA_VERSION}; nothing to do")
+        typer.echo(f"already at revision {history().head} = schema {SCHEMA_VERSION}; nothing to do")

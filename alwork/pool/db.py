@@ -29,8 +29,9 @@ import stat
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-from sqlalchemy import Engine, create_engine, event, inspect, select
+from sqlalchemy import Engine, create_engine, event, inspect
 from sqlalchemy.engine import URL, make_url
 from sqlalchemy.exc import ArgumentError, DBAPIError, NoSuchModuleError, OperationalError
 from sqlalchemy.orm import Session
@@ -39,6 +40,9 @@ from sqlalchemy.pool import StaticPool
 from alwork import __version__
 from alwork.errors import AlworkError
 from alwork.pool.schema import ALL_TABLES, SCHEMA_VERSION, Base, SchemaInfo, utcnow
+
+if TYPE_CHECKING:
+    from alwork.pool.migrate import SchemaState
 
 ENV_VAR = "ALWORK_DB"
 DEFAULT_PATH = Path("db") / "alwork.sqlite"
@@ -224,6 +228,9 @@ def make_engine(url: str) -> Engine:
 def _check_schema(engine: Engine, where: str, create: bool, upgrade: bool = False) -> list[str]:
     """Refuse what is not a current alwork database (or create / upgrade it, when asked);
     returns the upgrade steps taken."""
+    # Imported here: Alembic is needed only once a database is opened.
+    from alwork.pool import migrate
+
     try:
         with engine.connect() as conn:
             names = set(inspect(conn).get_table_names())
@@ -239,9 +246,9 @@ def _check_schema(engine: Engine, where: str, create: bool, upgrade: bool = Fals
                         f"{where} is not an alwork database (it is empty; run `alwork init` "
                         "to create one)"
                     )
-                version = None
+                state = None
             else:
-                version = conn.execute(select(SchemaInfo.version)).scalars().first()
+                state = migrate.read_state(conn)
     except DBAPIError as exc:
         reason = _reason(exc)
         if "file is not a database" in reason:
@@ -250,23 +257,16 @@ def _check_schema(engine: Engine, where: str, create: bool, upgrade: bool = Fals
             raise _connect_error(exc, engine.url) from None
         raise AlworkError(f"{where} cannot be opened as an alwork database: {reason}") from None
 
-    if version is None and SchemaInfo.__tablename__ in names:
-        raise AlworkError(f"{where} is damaged: its {SchemaInfo.__tablename__} table is empty")
-    if version is not None:
-        if version > SCHEMA_VERSION:
-            raise AlworkError(
-                f"database was written by a newer alwork (schema {version} > {SCHEMA_VERSION}); "
-                "upgrade alwork to open it"
-            )
-        if version < SCHEMA_VERSION and upgrade:
-            from alwork.pool.migrate import upgrade as run_upgrade
-
-            return run_upgrade(engine)
-        if version < SCHEMA_VERSION:
-            raise AlworkError(
-                f"{where} has schema {version}, older than this alwork's {SCHEMA_VERSION}; "
-                "run `alwork db upgrade` (with the same --db) to migrate it in place"
-            )
+    if SchemaInfo.__tablename__ in names:
+        if state is None:
+            raise AlworkError(f"{where} is damaged: its {SchemaInfo.__tablename__} table is empty")
+        # Newer (a higher marker, or an Alembic revision this alwork does not know) is
+        # refused; older only unless upgrading.
+        refused = migrate.refusal(state, where, upgrading=upgrade)
+        if refused is not None:
+            raise refused
+        if upgrade:
+            return _upgrade(engine, where)
         missing = sorted({t.name for t in ALL_TABLES} - names)
         if missing:
             raise AlworkError(f"{where} is damaged: tables {', '.join(missing)} are missing")
@@ -280,11 +280,27 @@ def _check_schema(engine: Engine, where: str, create: bool, upgrade: bool = Fals
                     id=1, version=SCHEMA_VERSION, alwork_version=__version__, created=utcnow()
                 )
             )
+            # Made from the models, so at the head revision (no migration runs).
+            migrate.stamp_new(conn)
     except DBAPIError as exc:
         # e.g. PostgreSQL 15+ lets only the database's owner create tables in 'public'.
         # DDL is transactional there, so nothing is left half made.
         raise AlworkError(f"cannot create alwork's tables in {where}: {_reason(exc)}") from None
     return []
+
+
+def _upgrade(engine: Engine, where: str) -> list[str]:
+    """:func:`alwork.pool.migrate.upgrade`, with a failed database call as one line (the
+    upgrade is one transaction, so the database is as it was)."""
+    from alwork.pool.migrate import upgrade
+
+    try:
+        return upgrade(engine)
+    except DBAPIError as exc:
+        mapped = _database_error(engine, exc)
+        if mapped is not None:
+            raise mapped from None
+        raise AlworkError(f"cannot upgrade {where}: {_reason(exc)} (nothing was changed)") from None
 
 
 def _ensure_wal(engine: Engine) -> None:
@@ -318,9 +334,12 @@ def open_db(url: str | None = None, *, create: bool = False, upgrade: bool = Fal
     return _open(url, create, upgrade)[0]
 
 
-def stored_schema_version(url: str | None = None) -> int:
-    """The schema version the database at ``url`` holds, read without checking or
-    changing anything (``alwork db current``: it must work on an old database too)."""
+def stored_schema(url: str | None = None) -> SchemaState:
+    """Where the database at ``url`` stands (Alembic revision, schema version), read
+    without checking or changing anything (``alwork db current``: it must work on an old
+    or a newer database too)."""
+    from alwork.pool.migrate import read_state
+
     parsed = _parse(resolve_url(url))
     path = sqlite_file(parsed)
     if path is not None and not path.is_file():
@@ -330,16 +349,16 @@ def stored_schema_version(url: str | None = None) -> int:
         with engine.connect() as conn:
             if SchemaInfo.__tablename__ not in inspect(conn).get_table_names():
                 raise AlworkError(f"{_where(parsed)} is not an alwork database (no {SchemaInfo.__tablename__} table)")
-            version = conn.execute(select(SchemaInfo.version)).scalars().first()
+            state = read_state(conn)
     except DBAPIError as exc:
         if engine.dialect.name != "sqlite" and isinstance(exc, OperationalError):
             raise _connect_error(exc, engine.url) from None
         raise AlworkError(f"cannot read the schema version of {_where(parsed)}: {_reason(exc)}") from None
     finally:
         engine.dispose()
-    if version is None:
+    if state is None:
         raise AlworkError(f"{_where(parsed)} is damaged: its {SchemaInfo.__tablename__} table is empty")
-    return int(version)
+    return state
 
 
 def upgrade_db(url: str | None = None) -> list[str]:
