@@ -4,15 +4,22 @@
 frame's ``path`` is the KITTI split folder that holds it and its ``key`` ends in the frame
 id (``"pool_urban/000012"``). Encoded frames are cached in memory for the life of the
 backend, since a study scores the same pool every round.
+
+The backend runs on one device: ``settings.runtime.device`` unless ``device`` overrides it
+(the command line's ``--device``). It is resolved when first needed (a backend that only
+reads frames needs none); the commands resolve it before they start, so a missing GPU is
+refused before anything runs. Training uses ``settings.runtime.autocast`` there.
 """
 
 from __future__ import annotations
 
 from dataclasses import replace
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
+import torch
 
 from alwork.dataset import KittiDataset
 from alwork.eval.metrics import table_i
@@ -35,9 +42,11 @@ def frame_id_of(ref: FrameRef) -> str:
 class DetectorBackend:
     """Train / score / evaluate with the detector of ``settings``; checkpoints under ``run_dir``."""
 
-    def __init__(self, settings: Settings, run_dir: Path, progress=None) -> None:
+    def __init__(self, settings: Settings, run_dir: Path, progress=None, device: str | None = None) -> None:
         self.settings = settings
         self.run_dir = Path(run_dir)
+        self.runtime = settings.runtime if device is None else replace(settings.runtime, device=device)
+        self._device_source = "runtime.device" if device is None else "--device"
         self.progress = progress  # progress(stage, total) -> advance callable, or None
         self._datasets: dict[str, KittiDataset] = {}
         self._samples: dict[tuple[str, str], Sample] = {}
@@ -59,10 +68,15 @@ class DetectorBackend:
             out.append(self._samples[k])
         return out
 
+    @cached_property
+    def device(self) -> torch.device:
+        """Where this backend trains and scores (see the module docstring)."""
+        return self.runtime.torch_device(self._device_source)
+
     def _detector(self, checkpoint: Path):
         key = str(Path(checkpoint).resolve())
         if self._model is None or self._model[0] != key:
-            model, _ = load_detector(Path(checkpoint))
+            model, _ = load_detector(Path(checkpoint), self.device)
             self._model = (key, model)
         return self._model[1]
 
@@ -93,7 +107,8 @@ class DetectorBackend:
         samples = self.samples(ordered)
         seed = derive_seed(s.seed, "round", round_index)
         train(samples, s.grid, s.model, cfg, s.labels, seed, ckpt, init_from=init_checkpoint,
-              progress=self._advance("train", cfg.steps), mix=mix)
+              progress=self._advance("train", cfg.steps), mix=mix, device=self.device,
+              autocast=self.runtime.autocast_dtype(self.device))
         return ckpt
 
     def planned_steps(self, labeled: list[FrameRef], round_index: int, from_checkpoint: bool) -> int:
@@ -118,7 +133,7 @@ class DetectorBackend:
         for ref, f in zip(frames, mc):
             row = frame_scores(f, s)
             row["frame_id"] = ref.id
-            row["feature"] = f.pooled.numpy().astype(np.float32)
+            row["feature"] = f.pooled.cpu().numpy().astype(np.float32)
             rows.append(row)
         return pd.DataFrame(rows)
 

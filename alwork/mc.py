@@ -12,7 +12,7 @@ scores (``[R, N]``) and just before the vector axes of corners (``[R, N, 8, 3]``
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, fields, replace
 
 import numpy as np
 import torch
@@ -68,6 +68,12 @@ class McFrame:
         """A per-proposal quantity (``se``, ``mi``, ``tv``, ...) at the detections, ``[D, ...]``."""
         return getattr(self, name)[self.index]
 
+    def to(self, device: torch.device | str) -> McFrame:
+        """This frame with every tensor on ``device`` (itself where they already are)."""
+        moved = {f.name: getattr(self, f.name).to(device) for f in fields(self)
+                 if isinstance(getattr(self, f.name), Tensor)}
+        return replace(self, **moved)
+
     def numpy(self) -> dict[str, np.ndarray]:
         """All fields as numpy arrays."""
         return {
@@ -93,7 +99,8 @@ def mc_predict(
 
     Frame ``b``'s masks come from ``(seed, "mc", frame_keys[b])``, so a frame's result does
     not depend on which frames share its batch. ``score_threshold`` overrides the model's
-    detection floor.
+    detection floor. The frames' tensors are on ``bev``'s device (the model's); the masks
+    are drawn by CPU generators and moved there, so every device draws the same masks.
     """
     if n_samples < 1:
         raise ValueError(f"mc_predict: n_samples must be >= 1, got {n_samples}")
@@ -147,7 +154,7 @@ def _fuse(
         sigma2 = aleatoric_variance(lv, proposal_diagonal(proposals), mean_over_samples=True)
         ale = aleatoric_total(sigma2)
     else:
-        sigma2, ale = None, torch.full((r,), float("nan"), dtype=probs.dtype)
+        sigma2, ale = None, torch.full((r,), float("nan"), dtype=probs.dtype, device=probs.device)
     det = model.postprocess(proposals, p, offsets.mean(dim=0), score_threshold=score_threshold)
     index = det.proposal_index
     return McFrame(
@@ -169,13 +176,16 @@ def mc_over_samples(
 ) -> list[McFrame]:
     """:func:`mc_predict` over many :class:`alwork.samples.Sample` in fixed-size batches.
 
-    Each frame's masks derive from ``(seed, "mc", frame_id)``.
+    Each frame's masks derive from ``(seed, "mc", frame_id)``. Frames run on the model's
+    device and come back on the CPU: a pool's results would otherwise hold GPU memory
+    for every frame, and their readers (scores, numpy tables) work on the CPU anyway.
     """
     out: list[McFrame] = []
     for start in range(0, len(samples), batch_size):
         chunk = samples[start : start + batch_size]
-        bev = torch.from_numpy(np.stack([s.bev for s in chunk]))
-        out += mc_predict(model, bev, n_samples, seed, [s.frame_id for s in chunk], score_threshold)
+        bev = torch.from_numpy(np.stack([s.bev for s in chunk])).to(model.device)
+        frames = mc_predict(model, bev, n_samples, seed, [s.frame_id for s in chunk], score_threshold)
+        out += [f.to("cpu") for f in frames]
         if progress is not None:
             progress(len(chunk))
     return out
@@ -183,4 +193,4 @@ def mc_over_samples(
 
 def as_detections(frames: Sequence[McFrame]) -> list[ScoredBoxes]:
     """The fused MC detections in the format of :func:`alwork.eval.run.predict`."""
-    return [ScoredBoxes(f.boxes.numpy(), f.scores.numpy()) for f in frames]
+    return [ScoredBoxes(f.boxes.detach().cpu().numpy(), f.scores.detach().cpu().numpy()) for f in frames]

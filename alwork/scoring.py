@@ -14,6 +14,7 @@ from dataclasses import dataclass
 from typing import Literal, TypedDict
 
 import numpy as np
+import torch
 
 from alwork.config import check_range
 from alwork.mc import McFrame
@@ -50,10 +51,15 @@ class FrameScores(TypedDict):
     n_detections: int
 
 
+def _numpy(t: torch.Tensor) -> np.ndarray:
+    # The frame may come straight from mc_predict on a GPU: numpy needs the CPU.
+    return t.detach().cpu().numpy()
+
+
 def frame_scores(frame: McFrame, cfg: ScoringConfig) -> FrameScores:
-    """Every heuristic's score of one frame (see :class:`FrameScores`)."""
-    idx = frame.index.numpy()
-    p = frame.p.numpy()
+    """Every heuristic's score of one frame (see :class:`FrameScores`), on any device."""
+    idx = _numpy(frame.index)
+    p = _numpy(frame.p)
 
     def at_detections(values: np.ndarray) -> FrameScore:
         return frame_score(values[idx], p[idx], cfg.aggregate, cfg.topk, cfg.prob_floor,
@@ -61,18 +67,18 @@ def frame_scores(frame: McFrame, cfg: ScoringConfig) -> FrameScores:
 
     # The deterministic baseline sees only its own pass: its detections are the proposals
     # it scores above the floor.
-    det_se, det_p = frame.det_se.numpy(), frame.det_p.numpy()
+    det_se, det_p = _numpy(frame.det_se), _numpy(frame.det_p)
     det = frame_score(det_se, det_p, cfg.aggregate, cfg.topk, cfg.prob_floor,
                       fallback_scores=det_se, fallback_prob=det_p)
-    se = at_detections(frame.se.numpy())
+    se = at_detections(_numpy(frame.se))
     out: FrameScores = {
         "se": float(se.score),
-        "mi": float(at_detections(frame.mi.numpy()).score),
-        "tv": float(at_detections(frame.tv.numpy()).score),
+        "mi": float(at_detections(_numpy(frame.mi)).score),
+        "tv": float(at_detections(_numpy(frame.tv)).score),
         # No log-variance head: a score this model cannot give (stored as missing). Told
         # by the head, not by all-NaN values: a frame without any proposal has empty
         # arrays and scores 0.0, like any frame where nothing is found.
-        "aleatoric": float("nan") if frame.sigma2 is None else float(at_detections(frame.ale.numpy()).score),
+        "aleatoric": float("nan") if frame.sigma2 is None else float(at_detections(_numpy(frame.ale)).score),
         "softmax_entropy": float(det.score),
         "n_detections": int(se.n_detections),
     }

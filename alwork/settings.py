@@ -14,6 +14,7 @@ Sections and the dataclass that owns each::
     [scoring]                # alwork.scoring.ScoringConfig (MC samples, frame aggregation)
     [data]                   # DataSettings: which frames form the labeled set, pool, tests
     [al]                     # ALSettings: strategy, budget per round, training per round
+    [runtime]                # RuntimeSettings: device and autocast (where it runs, not what)
 
 A missing section keeps its defaults; an unknown section or key is refused by name, and
 so is a value out of its range (each section's dataclass checks its own). Everything is
@@ -209,6 +210,60 @@ class ALSettings:
         return max(self.min_steps, math.ceil(self.epochs * n_acquired / k))
 
 
+@dataclass(frozen=True)
+class RuntimeSettings:
+    """Where an experiment runs (the ``[runtime]`` section): not part of what it computes.
+
+    ``device``: ``"auto"`` takes a GPU when ``torch.cuda.is_available()``, else the CPU;
+    ``"cpu"`` / ``"cuda"`` insist (``cuda`` without one is a one-line error before
+    anything runs). ``CUDA_VISIBLE_DEVICES`` picks among several GPUs. The command-line
+    ``--device`` overrides it.
+
+    ``autocast``: ``"bf16"`` runs the training forward under ``torch.autocast`` in
+    bfloat16 on CUDA (convolutions and matmuls; the box geometry stays float32); on the
+    CPU it is ignored, so CPU training stays float32 and bit-identical to ``"none"``
+    (bf16 autocast on a CPU is slower there, not faster). Evaluation and MC scoring
+    always run in float32.
+
+    Neither value enters a checkpoint's config or its hash (:func:`alwork.train.resolved_config`)
+    nor the round-0 sharing key of a study: a checkpoint trained on a GPU resumes and
+    loads on the CPU and the other way round. Results agree across devices only to float
+    rounding (GPU kernels sum in other orders), bf16 to bf16 rounding, so each checkpoint
+    records the device and autocast it was trained with (``payload["runtime"]``).
+    """
+
+    device: Literal["auto", "cpu", "cuda"] = "auto"
+    autocast: Literal["none", "bf16"] = "none"
+
+    def __post_init__(self) -> None:
+        # from_dict checks the Literals of a file; this catches values given in code.
+        for name, choices in (("device", ("auto", "cpu", "cuda")), ("autocast", ("none", "bf16"))):
+            if getattr(self, name) not in choices:
+                raise ConfigError(f"runtime.{name}: must be one of {', '.join(map(repr, choices))}, "
+                                  f"got {getattr(self, name)!r}")
+
+    def torch_device(self, where: str = "runtime.device"):
+        """The ``torch.device`` to run on; ``where`` names the setting in the error."""
+        import torch
+
+        if self.device == "auto":
+            return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+        if self.device == "cuda" and not torch.cuda.is_available():
+            raise ConfigError(
+                f"{where}: 'cuda' asked for, but torch {torch.__version__} sees no usable GPU here "
+                f"({'a CPU-only build' if torch.version.cuda is None else 'no CUDA device visible'}); "
+                "use 'cpu' or 'auto'"
+            )
+        return torch.device(self.device)
+
+    def autocast_dtype(self, device):
+        """The autocast dtype training uses on ``device``: bfloat16 for ``"bf16"`` on CUDA,
+        else None (float32)."""
+        import torch
+
+        return torch.bfloat16 if self.autocast == "bf16" and device.type == "cuda" else None
+
+
 @dataclass
 class Settings:
     """A complete experiment config (see module docstring)."""
@@ -222,6 +277,7 @@ class Settings:
     scoring: ScoringConfig = field(default_factory=ScoringConfig)
     data: DataSettings = field(default_factory=DataSettings)
     al: ALSettings = field(default_factory=ALSettings)
+    runtime: RuntimeSettings = field(default_factory=RuntimeSettings)
 
     def __post_init__(self) -> None:
         # Sections that must agree: a grid the backbone cannot tile would otherwise only

@@ -4,10 +4,18 @@ Every random choice of step ``s`` (batch order, flips, anchor and ROI sampling, 
 comes from streams derived from ``(seed, "train", ...)``, so the same config and seed give
 the same weights on the same machine, and a resumed run continues exactly where the
 interrupted one would have gone.
+
+Devices: the model trains on ``device`` (the CPU by default). The random streams stay CPU
+generators whose draws are moved to the device, so a GPU sees the same batches, samples
+and masks as the CPU; its weights differ only by float rounding. The device and autocast
+are kept out of the checkpoint's config (:func:`resolved_config`): where a model trained
+is no reason to refuse resuming it elsewhere. Checkpoints hold CPU tensors, so they load
+on any machine; the payload's ``runtime`` records where they were trained.
 """
 
 from __future__ import annotations
 
+import contextlib
 import math
 import time
 from collections.abc import Callable, Sequence
@@ -80,7 +88,11 @@ def make_optimizer(model: torch.nn.Module, cfg: TrainConfig) -> torch.optim.Adam
 def resolved_config(
     grid: BevGrid, model: ModelConfig, train: TrainConfig, labels: LabelRules, seed: int
 ) -> dict[str, Any]:
-    """The part of an experiment config that determines the trained weights."""
+    """The part of an experiment config that determines the trained weights.
+
+    ``[runtime]`` (device, autocast) is left out on purpose: a resumed or fine-tuned
+    model must not be refused because it now runs on another device.
+    """
     return {
         "seed": seed,
         "grid": asdict(grid),
@@ -158,6 +170,28 @@ def make_batch(
     return torch.from_numpy(np.stack(bevs)), targets
 
 
+def _on_cpu(state: Any) -> Any:
+    """A (nested) state dict with every tensor copied to the CPU; the dicts keep their
+    type and a module state's ``_metadata`` (BatchNorm reads its version from it)."""
+    if isinstance(state, torch.Tensor):
+        return state.cpu()
+    if isinstance(state, dict):
+        out = type(state)((k, _on_cpu(v)) for k, v in state.items())
+        if hasattr(state, "_metadata"):
+            out._metadata = state._metadata
+        return out
+    if isinstance(state, list):
+        return [_on_cpu(v) for v in state]
+    return state
+
+
+def autocast_context(device: torch.device, dtype: torch.dtype | None):
+    """``torch.autocast`` on ``device`` in ``dtype``, or nothing when ``dtype`` is None."""
+    if dtype is None:
+        return contextlib.nullcontext()
+    return torch.autocast(device_type=device.type, dtype=dtype)
+
+
 def learning_rate(cfg: TrainConfig, step: int) -> float:
     """The step-decayed learning rate at ``step`` (a pure function of the step: resumable)."""
     return cfg.lr * (cfg.lr_drop_factor if step >= cfg.lr_drop_at * cfg.steps else 1.0)
@@ -174,10 +208,15 @@ def train(
     init_from: Path | None = None,
     progress: Callable[..., None] | None = None,
     mix: Mix | None = None,
+    device: torch.device | str | None = None,
+    autocast: torch.dtype | None = None,
 ) -> dict[str, Any]:
     """Train (or resume training) and write ``checkpoint``; returns the final payload.
 
-    Batches are drawn uniformly from ``samples``, or by ``mix`` when given.
+    Batches are drawn uniformly from ``samples``, or by ``mix`` when given. The model
+    trains on ``device`` (None: the CPU); ``autocast`` (e.g. ``torch.bfloat16``, None:
+    float32) runs each step's forward under :func:`autocast_context` (the caller decides
+    where it applies: :meth:`alwork.settings.RuntimeSettings.autocast_dtype`).
 
     If ``checkpoint`` exists it is resumed, provided its config matches; otherwise the
     weights start from ``init_from`` (fine-tuning) or from the seeded initialisation.
@@ -188,7 +227,9 @@ def train(
     config = resolved_config(grid, model_cfg, train_cfg, labels, seed)
     if mix is not None:
         config["mix"] = mix._asdict()
-    model = build_detector(model_cfg, grid, seed)
+    device = torch.device("cpu" if device is None else device)
+    # Moved before the optimiser is built, so that its state lives where the weights do.
+    model = build_detector(model_cfg, grid, seed).to(device)
     optim = make_optimizer(model, train_cfg)
     start, history = 0, []
     if checkpoint.exists():
@@ -208,15 +249,22 @@ def train(
 
     can_flip = train_cfg.flip_y and math.isclose(grid.y_range[0], -grid.y_range[1])
 
+    # Off the CPU, checkpoints hold CPU copies, so any machine loads them; on the CPU the
+    # states are written as they always were.
+    portable = (lambda state: state) if device.type == "cpu" else _on_cpu
+    autocast_name = "none" if autocast is None else str(autocast).removeprefix("torch.")
+
     def payload_at(step: int) -> dict[str, Any]:
         return {
             "config": config,
             "variant": model_cfg.variant,
             "step": step,
-            "model_state": model.state_dict(),
-            "optimizer_state": optim.state_dict(),
+            "model_state": portable(model.state_dict()),
+            "optimizer_state": portable(optim.state_dict()),
             "history": history,
             "n_train_frames": len(samples),
+            # Where it trained: provenance only, not compared on resume (module docstring).
+            "runtime": {"device": device.type, "autocast": autocast_name},
         }
 
     model.train()
@@ -229,26 +277,30 @@ def train(
         flips = numpy_rng(seed, "train", "flip", step).random(len(idx)) < 0.5
         flips &= can_flip
         bev, targets = make_batch(samples, idx, flips)
+        bev, targets = bev.to(device), [t.to(device) for t in targets]
         for group in optim.param_groups:
             group["lr"] = learning_rate(train_cfg, step)
-        losses = model(bev, targets, torch_generator(seed, "train", "step", step))
+        with autocast_context(device, autocast):
+            losses = model(bev, targets, torch_generator(seed, "train", "step", step))
         total = losses["total"]
-        if not torch.isfinite(total):
+        # The step's loss values in one transfer (a GPU waits once per step, not per term).
+        values = dict(zip(losses, torch.stack([v.detach().float() for v in losses.values()]).tolist()))
+        if not math.isfinite(values["total"]):
             raise TrainingDiverged(
                 f"non-finite loss at step {step} "
-                f"({', '.join(f'{k}={v.item():.4g}' for k, v in losses.items())}); "
+                f"({', '.join(f'{k}={v:.4g}' for k, v in values.items())}); "
                 f"last good checkpoint kept at {checkpoint}"
             )
         optim.zero_grad(set_to_none=True)
         total.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), train_cfg.grad_clip)
         optim.step()
-        history.append({k: round(v.item(), 6) for k, v in losses.items()} | {"step": step})
+        history.append({k: round(v, 6) for k, v in values.items()} | {"step": step})
         done = step + 1
         if done % train_cfg.checkpoint_every == 0 or done == train_cfg.steps:
             save_checkpoint(checkpoint, payload_at(done))
         if progress is not None:
-            progress(1, f"loss {total.item():.3f} (cls {losses['head_cls'].item():.3f})")
+            progress(1, f"loss {values['total']:.3f} (cls {values['head_cls']:.3f})")
     if start >= train_cfg.steps and not checkpoint.exists():
         save_checkpoint(checkpoint, payload_at(train_cfg.steps))
     payload = payload_at(max(start, train_cfg.steps))
@@ -256,8 +308,9 @@ def train(
     return payload
 
 
-def load_detector(path: Path) -> tuple[Detector, dict[str, Any]]:
-    """Rebuild the detector a checkpoint describes, in eval mode."""
+def load_detector(path: Path, device: torch.device | str | None = None) -> tuple[Detector, dict[str, Any]]:
+    """Rebuild the detector a checkpoint describes, in eval mode, on ``device`` (None: the
+    CPU); a checkpoint written on any device loads (it is read onto the CPU first)."""
     from alwork.config import from_dict
 
     payload = load_checkpoint(path)
@@ -266,5 +319,5 @@ def load_detector(path: Path) -> tuple[Detector, dict[str, Any]]:
     model_cfg = from_dict(ModelConfig, cfg["model"], "model")
     model = Detector(model_cfg, grid)
     model.load_state_dict(payload["model_state"])
-    model.eval()
+    model.to("cpu" if device is None else device).eval()
     return model, payload

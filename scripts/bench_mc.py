@@ -1,6 +1,6 @@
 """MC-dropout cost: head-only sampling versus one deterministic pass and versus naive MC.
 
-    python scripts/bench_mc.py [--checkpoint runs/x.pt] [--frames 4] [--repeats 3] [--skip-paper]
+    python scripts/bench_mc.py [--checkpoint runs/x.pt] [--frames 4] [--repeats 3] [--skip-paper] [--device cuda]
 
 Prints, for the default CPU configuration and for the paper grid (1000 x 600, widths
 64-512), ms per frame of: one deterministic pass, head-only MC at N = 10, 20, 40, and naive
@@ -8,6 +8,8 @@ MC at N = 40 (N complete forward passes); the ratios MC40 / deterministic and na
 head-only; and the proposals the head sees. With ``--profile`` it also prints where the
 head-only MC time goes. Weights are untrained unless a checkpoint is given (the cost does
 not depend on the weights, only on the number of proposals, which is fixed by top-k).
+With ``--device cuda`` everything runs on the GPU and each timed call waits for it
+(``torch.cuda.synchronize``) before the clock is read; the table is the same.
 """
 
 from __future__ import annotations
@@ -25,13 +27,21 @@ from alwork.sim import LidarConfig, domain_config, simulate_frame
 from alwork.train import build_detector, load_detector
 
 
-def best_ms(fn, repeats: int) -> float:
+def _sync(device: torch.device) -> None:
+    # CUDA kernels run asynchronously: a clock read before they finish times the launch.
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def best_ms(fn, repeats: int, device: torch.device = torch.device("cpu")) -> float:
     """Best of ``repeats`` wall times in ms: the run least disturbed by other load."""
     fn()  # warm-up
+    _sync(device)
     best = float("inf")
     for _ in range(repeats):
         t0 = time.perf_counter()
         fn()
+        _sync(device)
         best = min(best, time.perf_counter() - t0)
     return best * 1e3
 
@@ -47,29 +57,33 @@ def naive_mc(model, bev: torch.Tensor, n: int, g: torch.Generator) -> None:
 
 def bench(name: str, model, grid: BevGrid, frames: int, repeats: int, profile: bool) -> dict:
     model.eval()
+    device = model.device
     cfg = domain_config("highway", {})
     bev = torch.from_numpy(np.stack([
         encode_bev(simulate_frame(cfg, LidarConfig(), 0, i).points, grid) for i in range(frames)
-    ]))
+    ])).to(device)
     one = bev[:1]
     with torch.no_grad():
         proposals = model.features(one).counts[0]
     row = {"config": name, "proposals": proposals}
     with torch.no_grad():
-        row["det"] = best_ms(lambda: model(one), repeats)
+        row["det"] = best_ms(lambda: model(one), repeats, device)
     for n in (10, 20, 40):
-        row[f"mc{n}"] = best_ms(lambda n=n: mc_predict(model, one, n, seed=0), repeats)
-    g = torch.Generator().manual_seed(0)
-    row["naive40"] = best_ms(lambda: naive_mc(model, one, 40, g), max(1, repeats // 2))
+        row[f"mc{n}"] = best_ms(lambda n=n: mc_predict(model, one, n, seed=0), repeats, device)
+    g = torch.Generator().manual_seed(0)  # a CPU generator, as mc_predict's: masks are moved
+    row["naive40"] = best_ms(lambda: naive_mc(model, one, 40, g), max(1, repeats // 2), device)
     row["mc40/det"] = row["mc40"] / row["det"]
     row["naive40/mc40"] = row["naive40"] / row["mc40"]
     if profile:
         from torch.profiler import ProfilerActivity, profile as prof
 
-        with prof(activities=[ProfilerActivity.CPU]) as p:
+        activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if device.type == "cuda" else [])
+        with prof(activities=activities) as p:
             mc_predict(model, one, 40, seed=0)
+            _sync(device)
+        key = "self_cuda_time_total" if device.type == "cuda" else "self_cpu_time_total"
         print(f"\n{name}: where head-only MC40 spends its time")
-        print(p.key_averages().table(sort_by="self_cpu_time_total", row_limit=12))
+        print(p.key_averages().table(sort_by=key, row_limit=12))
     return row
 
 
@@ -80,19 +94,23 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--skip-paper", action="store_true")
     ap.add_argument("--profile", action="store_true")
+    ap.add_argument("--device", choices=["cpu", "cuda"], default="cpu", help="where the models run")
     args = ap.parse_args()
+    if args.device == "cuda" and not torch.cuda.is_available():
+        ap.error(f"--device cuda: torch {torch.__version__} sees no usable GPU here")
+    device = torch.device(args.device)
     rows = []
     if args.checkpoint:
-        model, _ = load_detector(args.checkpoint)
+        model, _ = load_detector(args.checkpoint, device)
         grid = model.grid
     else:
         grid = BevGrid()
-        model = build_detector(ModelConfig(variant="epistemic"), grid, seed=0)
+        model = build_detector(ModelConfig(variant="epistemic"), grid, seed=0).to(device)
     rows.append(bench(f"default {grid.height}x{grid.width} x{model.config.width_multiplier}",
                       model, grid, args.frames, args.repeats, args.profile))
     if not args.skip_paper:
         paper = BevGrid(x_range=(0.0, 100.0), y_range=(-30.0, 30.0), resolution=0.1)
-        pmodel = build_detector(ModelConfig(variant="epistemic", width_multiplier=1.0), paper, seed=0)
+        pmodel = build_detector(ModelConfig(variant="epistemic", width_multiplier=1.0), paper, seed=0).to(device)
         rows.append(bench("paper 1000x600 x1.0", pmodel, paper, 1, 1, args.profile))
     cols = ["config", "proposals", "det", "mc10", "mc20", "mc40", "naive40", "mc40/det", "naive40/mc40"]
     print(f"\ntorch {torch.__version__}, {torch.get_num_threads()} threads; ms per frame (best of repeats)\n")

@@ -2,6 +2,7 @@
 
     python scripts/bench_model.py --threads 1                       # default grid, x0.25
     python scripts/bench_model.py --threads 1 --paper --repeat 2    # 1000 x 600, x1.0
+    python scripts/bench_model.py --device cuda                     # on the GPU
 
 Two set-ups with the same initial weights run in the same process, their repeats
 interleaved so load from other processes hits both alike; each time is the best of
@@ -15,6 +16,9 @@ Printed (Markdown table): eval forward of 1 frame and of the training batch, the
 step (forward + backward + Adam), the step's cost in eval forwards of its batch, and the
 speed-up current / original. A random BEV is a fair load: the cost does not depend on the
 scan, only on the grid and widths (proposal counts are capped by the config).
+With ``--device cuda`` every timed job ends with ``torch.cuda.synchronize`` before the
+clock is read (kernels run asynchronously); the anchor/ROI sampling and dropout streams
+stay CPU generators, as in training.
 """
 
 from __future__ import annotations
@@ -94,8 +98,10 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=5, help="timed runs per job (best is kept)")
     ap.add_argument("--batch", type=int, default=2, help="frames per training step")
     ap.add_argument("--threads", type=int, default=0, help="torch intra-op threads (0: leave)")
-    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--device", choices=["cpu", "cuda"], default="cpu", help="where the detectors run")
     args = ap.parse_args()
+    if args.device == "cuda" and not torch.cuda.is_available():
+        ap.error(f"--device cuda: torch {torch.__version__} sees no usable GPU here")
     if args.threads:
         torch.set_num_threads(args.threads)
     if args.paper:

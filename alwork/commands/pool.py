@@ -13,6 +13,7 @@ from typing import Annotated, Optional
 
 import typer
 
+from alwork.commands.train import DeviceOption, resolve_runtime
 from alwork.errors import AlworkError
 
 DbOption = Annotated[
@@ -79,12 +80,15 @@ def _summary(result) -> None:
         typer.echo(f"  waiting for labels of {r.waiting_for} frames: alwork export / alwork import-labels")
 
 
-def _backend(engine, name: str, progress):
+def _backend(engine, name: str, progress, device: str | None, note: bool = True):
+    """The experiment's stored settings and a backend on ``device`` (``--device``; None:
+    the stored ``[runtime] device``), resolved here, before a round starts."""
     from alwork.backend import DetectorBackend
     from alwork.experiment import experiment_settings, runs_dir
 
     settings = experiment_settings(engine, name)
-    return settings, DetectorBackend(settings, runs_dir(name), progress=progress)
+    dev, _ = resolve_runtime(settings.runtime, device, f"experiment {name}: runtime.device", note)
+    return settings, DetectorBackend(settings, runs_dir(name), progress=progress, device=dev.type)
 
 
 def init(
@@ -92,6 +96,7 @@ def init(
     config: Annotated[Path, typer.Option(help="Experiment TOML, e.g. configs/highway_to_urban.toml.")],
     seed: Annotated[Optional[int], typer.Option(help="Override the config's seed.")] = None,
     db: DbOption = None,
+    device: DeviceOption = None,
 ) -> None:
     """Create an experiment: its data (simulated or KITTI), labeled set, pool and test
     splits; then train and evaluate round 0 on the initial (highway) labeled set."""
@@ -103,11 +108,14 @@ def init(
     settings = load_settings(config)
     if seed is not None:
         settings = replace(settings, seed=seed)
+    # Checked before the experiment is created; the stored config keeps the file's
+    # [runtime], --device is this command's alone.
+    dev, _ = resolve_runtime(settings.runtime, device, f"{config}: runtime.device")
     engine = _engine(db, create=True)
     with StageProgress() as progress:
         counts = init_experiment(engine, name, settings, progress)
         typer.echo(f"{name}: " + ", ".join(f"{k} {v}" for k, v in sorted(counts.items())))
-        _, backend = _backend(engine, name, progress)
+        _, backend = _backend(engine, name, progress, dev.type, note=False)
         result = run_round(engine, name, backend, _plan(None, None, None), defaults=_defaults(settings),
                            progress=progress)
     _summary(result)
@@ -120,6 +128,7 @@ def round_(
     boxes: Annotated[Optional[int], typer.Option(min=1, help="Boxes to label this round (instead of --batch).")] = None,
     max_per_drive: Annotated[Optional[int], typer.Option(min=1, help="At most this many frames per drive this round (default: the config's strategy_options, else no cap).")] = None,
     db: DbOption = None,
+    device: DeviceOption = None,
 ) -> None:
     """Run exactly one round: MC-score the pool, store every heuristic, select within the
     budget, label, retrain, evaluate every test split. An interrupted round is finished."""
@@ -128,7 +137,7 @@ def round_(
 
     engine = _engine(db)
     with StageProgress() as progress:
-        settings, backend = _backend(engine, name, progress)
+        settings, backend = _backend(engine, name, progress, device)
         result = run_round(engine, name, backend, _plan(strategy, batch, boxes, max_per_drive, settings),
                            defaults=_defaults(settings),
                            progress=progress)
@@ -143,6 +152,7 @@ def run(
     boxes: Annotated[Optional[int], typer.Option(min=1, help="Boxes per round.")] = None,
     max_per_drive: Annotated[Optional[int], typer.Option(min=1, help="At most this many frames per drive per round.")] = None,
     db: DbOption = None,
+    device: DeviceOption = None,
 ) -> None:
     """Run several rounds in a row (stops early at a round waiting for human labels)."""
     from alwork.pool import run_rounds
@@ -150,7 +160,7 @@ def run(
 
     engine = _engine(db)
     with StageProgress() as progress:
-        settings, backend = _backend(engine, name, progress)
+        settings, backend = _backend(engine, name, progress, device)
         run_rounds(engine, name, backend, rounds, _plan(strategy, batch, boxes, max_per_drive, settings),
                    defaults=_defaults(settings),
                    progress=progress, on_result=_summary)

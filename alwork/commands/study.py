@@ -8,12 +8,14 @@ from typing import Annotated, Optional
 import typer
 
 from alwork.commands.pool import DbOption
+from alwork.commands.train import DeviceOption, resolve_runtime
 
 
 def study(
     config: Annotated[Path, typer.Argument(help="Study TOML (an experiment config plus a study table).")],
     workers: Annotated[Optional[int], typer.Option(min=1, help="Parallel experiments (default: the config's).")] = None,
     db: DbOption = None,
+    device: DeviceOption = None,
 ) -> None:
     """Run every (strategy, seed) of the study and a full-pool reference, each its own
     experiment in the database; resumable. Writes the report and prints where it is."""
@@ -21,10 +23,12 @@ def study(
     from alwork.study.run import load_study, plan_runs, run_study, write_mi_before
     from alwork.pool import open_db
 
-    study_cfg, lines = run_study(config, db, workers)
-    out = Path(study_cfg.out) / study_cfg.name
     _, base = load_study(config)
-    write_mi_before(study_cfg, plan_runs(study_cfg, base), db, out)
+    # Resolved once, before any run starts; every worker then runs on that device.
+    dev, _ = resolve_runtime(base.runtime, device, f"{config}: runtime.device")
+    study_cfg, lines = run_study(config, db, workers, device=dev.type)
+    out = Path(study_cfg.out) / study_cfg.name
+    write_mi_before(study_cfg, plan_runs(study_cfg, base), db, out, device=dev.type)
     for line in lines:
         typer.echo(line)
     report = write_report(open_db(db), study_cfg.name, out, config_text=Path(config).read_text())

@@ -9,6 +9,34 @@ import typer
 
 from alwork.progress import progress_bar
 
+DeviceOption = Annotated[
+    Optional[str],
+    typer.Option("--device", help="auto (a GPU when torch sees one, else the CPU), cpu or cuda "
+                                  "(default: the config's runtime.device, else auto)."),
+]
+DEVICES = ("auto", "cpu", "cuda")
+
+
+def resolve_runtime(runtime, device: str | None, where: str = "runtime.device", note: bool = True):
+    """``(torch.device, autocast dtype or None)`` a command runs with: ``--device`` over
+    ``runtime.device`` (``where`` names the latter in errors). Resolved before the command
+    does anything, so ``cuda`` without a GPU is one error line and nothing is written.
+    ``note``: say on stderr when ``runtime.autocast`` does not apply on this device."""
+    from dataclasses import replace
+
+    from alwork.errors import ConfigError
+
+    if device is not None:
+        if device not in DEVICES:
+            raise ConfigError(f"--device: {device!r} is not one of {', '.join(map(repr, DEVICES))}")
+        runtime, where = replace(runtime, device=device), "--device"
+    resolved = runtime.torch_device(where)
+    autocast = runtime.autocast_dtype(resolved)
+    if note and runtime.autocast != "none" and autocast is None:
+        typer.echo(f"note: runtime.autocast = {runtime.autocast!r} applies on CUDA only; "
+                   f"training on {resolved.type} in float32", err=True)
+    return resolved, autocast
+
 
 def _samples(data: Path, grid, rules, limit: int | None, what: str):
     from alwork.dataset import KittiDataset
@@ -28,6 +56,7 @@ def train(
     init_from: Annotated[
         Optional[Path], typer.Option(help="Start from these weights (fine-tuning) instead of scratch.")
     ] = None,
+    device: DeviceOption = None,
 ) -> None:
     """Train the detector; shows running losses, checkpoints every train.checkpoint_every steps.
 
@@ -38,10 +67,12 @@ def train(
     from alwork.train import train as run_train
 
     s = load_settings(config)
+    dev, autocast = resolve_runtime(s.runtime, device, f"{config}: runtime.device" if config else "runtime.device")
     samples = _samples(data, s.grid, s.labels, frames, "train frames")
     with progress_bar(s.train.steps, f"train {s.model.variant}") as advance:
         payload = run_train(
-            samples, s.grid, s.model, s.train, s.labels, s.seed, out, init_from, progress=advance
+            samples, s.grid, s.model, s.train, s.labels, s.seed, out, init_from, progress=advance,
+            device=dev, autocast=autocast,
         )
     last = payload["history"][-1] if payload["history"] else {}
     typer.echo(
@@ -76,6 +107,7 @@ def evaluate(
     report_dir: Annotated[Path, typer.Option(
         help="With --uncertainty: folder for the uncertainty_*.csv tables and the reliability and "
              "sparsification figures (PNG).")] = Path("reports/paper"),
+    device: DeviceOption = None,
 ) -> None:
     """Print precision, recall and F1 at 3D and BEV IoU 0.1..0.8 and AP_R40 at 0.5 / 0.7.
 
@@ -87,9 +119,11 @@ def evaluate(
     from alwork.config import from_dict
     from alwork.eval.run import evaluate_detections, predict
     from alwork.samples import LabelRules
+    from alwork.settings import RuntimeSettings
     from alwork.train import load_detector
 
-    model, payload = load_detector(checkpoint)
+    dev, _ = resolve_runtime(RuntimeSettings(), device)
+    model, payload = load_detector(checkpoint, dev)
     rules = replace(from_dict(LabelRules, payload["config"]["labels"], "labels"), camera_fov_only=camera_fov)
     samples = _samples(data, model.grid, rules, frames, "test frames")
     # The split is checked before anything is computed or written, so a refused one leaves nothing.

@@ -141,6 +141,11 @@ def _frame_table(
     return pd.DataFrame(cols, columns=list(RECORD_COLUMNS))
 
 
+def _numpy(t: torch.Tensor) -> np.ndarray:
+    """A float64 numpy copy of ``t`` from whatever device holds it."""
+    return t.detach().double().cpu().numpy()
+
+
 @torch.no_grad()
 def _deterministic(model: Detector, bev: torch.Tensor, floor: float) -> list[tuple]:
     """Per frame ``(boxes [D, 7], probs [D], logits [D], ale [D])`` of one eval pass: the
@@ -160,9 +165,8 @@ def _deterministic(model: Detector, bev: torch.Tensor, floor: float) -> list[tup
         if det.log_var is None:
             ale = np.full(d, np.nan)
         else:
-            ale = aleatoric_total(aleatoric_variance(det.log_var, det.diag)).double().numpy()
-        out.append((det.boxes.double().numpy(), det.scores.double().numpy(),
-                    z[det.proposal_index].numpy(), ale))
+            ale = _numpy(aleatoric_total(aleatoric_variance(det.log_var, det.diag)))
+        out.append((_numpy(det.boxes), _numpy(det.scores), _numpy(z[det.proposal_index]), ale))
     return out
 
 
@@ -201,7 +205,7 @@ def uncertainty_records(
     try:
         for start in range(0, len(samples), batch_size):
             chunk = samples[start : start + batch_size]
-            bev = torch.from_numpy(np.stack([s.bev for s in chunk]))
+            bev = torch.from_numpy(np.stack([s.bev for s in chunk])).to(model.device)
             det = _deterministic(model, bev, floor)
             mc = mc_predict(model, bev, n_samples, seed, [s.frame_id for s in chunk], floor)
             for s, (boxes, probs, logits, ale), f in zip(chunk, det, mc):
@@ -209,9 +213,9 @@ def uncertainty_records(
                 se = np.asarray(binary_entropy(probs), dtype=np.float64)
                 parts.append(_frame_table(s, "deterministic", boxes, probs, logits,
                                           {"se": se, "mi": nan, "tv": nan, "ale": ale}, iou_threshold))
-                p = f.scores.double().numpy()
-                scores = {name: f.detection(name).double().numpy() for name in ("se", "mi", "tv", "ale")}
-                parts.append(_frame_table(s, "mc", f.boxes.double().numpy(), p, prob_logit(p),
+                p = _numpy(f.scores)
+                scores = {name: _numpy(f.detection(name)) for name in ("se", "mi", "tv", "ale")}
+                parts.append(_frame_table(s, "mc", _numpy(f.boxes), p, prob_logit(p),
                                           scores, iou_threshold))
             if progress is not None:
                 progress(len(chunk))

@@ -35,16 +35,17 @@ def predict(
     score_floor: float | None = None,
     progress: Callable[..., None] | None = None,
 ) -> list[ScoredBoxes]:
-    """One deterministic pass per frame, down to ``score_floor`` (None: the model's)."""
+    """One deterministic pass per frame, down to ``score_floor`` (None: the model's), on
+    the model's device; the boxes come back as numpy (from the CPU)."""
     was_training = model.training
     model.eval()
     out: list[ScoredBoxes] = []
     try:
         for start in range(0, len(samples), batch_size):
             chunk = samples[start : start + batch_size]
-            bev = torch.from_numpy(np.stack([s.bev for s in chunk]))
+            bev = torch.from_numpy(np.stack([s.bev for s in chunk])).to(model.device)
             for det in model(bev, score_threshold=score_floor):
-                out.append(ScoredBoxes(det.boxes.numpy(), det.scores.numpy()))
+                out.append(ScoredBoxes(det.boxes.cpu().numpy(), det.scores.cpu().numpy()))
             if progress is not None:
                 progress(len(chunk))
     finally:

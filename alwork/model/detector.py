@@ -147,10 +147,18 @@ class Detector(nn.Module):
             scores.append(s)
         return boxes, scores
 
+    @property
+    def device(self) -> torch.device:
+        """Where the detector's weights are: inputs go here (``.to(model.device)``)."""
+        return self.anchors.device
+
     def _pool(self, feature_map: Tensor, rois: list[Tensor]) -> Tensor:
         c = self.config
+        # ROI align samples at the ROIs' coordinates in the map's dtype; under bf16
+        # autocast that would round 60 m to a quarter metre, so it pools in float32
+        # (a no-op without autocast) and only fc1 after it runs in bf16 again.
         return roi_align(
-            feature_map, rois, self.grid.x_range, self.grid.y_range, c.roi_size,
+            feature_map.float(), rois, self.grid.x_range, self.grid.y_range, c.roi_size,
             c.roi_sampling_ratio, method=c.roi_align,
         )
 

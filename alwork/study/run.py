@@ -207,9 +207,10 @@ def _publish_round0(run: Run, runs_dir: Path) -> None:
         _copy_atomically(own, shared)
 
 
-def run_one(run: Run, db: str | None, threads: int | None = None, only_round0: bool = False) -> str:
-    """Bring one experiment to ``run.rounds`` finished rounds (or only through round 0);
-    returns a one-line summary."""
+def run_one(run: Run, db: str | None, threads: int | None = None, only_round0: bool = False,
+            device: str | None = None) -> str:
+    """Bring one experiment to ``run.rounds`` finished rounds (or only through round 0) on
+    ``device`` (None: the config's ``[runtime] device``); returns a one-line summary."""
     import torch
 
     from alwork.pool import open_db
@@ -218,12 +219,12 @@ def run_one(run: Run, db: str | None, threads: int | None = None, only_round0: b
         torch.set_num_threads(threads)
     engine = open_db(db, create=True)
     try:
-        return _run_one(run, engine, only_round0)
+        return _run_one(run, engine, only_round0, device)
     finally:
         engine.dispose()
 
 
-def _run_one(run: Run, engine, only_round0: bool) -> str:
+def _run_one(run: Run, engine, only_round0: bool, device: str | None = None) -> str:
     from alwork.backend import DetectorBackend
     from alwork.experiment import init_experiment, runs_dir, runs_root
     from alwork.pool import Budget, RoundPlan, run_round, status_table
@@ -236,7 +237,7 @@ def _run_one(run: Run, engine, only_round0: bool) -> str:
         if _done_rounds(engine, run.name) is None:
             init_experiment(engine, run.name, run.settings, progress)
         shown = _prefixed(progress, run.name)
-        backend = DetectorBackend(run.settings, runs_dir(run.name), progress=shown)
+        backend = DetectorBackend(run.settings, runs_dir(run.name), progress=shown, device=device)
         _shared_round0(run, root)
         al = run.settings.al
         if run.strategy == FULL:
@@ -272,14 +273,16 @@ def _prefixed(progress, name: str):
     return lambda stage, total: progress(f"{name} {stage}", total)
 
 
-def run_study(path: str | Path, db: str | None = None, workers: int | None = None) -> tuple[StudyConfig, list[str]]:
-    """Run (or resume) every experiment of the study; returns the study config and summaries."""
+def run_study(path: str | Path, db: str | None = None, workers: int | None = None,
+              device: str | None = None) -> tuple[StudyConfig, list[str]]:
+    """Run (or resume) every experiment of the study; returns the study config and summaries.
+    ``device`` (``--device``) overrides the config's ``[runtime] device`` for every run."""
     study, base = load_study(path)
-    return study, run_study_config(study, base, db, workers)
+    return study, run_study_config(study, base, db, workers, device)
 
 
 def run_study_config(study: StudyConfig, base: Settings, db: str | None = None,
-                     workers: int | None = None) -> list[str]:
+                     workers: int | None = None, device: str | None = None) -> list[str]:
     """:func:`run_study` for a study already read; returns the runs' summaries."""
     runs = plan_runs(study, base)
     workers = workers or study.workers
@@ -296,7 +299,7 @@ def run_study_config(study: StudyConfig, base: Settings, db: str | None = None,
     for batch, only_round0 in ((leaders, True), (runs, False)):
         n = min(workers, len(batch))
         threads = max(1, cores // n)
-        results = _run_batch(batch, db, n, threads, only_round0)
+        results = _run_batch(batch, db, n, threads, only_round0, device)
         if not only_round0:
             lines += results
             for line in results:
@@ -304,19 +307,20 @@ def run_study_config(study: StudyConfig, base: Settings, db: str | None = None,
     return sorted(lines)
 
 
-def _run_batch(batch: list[Run], db: str | None, n: int, threads: int, only_round0: bool) -> list[str]:
+def _run_batch(batch: list[Run], db: str | None, n: int, threads: int, only_round0: bool,
+               device: str | None = None) -> list[str]:
     """Summaries of ``batch`` run by ``n`` processes (in this one when ``n`` is 1).
 
     A failing run does not stop its siblings: each failure is printed as one line and the
     batch then ends with an :class:`AlworkError` that says how to resume.
     """
     if n <= 1:
-        return [run_one(r, db, threads, only_round0) for r in batch]
+        return [run_one(r, db, threads, only_round0, device) for r in batch]
     results, failed = [], []
     # spawn, not fork: a forked child would inherit the parent's open files and threads
     # (SQLite connections, torch's thread pools), which neither supports.
     with ProcessPoolExecutor(n, mp_context=get_context("spawn")) as pool:
-        futures = {pool.submit(run_one, r, db, threads, only_round0): r for r in batch}
+        futures = {pool.submit(run_one, r, db, threads, only_round0, device): r for r in batch}
         for future in as_completed(futures):
             try:
                 results.append(future.result())
@@ -339,7 +343,7 @@ def _one_line(exc: BaseException) -> str:
     return text if isinstance(exc, AlworkError) else f"{type(exc).__name__}: {text}".rstrip(": ")
 
 
-def mi_before_adaptation(run: Run, db: str | None) -> pd.DataFrame:
+def mi_before_adaptation(run: Run, db: str | None, device: str | None = None) -> pd.DataFrame:
     """Frame MI of the highway test set and the urban pool under the round-0 (highway)
     model: the domain shift the epistemic score should see."""
     import pandas as pd
@@ -360,7 +364,7 @@ def mi_before_adaptation(run: Run, db: str | None) -> pd.DataFrame:
         ).scalars().all()
         refs = [FrameRef.from_row(r) for r in rows]
     engine.dispose()
-    backend = DetectorBackend(run.settings, runs_dir(run.name))
+    backend = DetectorBackend(run.settings, runs_dir(run.name), device=device)
     scores = backend.score(runs_dir(run.name) / "round_000.pt", refs)
     by_id = {r.id: r for r in refs}
     return pd.DataFrame({
@@ -372,7 +376,8 @@ def mi_before_adaptation(run: Run, db: str | None) -> pd.DataFrame:
     })
 
 
-def write_mi_before(study: StudyConfig, runs: list[Run], db: str | None, out_dir: Path) -> Path:
+def write_mi_before(study: StudyConfig, runs: list[Run], db: str | None, out_dir: Path,
+                    device: str | None = None) -> Path:
     """``out_dir/mi_before.csv`` for every seed (computed once; kept across resumes)."""
     import pandas as pd
 
@@ -380,7 +385,7 @@ def write_mi_before(study: StudyConfig, runs: list[Run], db: str | None, out_dir
     if path.exists():
         return path
     leaders = {r.seed: r for r in reversed(runs)}
-    table = pd.concat([mi_before_adaptation(r, db) for r in leaders.values()])
+    table = pd.concat([mi_before_adaptation(r, db, device) for r in leaders.values()])
     out_dir.mkdir(parents=True, exist_ok=True)
     atomic_write(path, table.to_csv(index=False))
     return path
