@@ -316,3 +316,16 @@ def test_plan_bad_input_gives_one_line_and_exit_1(plan_db, capsys, argv, message
     code, out, err = run(capsys, *argv, "--db", plan_db)
     assert code == 1
     assert message in err and err.count("\n") == 1 and "Traceback" not in err
+
+
+def test_the_shown_plan_marks_a_plateau_fitted_at_its_bound():
+    from alwork.study.plan_report import plan_markdown, plateau_text
+
+    assert plateau_text(0.7) == "0.700" and plateau_text(1.0) == "1.000 (at bound)"
+    assert plateau_text(math.nan) == "n/a"
+    # A curve still rising linearly at its last rounds cannot show where it flattens.
+    rising = rounds({("random", 0): (N[:4], 0.2 + 0.004 * N[:4])})
+    shown = plan_markdown(plan_table(rising, target_f1=0.3))
+    assert shown["plateau a"].iloc[0] == "1.000 (at bound)"
+    assert plan_markdown(plan_table(rounds({("random", 0): (N, law(N))}), target_f1=0.6))[
+        "plateau a"].iloc[0] == "0.700"

@@ -23,6 +23,14 @@ def frames_text(v: float) -> str:
     return "never" if math.isinf(v) else f"{v:.1f}"
 
 
+def plateau_text(a: float) -> str:
+    """The fitted plateau; 'at bound' where the fit ran to a = 1: the rounds do not
+    identify the curve's top, and n* then rests on the curve's shape more than its data."""
+    if isinstance(a, float) and math.isnan(a):
+        return "n/a"
+    return f"{a:.3f}" + (" (at bound)" if a >= 1.0 - 1e-9 else "")
+
+
 def _count(k: int, noun: str) -> str:
     return f"{k} {noun}" + ("" if k == 1 else "s")
 
@@ -34,7 +42,7 @@ def plan_markdown(plan: pd.DataFrame) -> pd.DataFrame:
         "seeds": [f"{s}" + (f" (+{k} short)" if k else "") for s, k in zip(plan["seeds"], plan["seeds_short"])],
         "reached": plan["seeds_reached"],
         "threshold": plan["threshold"],
-        "plateau a": plan["plateau"],
+        "plateau a": plan["plateau"].map(plateau_text),
         "n* median": plan["n_median"].map(frames_text),
         "n* mean": plan["n_mean"].map(frames_text),
         "n* min-max": [f"{frames_text(lo)} - {frames_text(hi)}" for lo, hi in zip(plan["n_low"], plan["n_high"])],
