@@ -18,7 +18,7 @@ import numpy as np
 import pandas as pd
 
 from alwork.analysis import AXES, by_iou_interval, pearson, spearman
-from alwork.geometry import box_corners
+from alwork.eval.records import corner_residuals as corner_residuals  # re-exported here
 
 # BEV range bins of the diagnosis (m); the default grid ends at x = 60 m.
 DISTANCE_BINS: tuple[float, ...] = (0.0, 15.0, 30.0, 45.0, 60.0)
@@ -113,30 +113,6 @@ def loglog_slope(x: Any, y: Any) -> float:
     lx, ly = np.log(a[ok]), np.log(b[ok])
     dx = lx - lx.mean()
     return float((dx * (ly - ly.mean())).sum() / (dx * dx).sum())
-
-
-def corner_residuals(pred_corners: Any, gt_boxes: Any) -> np.ndarray:
-    """Signed corner errors ``pred - gt`` ``[D, 8, 3]`` (metres, LiDAR frame).
-
-    ``pred_corners [D, 8, 3]`` (corner order of docs/conventions.md section 1) and the
-    matched ``gt_boxes [D, 7]``, row by row. A box and its half-turn are the same box with
-    the corners listed in another order (heading ambiguity), so the ground truth's heading
-    is ``yaw`` or ``yaw + pi``, whichever gives the smaller mean Euclidean corner distance:
-    the rule of :func:`alwork.eval.records.corner_error` (a tie keeps ``yaw``).
-    """
-    pred = np.asarray(pred_corners, dtype=np.float64).reshape(-1, 8, 3)
-    gt = np.asarray(gt_boxes, dtype=np.float64).reshape(-1, 7)
-    if len(pred) != len(gt):
-        raise ValueError(f"corner_residuals: {len(pred)} predictions, {len(gt)} ground-truth boxes")
-    if len(pred) == 0:
-        return np.zeros((0, 8, 3))
-    turned = gt.copy()
-    turned[:, 6] += np.pi
-    r0 = pred - box_corners(gt)
-    r1 = pred - box_corners(turned)
-    e0 = np.linalg.norm(r0, axis=-1).mean(axis=-1)
-    e1 = np.linalg.norm(r1, axis=-1).mean(axis=-1)
-    return np.where((e1 < e0)[:, None, None], r1, r0)
 
 
 def corner_error_columns(residuals: Any) -> dict[str, np.ndarray]:

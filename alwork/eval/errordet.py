@@ -28,6 +28,8 @@ from typing import NamedTuple
 
 import numpy as np
 
+from alwork.strategies import average_ranks as strategy_ranks
+
 __all__ = [
     "STEPS",
     "average_ranks",
@@ -60,19 +62,8 @@ def _labels(x, n: int, name: str) -> np.ndarray:
 
 def average_ranks(x) -> np.ndarray:
     """1-based ranks ``[N]`` of ``x [N]`` ascending, tied values sharing their mean rank
-    (``[1, 5, 5, 9]`` -> ``[1, 2.5, 2.5, 4]``)."""
-    v = _scores(x, "x")
-    order = np.argsort(v, kind="stable")
-    s = v[order]
-    # Tie groups in sorted order: start positions and group ids.
-    starts = np.flatnonzero(np.r_[True, s[1:] != s[:-1]])
-    group = np.cumsum(np.r_[True, s[1:] != s[:-1]]) - 1
-    ends = np.r_[starts[1:], len(s)]  # exclusive
-    # Positions start..end-1 hold 1-based ranks start+1..end, whose mean is (start+1+end)/2.
-    mean_rank = (starts + 1 + ends) / 2.0
-    ranks = np.empty(len(v))
-    ranks[order] = mean_rank[group]
-    return ranks
+    (``[1, 5, 5, 9]`` -> ``[1, 2.5, 2.5, 4]``): the strategies' descending ranks of ``-x``."""
+    return strategy_ranks(-_scores(x, "x"))
 
 
 def auroc(score, positive) -> float:

@@ -28,7 +28,7 @@ import torch
 
 from alwork.eval.calibration import logit as prob_logit
 from alwork.eval.metrics import match_from_iou, pairwise_iou
-from alwork.eval.run import in_dontcare
+from alwork.eval.run import dontcare_drops
 from alwork.geometry import box_corners
 from alwork.mc import mc_predict
 from alwork.model import Detector
@@ -74,11 +74,7 @@ def label_detections(
     probs = np.asarray(probs, dtype=np.float64).reshape(-1)
     gt = np.asarray(sample.boxes, dtype=np.float64).reshape(-1, 7)
     ignore = np.asarray(sample.ignore, dtype=bool).reshape(-1)
-    # The DontCare rule of frame_results: inside a DontCare rectangle and overlapping no
-    # scored vehicle in BEV -> neither TP nor FP.
-    drop = in_dontcare(sample, boxes)
-    if drop.any() and (~ignore).any():
-        drop &= pairwise_iou(boxes, gt[~ignore], "bev").max(axis=1) <= 0.0
+    drop = dontcare_drops(sample, boxes)  # neither TP nor FP, as in frame_results
     ious = pairwise_iou(boxes, gt, "3d")
     # frame_results removes DontCare detections before matching, so they cannot take a
     # vehicle from a lower-scored detection; match the rest only, as it does.
@@ -96,23 +92,37 @@ def label_detections(
     return FrameLabels(kept, tp, iou, gt_index)
 
 
+def corner_residuals(pred_corners: np.ndarray, gt_boxes: np.ndarray) -> np.ndarray:
+    """Signed corner errors ``pred - gt`` ``[D, 8, 3]`` (metres, LiDAR frame).
+
+    ``pred_corners [D, 8, 3]`` (corner order of docs/conventions.md section 1) and the
+    matched ``gt_boxes [D, 7]``, row by row. A box and its half-turn are the same box with
+    the corners listed in another order (heading ambiguity; IoU ignores it), so the ground
+    truth's heading is ``yaw`` or ``yaw + pi``, whichever gives the smaller mean Euclidean
+    corner distance (a tie keeps ``yaw``).
+    """
+    pred = np.asarray(pred_corners, dtype=np.float64).reshape(-1, 8, 3)
+    gt = np.asarray(gt_boxes, dtype=np.float64).reshape(-1, 7)
+    if len(pred) != len(gt):
+        raise ValueError(f"corner_residuals: {len(pred)} predictions, {len(gt)} ground-truth boxes")
+    if len(pred) == 0:
+        return np.zeros((0, 8, 3))
+    turned = gt.copy()
+    turned[:, 6] += np.pi
+    r0 = pred - box_corners(gt)
+    r1 = pred - box_corners(turned)
+    e0 = np.linalg.norm(r0, axis=-1).mean(axis=-1)
+    e1 = np.linalg.norm(r1, axis=-1).mean(axis=-1)
+    return np.where((e1 < e0)[:, None, None], r1, r0)
+
+
 def corner_error(det_boxes: np.ndarray, gt_boxes: np.ndarray) -> np.ndarray:
     """Mean Euclidean distance (metres) over the 8 corners of ``det_boxes [D, 7]`` and
-    ``gt_boxes [D, 7]`` paired row by row, ``[D]``.
-
-    A box and its half-turn are the same box with the corners listed in another order
-    (docs/conventions.md, heading ambiguity; IoU ignores it), so the smaller error of the
-    two headings of the ground truth is taken.
-    """
+    ``gt_boxes [D, 7]`` paired row by row, ``[D]``, the better of the ground truth's two
+    headings (:func:`corner_residuals`)."""
     det = np.asarray(det_boxes, dtype=np.float64).reshape(-1, 7)
-    gt = np.asarray(gt_boxes, dtype=np.float64).reshape(-1, 7)
-    if len(det) == 0:
-        return np.zeros(0)
-    flipped = gt.copy()
-    flipped[:, 6] = gt[:, 6] + np.pi
-    c = box_corners(det)
-    errs = [np.linalg.norm(c - box_corners(g), axis=-1).mean(axis=-1) for g in (gt, flipped)]
-    return np.minimum(*errs)
+    res = corner_residuals(box_corners(det), gt_boxes)
+    return np.linalg.norm(res, axis=-1).mean(axis=-1)
 
 
 def n_valid_gt(samples: Sequence[Sample]) -> int:

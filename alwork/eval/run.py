@@ -68,22 +68,24 @@ def in_dontcare(sample: Sample, boxes: np.ndarray, min_share: float = 0.5) -> np
     return ((w * h) / area[:, None] >= min_share).any(axis=1)
 
 
-def frame_results(samples: Sequence[Sample], detections: Sequence[ScoredBoxes]) -> list[FrameResult]:
-    """Pair each frame's detections with its ground truth (ignored boxes flagged).
+def dontcare_drops(sample: Sample, boxes: np.ndarray) -> np.ndarray:
+    """``[D] bool``: detections inside a DontCare region that overlap no scored vehicle in
+    BEV; evaluation drops them, so they count neither as true nor as false positives."""
+    drop = in_dontcare(sample, boxes)
+    if drop.any():
+        valid = sample.boxes[~sample.ignore]
+        if len(valid):
+            drop &= pairwise_iou(boxes, valid, "bev").max(axis=1) <= 0.0
+    return drop
 
-    Detections inside a DontCare region that overlap no scored vehicle are dropped, so
-    they count neither as true nor as false positives.
-    """
+
+def frame_results(samples: Sequence[Sample], detections: Sequence[ScoredBoxes]) -> list[FrameResult]:
+    """Pair each frame's detections with its ground truth (ignored boxes flagged), the
+    DontCare detections of :func:`dontcare_drops` left out."""
     out = []
     for s, d in zip(samples, detections):
-        boxes, scores = d.boxes, d.scores
-        drop = in_dontcare(s, boxes)
-        if drop.any():
-            valid = s.boxes[~s.ignore]
-            if len(valid):
-                drop &= pairwise_iou(boxes, valid, "bev").max(axis=1) <= 0.0
-            boxes, scores = boxes[~drop], scores[~drop]
-        out.append(FrameResult(boxes, scores, s.boxes, s.ignore, s.frame_id))
+        keep = ~dontcare_drops(s, d.boxes)
+        out.append(FrameResult(d.boxes[keep], d.scores[keep], s.boxes, s.ignore, s.frame_id))
     return out
 
 

@@ -40,6 +40,7 @@ from sqlalchemy import Engine, func, select
 from alwork.bev import BevGrid
 from alwork.errors import AlworkError
 from alwork.fileio import atomic_path
+from alwork.geometry import box_corners
 from alwork.markdown import markdown_table
 from alwork.pool.db import transaction
 from alwork.pool.schema import Frame, Query, Round, Score
@@ -294,13 +295,8 @@ def _mc_detections(model: Any, sample: Any, settings: Any) -> tuple[np.ndarray, 
 
 def bev_corners(boxes: np.ndarray) -> np.ndarray:
     """BEV corners ``[K, 4, 2]`` (x, y metres) of boxes ``[K, 7]``: front-left, rear-left,
-    rear-right, front-right, the bottom face of :func:`alwork.geometry.box_corners`
-    (computed here so that drawing needs no torch)."""
-    b = np.asarray(boxes, dtype=np.float64).reshape(-1, 7)
-    u = np.array([0.5, -0.5, -0.5, 0.5]) * b[:, 3:4]  # along the heading
-    v = np.array([0.5, 0.5, -0.5, -0.5]) * b[:, 4:5]  # to its left
-    c, s = np.cos(b[:, 6:7]), np.sin(b[:, 6:7])
-    return np.stack([b[:, 0:1] + c * u - s * v, b[:, 1:2] + s * u + c * v], axis=-1)
+    rear-right, front-right, the bottom face of :func:`alwork.geometry.box_corners`."""
+    return box_corners(np.asarray(boxes, dtype=np.float64).reshape(-1, 7))[:, :4, :2]
 
 
 def _outline(ax: Any, box: np.ndarray, color: Any, linewidth: float, linestyle: str = "-") -> None:
