@@ -223,8 +223,10 @@ def _touching_pairs(a: Tensor, b: Tensor) -> tuple[Tensor, Tensor]:
     run_start = torch.repeat_interleave(torch.cumsum(count, 0) - count, count)
     step = torch.arange(total, device=device) - run_start
     j = file_order[torch.repeat_interleave(lo, count) + step]
+    # index_select rows once: CPU advanced indexing (a[i, 0]) is several times slower.
+    ai, bj = a.index_select(0, i), b.index_select(0, j)
     touch = (
-        (a[i, 0] <= b[j, 2]) & (b[j, 0] <= a[i, 2]) & (a[i, 1] <= b[j, 3]) & (b[j, 1] <= a[i, 3])
+        (ai[:, 0] <= bj[:, 2]) & (bj[:, 0] <= ai[:, 2]) & (ai[:, 1] <= bj[:, 3]) & (bj[:, 1] <= ai[:, 3])
     )
     return i[touch], j[touch]
 
@@ -286,7 +288,14 @@ def iou_aligned(a: Tensor, b: Tensor) -> Tensor:
     """Pairwise IoU ``[N, M]`` of axis-aligned boxes ``a[N, 4]``, ``b[M, 4]`` (x1, y1, x2, y2)."""
     _check_rows(a, 4, "iou_aligned: a")
     _check_rows(b, 4, "iou_aligned: b")
-    return _aligned_iou(a[:, None, :], b[None, :, :])
+    # Per axis on [N, M] rather than on [N, M, 2] slices: the same values, ~40% cheaper for
+    # the RPN's 26k anchors.
+    ix = (torch.minimum(a[:, 2, None], b[None, :, 2]) - torch.maximum(a[:, 0, None], b[None, :, 0])).clamp_(min=0.0)
+    iy = (torch.minimum(a[:, 3, None], b[None, :, 3]) - torch.maximum(a[:, 1, None], b[None, :, 1])).clamp_(min=0.0)
+    inter = ix * iy
+    area_a = (a[:, 2] - a[:, 0]).clamp(min=0.0) * (a[:, 3] - a[:, 1]).clamp(min=0.0)
+    area_b = (b[:, 2] - b[:, 0]).clamp(min=0.0) * (b[:, 3] - b[:, 1]).clamp(min=0.0)
+    return _ratio(inter, area_a[:, None] + area_b[None, :] - inter)
 
 
 def _suppression_edges(
@@ -302,16 +311,21 @@ def _suppression_edges(
     ``src``, ``dst`` are positions in the score-ranked ``ranked`` boxes; only pairs whose
     ``extent`` bounds touch are scored.
     """
-    qi, pj = _touching_pairs(extent[dst], extent[src])
-    s, t = src[pj], dst[qi]
+    qi, pj = _touching_pairs(extent.index_select(0, dst), extent.index_select(0, src))
+    s, t = src.index_select(0, pj), dst.index_select(0, qi)
     above = s < t
     s, t = s[above], t[above]
-    hit = pair_iou(ranked[s], ranked[t]) > iou_threshold
+    hit = pair_iou(ranked.index_select(0, s), ranked.index_select(0, t)) > iou_threshold
     return s[hit], t[hit]
 
 
 def _greedy_nms(
-    boxes: Tensor, scores: Tensor, extent: Tensor, pair_iou: PairIoU, iou_threshold: float
+    boxes: Tensor,
+    scores: Tensor,
+    extent: Tensor,
+    pair_iou: PairIoU,
+    iou_threshold: float,
+    max_keep: int | None = None,
 ) -> Tensor:
     """Greedy NMS: keep the best box, drop what it overlaps (IoU > threshold), repeat.
 
@@ -324,14 +338,22 @@ def _greedy_nms(
     Cluster-NMS, Zheng et al. 2020). The steps needed are the longest chain of
     suppressions, a few in practice. Dropped boxes are never compared again, and far
     apart ones never at all, so both crowded and sparse proposals stay cheap.
+
+    ``max_keep`` stops once that many are kept: a box's fate depends only on the boxes
+    ranked above it, so the first ``max_keep`` kept are exactly those of the full run.
+    Blocks then hold ``2 * max_keep`` boxes (at least 64), so that a sparse list is
+    resolved in one block and the lower-ranked boxes are never paired.
     """
     n = boxes.shape[0]
     device = boxes.device
     order = torch.sort(scores, descending=True, stable=True).indices
     ranked, extent = boxes[order], extent[order]
     kept = torch.zeros(0, dtype=torch.long, device=device)
-    for start in range(0, n, _NMS_BLOCK):
-        block = torch.arange(start, min(start + _NMS_BLOCK, n), device=device)
+    size = _NMS_BLOCK if max_keep is None else min(_NMS_BLOCK, max(2 * max_keep, 64))
+    for start in range(0, n, size):
+        if max_keep is not None and kept.numel() >= max_keep:
+            break
+        block = torch.arange(start, min(start + size, n), device=device)
         if kept.numel():
             _, dropped = _suppression_edges(ranked, extent, kept, block, pair_iou, iou_threshold)
             alive = torch.ones(n, dtype=torch.bool, device=device)
@@ -348,11 +370,15 @@ def _greedy_nms(
                 break
             keep = new
         kept = torch.cat((kept, block[keep[block]]))
-    return order[kept]
+    return order[kept[:max_keep]]
 
 
-def _check_nms(boxes: Tensor, scores: Tensor, iou_threshold: float, size: int, name: str) -> None:
+def _check_nms(
+    boxes: Tensor, scores: Tensor, iou_threshold: float, size: int, name: str, max_keep: int | None
+) -> None:
     _check_rows(boxes, size, f"{name}: boxes")
+    if max_keep is not None and max_keep < 0:
+        raise ValueError(f"{name}: max_keep must be >= 0 (or None: keep all), got {max_keep}")
     if not 0.0 <= iou_threshold <= 1.0:
         raise ValueError(f"{name}: iou_threshold must lie in [0, 1], got {iou_threshold}")
     if scores.shape != (boxes.shape[0],):
@@ -361,16 +387,17 @@ def _check_nms(boxes: Tensor, scores: Tensor, iou_threshold: float, size: int, n
 
 
 @torch.no_grad()
-def nms_aligned(boxes: Tensor, scores: Tensor, iou_threshold: float) -> Tensor:
-    """Greedy NMS of axis-aligned boxes ``[N, 4]``: kept indices ``[K]`` long, best score first."""
-    _check_nms(boxes, scores, iou_threshold, 4, "nms_aligned")
+def nms_aligned(boxes: Tensor, scores: Tensor, iou_threshold: float, max_keep: int | None = None) -> Tensor:
+    """Greedy NMS of axis-aligned boxes ``[N, 4]``: kept indices ``[K]`` long, best score first;
+    only the first ``max_keep`` when given (the same as cutting the full result, cheaper)."""
+    _check_nms(boxes, scores, iou_threshold, 4, "nms_aligned", max_keep)
     # IoU > t needs an overlap wider than t * the wider box on each axis, so the boxes
     # shrunk to (1 - t) of their size about their centres still touch: a far smaller
     # candidate set at RPN thresholds (0.7). The 0.99 keeps the test safely loose.
     centre = 0.5 * (boxes[:, :2] + boxes[:, 2:])
     half = (0.5 - 0.495 * iou_threshold) * (boxes[:, 2:] - boxes[:, :2])
     extent = torch.cat((centre - half, centre + half), dim=1)
-    return _greedy_nms(boxes, scores, extent, _aligned_iou, iou_threshold)
+    return _greedy_nms(boxes, scores, extent, _aligned_iou, iou_threshold, max_keep)
 
 
 def _paired_iou_bev(a: Tensor, b: Tensor) -> Tensor:
@@ -380,7 +407,8 @@ def _paired_iou_bev(a: Tensor, b: Tensor) -> Tensor:
 
 
 @torch.no_grad()
-def nms_bev(boxes: Tensor, scores: Tensor, iou_threshold: float) -> Tensor:
-    """Greedy NMS of rotated boxes ``[N, 7]`` by BEV IoU: kept indices ``[K]`` long, best first."""
-    _check_nms(boxes, scores, iou_threshold, 7, "nms_bev")
-    return _greedy_nms(boxes, scores, _bev_extent(boxes), _paired_iou_bev, iou_threshold)
+def nms_bev(boxes: Tensor, scores: Tensor, iou_threshold: float, max_keep: int | None = None) -> Tensor:
+    """Greedy NMS of rotated boxes ``[N, 7]`` by BEV IoU: kept indices ``[K]`` long, best first;
+    only the first ``max_keep`` when given."""
+    _check_nms(boxes, scores, iou_threshold, 7, "nms_bev", max_keep)
+    return _greedy_nms(boxes, scores, _bev_extent(boxes), _paired_iou_bev, iou_threshold, max_keep)

@@ -117,9 +117,9 @@ def main() -> None:
     bev = torch.rand((args.batch, *grid.shape), generator=gen).to(device)
     train_cfg = TrainConfig(lr=1e-3)
     setups = [
-        Setup("original", replace(cfg, roi_align="grid_sample"), replace(train_cfg, fused_adam=False),
+        Setup("original", replace(cfg, roi_align="grid_sample", channels_last=False), replace(train_cfg, fused_adam=False),
               grid, state, bev, device),
-        Setup("current", replace(cfg, roi_align="gather"), replace(train_cfg, fused_adam=True),
+        Setup("current", replace(cfg, roi_align="gather", channels_last=True), replace(train_cfg, fused_adam=True),
               grid, state, bev, device),
     ]
     run(setups, args.repeat)

@@ -295,6 +295,21 @@ def test_nms_aligned_many_proposals_matches_reference():
     assert kept.tolist() == reference_nms(boxes.astype(np.float64), scores, 0.7)
 
 
+@pytest.mark.parametrize("clustered", [False, True])
+@pytest.mark.parametrize("max_keep", [0, 1, 7, 40, 300, 5000])
+def test_nms_max_keep_is_the_full_result_cut(clustered, max_keep):
+    # The early stop must not change which boxes come first, whatever the block size it picks.
+    rng = numpy_rng(0, "nms max_keep", clustered)
+    boxes = torch.tensor(aligned_boxes(rng, 2000, clustered))
+    scores = torch.tensor(rng.random(2000))
+    full = gt.nms_aligned(boxes, scores, 0.7)
+    assert gt.nms_aligned(boxes, scores, 0.7, max_keep=max_keep).tolist() == full[:max_keep].tolist()
+    rotated = torch.cat((0.5 * (boxes[:, :2] + boxes[:, 2:]), torch.full((2000, 1), -1.0),
+                         boxes[:, 2:] - boxes[:, :2], torch.ones((2000, 1)), scores[:, None]), dim=1)
+    full_bev = gt.nms_bev(rotated, scores, 0.3)
+    assert gt.nms_bev(rotated, scores, 0.3, max_keep=max_keep).tolist() == full_bev[:max_keep].tolist()
+
+
 def test_nms_bev_matches_reference_loop_on_shapely_ious():
     rng = numpy_rng(0, "nms bev")
     boxes = random_boxes(rng, 150, spread=8.0)
@@ -317,6 +332,8 @@ def test_nms_edge_cases():
         gt.nms_aligned(torch.zeros((2, 4)), torch.zeros(2), 1.5)
     with pytest.raises(ValueError, match="scores"):
         g.nms_bev(np.zeros((2, 7)), np.zeros(3), 0.5)
+    with pytest.raises(ValueError, match="max_keep"):
+        gt.nms_aligned(torch.zeros((2, 4)), torch.zeros(2), 0.5, max_keep=-1)
 
 
 def test_iou_aligned_hand_case():

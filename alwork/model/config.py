@@ -72,6 +72,9 @@ class ModelConfig:
     # steps ~1.6x faster on the default grid). The default stays the original: with it and
     # fused Adam, Table I's baseline 3D F1@0.5 fell from 0.813 to 0.746 (one seed), unexplained.
     roi_align: Literal["gather", "grid_sample"] = "grid_sample"
+    # Convolution weights (hence activations) in channels-last layout: oneDNN's preferred
+    # layout on CPU, the same values to float rounding, the backbone ~25% faster.
+    channels_last: bool = False
     fc_width: int = 512
     dropout: float = 0.5
     head_fg_iou: float = 0.5

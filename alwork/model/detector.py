@@ -123,6 +123,10 @@ class Detector(nn.Module):
         )
         # Not saved in checkpoints: derived from config + grid, and moves with .to(device).
         self.register_buffer("anchors", anchors, persistent=False)
+        if config.channels_last:
+            # Only 4-D weights change layout; a convolution follows its weight's layout,
+            # and .to(device), load_state_dict and Adam's state all preserve it.
+            self.to(memory_format=torch.channels_last)
 
     # ---- shared steps -------------------------------------------------------------------
 
@@ -199,7 +203,7 @@ class Detector(nn.Module):
         floor = c.score_threshold if score_threshold is None else score_threshold
         ok = (scores >= floor) & (boxes[:, 3:6] > 0).all(dim=1) & torch.isfinite(boxes).all(dim=1)
         index = torch.nonzero(ok).flatten()
-        keep = nms_bev(boxes[index], scores[index], c.nms_iou)[: c.max_detections]
+        keep = nms_bev(boxes[index], scores[index], c.nms_iou, max_keep=c.max_detections)
         index = index[keep]
         return Detections(
             boxes=boxes[index], scores=scores[index], corners=corners[index],

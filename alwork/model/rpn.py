@@ -68,5 +68,5 @@ def propose(
     boxes, scores = boxes[big], objectness[big]
     top = torch.topk(scores, min(pre_nms_top_n, scores.numel())).indices
     boxes, scores = boxes[top], scores[top]
-    keep = nms_aligned(boxes, scores, nms_iou)[:post_nms_top_n]
+    keep = nms_aligned(boxes, scores, nms_iou, max_keep=post_nms_top_n)
     return boxes[keep], scores[keep]
