@@ -37,7 +37,7 @@ from alwork.samples import LabelRules
 from alwork.scoring import ScoringConfig
 from alwork.sim import DriveConfig, HighwayConfig, LidarConfig, UrbanConfig
 from alwork.strategies import Budget
-from alwork.train import TrainConfig
+from alwork.train import TrainConfig, with_legacy_values
 
 
 @dataclass
@@ -321,7 +321,9 @@ def settings_from_dict(data: dict[str, Any], where: str = "config") -> Settings:
 def stored_settings(config: dict[str, Any], where: str) -> Settings:
     """The settings an experiment stored in the database. A config written before
     ``[al] epochs`` existed trained each round by version 1's rule, which ``epochs = 0``
-    keeps (see :class:`ALSettings`), so its rounds resume as they were started."""
+    keeps (see :class:`ALSettings`), and one written before the fast paths existed takes
+    :data:`alwork.train.LEGACY_VALUES`, so its rounds resume as they were started."""
+    config = with_legacy_values(config)
     al = config.get("al")
     if isinstance(al, dict) and "epochs" not in al:
         config = {**config, "al": {**al, "epochs": 0}}

@@ -102,11 +102,29 @@ def resolved_config(
     }
 
 
-def _with_new_keys(stored: dict[str, Any], current: dict[str, Any]) -> dict[str, Any]:
-    """``stored`` with the settings added to alwork since it was written taken at their
-    defaults, which reproduce what the older code did (so its checkpoints still resume)."""
-    defaults = resolved_config(BevGrid(), ModelConfig(), TrainConfig(), LabelRules(), 0)
+# Settings added after configs were first stored, at the value that reproduces the code
+# from before them where that differs from today's default (the faster paths of issue 12
+# became the defaults later; a config that does not name them was trained without them).
+LEGACY_VALUES: dict[str, dict[str, Any]] = {
+    "model": {"roi_align": "grid_sample", "channels_last": False},
+    "train": {"fused_adam": False},
+}
+
+
+def with_legacy_values(stored: dict[str, Any]) -> dict[str, Any]:
+    """``stored`` (a config dict by section) with the :data:`LEGACY_VALUES` it lacks."""
     out = dict(stored)
+    for section, values in LEGACY_VALUES.items():
+        if isinstance(out.get(section), dict):
+            out[section] = {**values, **out[section]}
+    return out
+
+
+def _with_new_keys(stored: dict[str, Any], current: dict[str, Any]) -> dict[str, Any]:
+    """``stored`` with the settings added to alwork since it was written taken at the values
+    that reproduce what the older code did (so its checkpoints still resume)."""
+    defaults = resolved_config(BevGrid(), ModelConfig(), TrainConfig(), LabelRules(), 0)
+    out = with_legacy_values(stored)
     for section, values in defaults.items():
         if isinstance(values, dict) and isinstance(out.get(section), dict):
             out[section] = {**{k: v for k, v in values.items() if k not in out[section]}, **out[section]}

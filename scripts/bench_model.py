@@ -8,9 +8,12 @@ Two set-ups with the same initial weights run in the same process, their repeats
 interleaved so load from other processes hits both alike; each time is the best of
 ``--repeat`` runs (after a warm-up), and only ratios are meant to be compared:
 
-- ``original``: ``model.roi_align = "grid_sample"``, Adam's per-parameter loop;
-- ``current``: the fast path, ``"gather"`` ROI align and fused Adam (opt-in settings: the
-  defaults stay the original: trained with them, Table I fell by 6.7 points; see docs/model.md).
+- ``original``: the code as it was before the speed work: ``model.roi_align =
+  "grid_sample"``, ``model.channels_last = false``, Adam's per-parameter loop, and (patched
+  in for its jobs only) NMS that resolves every proposal before the top ones are cut and
+  the anchor IoU on broadcast ``[N, M, 2]`` slices;
+- ``current``: the library's defaults (``--fast`` instead: the fast settings whatever the
+  defaults are).
 
 Printed (Markdown table): eval forward of 1 frame and of the training batch, the training
 step (forward + backward + Adam), the step's cost in eval forwards of its batch, and the
@@ -25,14 +28,39 @@ from __future__ import annotations
 
 import argparse
 import time
+from contextlib import ExitStack, contextmanager
 from dataclasses import replace
-from typing import Callable
+from typing import Callable, Iterator
+from unittest import mock
 
 import torch
 
+import alwork.model.detector as detector_module
+import alwork.model.rpn as rpn_module
 from alwork.bev import BevGrid
+from alwork.geometry_torch import _aligned_iou, nms_aligned, nms_bev
 from alwork.model import Detector, ModelConfig
 from alwork.train import TrainConfig, make_optimizer
+
+FAST_MODEL = {"roi_align": "gather", "channels_last": True}
+FAST_TRAIN = {"fused_adam": True}
+ORIGINAL_MODEL = {"roi_align": "grid_sample", "channels_last": False}
+ORIGINAL_TRAIN = {"fused_adam": False}
+
+
+@contextmanager
+def original_code_paths() -> Iterator[None]:
+    """The pre-speed-work NMS (every box resolved, then cut) and anchor IoU, patched into
+    the detector's modules while the original set-up's jobs run."""
+    def full_nms(fn):
+        return lambda boxes, scores, iou, max_keep=None: fn(boxes, scores, iou)[:max_keep]
+
+    with ExitStack() as stack:
+        stack.enter_context(mock.patch.object(rpn_module, "nms_aligned", full_nms(nms_aligned)))
+        stack.enter_context(mock.patch.object(detector_module, "nms_bev", full_nms(nms_bev)))
+        stack.enter_context(mock.patch.object(
+            detector_module, "iou_aligned", lambda a, b: _aligned_iou(a[:, None, :], b[None, :, :])))
+        yield
 
 # Two cars per frame so every loss term is exercised.
 CARS = [[20.0, 3.0, -0.95, 3.9, 1.6, 1.56, 0.3], [30.0, -4.0, -0.95, 4.2, 1.7, 1.5, -1.0]]
@@ -42,8 +70,9 @@ class Setup:
     """One detector + optimiser and its timed closures (eval forward 1 / B frames, a step)."""
 
     def __init__(self, name: str, cfg: ModelConfig, train_cfg: TrainConfig, grid: BevGrid,
-                 state: dict, bev: torch.Tensor, device: torch.device) -> None:
+                 state: dict, bev: torch.Tensor, device: torch.device, original: bool = False) -> None:
         self.name = name
+        self.original = original
         self.det = Detector(cfg, grid).to(device)
         self.det.load_state_dict(state)
         self.opt = make_optimizer(self.det, train_cfg)
@@ -72,8 +101,17 @@ class Setup:
 
     def jobs(self) -> dict[str, Callable[[], None]]:
         b = self.bev.shape[0]
-        return {"forward 1": lambda: self.forward(1), "forward B": lambda: self.forward(b),
+        jobs = {"forward 1": lambda: self.forward(1), "forward B": lambda: self.forward(b),
                 "train step": self.train_step}
+        if not self.original:
+            return jobs
+
+        def in_original_paths(job: Callable[[], None]) -> Callable[[], None]:
+            def run() -> None:
+                with original_code_paths():
+                    job()
+            return run
+        return {key: in_original_paths(job) for key, job in jobs.items()}
 
     def best(self, key: str) -> float:
         return min(self.times[key])
@@ -99,6 +137,9 @@ def main() -> None:
     ap.add_argument("--batch", type=int, default=2, help="frames per training step")
     ap.add_argument("--threads", type=int, default=0, help="torch intra-op threads (0: leave)")
     ap.add_argument("--device", choices=["cpu", "cuda"], default="cpu", help="where the detectors run")
+    ap.add_argument("--fast", action="store_true", help="current = the fast settings, not the defaults")
+    ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=INT",
+                    help="an integer model setting for the current set-up, e.g. head_batch_size=64")
     args = ap.parse_args()
     if args.device == "cuda" and not torch.cuda.is_available():
         ap.error(f"--device cuda: torch {torch.__version__} sees no usable GPU here")
@@ -116,17 +157,25 @@ def main() -> None:
     state = Detector(cfg, grid).state_dict()
     bev = torch.rand((args.batch, *grid.shape), generator=gen).to(device)
     train_cfg = TrainConfig(lr=1e-3)
+    current_model = dict(FAST_MODEL) if args.fast else {}
+    for item in args.overrides:
+        key, _, value = item.partition("=")
+        current_model[key] = int(value)
     setups = [
-        Setup("original", replace(cfg, roi_align="grid_sample", channels_last=False), replace(train_cfg, fused_adam=False),
-              grid, state, bev, device),
-        Setup("current", replace(cfg, roi_align="gather", channels_last=True), replace(train_cfg, fused_adam=True),
-              grid, state, bev, device),
+        Setup("original", replace(cfg, **ORIGINAL_MODEL), replace(train_cfg, **ORIGINAL_TRAIN),
+              grid, state, bev, device, original=True),
+        Setup("current", replace(cfg, **current_model),
+              replace(train_cfg, **FAST_TRAIN) if args.fast else train_cfg, grid, state, bev, device),
     ]
     run(setups, args.repeat)
 
     det = setups[1].det
+    c = det.config
     print(f"grid {grid.height} x {grid.width}, widths {cfg.widths}, threads {torch.get_num_threads()}, "
           f"device {device}, best of {args.repeat}")
+    print(f"current: roi_align {c.roi_align}, channels_last {c.channels_last}, fused Adam "
+          f"{setups[1].opt.defaults.get('fused')}, head ROIs {c.head_batch_size} per frame "
+          f"(original {setups[0].det.config.head_batch_size})")
     print(f"anchors {det.anchors.shape[0]}, proposals <= {cfg.rpn_post_nms_top_n_train} train / "
           f"{cfg.rpn_post_nms_top_n_test} test per frame, parameters {sum(p.numel() for p in det.parameters())}")
     b = args.batch

@@ -362,6 +362,24 @@ def test_head_sample_equals_naive_passes_with_the_same_masks():
     torch.testing.assert_close(again[0], cls)
 
 
+def test_pruned_passes_equal_the_dense_ones_for_shared_masks():
+    """Computing each pass on its kept units only is the same function as the masked dense
+    pass: a dropped unit contributes zero either way."""
+    head = make_head(0.5).eval()
+    h1 = head.embed(torch.randn(9, 3, 2, 2, generator=gen(2)))
+    masks = head.draw_masks((6, 1, 32), gen(7), h1.device)
+    with torch.no_grad():
+        dense = head.sample(h1, masks=masks, pruned=False)
+        pruned = head.sample(h1, masks=masks, pruned=True)
+        auto = head.sample(h1, masks=masks)  # the CPU default
+    for d, p, a in zip(dense, pruned, auto):
+        assert p.shape == d.shape == (6, 9, d.shape[-1])
+        torch.testing.assert_close(p, d, atol=1e-5, rtol=0)
+        torch.testing.assert_close(a, p, atol=0, rtol=0)
+    with pytest.raises(ValueError, match="shared by every row"):
+        head.sample(h1, masks=head.draw_masks((6, 9, 32), gen(7), h1.device), pruned=True)
+
+
 def test_head_train_mode_dropout_needs_generator_and_is_reproducible():
     head = make_head(0.5, aleatoric=False).train()
     h1 = head.embed(torch.randn(5, 3, 2, 2, generator=gen(1)))
@@ -450,6 +468,39 @@ def test_features_then_head_reproduce_forward_and_sample():
         assert mc[0].shape == (6, r, 2) and mc[1].shape == (6, r, 24) and mc[2].shape == (6, r, 24)
         corners = det.decode_corners(mc[1].split(f.counts, dim=1)[0], f.proposals[0])
         assert corners.shape == (6, f.counts[0], 8, 3)
+
+
+def test_channels_last_is_the_same_detector_in_another_layout(tmp_path):
+    """model.channels_last changes where values sit in memory, not what they are: the same
+    weights give the same losses, gradients and detections, and the layout survives a
+    state-dict round trip."""
+    scenes = [[car(6.0, 2.0, 0.3)], [car(10.0, -3.0, -1.2), car(4.0, -5.0, 0.1)]]
+    bev = make_bev(scenes, SMALL_GRID)
+    targets = [torch.tensor(s, dtype=torch.float32) for s in scenes]
+    torch.manual_seed(0)
+    plain = Detector(ModelConfig(variant="aleatoric", score_threshold=0.0), SMALL_GRID)
+    fast = Detector(ModelConfig(variant="aleatoric", score_threshold=0.0, channels_last=True), SMALL_GRID)
+    fast.load_state_dict(plain.state_dict())
+    weight = fast.backbone.stem[0][0].weight
+    assert weight.is_contiguous(memory_format=torch.channels_last) and not weight.is_contiguous()
+    loss = {name: det.train()(bev, targets, generator=gen(3)) for name, det in (("plain", plain), ("fast", fast))}
+    for key in loss["plain"]:
+        torch.testing.assert_close(loss["fast"][key], loss["plain"][key], atol=1e-5, rtol=1e-5)
+    for det in (plain, fast):
+        det.zero_grad()
+    loss["plain"]["total"].backward()
+    loss["fast"]["total"].backward()
+    for (name, p), q in zip(plain.named_parameters(), fast.parameters()):
+        torch.testing.assert_close(q.grad, p.grad, atol=1e-4, rtol=1e-4, msg=name)
+    with torch.no_grad():
+        out = {name: det.eval()(bev) for name, det in (("plain", plain), ("fast", fast))}
+    for a, b in zip(out["plain"], out["fast"]):
+        torch.testing.assert_close(b.scores, a.scores, atol=1e-5, rtol=1e-5)
+        torch.testing.assert_close(b.boxes, a.boxes, atol=1e-4, rtol=1e-4)
+    torch.save(fast.state_dict(), tmp_path / "w.pt")
+    again = Detector(fast.config, SMALL_GRID)
+    again.load_state_dict(torch.load(tmp_path / "w.pt"))
+    assert again.backbone.stem[0][0].weight.is_contiguous(memory_format=torch.channels_last)
 
 
 def test_frame_without_vehicles_and_empty_bev_train_finite():

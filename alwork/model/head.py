@@ -97,18 +97,46 @@ class Head(nn.Module):
             masks = self.draw_masks(tuple(h1.shape), generator, h1.device)
         return self._tail(h1, masks)
 
+    def _tail_pruned(self, h1: Tensor, masks: tuple[Tensor, Tensor, Tensor]) -> HeadOutput:
+        """:meth:`_tail` for masks ``[N, 1, F]`` shared by every row, pass by pass on the
+        kept units only: a dropped input unit adds nothing to the next layer, and a unit
+        dropped after a layer need not be computed, so fc2 and fc3 shrink to the
+        ``k_in x k_out`` blocks of kept units (about a quarter of their multiply-adds at
+        p = 0.5). The same sums as the dense path, over fewer zero terms."""
+        scale = 1.0 / (1.0 - self.p)
+        kept = [[torch.nonzero(m[i, 0]).flatten() for m in masks] for i in range(masks[0].shape[0])]
+        outs: list[list[Tensor]] = [[], [], []]
+        for k1, k2, k3 in kept:
+            x = h1.index_select(1, k1) * scale
+            w2 = self.fc2.weight.index_select(0, k2).index_select(1, k1)
+            x = F.relu(F.linear(x, w2, self.fc2.bias.index_select(0, k2))) * scale
+            w3 = self.fc3.weight.index_select(0, k3).index_select(1, k2)
+            x = F.relu(F.linear(x, w3, self.fc3.bias.index_select(0, k3))) * scale
+            outs[0].append(F.linear(x, self.cls.weight.index_select(1, k3), self.cls.bias))
+            outs[1].append(F.linear(x, self.reg.weight.index_select(1, k3), self.reg.bias))
+            if self.log_var is not None:
+                lv = F.linear(x, self.log_var.weight.index_select(1, k3), self.log_var.bias)
+                outs[2].append(lv.clamp(*self.log_var_clamp))
+        log_var = torch.stack(outs[2]) if self.log_var is not None else None
+        return torch.stack(outs[0]), torch.stack(outs[1]), log_var
+
     def sample(
         self,
         h1: Tensor,
         n: int | None = None,
         generator: torch.Generator | None = None,
         masks: tuple[Tensor, Tensor, Tensor] | None = None,
+        pruned: bool | None = None,
     ) -> HeadOutput:
         """N MC-dropout passes on one ``h1 [R, F]``, batched, whatever the module's mode.
 
         Give either ``masks`` (three ``[N, R, F]`` keep-masks, or ``[N, 1, F]``: one mask
         per pass shared by every row) or ``n`` and a ``generator``.
         Returns ``(cls [N, R, 2], offsets [N, R, 24], log_var [N, R, 24] | None)``.
+
+        ``pruned`` (shared masks only): compute each pass on its kept units
+        (:meth:`_tail_pruned`); None takes it on the CPU, where it is ~3x cheaper, and not
+        on a GPU, where one batched matmul beats 3N small ones.
         """
         if masks is None:
             if n is None or generator is None:
@@ -121,4 +149,11 @@ class Head(nn.Module):
                 raise ValueError(
                     f"Head.sample: masks must be three [N, {h1.shape[0]} or 1, {h1.shape[1]}] tensors"
                 )
+        shared = all(m.shape[1] == 1 for m in masks)
+        if pruned is None:
+            pruned = shared and h1.device.type == "cpu" and h1.shape[0] > 1
+        if pruned:
+            if not shared:
+                raise ValueError("Head.sample: pruned passes need masks shared by every row ([N, 1, F])")
+            return self._tail_pruned(h1, masks)
         return self._tail(h1, masks)

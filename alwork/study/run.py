@@ -226,7 +226,7 @@ def run_one(run: Run, db: str | None, threads: int | None = None, only_round0: b
 
 def _run_one(run: Run, engine, only_round0: bool, device: str | None = None) -> str:
     from alwork.backend import DetectorBackend
-    from alwork.experiment import init_experiment, runs_dir, runs_root
+    from alwork.experiment import experiment_settings, init_experiment, runs_dir, runs_root
     from alwork.pool import Budget, RoundPlan, run_round, status_table
     from alwork.pool.store import pool_size_at
     from alwork.progress import StageProgress
@@ -236,6 +236,9 @@ def _run_one(run: Run, engine, only_round0: bool, device: str | None = None) -> 
     with StageProgress() as progress:
         if _done_rounds(engine, run.name) is None:
             init_experiment(engine, run.name, run.settings, progress)
+        # The experiment's stored config rules its rounds (and its round-0 sharing key): a
+        # study begun before a default changed resumes as it was started.
+        run = replace(run, settings=experiment_settings(engine, run.name))
         shown = _prefixed(progress, run.name)
         backend = DetectorBackend(run.settings, runs_dir(run.name), progress=shown, device=device)
         _shared_round0(run, root)
