@@ -11,7 +11,7 @@ interleaved so load from other processes hits both alike; each time is the best 
 - ``original``: the code as it was before the speed work: ``model.roi_align =
   "grid_sample"``, ``model.channels_last = false``, Adam's per-parameter loop, and (patched
   in for its jobs only) NMS that resolves every proposal before the top ones are cut and
-  the anchor IoU on broadcast ``[N, M, 2]`` slices;
+  the IoU of every anchor with every box on broadcast ``[N, M, 2]`` slices;
 - ``current``: the library's defaults (``--fast`` instead: the fast settings whatever the
   defaults are).
 
@@ -60,6 +60,9 @@ def original_code_paths() -> Iterator[None]:
         stack.enter_context(mock.patch.object(detector_module, "nms_bev", full_nms(nms_bev)))
         stack.enter_context(mock.patch.object(
             detector_module, "iou_aligned", lambda a, b: _aligned_iou(a[:, None, :], b[None, :, :])))
+        stack.enter_context(mock.patch.object(
+            detector_module, "grid_anchor_iou",
+            lambda boxes, *rest: _aligned_iou(rest[-1][:, None, :], boxes[None, :, :])))
         yield
 
 # Two cars per frame so every loss term is exercised.

@@ -129,6 +129,25 @@ def test_anchors_nine_per_pixel_in_metres():
     torch.testing.assert_close(centres[first : first + 9], torch.tensor([[10.0, -2.0]]).expand(9, 2))
 
 
+def test_grid_anchor_iou_is_the_dense_iou_bit_for_bit():
+    """The RPN's anchor IoU, computed near the boxes only, equals the dense one exactly:
+    boxes inside, straddling the grid's edge, outside it, tiny and large, and none."""
+    from alwork.geometry_torch import iou_aligned
+    from alwork.model.anchors import grid_anchor_iou
+
+    grid = BevGrid()
+    shapes = anchor_shapes((1.6, 3.2, 4.8), (1.0, 0.5, 2.0))
+    size = (60, 48)
+    anchors = grid_anchors(size, grid.x_range, grid.y_range, shapes)
+    g = gen(11)
+    for count in (0, 1, 5, 14):
+        lo = torch.rand((count, 2), generator=g) * torch.tensor([80.0, 70.0]) - torch.tensor([10.0, 35.0])
+        boxes = torch.cat((lo, lo + 0.1 + torch.rand((count, 2), generator=g) * 8.0), dim=1)
+        dense = iou_aligned(anchors, boxes)
+        assert torch.equal(grid_anchor_iou(boxes, size, grid.x_range, grid.y_range, shapes, anchors), dense)
+    assert dense.shape == (60 * 48 * 9, 14) and (dense > 0).any()
+
+
 def test_lift_and_envelope():
     lifted = lift_to_3d(torch.tensor([[0.0, 0.0, 4.0, 2.0]]), (-1.73, 1.9))
     torch.testing.assert_close(lifted, torch.tensor([[2.0, 1.0, 0.085, 4.0, 2.0, 3.63, 0.0]]))

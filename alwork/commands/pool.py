@@ -129,18 +129,33 @@ def round_(
     max_per_drive: Annotated[Optional[int], typer.Option(min=1, help="At most this many frames per drive this round (default: the config's strategy_options, else no cap).")] = None,
     db: DbOption = None,
     device: DeviceOption = None,
+    score_workers: Annotated[int, typer.Option(min=1, help="MC-score the pool in this many shards, each a Ray task (1: in this process; more: pip install -e '.[ray]').")] = 1,
+    address: Annotated[Optional[str], typer.Option(help="Ray cluster of the --score-workers tasks: auto, or ray://HOST:10001 (default: a local Ray).")] = None,
 ) -> None:
     """Run exactly one round: MC-score the pool, store every heuristic, select within the
     budget, label, retrain, evaluate every test split. An interrupted round is finished."""
+    from functools import partial
+
+    from alwork.backend import DetectorBackend
     from alwork.pool import run_round
+    from alwork.pool.shards import require_ray, sharded_scoring
     from alwork.progress import StageProgress
 
+    if score_workers > 1:
+        require_ray(f"--score-workers {score_workers}")  # before the round opens anything
+    elif address is not None:
+        raise AlworkError("--address names a Ray cluster for the scoring shards: use it with --score-workers 2 or more")
     engine = _engine(db)
     with StageProgress() as progress:
         settings, backend = _backend(engine, name, progress, device)
-        result = run_round(engine, name, backend, _plan(strategy, batch, boxes, max_per_drive, settings),
-                           defaults=_defaults(settings),
-                           progress=progress)
+        # Each shard's worker builds this backend itself (no progress bar there: the round
+        # shows one per chunk) and loads the checkpoint from the verified path.
+        make = partial(DetectorBackend, settings, backend.run_dir, device=backend.runtime.device)
+        with sharded_scoring(backend, make, score_workers, align=settings.scoring.batch_size,
+                             device=backend.runtime.device, address=address) as scorer:
+            result = run_round(engine, name, scorer, _plan(strategy, batch, boxes, max_per_drive, settings),
+                               defaults=_defaults(settings),
+                               progress=progress)
     _summary(result)
 
 

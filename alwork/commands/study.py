@@ -16,9 +16,12 @@ def study(
     workers: Annotated[Optional[int], typer.Option(min=1, help="Parallel experiments (default: the config's).")] = None,
     db: DbOption = None,
     device: DeviceOption = None,
+    executor: Annotated[str, typer.Option(help="Where the runs execute: local (processes on this machine) or ray (Ray tasks; pip install -e '.[ray]').")] = "local",
+    address: Annotated[Optional[str], typer.Option(help="Ray cluster for --executor ray: auto, or ray://HOST:10001 (default: a local Ray on this machine).")] = None,
 ) -> None:
     """Run every (strategy, seed) of the study and a full-pool reference, each its own
-    experiment in the database; resumable. Writes the report and prints where it is."""
+    experiment in the database; resumable. Writes the report and prints where it is.
+    With --executor ray every experiment is a Ray task (the database is all they share)."""
     from alwork.study.report import write_report
     from alwork.study.run import load_study, plan_runs, run_study, write_mi_before
     from alwork.pool import open_db
@@ -26,7 +29,7 @@ def study(
     _, base = load_study(config)
     # Resolved once, before any run starts; every worker then runs on that device.
     dev, _ = resolve_runtime(base.runtime, device, f"{config}: runtime.device")
-    study_cfg, lines = run_study(config, db, workers, device=dev.type)
+    study_cfg, lines = run_study(config, db, workers, device=dev.type, executor=executor, address=address)
     out = Path(study_cfg.out) / study_cfg.name
     write_mi_before(study_cfg, plan_runs(study_cfg, base), db, out, device=dev.type)
     for line in lines:

@@ -67,3 +67,58 @@ def bev_envelope(boxes: Tensor) -> Tensor:
     half_y = 0.5 * (boxes[..., 3] * sin + boxes[..., 4] * cos)
     x, y = boxes[..., 0], boxes[..., 1]
     return torch.stack((x - half_x, y - half_y, x + half_x, y + half_y), dim=-1)
+
+
+def grid_anchor_iou(
+    boxes: Tensor,
+    feature_size: tuple[int, int],
+    x_range: tuple[float, float],
+    y_range: tuple[float, float],
+    shapes: Tensor,
+    anchors: Tensor,
+) -> Tensor:
+    """``iou_aligned(anchors, boxes)`` ``[N, G]`` for the :func:`grid_anchors` ``anchors``
+    ``[N, 4]`` of ``feature_size``, ranges and ``shapes`` ``[A, 2]``, computed only where
+    an anchor can overlap a box ``[G, 4]`` (xyxy, metres).
+
+    An anchor of shape ``a`` overlaps box ``g`` only if its centre pixel lies in a
+    rectangle of pixels around the box (one pixel of margin against rounding); those
+    pairs get the same float operations as :func:`alwork.geometry_torch.iou_aligned`,
+    every other pair is 0, as it is there. ~10x cheaper for 26k anchors and a dozen boxes.
+    """
+    n, g = anchors.shape[0], boxes.shape[0]
+    out = anchors.new_zeros((n, g))
+    if g == 0:
+        return out
+    hf, wf = feature_size
+    a = shapes.shape[0]
+    step = boxes.new_tensor([(x_range[1] - x_range[0]) / hf, (y_range[1] - y_range[0]) / wf])
+    origin = boxes.new_tensor([x_range[0], y_range[0]])
+    half = 0.5 * shapes.to(boxes)  # [A, 2]
+    size = torch.tensor([hf, wf], device=boxes.device)
+    # Pixel centre c overlaps when c - half < box_hi and c + half > box_lo.
+    lo = torch.floor((boxes[:, None, :2] - half - origin) / step - 0.5).long() - 1  # [G, A, 2]
+    hi = torch.ceil((boxes[:, None, 2:] + half - origin) / step - 0.5).long() + 1
+    lo = torch.maximum(lo, torch.zeros_like(lo))
+    hi = torch.minimum(hi, size - 1)
+    span = (hi - lo + 1).clamp(min=0)  # [G, A, 2]
+    count = (span[..., 0] * span[..., 1]).reshape(-1)  # pixels per (box, shape)
+    total = int(count.sum())
+    if total == 0:
+        return out
+    rect = torch.repeat_interleave(torch.arange(g * a, device=boxes.device), count)
+    offset = torch.arange(total, device=boxes.device) - torch.repeat_interleave(torch.cumsum(count, 0) - count, count)
+    span_y = span[..., 1].reshape(-1)[rect]
+    i = lo[..., 0].reshape(-1)[rect] + torch.div(offset, span_y, rounding_mode="floor")
+    j = lo[..., 1].reshape(-1)[rect] + offset % span_y
+    box = torch.div(rect, a, rounding_mode="floor")
+    index = (i * wf + j) * a + rect % a
+    pa, pb = anchors.index_select(0, index), boxes.index_select(0, box)
+    ix = (torch.minimum(pa[:, 2], pb[:, 2]) - torch.maximum(pa[:, 0], pb[:, 0])).clamp_(min=0.0)
+    iy = (torch.minimum(pa[:, 3], pb[:, 3]) - torch.maximum(pa[:, 1], pb[:, 1])).clamp_(min=0.0)
+    inter = ix * iy
+    area_a = (pa[:, 2] - pa[:, 0]).clamp(min=0.0) * (pa[:, 3] - pa[:, 1]).clamp(min=0.0)
+    area_b = (pb[:, 2] - pb[:, 0]).clamp(min=0.0) * (pb[:, 3] - pb[:, 1]).clamp(min=0.0)
+    union = area_a + area_b - inter
+    iou = torch.where(union > 0, inter / torch.where(union > 0, union, torch.ones_like(union)), 0.0)
+    return out.index_put_((index, box), iou)

@@ -32,7 +32,7 @@ from alwork.bev import BevGrid
 from alwork.errors import ConfigError
 from alwork.geometry_torch import boxes_from_corners, iou_aligned, nms_bev
 from alwork.model import losses
-from alwork.model.anchors import anchor_shapes, bev_envelope, grid_anchors
+from alwork.model.anchors import anchor_shapes, bev_envelope, grid_anchor_iou, grid_anchors
 from alwork.model.backbone import Backbone
 from alwork.model.config import ModelConfig
 from alwork.model.head import Head
@@ -117,12 +117,11 @@ class Detector(nn.Module):
             log_var_clamp=config.log_var_clamp,
         )
         self.feature_size = (grid.height // config.feature_stride, grid.width // config.feature_stride)
-        anchors = grid_anchors(
-            self.feature_size, grid.x_range, grid.y_range,
-            anchor_shapes(config.anchor_sides, config.anchor_ratios),
-        )
+        shapes = anchor_shapes(config.anchor_sides, config.anchor_ratios)
+        anchors = grid_anchors(self.feature_size, grid.x_range, grid.y_range, shapes)
         # Not saved in checkpoints: derived from config + grid, and moves with .to(device).
         self.register_buffer("anchors", anchors, persistent=False)
+        self.register_buffer("anchor_extents", shapes, persistent=False)
         if config.channels_last:
             # Only 4-D weights change layout; a convolution follows its weight's layout,
             # and .to(device), load_state_dict and Adam's state all preserve it.
@@ -220,7 +219,10 @@ class Detector(nn.Module):
         logits, labels, pred, target = [], [], [], []
         for b, boxes in enumerate(gt):
             env = bev_envelope(boxes)
-            lab, matched = match(iou_aligned(self.anchors, env), c.rpn_fg_iou, c.rpn_bg_iou, allow_low_quality=True)
+            iou = grid_anchor_iou(
+                env, self.feature_size, self.grid.x_range, self.grid.y_range, self.anchor_extents, self.anchors
+            )  # = iou_aligned(self.anchors, env), computed near the boxes only
+            lab, matched = match(iou, c.rpn_fg_iou, c.rpn_bg_iou, allow_low_quality=True)
             pos, neg = sample_balanced(lab, c.rpn_batch_size, c.rpn_positive_fraction, generator)
             idx = torch.cat((pos, neg))
             logits.append(objectness[b, idx])

@@ -7,14 +7,13 @@ Runs of one seed share their simulated data and their round-0 model (same frames
 training seed), so the initial highway detector is trained once per seed. The study is
 resumable: a finished run is skipped, an interrupted one resumes where its database
 says it stopped; ``workers`` > 1 runs experiments in parallel processes, one torch
-thread each.
+thread each, or as Ray tasks on this machine or a cluster (:mod:`alwork.study.executor`).
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
-import os
 import re
 import shutil
 import sys
@@ -33,6 +32,8 @@ from alwork.settings import Settings, settings_from_dict
 
 if TYPE_CHECKING:  # pandas loads in the functions that need it, not with the CLI
     import pandas as pd
+
+    from alwork.study.executor import Executor
 
 FULL = "full"  # the strategy name of the full-pool reference run
 
@@ -277,18 +278,29 @@ def _prefixed(progress, name: str):
 
 
 def run_study(path: str | Path, db: str | None = None, workers: int | None = None,
-              device: str | None = None) -> tuple[StudyConfig, list[str]]:
+              device: str | None = None, executor: str | Executor = "local",
+              address: str | None = None) -> tuple[StudyConfig, list[str]]:
     """Run (or resume) every experiment of the study; returns the study config and summaries.
-    ``device`` (``--device``) overrides the config's ``[runtime] device`` for every run."""
+    ``device`` (``--device``) overrides the config's ``[runtime] device`` for every run;
+    ``executor`` and ``address`` as for :func:`run_study_config`."""
     study, base = load_study(path)
-    return study, run_study_config(study, base, db, workers, device)
+    return study, run_study_config(study, base, db, workers, device, executor, address)
 
 
 def run_study_config(study: StudyConfig, base: Settings, db: str | None = None,
-                     workers: int | None = None, device: str | None = None) -> list[str]:
-    """:func:`run_study` for a study already read; returns the runs' summaries."""
+                     workers: int | None = None, device: str | None = None,
+                     executor: str | Executor = "local", address: str | None = None) -> list[str]:
+    """:func:`run_study` for a study already read; returns the runs' summaries.
+
+    ``executor``: 'local' (spawned processes here), 'ray' (Ray tasks; ``address`` a
+    cluster's, None a local Ray) or an :class:`alwork.study.executor.Executor`. At most
+    ``workers`` runs go at once with either.
+    """
+    from alwork.study.executor import get_executor
+
     runs = plan_runs(study, base)
     workers = workers or study.workers
+    dispatch = get_executor(executor, address)  # no Ray installed: one line, nothing written
     from alwork.pool import open_db
 
     # Create the schema once, before workers race to; no connection may stay open across
@@ -298,15 +310,13 @@ def run_study_config(study: StudyConfig, base: Settings, db: str | None = None,
     # Phase 1 trains each seed's round-0 (highway) detector once; in phase 2 every run of
     # that seed starts from a copy of it.
     leaders = [next(r for r in runs if r.seed == seed) for seed in dict.fromkeys(r.seed for r in runs)]
-    cores = os.cpu_count() or 1
-    for batch, only_round0 in ((leaders, True), (runs, False)):
-        n = min(workers, len(batch))
-        threads = max(1, cores // n)
-        results = _run_batch(batch, db, n, threads, only_round0, device)
-        if not only_round0:
-            lines += results
-            for line in results:
-                print(line, file=sys.stderr, flush=True)
+    with dispatch:
+        for batch, only_round0 in ((leaders, True), (runs, False)):
+            results = dispatch.run_batch(batch, db, min(workers, len(batch)), only_round0, device)
+            if not only_round0:
+                lines += results
+                for line in results:
+                    print(line, file=sys.stderr, flush=True)
     return sorted(lines)
 
 
@@ -332,11 +342,16 @@ def _run_batch(batch: list[Run], db: str | None, n: int, threads: int, only_roun
                 failed.append(futures[future].name)
                 print(f"error: {futures[future].name} failed: {line}", file=sys.stderr, flush=True)
     if failed:
-        raise AlworkError(
-            f"{len(failed)} of {len(batch)} runs failed ({', '.join(sorted(failed))}); "
-            "run the same study command again to resume them"
-        )
+        raise _batch_failed(failed, len(batch))
     return results
+
+
+def _batch_failed(failed: list[str], total: int) -> AlworkError:
+    """The error a batch ends with when ``failed`` of its ``total`` runs failed."""
+    return AlworkError(
+        f"{len(failed)} of {total} runs failed ({', '.join(sorted(failed))}); "
+        "run the same study command again to resume them"
+    )
 
 
 def _one_line(exc: BaseException) -> str:

@@ -1,0 +1,213 @@
+"""Where a study's runs execute: processes on this machine, or Ray tasks.
+
+``alwork study --executor local`` (the default) runs each batch of experiments in a pool
+of spawned processes here; ``--executor ray`` runs each (strategy, seed) experiment as a
+Ray task, on a local Ray or a cluster (``--address``). Either way the database is the only
+state the runs share, and each run is brought to its target by
+:func:`alwork.study.run.run_one`, which resumes from what the database says: a task run
+again (Ray re-runs one whose worker died, up to :data:`MAX_RETRIES` times; a user reruns
+the study) continues from its last committed step, as the round engine's crash-safe
+steps allow.
+
+Paths: a task resolves relative paths (the config's ``data.root``, a relative SQLite
+URL) against the driver's working directory and writes checkpoints under the driver's
+runs folder (``$ALWORK_RUNS`` or ``./runs``, made absolute). The database stores the
+absolute paths of frames and checkpoints, so on a cluster both must be shared storage
+mounted at the same path on every node (docs/scale-out.md).
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Protocol
+
+from alwork.errors import AlworkError, ConfigError
+from alwork.pool.shards import MAX_RETRIES, ray_session, require_ray, task_resources
+
+if TYPE_CHECKING:
+    from alwork.study.run import Run
+
+EXECUTORS = ("local", "ray")
+
+# run_one's signature: (run, db, threads, only_round0, device) -> one-line summary.
+RunTask = Callable[..., str]
+
+
+class Executor(Protocol):
+    """Runs batches of a study's experiments; a context manager around the whole study."""
+
+    def __enter__(self) -> Executor: ...
+
+    def __exit__(self, *exc: object) -> None: ...
+
+    def run_batch(self, batch: list[Run], db: str | None, n: int, only_round0: bool,
+                  device: str | None) -> list[str]:
+        """Summaries of ``batch``, at most ``n`` runs at a time. A failing run does not stop
+        its siblings; the batch then ends with an :class:`AlworkError` saying how to resume."""
+        ...
+
+
+class LocalExecutor:
+    """Spawned processes on this machine, ``cores // n`` torch threads each (one process:
+    the runs go one after the other in this one)."""
+
+    def __enter__(self) -> LocalExecutor:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        return None
+
+    def run_batch(self, batch: list[Run], db: str | None, n: int, only_round0: bool,
+                  device: str | None) -> list[str]:
+        from alwork.study.run import _run_batch
+
+        threads = max(1, (os.cpu_count() or 1) // max(1, n))
+        return _run_batch(batch, db, n, threads, only_round0, device)
+
+
+class RayExecutor:
+    """Each run a Ray task; at most ``n`` in flight, each with ``1 / n`` of the cluster's
+    CPUs (at most one node's) and, on GPUs, ``1 / n`` of a GPU (:func:`task_resources`).
+
+    Args:
+        address: a Ray cluster (``auto``, ``ray://host:10001``); None starts a local Ray
+            (or uses a session this process already opened, which is then left open).
+        task: what each task runs (default :func:`alwork.study.run.run_one`); tests
+            pass a wrapper that dies once.
+        max_retries: re-runs of a task whose worker process died.
+    """
+
+    def __init__(self, address: str | None = None, task: RunTask | None = None,
+                 max_retries: int = MAX_RETRIES) -> None:
+        self._ray = require_ray("--executor ray")  # refused before anything runs
+        self.address = address
+        self.task = task
+        self.max_retries = max_retries
+        self._session: Any = None
+
+    def __enter__(self) -> RayExecutor:
+        self._session = ray_session(self.address, "--executor ray")
+        self._ray = self._session.__enter__()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        session, self._session = self._session, None
+        if session is not None:
+            session.__exit__(*exc)
+
+    def run_batch(self, batch: list[Run], db: str | None, n: int, only_round0: bool,
+                  device: str | None) -> list[str]:
+        from alwork.experiment import runs_root
+        from alwork.pool import resolve_url
+        from alwork.study.run import _batch_failed, run_one
+
+        ray = self._ray
+        n = max(1, n)
+        resources = task_resources(ray, n, device)
+        threads = int(resources["num_cpus"])
+        remote = ray.remote(_ray_task).options(max_retries=self.max_retries, **resources)
+        # Resolved here, so that every node uses the driver's database, runs folder and
+        # working directory (not its own $ALWORK_DB, ./runs, cwd).
+        shared = (resolve_url(db), str(runs_root()), os.getcwd())
+        task = self.task or run_one
+        todo, running = list(batch), {}
+        results: list[str] = []
+        failed: list[str] = []
+        try:
+            while todo or running:
+                # A concurrency cap of its own: on a cluster the CPU shares alone would let
+                # more than n tasks run at once.
+                while todo and len(running) < n:
+                    run = todo.pop(0)
+                    running[remote.remote(task, run, threads, only_round0, device, *shared)] = run
+                done, _ = ray.wait(list(running), num_returns=1)
+                for ref in done:
+                    run = running.pop(ref)
+                    try:
+                        results.append(ray.get(ref))
+                    except Exception as exc:  # noqa: BLE001 - reported per run, then raised below
+                        failed.append(run.name)
+                        print(f"error: {run.name} failed: {self._one_line(exc)}", file=sys.stderr, flush=True)
+        except BaseException:
+            # Interrupted (Ctrl-C): stop the tasks still running; what they committed is kept.
+            for ref in running:
+                ray.cancel(ref)
+            raise
+        if failed:
+            raise _batch_failed(failed, len(batch))
+        return results
+
+    def _one_line(self, exc: BaseException) -> str:
+        from alwork.study.run import _one_line
+
+        errors = self._ray.exceptions
+        if isinstance(exc, errors.RayTaskError) and exc.cause is not None:
+            return _one_line(exc.cause)  # the run's own error, not Ray's wrapped traceback
+        if isinstance(exc, (errors.WorkerCrashedError, errors.OutOfMemoryError, errors.NodeDiedError)):
+            return (f"its Ray worker died {self.max_retries + 1} times (killed, or out of memory); "
+                    "what it committed is kept")
+        return _one_line(exc)
+
+
+def get_executor(executor: str | Executor = "local", address: str | None = None) -> Executor:
+    """The executor named ``executor`` ('local', 'ray'), or ``executor`` itself."""
+    if not isinstance(executor, str):
+        return executor
+    if executor not in EXECUTORS:
+        raise ConfigError(f"--executor: {executor!r} is not one of {', '.join(map(repr, EXECUTORS))}")
+    if executor == "local":
+        if address is not None:
+            raise ConfigError("--address names a Ray cluster: use it with --executor ray")
+        return LocalExecutor()
+    return RayExecutor(address)
+
+
+def _ray_task(task: RunTask, run: Run, threads: int, only_round0: bool, device: str | None,
+              db: str, runs: str, cwd: str) -> str:
+    """One run in a Ray worker, with the driver's database, runs folder and working
+    directory (where the node has it: else relative paths resolve in the worker's own)."""
+    os.environ["ALWORK_RUNS"] = runs
+    if Path(cwd).is_dir():
+        os.chdir(cwd)
+    wait_for_foreign_lock(db, run.name)
+    return task(run, db, threads, only_round0, device)
+
+
+def wait_for_foreign_lock(db: str, name: str, stale_after_s: float | None = None,
+                          poll_s: float = 5.0) -> float:
+    """Wait (at most ``stale_after_s`` + ``poll_s`` seconds) while experiment ``name``'s lock
+    is held from another host with a fresh heartbeat; returns the seconds waited.
+
+    A task re-run on another node after its worker died finds the dead worker's lock: the
+    lock's own rule frees it at once only on the holder's host (its pid is gone), elsewhere
+    once its heartbeat is ``stale_after_s`` old. Without this wait the re-run would be
+    refused as busy instead of resuming. A holder on this host is left to that rule.
+    """
+    from alwork.pool import open_db
+    from alwork.pool.lock import DEFAULT_STALE_AFTER_S, lock_holder, this_host
+    from alwork.pool.schema import utcnow
+
+    limit = DEFAULT_STALE_AFTER_S if stale_after_s is None else stale_after_s
+    t0 = time.monotonic()
+    try:
+        engine = open_db(db)
+    except AlworkError:
+        return 0.0  # the run itself opens (or creates) it and says what is wrong
+    try:
+        while time.monotonic() - t0 < limit + poll_s:
+            try:
+                row = lock_holder(engine, name)
+            except AlworkError:
+                break  # no such experiment yet: nobody holds it
+            if row is None or row.host == this_host():
+                break
+            if (utcnow() - row.heartbeat).total_seconds() > limit:
+                break
+            time.sleep(poll_s)
+    finally:
+        engine.dispose()
+    return time.monotonic() - t0
