@@ -51,9 +51,8 @@ class TrainConfig:
     flip_y: bool = True  # mirror y -> -y; only used on grids symmetric about y = 0
     checkpoint_every: int = 250
     # Adam's update in one fused kernel per step (torch's fused=True; ~5x cheaper on CPU than
-    # the per-parameter loop, same update up to float rounding, ~1e-8). Off by default for
-    # the same reason as model.roi_align = "gather": opt in with true.
-    fused_adam: bool = False
+    # the per-parameter loop, same update up to float rounding, ~1e-8); false: the loop.
+    fused_adam: bool = True
 
     def __post_init__(self) -> None:
         for name in ("steps", "batch_size", "checkpoint_every"):

@@ -9,11 +9,12 @@ interleaved so load from other processes hits both alike; each time is the best 
 ``--repeat`` runs (after a warm-up), and only ratios are meant to be compared:
 
 - ``original``: the code as it was before the speed work: ``model.roi_align =
-  "grid_sample"``, ``model.channels_last = false``, Adam's per-parameter loop, and (patched
+  "grid_sample"``, ``model.channels_last = false``, 128 head ROIs per frame, Adam's
+  per-parameter loop (``train.fused_adam = false``), and (patched
   in for its jobs only) NMS that resolves every proposal before the top ones are cut and
   the IoU of every anchor with every box on broadcast ``[N, M, 2]`` slices;
-- ``current``: the library's defaults (``--fast`` instead: the fast settings whatever the
-  defaults are).
+- ``current``: the library's defaults (``--set KEY=INT`` changes one integer model setting
+  of it, e.g. ``head_batch_size=128``).
 
 Printed (Markdown table): eval forward of 1 frame and of the training batch, the training
 step (forward + backward + Adam), the step's cost in eval forwards of its batch, and the
@@ -42,9 +43,7 @@ from alwork.geometry_torch import _aligned_iou, nms_aligned, nms_bev
 from alwork.model import Detector, ModelConfig
 from alwork.train import TrainConfig, make_optimizer
 
-FAST_MODEL = {"roi_align": "gather", "channels_last": True}
-FAST_TRAIN = {"fused_adam": True}
-ORIGINAL_MODEL = {"roi_align": "grid_sample", "channels_last": False}
+ORIGINAL_MODEL = {"roi_align": "grid_sample", "channels_last": False, "head_batch_size": 128}
 ORIGINAL_TRAIN = {"fused_adam": False}
 
 
@@ -140,7 +139,6 @@ def main() -> None:
     ap.add_argument("--batch", type=int, default=2, help="frames per training step")
     ap.add_argument("--threads", type=int, default=0, help="torch intra-op threads (0: leave)")
     ap.add_argument("--device", choices=["cpu", "cuda"], default="cpu", help="where the detectors run")
-    ap.add_argument("--fast", action="store_true", help="current = the fast settings, not the defaults")
     ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=INT",
                     help="an integer model setting for the current set-up, e.g. head_batch_size=64")
     args = ap.parse_args()
@@ -160,15 +158,14 @@ def main() -> None:
     state = Detector(cfg, grid).state_dict()
     bev = torch.rand((args.batch, *grid.shape), generator=gen).to(device)
     train_cfg = TrainConfig(lr=1e-3)
-    current_model = dict(FAST_MODEL) if args.fast else {}
+    current_model = {}
     for item in args.overrides:
         key, _, value = item.partition("=")
         current_model[key] = int(value)
     setups = [
         Setup("original", replace(cfg, **ORIGINAL_MODEL), replace(train_cfg, **ORIGINAL_TRAIN),
               grid, state, bev, device, original=True),
-        Setup("current", replace(cfg, **current_model),
-              replace(train_cfg, **FAST_TRAIN) if args.fast else train_cfg, grid, state, bev, device),
+        Setup("current", replace(cfg, **current_model), train_cfg, grid, state, bev, device),
     ]
     run(setups, args.repeat)
 

@@ -213,9 +213,12 @@ SCORED = (TINY.replace("pool_urban = 6", "pool_urban = 10")
 
 
 def _stored(db_file: Path) -> tuple[list[tuple], pd.DataFrame, pd.DataFrame]:
+    """``(queries and rounds, scores, features)`` as stored, by frame key."""
     with sqlite3.connect(db_file) as con:
         queries = con.execute("""SELECT f.key, q.rank, q.score FROM queries q JOIN frames f ON f.id = q.frame_id
                                  ORDER BY q.rank""").fetchall()
+        queries += con.execute("""SELECT round_index, status, pool_size, pool_mi_mean, frames_labeled,
+                                  train_steps FROM rounds ORDER BY round_index""").fetchall()
         scores = pd.read_sql(f"""SELECT f.key, {', '.join(f's.{c}' for c in SCORE_COLUMNS)}, s.n_detections, s.score
                                  FROM scores s JOIN frames f ON f.id = s.frame_id ORDER BY f.key""", con)
         features = pd.read_sql("""SELECT f.key, x.dim, x.vector FROM features x JOIN frames f ON f.id = x.frame_id
@@ -258,7 +261,7 @@ def test_score_workers_2_stores_and_selects_what_one_process_does(local_ray, tmp
 
     q1, s1, f1 = _stored(one)
     q2, s2, f2 = _stored(two)
-    assert len(q1) == 3 and len(s1) == 10 and s1["mi"].notna().all()
+    assert len(q1) == 3 + 2 and q1[-1][:2] == (1, "done") and len(s1) == 10 and s1["mi"].notna().all()
     assert s1["mi"].nunique() > 1  # real scores, not a constant
     assert q2 == q1
     pd.testing.assert_frame_equal(s2, s1)

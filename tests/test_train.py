@@ -99,23 +99,30 @@ def test_checkpoint_with_another_config_is_refused(tmp_path):
         train(samples, GRID, replace(MODEL, dropout=0.5), FAST, RULES, 0, tmp_path / "a.pt")
 
 
-def test_checkpoint_from_before_a_setting_existed_resumes_at_its_default(tmp_path):
-    """A checkpoint written before ``model.roi_align`` and ``train.fused_adam`` existed was
-    trained the way their defaults train: it resumes instead of being refused, but a
-    checkpoint whose config names another value is still refused."""
+def test_checkpoint_from_before_a_setting_existed_resumes_at_its_legacy_value(tmp_path):
+    """A checkpoint written before ``model.roi_align``, ``model.channels_last`` and
+    ``train.fused_adam`` existed was trained the way the old code trained (grid_sample, the
+    contiguous layout, Adam's loop), whatever today's defaults: it resumes under those
+    settings, and is refused under today's defaults, which train differently."""
     from alwork.checkpoint import save_checkpoint
+    from alwork.train import LEGACY_VALUES
 
     samples = _samples(2)
     ckpt = tmp_path / "a.pt"
     cfg = replace(FAST, steps=2, checkpoint_every=2)
-    first = train(samples, GRID, MODEL, cfg, RULES, 0, ckpt)
+    old_model = replace(MODEL, roi_align="grid_sample", channels_last=False)
+    old_train = replace(cfg, fused_adam=False)
+    first = train(samples, GRID, old_model, old_train, RULES, 0, ckpt)
     payload = load_checkpoint(ckpt)
-    del payload["config"]["model"]["roi_align"], payload["config"]["train"]["fused_adam"]
+    for key in ("roi_align", "channels_last"):
+        del payload["config"]["model"][key]
+    del payload["config"]["train"]["fused_adam"]
     save_checkpoint(ckpt, payload)
-    again = train(samples, GRID, MODEL, cfg, RULES, 0, ckpt)  # resumed: nothing left to train
+    assert LEGACY_VALUES["model"]["roi_align"] != ModelConfig().roi_align  # the case that matters
+    again = train(samples, GRID, old_model, old_train, RULES, 0, ckpt)  # resumed: nothing left
     assert again["step"] == 2 and weights_hash(again["model_state"]) == weights_hash(first["model_state"])
-    with pytest.raises(AlworkError, match=r"first difference: model.roi_align"):
-        train(samples, GRID, replace(MODEL, roi_align="gather"), cfg, RULES, 0, ckpt)
+    with pytest.raises(AlworkError, match=r"first difference: model.channels_last"):
+        train(samples, GRID, replace(old_model, channels_last=True), old_train, RULES, 0, ckpt)
 
 
 def test_nan_loss_stops_naming_the_step_and_keeps_last_good_checkpoint(tmp_path, monkeypatch):

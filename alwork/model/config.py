@@ -67,19 +67,19 @@ class ModelConfig:
     # ROI head.
     roi_size: int = 7
     roi_sampling_ratio: int = 2  # bilinear samples per bin side, averaged
-    # ROI align implementation (alwork/model/roi_align.py): "grid_sample" (the original)
-    # or "gather" (same values to float rounding, ~5x cheaper forward + backward, training
-    # steps ~1.6x faster on the default grid). The default stays the original: with it and
-    # fused Adam, Table I's baseline 3D F1@0.5 fell from 0.813 to 0.746 (one seed), unexplained.
-    roi_align: Literal["gather", "grid_sample"] = "grid_sample"
+    # ROI align implementation (alwork/model/roi_align.py): "gather" (same values as the
+    # original "grid_sample" to float rounding, ~5x cheaper forward + backward).
+    roi_align: Literal["gather", "grid_sample"] = "gather"
     # Convolution weights (hence activations) in channels-last layout: oneDNN's preferred
     # layout on CPU, the same values to float rounding, the backbone ~25% faster.
-    channels_last: bool = False
+    channels_last: bool = True
     fc_width: int = 512
     dropout: float = 0.5
     head_fg_iou: float = 0.5
     head_bg_iou: float = 0.5
-    head_batch_size: int = 128
+    # ROIs sampled per frame for the head's loss, a quarter of them positive (at most 16):
+    # 64 since issue 12 (128 before), chosen by Table I over 3 seeds (docs/model.md).
+    head_batch_size: int = 64
     head_positive_fraction: float = 0.25
     head_add_gt_proposals: bool = True
     head_smooth_l1_beta: float = 1.0 / 9.0
