@@ -6,6 +6,12 @@ report with CSV tables and PNG figures.
                       epistemic_aleatoric=runs/both.pt [baseline=runs/base.pt] \\
         --data data/sim_test --out reports/paper [--samples 40] [--frames N]
 
+    # 3 training seeds of scripts/reproduce_table1.py --seeds 3: Table II as mean +- std
+    python scripts/reproduce_paper.py --seeds 0 1 2 --data data/table1/highway_test \\
+        --checkpoints epistemic=reports/table1/seed{seed}/epistemic.pt \\
+                      aleatoric=reports/table1/seed{seed}/aleatoric.pt \\
+                      epistemic_aleatoric=reports/table1/seed{seed}/epistemic_aleatoric.pt
+
 Which model feeds what:
 
 - epistemic scores (SE, MI, TV; Fig. 4, Fig. 5, Table II's epistemic row) come from the
@@ -47,16 +53,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import matplotlib
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 import torch  # noqa: E402
 
 from alwork.analysis import (  # noqa: E402
-    AXES,
     by_iou_interval,
     corner_variance_means,
     detection_records,
@@ -75,6 +76,7 @@ from alwork.mc import mc_predict  # noqa: E402
 from alwork.progress import progress_bar  # noqa: E402
 from alwork.samples import LabelRules, load_sample  # noqa: E402
 from alwork.train import load_detector  # noqa: E402
+from paper_figures import fig4, fig5, fig7, fig9, fig_distance  # noqa: E402  (this folder)
 
 KEYS = ("epistemic", "aleatoric", "epistemic_aleatoric", "baseline")
 BOX_COLUMNS = ["x", "y", "z", "l", "w", "h", "yaw"]
@@ -170,103 +172,6 @@ def score_all(
 # --- figures ------------------------------------------------------------------------------
 
 
-def grouped_bars(ax, table: pd.DataFrame, columns: list[str], labels: list[str]) -> None:
-    x = np.arange(len(table))
-    width = 0.8 / len(columns)
-    for i, (col, lab) in enumerate(zip(columns, labels)):
-        ax.bar(x + (i - (len(columns) - 1) / 2) * width, table[col].to_numpy(dtype=float), width, label=lab)
-    ax.set_xticks(x, table["interval"], rotation=45, ha="right", fontsize=7)
-    ax.set_xlabel("IoU interval")
-    ax.grid(axis="y", alpha=0.3)
-
-
-def fig4(table: pd.DataFrame, has_baseline: bool, path: Path, iou: str) -> None:
-    fig, axes = plt.subplots(1, 3, figsize=(14, 4))
-    cols, labs = ["se"], ["SE (MC)"]
-    if has_baseline:
-        cols, labs = cols + ["se_baseline"], labs + ["SE (baseline softmax)"]
-    grouped_bars(axes[0], table, cols, labs)
-    axes[0].set_title("Shannon entropy")
-    axes[0].set_ylabel("nats")
-    axes[0].legend(fontsize=7)
-    grouped_bars(axes[1], table, ["mi"], ["MI"])
-    axes[1].set_title("Mutual information")
-    axes[1].set_ylabel("nats")
-    grouped_bars(axes[2], table, [f"tv_{a}" for a in AXES], [f"TV {a}" for a in AXES])
-    axes[2].set_title("Epistemic total variance per axis")
-    axes[2].set_ylabel("m$^2$")
-    axes[2].legend(fontsize=7)
-    fig.suptitle(f"Fig. 4: epistemic uncertainty per {iou} IoU interval")
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-
-
-def fig5(high: pd.DataFrame, low: pd.DataFrame, path: Path, iou: str) -> None:
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4.5))
-    for ax, col, lab in ((axes[0], "mi", "MI (nats)"), (axes[1], "tv", "TV (m$^2$)")):
-        for grp, name, colour in ((high, f"{iou} IoU > 0.8", "tab:green"), (low, f"{iou} IoU < 0.1", "tab:red")):
-            ax.scatter(grp["se"], grp[col], s=6, alpha=0.5, c=colour, label=f"{name} (n={len(grp)})")
-        ax.set_xlabel("SE (nats)")
-        ax.set_ylabel(lab)
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=7)
-    axes[1].set_yscale("symlog", linthresh=1e-3)
-    fig.suptitle("Fig. 5: SE against MI and TV, good and wrong detections")
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-
-
-def fig7(table: pd.DataFrame, path: Path, iou: str) -> None:
-    fig, ax = plt.subplots(figsize=(7, 4))
-    grouped_bars(ax, table, [f"ale_{a}" for a in AXES], [f"aleatoric {a}" for a in AXES])
-    ax.set_ylabel("variance summed over corners (m$^2$)")
-    ax.legend(fontsize=7)
-    ax.set_title(f"Fig. 7: aleatoric total variance per {iou} IoU interval")
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-
-
-def fig_distance(epi: pd.DataFrame | None, ale: pd.DataFrame | None, path: Path) -> None:
-    panels = [(r, c, t) for r, c, t in ((epi, "tv", "epistemic TV"), (ale, "ale", "aleatoric TV")) if r is not None]
-    fig, axes = plt.subplots(1, len(panels), figsize=(5.5 * len(panels), 4), squeeze=False)
-    for ax, (rec, col, title) in zip(axes[0], panels):
-        ax.scatter(rec["distance"], rec[col], s=5, alpha=0.4)
-        ax.set_xlabel("distance (m)")
-        ax.set_ylabel(f"{title} (m$^2$)")
-        ax.set_title(f"{title}: r = {pearson(rec['distance'], rec[col]):.3f}")
-        ax.grid(alpha=0.3)
-    fig.suptitle("Table II: variance against distance (all detections)")
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-
-
-def fig9(f: np.ndarray, o: np.ndarray, share: float, path: Path) -> None:
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
-    ok = np.isfinite(f) & np.isfinite(o)
-    axes[0].bar(["facing the sensor", "occluded"], [f[ok].mean() if ok.any() else np.nan,
-                                                    o[ok].mean() if ok.any() else np.nan],
-                color=["tab:blue", "tab:orange"])
-    axes[0].set_ylabel("mean aleatoric variance per corner (m$^2$)")
-    axes[0].set_title("mean over detections")
-    ratio = np.log10(o[ok & (f > 0) & (o > 0)] / f[ok & (f > 0) & (o > 0)])
-    axes[1].hist(ratio, bins=40, color="tab:gray")
-    axes[1].axvline(0.0, color="k", lw=1)
-    axes[1].set_xlabel("log10(occluded / facing)")
-    axes[1].set_ylabel("detections")
-    axes[1].set_title(f"occluded higher in {100 * share:.1f} % of {int(ok.sum())}")
-    fig.suptitle("Fig. 9: aleatoric variance of sensor-facing and occluded corners")
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-
-
-# --- goals --------------------------------------------------------------------------------
-
-
 def goal(name: str, measured: float, target: str, ok: bool | None) -> dict[str, Any]:
     status = "n/a" if ok is None or not math.isfinite(measured) else ("pass" if ok else "miss")
     return {"goal": name, "measured": measured, "target": target, "status": status}
@@ -290,14 +195,50 @@ def main() -> None:
     ap.add_argument("--min-count", type=int, default=5, help="detections an IoU interval needs for the trend")
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0: leave)")
     ap.add_argument("--device", default="cpu")
+    ap.add_argument("--seeds", type=int, nargs="+", default=None, metavar="K",
+                    help="training seeds: each checkpoint PATH holds '{seed}'; one report per "
+                         "seed under OUT/seed<K>/ and Table II as mean and std in OUT/table2.csv")
     args = ap.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
     if args.samples < 1 or args.aleatoric_passes < 0:
         sys.exit("--samples must be >= 1 and --aleatoric-passes >= 0")
-    paths = parse_checkpoints(args.checkpoints)
+    if not args.seeds:
+        report(parse_checkpoints(args.checkpoints), args, args.out)
+        return
+    if not all("{seed}" in item for item in args.checkpoints):
+        sys.exit("--seeds: every --checkpoints PATH must hold {seed}, e.g. epistemic=runs/seed{seed}/epistemic.pt")
+    per_seed = []
+    for seed in args.seeds:
+        paths = parse_checkpoints([item.replace("{seed}", str(seed)) for item in args.checkpoints])
+        print(f"\n== training seed {seed} ==", file=sys.stderr)
+        table2, _ = report(paths, args, args.out / f"seed{seed}")
+        per_seed.append(table2.assign(seed=seed))
+    summary = table2_over_seeds(pd.concat(per_seed, ignore_index=True))
+    summary.to_csv(args.out / "table2.csv", index=False)
+    print(f"\nTable II over seeds {', '.join(map(str, args.seeds))} (all detections, {args.iou} IoU; "
+          f"Pearson r of distance with the variance, mean and sample std):")
+    print(summary.to_string(index=False, float_format=lambda v: f"{v:.3f}"))
+    print(f"wrote {args.out / 'table2.csv'}")
+
+
+def table2_over_seeds(rows: pd.DataFrame) -> pd.DataFrame:
+    """Table II's headline rows (all detections) as mean and sample std over the seeds:
+    columns ``variant, all, x, y, z, all_std, x_std, y_std, z_std, seeds``. A variant is the
+    model, with the uncertainty in brackets where the model has both kinds."""
+    head = rows[rows["detections"] == "all"].copy()
+    head["variant"] = [m if m == u else f"{m} ({u})" for m, u in zip(head["model"], head["uncertainty"])]
+    g = head.groupby("variant", sort=False)[["all", "x", "y", "z"]]
+    mean, std = g.mean(), g.std(ddof=1).add_suffix("_std")
+    out = pd.concat([mean, std], axis=1).reset_index()
+    out["seeds"] = head.groupby("variant", sort=False)["seed"].nunique().to_numpy()
+    return out
+
+
+def report(paths: dict[str, Path], args: argparse.Namespace, out: Path) -> tuple[pd.DataFrame, list[dict[str, Any]]]:
+    """One set of checkpoints: the Markdown report, CSVs and figures under ``out``; returns
+    Table II (all rows) and the goals."""
     iou_col = f"iou_{args.iou}"
-    out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
 
     dataset = KittiDataset(args.data, require_labels=True)
@@ -477,6 +418,7 @@ def main() -> None:
     print(f"\nTable II ({args.iou} IoU):")
     print(table2.to_string(index=False, float_format=lambda v: f"{v:.3f}"))
     print(f"\nwrote {out / 'report.md'} and its CSV / PNG files")
+    return table2, goals
 
 
 if __name__ == "__main__":
