@@ -109,7 +109,7 @@ def bench_scoring(pool: int, mc_samples: int) -> None:
         make().score(checkpoint, frames[:warm])  # the first call's one-off costs (allocator, kernels)
         for threads in sorted({1, cores}, reverse=True):
             torch.set_num_threads(threads)
-            sec, tables["here"] = _timed(lambda: score_all(make()))
+            sec, tables[f"here-{threads}"] = _timed(lambda: score_all(make()))
             rows.append(("this process (--score-workers 1)", 1, threads, sec))
         torch.set_num_threads(cores)
 
@@ -164,8 +164,10 @@ def bench_scoring(pool: int, mc_samples: int) -> None:
     print("|---|---|---|---|---|---|")
     for name, k, threads, sec in rows:
         print(f"| {name} | {k} | {threads} | {sec:.1f} | {len(frames) / sec:.2f} | {ray1 / sec:.2f}x |")
-    same = all(_same_scores(tables["here"], t) for t in (tables[1], tables[2]))
-    print(f"\nscores of every path identical to this process's: {'yes' if same else 'NO'}")
+    diffs = {f"this process on {cores} threads": tables[f"here-{cores}"], "Ray 1 worker": tables[1],
+             "Ray 2 workers": tables[2]}
+    print("\nlargest score difference from this process on 1 thread (0: bit for bit): "
+          + ", ".join(f"{name} {_largest_difference(tables['here-1'], t):.1e}" for name, t in diffs.items()))
     print("CPU time / wall time of each worker while scoring (1.00: a whole core): "
           + "; ".join(f"{k} worker{'s' if k > 1 else ''} " + ", ".join(f"{v:.2f}" for v in shares[k])
                       for k in (1, 2)))
@@ -202,11 +204,17 @@ def _busy_loop(n: int = 20_000_000) -> int:
     return total
 
 
-def _same_scores(a: pd.DataFrame, b: pd.DataFrame) -> bool:
+def _largest_difference(a: pd.DataFrame, b: pd.DataFrame) -> float:
+    """Largest absolute difference of any score or feature value, frame by frame."""
     a, b = a.sort_values("frame_id").reset_index(drop=True), b.sort_values("frame_id").reset_index(drop=True)
-    plain = [c for c in a.columns if c != "feature"]
-    features = all(np.array_equal(x, y) for x, y in zip(a["feature"], b["feature"]))
-    return a[plain].equals(b[plain]) and features
+    if not a["frame_id"].equals(b["frame_id"]):
+        return float("inf")
+    plain = [c for c in a.columns if c not in ("feature", "frame_id")]
+    x, y = a[plain].to_numpy(dtype=float), b[plain].to_numpy(dtype=float)
+    both_nan = np.isnan(x) & np.isnan(y)
+    scores = float(np.where(both_nan, 0.0, np.abs(x - y)).max(initial=0.0))
+    features = max((float(np.abs(u - v).max()) for u, v in zip(a["feature"], b["feature"])), default=0.0)
+    return max(scores, features)
 
 
 # -- (b) a large pool ----------------------------------------------------------------------

@@ -226,11 +226,19 @@ def _stored(db_file: Path) -> tuple[list[tuple], pd.DataFrame, pd.DataFrame]:
     return queries, scores, features
 
 
-def test_score_workers_2_stores_and_selects_what_one_process_does(local_ray, tmp_path, monkeypatch, capsys):
+def test_score_workers_2_stores_and_selects_what_one_process_does(local_ray, tmp_path, monkeypatch, capsys,
+                                                                   request):
     """One experiment, its database copied after round 0: round 1 scored in this process
     and in 2 shards of Ray tasks stores the same scores and features, bit for bit, and
-    selects the same frames in the same order."""
+    selects the same frames in the same order. Bit for bit needs the same number of torch
+    threads (another count rounds float32 sums otherwise): one here, as in each shard."""
+    import torch
+
     from alwork.backend import DetectorBackend
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    request.addfinalizer(lambda: torch.set_num_threads(threads))
 
     root = tmp_path / "e"
     root.mkdir()
