@@ -1,6 +1,6 @@
 """MC-dropout cost: head-only sampling versus one deterministic pass and versus naive MC.
 
-    python scripts/bench_mc.py [--checkpoint runs/x.pt] [--frames 4] [--repeats 3] [--skip-paper] [--device cuda]
+    python scripts/bench_mc.py [--checkpoint runs/x.pt] [--frames 4] [--repeats 3] [--skip-paper] [--skip-naive] [--device cuda]
 
 Prints, for the default CPU configuration and for the paper grid (1000 x 600, widths
 64-512), ms per frame of: one deterministic pass, head-only MC at N = 10, 20, 40, and naive
@@ -55,7 +55,7 @@ def naive_mc(model, bev: torch.Tensor, n: int, g: torch.Generator) -> None:
         model.head(f.h1, masks=masks)
 
 
-def bench(name: str, model, grid: BevGrid, frames: int, repeats: int, profile: bool) -> dict:
+def bench(name: str, model, grid: BevGrid, frames: int, repeats: int, profile: bool, naive: bool = True) -> dict:
     model.eval()
     device = model.device
     cfg = domain_config("highway", {})
@@ -71,7 +71,8 @@ def bench(name: str, model, grid: BevGrid, frames: int, repeats: int, profile: b
     for n in (10, 20, 40):
         row[f"mc{n}"] = best_ms(lambda n=n: mc_predict(model, one, n, seed=0), repeats, device)
     g = torch.Generator().manual_seed(0)  # a CPU generator, as mc_predict's: masks are moved
-    row["naive40"] = best_ms(lambda: naive_mc(model, one, 40, g), max(1, repeats // 2), device)
+    row["naive40"] = (best_ms(lambda: naive_mc(model, one, 40, g), max(1, repeats // 2), device)
+                      if naive else float("nan"))
     row["mc40/det"] = row["mc40"] / row["det"]
     row["naive40/mc40"] = row["naive40"] / row["mc40"]
     if profile:
@@ -94,6 +95,7 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--skip-paper", action="store_true")
     ap.add_argument("--profile", action="store_true")
+    ap.add_argument("--skip-naive", action="store_true", help="no naive MC40 (40 whole passes: minutes on the paper grid)")
     ap.add_argument("--device", choices=["cpu", "cuda"], default="cpu", help="where the models run")
     args = ap.parse_args()
     if args.device == "cuda" and not torch.cuda.is_available():
@@ -107,11 +109,11 @@ def main() -> None:
         grid = BevGrid()
         model = build_detector(ModelConfig(variant="epistemic"), grid, seed=0).to(device)
     rows.append(bench(f"default {grid.height}x{grid.width} x{model.config.width_multiplier}",
-                      model, grid, args.frames, args.repeats, args.profile))
+                      model, grid, args.frames, args.repeats, args.profile, not args.skip_naive))
     if not args.skip_paper:
         paper = BevGrid(x_range=(0.0, 100.0), y_range=(-30.0, 30.0), resolution=0.1)
         pmodel = build_detector(ModelConfig(variant="epistemic", width_multiplier=1.0), paper, seed=0).to(device)
-        rows.append(bench("paper 1000x600 x1.0", pmodel, paper, 1, 1, args.profile))
+        rows.append(bench("paper 1000x600 x1.0", pmodel, paper, 1, 1, args.profile, not args.skip_naive))
     cols = ["config", "proposals", "det", "mc10", "mc20", "mc40", "naive40", "mc40/det", "naive40/mc40"]
     print(f"\ntorch {torch.__version__}, {torch.get_num_threads()} threads; ms per frame (best of repeats)\n")
     print("| " + " | ".join(cols) + " |")
