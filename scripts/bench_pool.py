@@ -71,6 +71,7 @@ class InstantBackend:
 
 
 def _timed(fn: Callable[[], object], repeat: int = 1) -> tuple[float, object]:
+    """Median seconds of ``repeat`` calls, and the last call's result."""
     times, result = [], None
     for _ in range(repeat):
         t0 = time.perf_counter()

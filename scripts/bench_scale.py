@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import statistics
 import sys
 import tempfile
 import time
@@ -40,19 +39,9 @@ import pandas as pd
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "scripts"))  # bench_pool's instant backend
 
-from bench_pool import InstantBackend  # noqa: E402
+from bench_pool import InstantBackend, _timed  # noqa: E402
 
 from alwork.pool import Budget, RoundPlan, add_frames, create_experiment, open_db, run_round  # noqa: E402
-
-
-def _timed(fn: Callable[[], object], repeat: int = 1) -> tuple[float, object]:
-    """Median seconds of ``repeat`` calls, and the last call's result."""
-    times, result = [], None
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        result = fn()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times), result
 
 
 # -- (a) scoring ---------------------------------------------------------------------------
