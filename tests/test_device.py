@@ -48,6 +48,9 @@ from alwork.scoring import ScoringConfig, frame_scores
 from alwork.settings import RuntimeSettings, Settings, settings_from_dict
 from alwork.train import TrainConfig, build_detector, load_detector, resolved_config, train
 
+# torch's fused Adam kernel exists for real devices only, not for the stand-in (meta), so
+# training here runs Adam's loop on both sides of each comparison; CUDA has the kernel.
+
 DEVICE = torch.device("meta")  # the stand-in device
 GRID = BevGrid(x_range=(0.0, 16.0), y_range=(-8.0, 8.0), resolution=0.25)  # 64 x 64
 RULES = LabelRules()
@@ -309,7 +312,7 @@ def test_evaluation_predicts_on_the_device_and_hands_back_numpy():
 
 def test_training_on_the_device_gives_the_cpu_weights_and_a_checkpoint_any_machine_loads(tmp_path):
     cfg = ModelConfig(variant="epistemic_aleatoric")
-    steps = TrainConfig(steps=2, batch_size=2, lr=1e-3, checkpoint_every=1)
+    steps = TrainConfig(fused_adam=False, steps=2, batch_size=2, lr=1e-3, checkpoint_every=1)
     samples = _samples(3)
     want = train(samples, GRID, cfg, steps, RULES, 0, tmp_path / "cpu.pt")
     with on_device():
@@ -328,7 +331,7 @@ def test_training_on_the_device_gives_the_cpu_weights_and_a_checkpoint_any_machi
 
 def test_a_checkpoint_from_the_device_resumes_on_the_cpu_as_if_never_interrupted(tmp_path):
     cfg = ModelConfig(variant="baseline", dropout=0.0)
-    steps = TrainConfig(steps=4, batch_size=2, lr=1e-3, checkpoint_every=2)
+    steps = TrainConfig(fused_adam=False, steps=4, batch_size=2, lr=1e-3, checkpoint_every=2)
     samples = _samples(3)
     whole = train(samples, GRID, cfg, steps, RULES, 0, tmp_path / "whole.pt")
 
@@ -357,7 +360,7 @@ def _backend(run_dir, samples, device=None):
     settings = Settings(
         seed=7, grid=GRID,
         model=ModelConfig(variant="epistemic", rpn_pre_nms_top_n_test=300, rpn_post_nms_top_n_test=40),
-        train=TrainConfig(steps=2, batch_size=2, lr=1e-3, checkpoint_every=2),
+        train=TrainConfig(fused_adam=False, steps=2, batch_size=2, lr=1e-3, checkpoint_every=2),
         scoring=ScoringConfig(mc_samples=3, batch_size=2, prob_floor=0.0),
     )
     backend = DetectorBackend(settings, run_dir)
@@ -394,7 +397,7 @@ def test_bf16_autocast_trains_where_torch_supports_it(tmp_path):
     # The backend asks for it on CUDA only; here train() runs CPU autocast directly, so the
     # autocast path (float32 ROI align and losses between bf16 layers) is exercised.
     cfg = ModelConfig(variant="epistemic_aleatoric")
-    steps = TrainConfig(steps=2, batch_size=2, lr=1e-3, checkpoint_every=2)
+    steps = TrainConfig(fused_adam=False, steps=2, batch_size=2, lr=1e-3, checkpoint_every=2)
     out = train(_samples(2), GRID, cfg, steps, RULES, 0, tmp_path / "bf16.pt", autocast=torch.bfloat16)
     assert all(np.isfinite(h["total"]) for h in out["history"])
     assert out["runtime"]["autocast"] == "bfloat16"

@@ -135,8 +135,8 @@ class Head(nn.Module):
         Returns ``(cls [N, R, 2], offsets [N, R, 24], log_var [N, R, 24] | None)``.
 
         ``pruned`` (shared masks only): compute each pass on its kept units
-        (:meth:`_tail_pruned`); None takes it on the CPU, where it is ~3x cheaper, and not
-        on a GPU, where one batched matmul beats 3N small ones.
+        (:meth:`_tail_pruned`); None takes it except on a CUDA device, where one batched
+        matmul beats 3N small ones (on the CPU it is ~1.4x cheaper).
         """
         if masks is None:
             if n is None or generator is None:
@@ -151,7 +151,7 @@ class Head(nn.Module):
                 )
         shared = all(m.shape[1] == 1 for m in masks)
         if pruned is None:
-            pruned = shared and h1.device.type == "cpu" and h1.shape[0] > 1
+            pruned = shared and h1.device.type != "cuda" and h1.shape[0] > 1
         if pruned:
             if not shared:
                 raise ValueError("Head.sample: pruned passes need masks shared by every row ([N, 1, F])")
