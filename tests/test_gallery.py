@@ -162,7 +162,10 @@ def test_gallery_shows_the_top_picks_of_round_one(study_db, tmp_path):
         assert ours["n_det"].tolist() == top["n_detections"].tolist()
         has = ours["n_det"] > 0
         assert has.any()
-        np.testing.assert_allclose(ours.loc[has, "mean_mi"], top.loc[has, "mi"], rtol=1e-4, atol=1e-9)
+        # atol: the gallery scores one frame at a time and the round a batch of them; the
+        # convolutions' rounding then differs, and the MI of a near-certain detection (1e-5)
+        # moves by 1e-8 while its relative error grows.
+        np.testing.assert_allclose(ours.loc[has, "mean_mi"], top.loc[has, "mi"], rtol=1e-4, atol=1e-7)
     # mi ranks by the MI it stores: its table scores are its frames' MI, best first.
     mi = table[table["strategy"] == "mi"]
     assert mi["score"].is_monotonic_decreasing

@@ -32,6 +32,7 @@ if TYPE_CHECKING:
     from alwork.study.run import Run
 
 EXECUTORS = ("local", "ray")
+RUN_THREADS = 1  # torch threads of each local run (see LocalExecutor)
 
 # run_one's signature: (run, db, threads, only_round0, device) -> one-line summary.
 RunTask = Callable[..., str]
@@ -52,8 +53,14 @@ class Executor(Protocol):
 
 
 class LocalExecutor:
-    """Spawned processes on this machine, ``cores // n`` torch threads each (one process:
-    the runs go one after the other in this one)."""
+    """Spawned processes on this machine, one torch thread each (one process: the runs go
+    one after the other in this one).
+
+    One thread whatever ``n`` and the core count: the thread count changes how float sums
+    are split, so ``cores // n`` threads made a study's selections depend on ``--workers``
+    and on the machine (a near-tie flipped between 1 and 2 workers). Parallelism comes
+    from runs side by side, which on 2 cores beats one two-thread process anyway.
+    """
 
     def __enter__(self) -> LocalExecutor:
         return self
@@ -65,8 +72,7 @@ class LocalExecutor:
                   device: str | None) -> list[str]:
         from alwork.study.run import _run_batch
 
-        threads = max(1, (os.cpu_count() or 1) // max(1, n))
-        return _run_batch(batch, db, n, threads, only_round0, device)
+        return _run_batch(batch, db, n, RUN_THREADS, only_round0, device)
 
 
 class RayExecutor:
