@@ -12,7 +12,7 @@ import time
 from collections.abc import Callable, Iterator, Mapping
 from pathlib import Path
 
-from sqlalchemy import Engine, bindparam, delete, exists, func, insert, select, update
+from sqlalchemy import Engine, bindparam, delete, exists, func, insert, select, text, update
 from sqlalchemy.orm import Session
 
 from alwork.errors import AlworkError
@@ -209,15 +209,7 @@ class RoundSteps:
             self.lock.assert_held(s)
             rnd = self._round(s)
             if frame_scores is not None:
-                s.execute(
-                    update(Score.__table__)
-                    .where(Score.round_id == bindparam("b_round"), Score.frame_id == bindparam("b_frame"))
-                    .values(score=bindparam("b_score")),
-                    [
-                        {"b_round": rnd.id, "b_frame": int(f), "b_score": _finite_or_none(v)}
-                        for f, v in zip(*frame_scores)
-                    ],
-                )
+                _store_frame_scores(s, rnd.id, *frame_scores)
             s.execute(
                 insert(Query.__table__),
                 [
@@ -378,6 +370,32 @@ def _frame_result_rows(per_frame: object, round_id: int, frames: list[FrameRef])
         rows.append({"round_id": round_id, "frame_id": int(r.frame_id), "iou": float(r.iou),
                      "tp": counts[0], "fp": counts[1], "fn": counts[2]})
     return rows
+
+
+def _store_frame_scores(s: Session, round_id: int, frame_ids, values) -> None:
+    """``scores.score`` of the round's frames ``frame_ids [F]`` := ``values [F]`` (NaN: NULL).
+
+    On PostgreSQL one ``UPDATE ... FROM unnest(...)``: an executemany of 100,000 single-row
+    updates takes 3.6 s there (one statement each), against 0.7 s on SQLite in-process.
+    """
+    fids = [int(f) for f in frame_ids]
+    vals = [_finite_or_none(v) for v in values]
+    if s.get_bind().dialect.name == "postgresql":
+        s.execute(
+            text(
+                f"UPDATE {Score.__tablename__} SET score = u.v "
+                "FROM unnest(CAST(:f AS bigint[]), CAST(:v AS double precision[])) AS u(f, v) "
+                f"WHERE {Score.__tablename__}.round_id = :r AND {Score.__tablename__}.frame_id = u.f"
+            ),
+            {"f": fids, "v": vals, "r": round_id},
+        )
+        return
+    s.execute(
+        update(Score.__table__)
+        .where(Score.round_id == bindparam("b_round"), Score.frame_id == bindparam("b_frame"))
+        .values(score=bindparam("b_score")),
+        [{"b_round": round_id, "b_frame": f, "b_score": v} for f, v in zip(fids, vals)],
+    )
 
 
 def _finite_or_none(v: float) -> float | None:
