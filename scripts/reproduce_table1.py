@@ -152,6 +152,10 @@ def main() -> None:
     seeds = [settings.seed + k for k in range(args.seeds)]
     for seed in seeds:  # fail on a bad override before hours of training
         load_settings_text(variant_config(base, "baseline", seed, overrides), args.out)
+    # The data follow the overrides too (a [sim.lidar] change simulates other scans), seeded
+    # by the config's seed whatever the training seed. A --data folder already simulated is
+    # reused as it is: give each sensor its own.
+    settings = load_settings_text(variant_config(base, "baseline", settings.seed, overrides), args.out)
     args.out.mkdir(parents=True, exist_ok=True)
     train_dir = ensure_data(args.data, "highway_train", args.train_frames, settings.seed, settings)
     test_dir = ensure_data(args.data, "highway_test", args.test_frames, settings.seed, settings)

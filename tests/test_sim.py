@@ -72,6 +72,27 @@ def test_frame_is_reproducible_bit_for_bit_and_differs_by_index():
     assert not (a.boxes.shape == c.boxes.shape and np.allclose(a.boxes, c.boxes))
 
 
+def test_range_noise_slope_grows_the_range_error_with_range():
+    """sigma(r) = range_noise + slope * r: with range_noise 0 and slope 0.01, a car's returns
+    scatter about 0.1 m at 10 m and 0.4 m at 40 m along the ray; slope 0 is the old sensor."""
+    from alwork.sim.sensor import sample_returns
+
+    scene = make_scene(["Car", "Car"], [car(10.0, 0.0), car(40.0, 8.0)])
+    spread = {}
+    for slope in (0.0, 0.01):
+        cfg = quiet(range_noise_slope=slope)
+        tr = trace(scene, cfg)
+        points, index = sample_returns(tr, scene, cfg, numpy_rng(0, "range noise"))
+        exact, _ = sample_returns(tr, scene, quiet(), numpy_rng(0, "range noise"))
+        error = np.linalg.norm(points[:, :3], axis=1) - np.linalg.norm(exact[:, :3], axis=1)
+        spread[slope] = [float(np.std(error[index == k])) for k in (0, 1)]
+    assert spread[0.0] == [0.0, 0.0]
+    near, far = spread[0.01]
+    assert near == pytest.approx(0.1, rel=0.25) and far == pytest.approx(0.4, rel=0.25)
+    with pytest.raises(ConfigError, match="noise"):
+        LidarConfig(range_noise_slope=-0.1)
+
+
 def test_ground_points_lie_on_the_ground_and_intensity_is_in_unit_range():
     frame = simulate_frame(HighwayConfig(), LidarConfig(), seed=0, index=1)
     ground = frame.points[frame.point_object == -1]

@@ -34,6 +34,10 @@ class LidarConfig:
 
     ``dropout`` is the drop probability of any return, ``dropout_far`` the extra drop
     probability at ``max_range`` (growing linearly from zero at the sensor).
+    ``range_noise`` is the 1-sigma range error (metres) of every return, and
+    ``range_noise_slope`` adds ``slope * range`` to it (0 by default): a stand-in for
+    what makes far returns less exact than the datasheet's constant figure (a wider beam
+    footprint mixing the surfaces it covers), not a datasheet value itself.
     """
 
     beams: int = 64
@@ -44,6 +48,7 @@ class LidarConfig:
     max_range: float = 120.0
     mount_height: float = 1.73
     range_noise: float = 0.02
+    range_noise_slope: float = 0.0
     dropout: float = 0.05
     dropout_far: float = 0.10
     intensity_noise: float = 0.02
@@ -59,7 +64,7 @@ class LidarConfig:
             raise ConfigError("sim.lidar.azimuth_resolution_deg: must be in (0, fov]")
         if self.max_range <= 0 or self.mount_height <= 0:
             raise ConfigError("sim.lidar: max_range and mount_height must be positive")
-        if self.range_noise < 0 or self.intensity_noise < 0:
+        if self.range_noise < 0 or self.intensity_noise < 0 or self.range_noise_slope < 0:
             raise ConfigError("sim.lidar: noise levels must be non-negative")
         if min(self.dropout, self.dropout_far) < 0 or self.dropout + self.dropout_far > 1:
             raise ConfigError("sim.lidar: dropout + dropout_far must lie in [0, 1]")
@@ -255,7 +260,8 @@ def sample_returns(tr: Trace, scene: Scene, cfg: LidarConfig,
         p_drop = cfg.dropout + cfg.dropout_far * np.minimum(tr.range / cfg.max_range, 1.0)
     keep = np.isfinite(tr.range) & (drop_draw >= p_drop)
     rows, cols = np.nonzero(keep)
-    r = tr.range[keep] + cfg.range_noise * range_noise[keep]
+    true_range = tr.range[keep]
+    r = true_range + (cfg.range_noise + cfg.range_noise_slope * true_range) * range_noise[keep]
     ce = grid.cos_el[rows]
     # The columns' trig from the grid's table: the same values as computing them per
     # return, at a thirtieth of the cost.
