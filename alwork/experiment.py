@@ -76,10 +76,30 @@ def _split_seed(settings: Settings, spec: SplitSpec) -> int:
     return derive_seed(settings.seed, "data", DRIVE_SEED if spec.drives else spec.name)
 
 
-def _matches(m: dict[str, Any], spec: SplitSpec, seed: int, drive_cfg: dict[str, Any]) -> bool:
+def _as_stored(config: Any) -> dict[str, Any]:
+    """A config dataclass as a manifest holds it (JSON: lists, not tuples)."""
+    return json.loads(json.dumps(to_dict(config)))
+
+
+def _same_config(stored: Any, current: Any) -> bool:
+    """Whether a manifest's ``stored`` config dict is the ``current`` config dataclass; a
+    key the manifest lacks (written before the setting existed) counts at its default,
+    which is what the older code simulated. No stored dict at all: nothing to compare."""
+    if not isinstance(stored, dict):
+        return True
+    return {**_as_stored(type(current)()), **stored} == _as_stored(current)
+
+
+def _matches(m: dict[str, Any], spec: SplitSpec, seed: int, drive_cfg: dict[str, Any],
+             lidar: Any = None, domain_cfg: Any = None) -> bool:
     """Whether manifest ``m`` is the split ``spec`` asks for: same seed, frames and domain,
-    and drives with the same numbers and config, or i.i.d. frames for an i.i.d. split."""
+    the same sensor and scene configs (``lidar``, ``domain_cfg``; None: not compared), and
+    drives with the same numbers and config, or i.i.d. frames for an i.i.d. split."""
     if (m.get("seed"), m.get("frames"), m.get("domain")) != (seed, spec.frames, spec.domain):
+        return False
+    if lidar is not None and not _same_config(m.get("lidar_config"), lidar):
+        return False
+    if domain_cfg is not None and not _same_config(m.get("domain_config"), domain_cfg):
         return False
     if not spec.drives:
         return "drives" not in m
@@ -108,7 +128,8 @@ def _simulate(settings: Settings, name: str, progress=None) -> list[tuple[SplitS
         folder = root / spec.name
         seed = _split_seed(settings, spec)
         manifest = folder / "manifest.json"
-        reuse = manifest.exists() and _matches(json.loads(manifest.read_text()), spec, seed, drive_dict)
+        reuse = manifest.exists() and _matches(json.loads(manifest.read_text()), spec, seed, drive_dict,
+                                               settings.sim.lidar, settings.sim.domain(spec.domain))
         if not reuse:
             adv = progress(f"sim {spec.name}", spec.frames) if progress else None
             tick = (lambda _n, adv=adv: adv()) if adv else None

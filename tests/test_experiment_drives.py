@@ -114,6 +114,18 @@ def test_a_split_is_reused_only_when_its_drive_settings_match(tmp_path):
     _simulate(slower, "e")
     m = json.loads(manifest.read_text())
     assert m["frame_interval"] == 1.0 and [e["time"] for e in m["frame_info"][:2]] == [0.0, 1.0]
+    # Another sensor is another data set too (scans of the old sensor were reused before).
+    s = slower
+    noisier = replace(s, sim=replace(s.sim, lidar=replace(s.sim.lidar, range_noise_slope=0.01)))
+    _simulate(noisier, "e")
+    m = json.loads(manifest.read_text())
+    assert m["lidar_config"]["range_noise_slope"] == 0.01
+    # A manifest from before a sensor setting existed matches at that setting's default.
+    del m["lidar_config"]["range_noise_slope"]
+    manifest.write_text(json.dumps(m))
+    before = manifest.read_text()
+    _simulate(slower, "e")
+    assert manifest.read_text() == before  # reused: the missing key is the default, 0
 
 
 def test_iid_experiments_store_no_drive(tmp_path):
