@@ -76,8 +76,9 @@ class LocalExecutor:
 
 
 class RayExecutor:
-    """Each run a Ray task; at most ``n`` in flight, each with ``1 / n`` of the cluster's
-    CPUs (at most one node's) and, on GPUs, ``1 / n`` of a GPU (:func:`task_resources`).
+    """Each run a Ray task; at most ``n`` in flight, each reserving ``1 / n`` of the
+    cluster's CPUs (at most one node's) and, on GPUs, ``1 / n`` of a GPU
+    (:func:`task_resources`), and computing on one torch thread (:data:`RUN_THREADS`).
 
     Args:
         address: a Ray cluster (``auto``, ``ray://host:10001``); None starts a local Ray
@@ -114,7 +115,9 @@ class RayExecutor:
         ray = self._ray
         n = max(1, n)
         resources = task_resources(ray, n, device)
-        threads = int(resources["num_cpus"])
+        # One torch thread, as a local run: the same bits whatever --workers (the CPU share
+        # is only reserved, so that no more than n tasks crowd a node).
+        threads = RUN_THREADS
         remote = ray.remote(_ray_task).options(max_retries=self.max_retries, **resources)
         # Resolved here, so that every node uses the driver's database, runs folder and
         # working directory (not its own $ALWORK_DB, ./runs, cwd).
