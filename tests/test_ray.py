@@ -161,8 +161,9 @@ def test_a_run_that_raises_is_one_line_and_the_batch_says_how_to_resume(local_ra
     assert capsys.readouterr().err.splitlines() == ["error: tiny-mi-s0 failed: no model for tiny-mi-s0"]
     random = [r for r in runs if r.strategy == "random"]
     with RayExecutor(task=fails) as executor:
-        # The local Ray's 2 CPUs for one task at a time, one each for two at once.
-        assert executor.run_batch(random, db, 1, False, "cpu") == ["tiny-random-s0: fine with 2 thread(s)"]
+        # One torch thread whatever the batch: a task alone reserves the local Ray's 2 CPUs
+        # but computes as a run among two does, so the results do not depend on --workers.
+        assert executor.run_batch(random, db, 1, False, "cpu") == ["tiny-random-s0: fine with 1 thread(s)"]
         assert executor.run_batch(random * 2, db, 2, False, "cpu") == ["tiny-random-s0: fine with 1 thread(s)"] * 2
 
 
