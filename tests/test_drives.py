@@ -270,7 +270,8 @@ def test_iid_frame_info_makes_every_frame_its_own_drive(tmp_path: Path):
 
 # Digests of i.i.d. data sets written by the code before drives existed (the same seeds,
 # configs and sensor), with sim_gt's new track_id and the manifest's new frame_info, its
-# creation time and version left out: everything else must be byte for byte the same.
+# creation time, version and the sensor's new range_noise_slope (at 0) left out:
+# everything else must be byte for byte the same.
 IID_DIGESTS = {
     ("urban", 4, 3): {
         "calib/000000.txt": "d611b5c76b953f93", "calib/000001.txt": "d611b5c76b953f93",
@@ -303,6 +304,8 @@ def digests(out: Path) -> dict[str, str]:
     manifest = json.loads((out / "manifest.json").read_text())
     for key in ("created", "frame_info", "alwork_version"):
         manifest.pop(key)
+    # A sensor setting added later, at the default that keeps the old sensor.
+    assert manifest["lidar_config"].pop("range_noise_slope") == 0.0
     result["manifest"] = hashlib.sha256(json.dumps(manifest, sort_keys=True).encode()).hexdigest()[:16]
     return result
 
