@@ -122,7 +122,7 @@ def _simulate(settings: Settings, name: str, progress=None) -> list[tuple[SplitS
 
     root = Path(settings.data.root).resolve() / name
     drive_cfg = settings.drive_config()
-    drive_dict = json.loads(json.dumps(to_dict(drive_cfg)))  # as a manifest holds it
+    drive_dict = _as_stored(drive_cfg)
     out = []
     for spec in sim_splits(settings):
         folder = root / spec.name

@@ -12,6 +12,8 @@ import math
 import torch
 from torch import Tensor
 
+from alwork.geometry_torch import _aligned_iou
+
 
 def anchor_shapes(sides: tuple[float, ...], ratios: tuple[float, ...]) -> Tensor:
     """Anchor extents ``[A, 2]`` (metres, along x then y), A = len(sides) * len(ratios).
@@ -83,7 +85,8 @@ def grid_anchor_iou(
 
     An anchor of shape ``a`` overlaps box ``g`` only if its centre pixel lies in a
     rectangle of pixels around the box (one pixel of margin against rounding); those
-    pairs get the same float operations as :func:`alwork.geometry_torch.iou_aligned`,
+    pairs get the same float operations as :func:`alwork.geometry_torch.iou_aligned`
+    (its pairwise form, ``_aligned_iou``),
     every other pair is 0, as it is there. ~10x cheaper for 26k anchors and a dozen boxes.
     """
     n, g = anchors.shape[0], boxes.shape[0]
@@ -113,12 +116,5 @@ def grid_anchor_iou(
     j = lo[..., 1].reshape(-1)[rect] + offset % span_y
     box = torch.div(rect, a, rounding_mode="floor")
     index = (i * wf + j) * a + rect % a
-    pa, pb = anchors.index_select(0, index), boxes.index_select(0, box)
-    ix = (torch.minimum(pa[:, 2], pb[:, 2]) - torch.maximum(pa[:, 0], pb[:, 0])).clamp_(min=0.0)
-    iy = (torch.minimum(pa[:, 3], pb[:, 3]) - torch.maximum(pa[:, 1], pb[:, 1])).clamp_(min=0.0)
-    inter = ix * iy
-    area_a = (pa[:, 2] - pa[:, 0]).clamp(min=0.0) * (pa[:, 3] - pa[:, 1]).clamp(min=0.0)
-    area_b = (pb[:, 2] - pb[:, 0]).clamp(min=0.0) * (pb[:, 3] - pb[:, 1]).clamp(min=0.0)
-    union = area_a + area_b - inter
-    iou = torch.where(union > 0, inter / torch.where(union > 0, union, torch.ones_like(union)), 0.0)
+    iou = _aligned_iou(anchors.index_select(0, index), boxes.index_select(0, box))
     return out.index_put_((index, box), iou)
