@@ -8,7 +8,7 @@ F1@0.5 after the last round, mean over the pilot seeds, is within ``--tolerance`
 order and the pilot stops once the rule is met. Round 0 is trained once per seed and
 shared by every candidate (it does not depend on ``[al]``).
 
-    python scripts/pilot_epochs.py configs/highway_to_urban.toml --epochs 2 4 8 16 --seeds 0 1
+    python scripts/pilot_epochs.py configs/highway_to_urban_iid.toml --epochs 2 4 8 16 --seeds 0 1
 
 Prints the table and writes ``docs/results/pilot_epochs.{csv,md}`` (with the config and
 commit they came from).

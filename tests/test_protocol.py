@@ -16,7 +16,8 @@ from alwork.pool import RoundPlan
 from alwork.seeding import numpy_rng
 from alwork.settings import ALSettings, settings_from_dict, stored_settings
 from alwork.strategies import Budget, Candidates, get_strategy, select
-from alwork.study.run import FULL, _eval_plan, load_study, plan_runs, rounds_of, strategies_of
+from alwork.study.run import (FULL, _eval_plan, _longest_first, expected_steps, load_study, plan_runs,
+                              rounds_of, strategies_of)
 from alwork.train import Mix, batch_indices, mixed_batch_indices
 
 # -- [al]: where a round starts and how many steps it takes ------------------------------
@@ -268,6 +269,18 @@ def test_aa_control_adds_random_aa_with_the_other_strategies_rounds(tmp_path):
     # random_aa listed by hand, without aa_control, runs once.
     cfg, _, runs = _plan(tmp_path, 'strategies = ["random", "random_aa"]\nrounds = 2\nfull_reference = false')
     assert [(r.strategy, r.rounds) for r in runs] == [("random", 4), ("random_aa", 2)]
+
+
+def test_runs_go_longest_first_by_their_steps_by_hand(tmp_path):
+    # Batches of 20 frames, 8 epochs, 1 acquired frame per batch of 2: a round with n
+    # acquired frames takes 8 n steps. random: 4 rounds, 8 x (20 + 40 + 60 + 80) = 1600;
+    # mi: 8 x (20 + 40) = 480; full: 8 x 100 pool frames = 800.
+    _, _, runs = _plan(tmp_path, 'strategies = ["random", "mi"]\nseeds = [0, 1]\nrounds = 2\nrandom_rounds = 4',
+                       "[al]\nbatch_frames = 20\nepochs = 8\ntarget_share = 0.5\n"
+                       "[train]\nbatch_size = 2\n[data]\npool_urban = 100")
+    assert {r.strategy: expected_steps(r) for r in runs} == {"random": 1600, "mi": 480, FULL: 800}
+    assert [r.name for r in _longest_first(runs)] == [
+        "t-random-s0", "t-random-s1", "t-full-s0", "t-full-s1", "t-mi-s0", "t-mi-s1"]
 
 
 def test_version_1_full_reference_gets_a_whole_runs_steps(tmp_path):

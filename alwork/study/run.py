@@ -154,6 +154,25 @@ def _check_pool_budget(study: StudyConfig, base: Settings) -> None:
         )
 
 
+def expected_steps(run: Run) -> int:
+    """Optimiser steps ``run`` takes after round 0 with a frame budget (a box budget's
+    frames are not known before: one frame per box then, an upper bound), from the
+    ``[al]`` rule; the full-pool reference labels the whole pool in its one round."""
+    s = run.settings
+    per_round = s.al.batch_frames if s.al.batch_boxes == 0 else s.al.batch_boxes
+    pool = s.data.urban_pool_frames() + s.data.pool_highway
+    n_init, batch = s.data.labeled_highway, s.train.batch_size
+    if run.strategy == FULL:
+        return s.al.round_steps(pool, n_init, batch)
+    return sum(s.al.round_steps(min(r * per_round, pool), n_init, batch) for r in range(1, run.rounds + 1))
+
+
+def _longest_first(runs: list[Run]) -> list[Run]:
+    """``runs`` by expected training steps, most first (stable): with fewer workers than
+    runs, a long run started last would leave the other workers idle at the end."""
+    return sorted(runs, key=lambda r: -expected_steps(r))
+
+
 def _done_rounds(engine, name: str) -> int | None:
     """Finished rounds after round 0, or None when the experiment does not exist yet."""
     from alwork.pool import status_table
@@ -311,7 +330,7 @@ def run_study_config(study: StudyConfig, base: Settings, db: str | None = None,
     # that seed starts from a copy of it.
     leaders = [next(r for r in runs if r.seed == seed) for seed in dict.fromkeys(r.seed for r in runs)]
     with dispatch:
-        for batch, only_round0 in ((leaders, True), (runs, False)):
+        for batch, only_round0 in ((leaders, True), (_longest_first(runs), False)):
             results = dispatch.run_batch(batch, db, min(workers, len(batch)), only_round0, device)
             if not only_round0:
                 lines += results
