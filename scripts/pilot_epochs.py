@@ -27,7 +27,7 @@ from alwork.markdown import markdown_table
 from alwork.pool import open_db
 from alwork.study.paired import aubc, curves
 from alwork.study.run import load_study, run_study_config
-from alwork.study.tables import frame_counts
+from alwork.study.tables import budget_axis, frame_counts, rounds_table
 
 
 def pilot_run(config: Path, epochs: float, seeds: list[int], db: str | None, workers: int | None) -> pd.DataFrame:
@@ -39,11 +39,19 @@ def pilot_run(config: Path, epochs: float, seeds: list[int], db: str | None, wor
     run_study_config(study, base, db, workers)
     engine = open_db(db)
     try:
-        c = curves(frame_counts(engine, name))
+        axis = budget_axis(rounds_table(engine, name))
+        # pilot_epochs.csv names the x column by its unit, as rounds.csv does.
+        c = curves(frame_counts(engine, name, axis=axis)).rename(columns={"budget": axis})
     finally:
         engine.dispose()
     c["epochs"] = epochs
     return c
+
+
+def _axis_of(c: pd.DataFrame) -> str:
+    """The x column of a :func:`pilot_run` table: acquired_frames, or acquired_boxes for a
+    config budgeted in boxes."""
+    return "acquired_boxes" if "acquired_boxes" in c.columns else "acquired_frames"
 
 
 def main() -> None:
@@ -70,7 +78,8 @@ def main() -> None:
     table = pd.concat(runs.values())
     summary = []
     for e, c in runs.items():
-        per_seed = c.groupby("seed").apply(lambda r: aubc(r["acquired_frames"], r["f1"]), include_groups=False)
+        x = _axis_of(c)
+        per_seed = pd.Series({seed: aubc(r[x], r["f1"]) for seed, r in c.groupby("seed")})
         summary.append({"epochs": e, "seeds": c["seed"].nunique(), "final_f1": _final(c),
                         "final_f1_per_seed": " ".join(f"{v:.3f}" for v in _final_per_seed(c)),
                         "aubc": float(per_seed.mean())})

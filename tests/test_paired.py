@@ -29,14 +29,15 @@ F0, F25, F50, F75, F100 = (0, 1, 0), (1, 6, 0), (1, 2, 0), (3, 2, 0), (1, 0, 0)
 
 
 def rows(strategy, seed, frames, per_round, n_frames=3, keys=None):
-    """Rows of one run: round r has ``frames[r]`` acquired frames and ``per_round[r]``
-    counts, one tuple for every frame or a list with one tuple per frame."""
+    """Rows of one run: round r has ``frames[r]`` acquired labels (the ``budget`` column,
+    frames or boxes alike) and ``per_round[r]`` counts, one tuple for every frame or a
+    list with one tuple per frame."""
     keys = keys or [f"s{seed}-{i}" for i in range(n_frames)]
     out = []
     for r, (x, c) in enumerate(zip(frames, per_round)):
         per_frame = c if isinstance(c, list) else [c] * len(keys)
         for key, (tp, fp, fn) in zip(keys, per_frame):
-            out.append(dict(strategy=strategy, seed=seed, round=r, acquired_frames=x, frame_key=key, tp=tp, fp=fp, fn=fn))
+            out.append(dict(strategy=strategy, seed=seed, round=r, budget=x, frame_key=key, tp=tp, fp=fp, fn=fn))
     return out
 
 
@@ -81,13 +82,13 @@ def test_curves_sum_per_run_and_round():
         rows("x", 0, [0, 5], [[(1, 0, 0), (0, 0, 0)], [(0, 0, 0), (0, 0, 0)]], n_frames=2),
     )
     c = curves(counts)
-    assert list(c.columns) == ["strategy", "seed", "round", "acquired_frames", "tp", "fp", "fn", "f1"]
+    assert list(c.columns) == ["strategy", "seed", "round", "budget", "tp", "fp", "fn", "f1"]
     r = c[c["strategy"] == "random"].set_index("round")
     assert r.loc[0, ["tp", "fp", "fn"]].tolist() == [3, 1, 3]
     assert r.loc[1, ["tp", "fp", "fn"]].tolist() == [4, 2, 1]
     assert r.loc[0, "f1"] == pytest.approx(6 / 10)
     assert r.loc[1, "f1"] == pytest.approx(8 / 11)
-    assert r.loc[1, "acquired_frames"] == 5
+    assert r.loc[1, "budget"] == 5
     x = c[c["strategy"] == "x"].set_index("round")
     assert x.loc[0, "f1"] == pytest.approx(1.0)
     assert x.loc[1, "f1"] == 0.0
@@ -278,7 +279,7 @@ def test_full_size_is_fast():
             strategy=np.array(strategies)[st.ravel()],
             seed=sd.ravel(),
             round=rd.ravel(),
-            acquired_frames=rd.ravel() * 50,
+            budget=rd.ravel() * 50,
             frame_key=sd.ravel() * 1000 + fk.ravel(),
             tp=rng.integers(0, 5, n),
             fp=rng.integers(0, 3, n),

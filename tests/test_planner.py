@@ -16,7 +16,7 @@ from alwork.errors import AlworkError
 from alwork.pool import add_frames, create_experiment, open_db, transaction
 from alwork.study import planner
 from alwork.study.planner import PowerLaw, fit, labels_for_target, plan_table, predict, validate
-from test_study_report import _frames, _label, _metrics, _pool_key, _round, _write_data
+from test_study_report import BOX_RUNS, _frames, _label, _metrics, _pool_key, _round, _write_data, build_box_study
 
 METRIC = "test_urban f1@0.5"
 N = np.arange(10.0, 101.0, 10.0)  # acquired frames of rounds 1..10
@@ -275,6 +275,21 @@ def plan_db(tmp_path_factory):
     return f"sqlite:///{tmp}/x.sqlite"
 
 
+# A study budgeted in boxes (test_study_report.BOX_POOL): random acquires pool frames 0,
+# 1, 2, 3 one a round, 40, 100, 300, 400 boxes, and follows 0.8 - 0.5 (boxes / 100)^-0.7.
+BOX_CURVE = tuple(0.8 - 0.5 * (n / 100) ** -0.7 for n in (40, 100, 300, 400))
+
+
+@pytest.fixture(scope="module")
+def box_plan_db(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("plan_boxes")
+    engine = open_db(f"sqlite:///{tmp}/x.sqlite", create=True)
+    build_box_study(engine, tmp / "data", "pb", {("random", 0): ((0.3, *BOX_CURVE), ([0], [1], [2], [3]))})
+    build_box_study(engine, tmp / "data", "mix", BOX_RUNS, units={("mi", 0): "frames"})
+    engine.dispose()
+    return f"sqlite:///{tmp}/x.sqlite"
+
+
 def run(capsys, *argv):
     code = main(list(argv))
     out = capsys.readouterr()
@@ -329,3 +344,85 @@ def test_the_shown_plan_marks_a_plateau_fitted_at_its_bound():
     assert shown["plateau a"].iloc[0] == "1.000 (at bound)"
     assert plan_markdown(plan_table(rounds({("random", 0): (N, law(N))}), target_f1=0.6))[
         "plateau a"].iloc[0] == "0.700"
+
+
+# --- a study budgeted in boxes --------------------------------------------------------------------
+
+
+def _box_table() -> pd.DataFrame:
+    """random and mi on an exact power law in boxes, 0.8 - 0.5 (boxes / 100)^-0.7, at
+    frames that are not proportional to the boxes (crowded and sparse frames mixed)."""
+    rows = []
+    for strategy, boxes, frames in (("random", (100, 200, 300, 400, 500), (2, 3, 5, 6, 9)),
+                                    ("mi", (100, 200, 300), (1, 2, 4))):
+        rows.append({"strategy": strategy, "seed": 0, "round": 0, "budget_unit": None, "acquired_frames": 0,
+                     "acquired_boxes": 0, METRIC: 0.2})
+        for r, (b, f) in enumerate(zip(boxes, frames), start=1):
+            rows.append({"strategy": strategy, "seed": 0, "round": r, "budget_unit": "boxes",
+                         "acquired_frames": f, "acquired_boxes": b, METRIC: 0.8 - 0.5 * (b / 100) ** -0.7})
+    return pd.DataFrame(rows)
+
+
+def test_a_box_studys_plan_is_fitted_and_read_in_boxes():
+    table = _box_table()
+    plan = plan_table(table, target_f1=0.6, anchor=False).set_index("strategy")
+    # 100 (0.5 / 0.2)^(1 / 0.7) = 370.2 boxes: within random's 500, beyond mi's 300.
+    assert plan["unit"].tolist() == ["boxes", "boxes"]
+    assert plan.loc["random", "n_median"] == pytest.approx(370.242, rel=1e-4)
+    assert plan.loc["random", ["measured_to", "status"]].tolist() == [500.0, "interpolated"]
+    assert plan.loc["mi", "n_median"] == pytest.approx(370.242, rel=1e-4)
+    assert plan.loc["mi", "status"] == "extrapolated"
+    # The same rounds on frames are another curve, and another need.
+    frames = plan_table(table, target_f1=0.6, anchor=False, axis="acquired_frames").set_index("strategy")
+    assert frames["unit"].tolist() == ["frames", "frames"]
+    assert frames.loc["random", "n_median"] < 9 and frames.loc["random", "measured_to"] == 9.0
+    errors = validate(table, anchor=False)
+    assert "acquired_boxes" in errors.columns and "acquired_frames" not in errors.columns
+    assert errors["acquired_boxes"].tolist() == [400.0, 500.0] and errors["abs_error"].max() < 1e-6
+    assert list(validate(rounds({("random", 0): (N, law(N))}), anchor=False).columns) == planner.VALIDATE_COLUMNS
+
+
+def test_a_frame_studys_plan_says_frames():
+    plan = plan_table(rounds({("random", 0): (N, law(N))}), target_f1=0.6)
+    assert list(plan.columns) == planner.PLAN_COLUMNS and plan["unit"].tolist() == ["frames"]
+
+
+def test_a_plan_over_mixed_budget_units_is_refused():
+    table = _box_table()
+    table.loc[(table["strategy"] == "mi") & (table["round"] >= 1), "budget_unit"] = "frames"
+    with pytest.raises(AlworkError, match=r"mix budget units: 5 in boxes \(random\) and 3 in frames \(mi\)"):
+        plan_table(table, target_f1=0.6)
+
+
+def test_plan_of_a_box_study_prints_boxes(box_plan_db, capsys):
+    code, out, err = run(capsys, "plan", "pb", "--target-f1", "0.6", "--no-anchor", "--db", box_plan_db)
+    assert code == 0, err
+    assert out.startswith("Acquired pool boxes each strategy of study pb needs to reach test_urban f1@0.5 = 0.6.")
+    assert "(interpolated: within the measured boxes)" in out
+    random_line = next(line for line in out.splitlines() if line.startswith("| random"))
+    assert "| 370.2 |" in random_line and "interpolated" in random_line
+    code, out, err = run(capsys, "plan", "mix", "--target-f1", "0.6", "--db", box_plan_db)
+    assert code == 1 and "mix budget units" in err and err.count("\n") == 1
+
+
+def test_the_reports_plan_section_of_a_box_study(tmp_path):
+    from alwork.study.plan_report import plan_section
+
+    # The reference's one round is stored in frames (the whole pool), and must not make the
+    # study look mixed; it anchors every curve at the pool's 800 boxes.
+    full = [{"strategy": "full", "seed": 0, "round": 1, "budget_unit": "frames", "acquired_frames": 20,
+             "acquired_boxes": 800, METRIC: 0.8 - 0.5 * 8 ** -0.7}]
+    table = pd.concat([_box_table(), pd.DataFrame(full)], ignore_index=True)
+    notes: list[str] = []
+    lines = plan_section(table, tmp_path, notes)
+    assert lines[2].startswith("Acquired pool boxes each strategy needs to reach a share of its seed's")
+    assert "(n = acquired pool boxes)" in lines[2] and "within the measured boxes" in lines[2]
+    plan = pd.read_csv(tmp_path / "plan.csv")
+    assert set(plan["unit"]) == {"boxes"} and set(plan["strategy"]) == {"random", "mi"}
+    # 0.9 x the reference: on the exact law, 100 (0.5 / (0.8 - 0.9 ref))^(1 / 0.7) boxes.
+    ref = full[0][METRIC]
+    expected = 100 * (0.5 / (0.8 - 0.9 * ref)) ** (1 / 0.7)
+    at90 = plan[(plan["target"] == 0.9) & (plan["strategy"] == "random")]
+    assert at90["n_median"].iloc[0] == pytest.approx(expected, rel=1e-4)
+    assert "acquired_boxes" in pd.read_csv(tmp_path / "plan_validation.csv").columns
+    assert notes == []

@@ -487,3 +487,160 @@ def test_scenario_shares_and_distinct_drives_per_round_by_hand():
     assert math.isnan(drives.loc["random", "round 2"])
     iid = frames.assign(drive_id=None, scenario=None)
     assert scenario_shares(iid).empty and drives_per_round(iid).empty
+
+
+# --- a study budgeted in boxes --------------------------------------------------------------------
+
+# Boxes of urban pool frames 0..5 (800 in all): frames of very different sizes, so that an
+# axis in frames and one in boxes disagree.
+BOX_POOL = (40, 60, 200, 100, 150, 250)
+# Per-test-frame counts (tp, fp, fn) of an F1 (2 tp / (2 tp + fp + fn)); both test frames
+# of a round get the same counts, so the frame bootstrap cannot move a round's F1.
+F1_COUNTS = {0.2: (1, 8, 0), 0.3: (3, 14, 0), 0.4: (1, 3, 0), 0.5: (1, 2, 0), 0.6: (3, 4, 0)}
+# (F1 per round, round 0 first; pool frames acquired by rounds 1, 2, ...) per (strategy, seed).
+# random: 0, 100, 300 boxes (0, 2, 3 frames); mi: 0, 200, 300 boxes (0, 1, 2 frames).
+BOX_RUNS = {
+    ("random", 0): ((0.2, 0.4, 0.5), ([0, 1], [2])),
+    ("mi", 0): ((0.2, 0.3, 0.5), ([2], [3])),
+    ("full", 0): ((0.2, 0.6), ([0, 1, 2, 3, 4, 5],)),
+}
+
+
+def _box_frames(root: Path) -> list[dict]:
+    rows = [dict(key=f"labeled_highway/{100 + i:06d}", path=str(root), source="sim", domain="highway",
+                 split="labeled", n_boxes=3) for i in range(2)]
+    rows += [dict(key=f"pool_urban/{i:06d}", path=str(root), source="sim", domain="urban", split="pool",
+                  n_boxes=n) for i, n in enumerate(BOX_POOL)]
+    rows += [dict(key=f"test_urban/{300 + i:06d}", path=str(root), source="sim", domain="urban",
+                  split="test_urban", n_boxes=2) for i in range(2)]
+    return rows
+
+
+def build_box_study(engine, root: Path, study: str, runs: dict, units: dict | None = None) -> None:
+    """A study of ``runs`` (as :data:`BOX_RUNS`) on the :data:`BOX_POOL` frames: its AL
+    rounds budgeted in boxes (``units`` overrides per run), the full-pool reference's one
+    round in frames, as ``alwork study`` stores it. Rounds whose F1 is in
+    :data:`F1_COUNTS` also store per-frame test counts (the paired AUBC's input)."""
+    from alwork.pool.schema import FrameResult
+
+    root.mkdir(parents=True, exist_ok=True)
+    for (strategy, seed), (f1, picks) in runs.items():
+        name = f"{study}-{strategy}-s{seed}"
+        exp_id = create_experiment(engine, name, seed, {"seed": seed, "al": {"strategy": strategy}})
+        add_frames(engine, name, _box_frames(root))
+        unit = (units or {}).get((strategy, seed), "frames" if strategy == "full" else "boxes")
+        with transaction(engine) as s:
+            tests = s.execute(select(Frame.id).where(Frame.experiment_id == exp_id,
+                                                     Frame.split == "test_urban")).scalars().all()
+            for index, value in enumerate(f1):
+                rnd = _round(s, exp_id, index, "initial" if index == 0 else strategy)
+                if index:
+                    rnd.budget_unit, rnd.budget = unit, 850 if unit == "boxes" else 20
+                    _label(s, exp_id, rnd, [f"pool_urban/{i:06d}" for i in picks[index - 1]])
+                else:
+                    _label(s, exp_id, rnd, ["labeled_highway/000100", "labeled_highway/000101"])
+                _metrics(s, rnd, value)
+                if value in F1_COUNTS:
+                    tp, fp, fn = F1_COUNTS[value]
+                    s.add_all([FrameResult(round_id=rnd.id, frame_id=fid, iou=0.5, tp=tp, fp=fp, fn=fn)
+                               for fid in tests])
+
+
+@pytest.fixture(scope="module")
+def box_db(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("boxes")
+    engine = open_db(f"sqlite:///{tmp}/x.sqlite", create=True)
+    build_box_study(engine, tmp / "data", "bx", BOX_RUNS)
+    # The same runs, but mi budgeted in frames: no one axis.
+    build_box_study(engine, tmp / "data", "mix", BOX_RUNS, units={("mi", 0): "frames"})
+    yield engine, tmp
+    engine.dispose()
+
+
+def test_budget_axis_follows_the_al_rounds_not_the_reference_or_round_zero(box_db, table):
+    from alwork.study.tables import budget_axis
+
+    boxes = rep.rounds_table(box_db[0], "bx")
+    # The reference's round is stored in frames and round 0 has no unit: neither counts.
+    assert set(boxes.loc[boxes["strategy"] == "full", "budget_unit"].dropna()) == {"frames"}
+    assert boxes.loc[boxes["round"] == 0, "budget_unit"].isna().all()
+    assert budget_axis(boxes) == "acquired_boxes"
+    assert budget_axis(table) == "acquired_frames"  # the frame study of the tests above
+    assert budget_axis(table[table["round"] == 0]) == "acquired_frames"  # nothing acquired yet
+    assert budget_axis(table.drop(columns="budget_unit")) == "acquired_frames"  # a hand-built table
+
+
+def test_a_study_mixing_frame_and_box_budgets_is_refused_with_one_error(box_db):
+    from alwork.study.tables import budget_axis, frame_counts
+
+    engine, tmp = box_db
+    message = (r"the study's AL rounds mix budget units: 2 in boxes \(random\) and 2 in frames \(mi\); "
+               "AUBC and the label plan need one budget axis")
+    with pytest.raises(AlworkError, match=message):
+        budget_axis(rep.rounds_table(engine, "mix"))
+    with pytest.raises(AlworkError, match=message):
+        frame_counts(engine, "mix")
+    with pytest.raises(AlworkError, match=message):
+        rep.write_report(engine, "mix", tmp / "mix_report")
+    assert not (tmp / "mix_report").exists()  # refused before any file is written
+
+
+def test_a_box_studys_aubc_is_over_acquired_boxes(box_db):
+    from alwork.study.paired import curves, paired_aubc
+    from alwork.study.tables import frame_counts
+
+    engine, _ = box_db
+    counts = frame_counts(engine, "bx")
+    runs = curves(counts[counts["strategy"] != "full"]).set_index(["strategy", "round"])
+    assert runs.loc["random", "budget"].tolist() == [0, 100, 300]
+    assert runs.loc["random", "f1"].tolist() == pytest.approx([0.2, 0.4, 0.5])
+    # random: (0.3 x 100 + 0.45 x 200) / 300 = 0.4; mi: (0.25 x 200 + 0.4 x 100) / 300 = 0.3.
+    paired = paired_aubc(counts[counts["strategy"] != "full"], n_boot=50).set_index("strategy")
+    assert paired.loc["random", "aubc"] == pytest.approx(0.4)
+    assert paired.loc["mi", "aubc"] == pytest.approx(0.3)
+    assert paired.loc["mi", ["aubc_diff", "ci_low", "ci_high"]].tolist() == pytest.approx([-0.1] * 3)
+    # Over frames the same points read otherwise: random (0.3 x 2 + 0.45 x 1) / 3 = 0.35,
+    # mi (0.25 x 1 + 0.4 x 1) / 2 = 0.325.
+    frames = frame_counts(engine, "bx", axis="acquired_frames")
+    by_frames = paired_aubc(frames[frames["strategy"] != "full"], n_boot=50).set_index("strategy")
+    assert by_frames.loc[["random", "mi"], "aubc"].tolist() == pytest.approx([0.35, 0.325])
+
+
+def test_a_box_studys_report_speaks_of_boxes(box_db):
+    engine, tmp = box_db
+    out = tmp / "bx_report"
+    text = rep.write_report(engine, "bx", out).read_text()
+    paired = pd.read_csv(out / "paired.csv")
+    assert list(paired.columns) == ["strategy", "metric", "n_seeds", "aubc", "aubc_diff", "ci_low", "ci_high"]
+    assert paired["aubc"].tolist() == pytest.approx([0.4, 0.3])
+    assert "AUBC is the area under a run's urban test F1 curve against acquired boxes" in text
+    assert "over rounds 0 to 2 (0 to 300 acquired boxes), the rounds every run has finished" in text
+    assert "The study budgets its rounds in **boxes**" in text
+    assert "| round | boxes | random | mi |" in text  # the by-round table's x
+    # The labels-saved table keeps both units: 90 % of the reference 0.6 = 0.54, which
+    # neither run reaches (random's lower bound: its last round, 3 frames and 300 boxes).
+    assert "| random | 90% = 0.540 | not reached (> 3.0) | not reached (> 300.0) | n/a | n/a | 0/1 |" in text
+
+
+def test_the_aubc_span_names_the_unit():
+    counts = pd.DataFrame({"strategy": "random", "seed": 0, "round": [0, 1, 2], "budget": [0, 850, 1700],
+                           "frame_key": "k", "tp": 1, "fp": 0, "fn": 0})
+    assert rep._aubc_span(counts, "boxes") == (
+        "rounds 0 to 2 (0 to 1,700 acquired boxes), the rounds every run has finished")
+    assert rep._aubc_span(counts.assign(budget=[0, 20, 40])) == (
+        "rounds 0 to 2 (0 to 40 acquired frames), the rounds every run has finished")
+
+
+def test_the_goal_of_a_box_study_is_judged_in_boxes(table):
+    """test_goal_met_needs_three_seeds_and_an_interval_above_zero's saving is met in
+    frames (mi under 47 % of random's), but in boxes mi needs 5.23 of random's more than
+    5.48: no settled saving."""
+    saved = rep.labels_saved(table)
+    saved["seeds"] = 3
+    above = pd.DataFrame([{"strategy": "mi", "metric": "f1@0.5", "ci_low": 0.01, "ci_high": 0.05}])
+    boxes = rep.goal_verdict(saved, above, unit="boxes")
+    assert boxes.startswith("Goal undecided: the best uncertainty strategy, mi, reaches 95% of the full-pool "
+                            "test_urban f1@0.5 with 5.2 acquired boxes; random did not get there")
+    assert "(it needs more than 5.5), so the share is under 95%" in boxes
+    with pytest.raises(AlworkError, match="goal unit"):
+        rep.goal_verdict(saved, above, unit="points")

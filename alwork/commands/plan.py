@@ -1,4 +1,5 @@
-"""``alwork plan``: the acquired frames each strategy of a study needs to reach a target.
+"""``alwork plan``: the acquired frames (or boxes, for a study budgeted in boxes) each
+strategy of a study needs to reach a target.
 
 Reads the study through :func:`alwork.study.tables.rounds_table` only; the maths is
 :mod:`alwork.study.planner`.
@@ -31,29 +32,32 @@ def plan(
         "--validate", help="Fit each seed of random on its first rounds and show the error on the rest.")] = False,
     db: DbOption = None,
 ) -> None:
-    """Fit f(n) = a - b n^-c per seed (n = acquired pool frames) and print the frames each
-    strategy needs to reach the target: median, mean and min-max over seeds, each marked
-    interpolated, extrapolated or unreachable. With --validate, the hold-out error of the
-    fit on random (a target is then optional)."""
+    """Fit f(n) = a - b n^-c per seed (n = acquired pool frames, or boxes for a study
+    budgeted in boxes) and print the labels each strategy needs to reach the target:
+    median, mean and min-max over seeds, each marked interpolated, extrapolated or
+    unreachable. With --validate, the hold-out error of the fit on random (a target is
+    then optional)."""
     from alwork.markdown import markdown_table
     from alwork.pool import open_db
     from alwork.study import plan_report, planner
-    from alwork.study.tables import TARGET_METRIC, rounds_table
+    from alwork.study.tables import TARGET_METRIC, axis_unit, rounds_table
 
     # Arguments first, so a mistyped target is refused before the database is opened.
     if not (validate and target is None and target_f1 is None):
         planner.check_target(target, target_f1)
     table = rounds_table(open_db(db), study)
     metric = planner.resolve_metric(table, metric or TARGET_METRIC)
+    axis = planner.resolve_axis(table)  # the study's: refuses one that mixes frame and box budgets
+    unit = axis_unit(axis)
     if target is not None or target_f1 is not None:
-        result = planner.plan_table(table, target, target_f1, metric, anchor)
+        result = planner.plan_table(table, target, target_f1, metric, anchor, axis)
         goal = (f"{target:g} x each seed's full-pool {metric}" if target is not None
                 else f"{metric} = {target_f1:g}")
-        typer.echo(f"Acquired pool frames each strategy of study {study} needs to reach {goal}.")
-        typer.echo(plan_report.method_line(anchor))
+        typer.echo(f"Acquired pool {unit} each strategy of study {study} needs to reach {goal}.")
+        typer.echo(plan_report.method_line(anchor, unit))
         typer.echo(markdown_table(plan_report.plan_markdown(result)))
     if validate:
-        errors = planner.validate(table, metric, anchor=anchor)
+        errors = planner.validate(table, metric, anchor=anchor, axis=axis)
         shown = errors.drop(columns=["strategy"])
         typer.echo(f"Validation on random, {metric}: each seed fitted on its first rounds "
                    "(fitted_rounds), predicting the later ones.")

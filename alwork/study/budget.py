@@ -166,9 +166,11 @@ def goal_verdict(
     paired: pd.DataFrame | None = None,
     fraction: float = GOAL_FRACTION,
     share: float = GOAL_SHARE,
+    unit: str = "frames",
 ) -> str:
     """One sentence on the goal: the best uncertainty strategy reaches ``fraction`` of the
-    full-pool value with at most ``share`` of the frames random needs.
+    full-pool value with at most ``share`` of the ``unit`` random needs (``'frames'``, or
+    ``'boxes'`` for a study budgeted in boxes: the labels its rounds were charged in).
 
     "Goal met" needs all of: every seed of that strategy reached the target, at least
     :data:`MIN_SEEDS` seeds, and its paired AUBC interval (``paired``, rows of
@@ -176,12 +178,14 @@ def goal_verdict(
     metric is used) lying above zero. Where random never got there, a strategy that did
     is compared with random's lower bound (its labels at the last round): the share is
     then an upper bound."""
+    if unit not in ("frames", "boxes"):
+        raise AlworkError(f"goal unit must be 'frames' or 'boxes', got {unit!r}")
     seeds = int(saved["seeds"].min()) if "seeds" in saved and len(saved) else 0
     if seeds < MIN_SEEDS:
         return (f"No verdict is possible: {seeds} seed{'s' if seeds != 1 else ''} per strategy, and a "
                 f"verdict needs at least {MIN_SEEDS} (one seed's curve moves by more than "
                 "strategies differ).")
-    verdict, best = _verdict(saved, fraction, share)
+    verdict, best = _verdict(saved, fraction, share, unit)
     if not verdict.startswith("Goal met"):
         return verdict
     interval = _interval_of(paired, best, saved)
@@ -205,7 +209,7 @@ def _interval_of(paired: pd.DataFrame | None, strategy: str | None, saved: pd.Da
     return float(rows["ci_low"].iloc[0]), float(rows["ci_high"].iloc[0])
 
 
-def _verdict(saved: pd.DataFrame, fraction: float, share: float) -> tuple[str, str | None]:
+def _verdict(saved: pd.DataFrame, fraction: float, share: float, unit: str = "frames") -> tuple[str, str | None]:
     at = saved[np.isclose(saved["fraction"], fraction)]
     if not len(at):
         return f"The goal ({fraction:.0%} of the full-pool value) was not evaluated.", None
@@ -215,22 +219,22 @@ def _verdict(saved: pd.DataFrame, fraction: float, share: float) -> tuple[str, s
     rnd = at[at["strategy"] == BASELINE]
     if not len(rnd):
         return f"Goal not measurable: no {BASELINE!r} runs to compare with.", None
-    random_reached = not rnd["frames"].isna().all()
-    cands = at[~at["strategy"].isin(NOT_UNCERTAINTY) & at["frames"].notna()]
+    random_reached = not rnd[unit].isna().all()
+    cands = at[~at["strategy"].isin(NOT_UNCERTAINTY) & at[unit].notna()]
     if not len(cands):
         return f"Goal missed: no uncertainty strategy reached {target} within the rounds run.", None
-    column = "frames_vs_random" if random_reached else "frames_vs_random_below"
+    column = f"{unit}_vs_random" if random_reached else f"{unit}_vs_random_below"
     cands = cands[cands[column].notna()]
     if not len(cands):
         return f"Goal not measurable: random needed no pool labels to reach {target}.", None
     best = cands.loc[cands[column].idxmin()]
     ratio = float(best[column])
-    head = f"the best uncertainty strategy, {best['strategy']}, reaches {target} with {best['frames']:.1f} acquired frames"
+    head = f"the best uncertainty strategy, {best['strategy']}, reaches {target} with {best[unit]:.1f} acquired {unit}"
     if random_reached:
         verdict = "met" if ratio <= share else "missed"
         return (f"Goal {verdict}: {head}, {ratio:.0%} of random's "
-                f"{float(rnd['frames'].iloc[0]):.1f} (goal: at most {share:.0%}).", best["strategy"])
-    bound = float(rnd["frames_at_least"].iloc[0])
+                f"{float(rnd[unit].iloc[0]):.1f} (goal: at most {share:.0%}).", best["strategy"])
+    bound = float(rnd[f"{unit}_at_least"].iloc[0])
     if ratio <= share:
         return (f"Goal met: {head}; random did not get there within its rounds (it needs more "
                 f"than {bound:.1f}), so that is under {ratio:.0%} of random's need "

@@ -1,17 +1,20 @@
 """Paired statistics of an active-learning study: AUBC, its paired bootstrap, label needs.
 
 Input is one long table ``counts`` with a row per (strategy, seed, round, test frame):
-``strategy, seed, round, acquired_frames, frame_key, tp, fp, fn`` at one IoU threshold.
-Round 0 of every run of a seed is the same highway-trained model; the runs of one seed
-are evaluated on the same urban test frames, other seeds on other frames.
+``strategy, seed, round, budget, frame_key, tp, fp, fn`` at one IoU threshold. ``budget``
+is the labels acquired by the round on the study's budget axis
+(:func:`alwork.study.tables.budget_axis`): acquired frames, or acquired boxes for a study
+budgeted in boxes; every number here that is "labels" is in that unit. Round 0 of every
+run of a seed is the same highway-trained model; the runs of one seed are evaluated on
+the same urban test frames, other seeds on other frames.
 
 Method:
 
 - F1 of a run at a round comes from the counts summed over its test frames (micro F1,
   as :func:`alwork.eval.metrics.precision_recall_f1`: 0 where tp = 0).
-- AUBC (area under the budget curve) is the trapezoid area of F1 against acquired
-  frames divided by the budget range, so it reads as the mean F1 over that range and
-  stays comparable between studies with different budgets. It is taken over the rounds
+- AUBC (area under the budget curve) is the trapezoid area of F1 against the budget
+  (acquired frames or boxes) divided by the budget range, so it reads as the mean F1
+  over that range and stays comparable between studies with different budgets. It is taken over the rounds
   every run completed (:func:`common_rounds`): a baseline that ran longer must not get
   credit for its extra rounds.
 - A strategy is compared with the baseline seed by seed (the seed fixes the test frames
@@ -47,7 +50,7 @@ __all__ = [
     "verdict",
 ]
 
-COLUMNS = ("strategy", "seed", "round", "acquired_frames", "frame_key", "tp", "fp", "fn")
+COLUMNS = ("strategy", "seed", "round", "budget", "frame_key", "tp", "fp", "fn")
 RUN = ["strategy", "seed"]
 PAIRED_COLUMNS = ["strategy", "n_seeds", "aubc", "aubc_diff", "ci_low", "ci_high"]
 
@@ -65,18 +68,18 @@ def f1_of_counts(tp, fp, fn) -> np.ndarray:
     return np.divide(num, den, out=np.zeros(den.shape), where=den > 0)
 
 
-def _sorted_curve(frames, f1, what: str) -> tuple[np.ndarray, np.ndarray]:
+def _sorted_curve(budget, f1, what: str) -> tuple[np.ndarray, np.ndarray]:
     """``(x, y)`` sorted by x, refusing empty, mismatched, non-finite or repeated x."""
-    x = np.asarray(frames, dtype=np.float64).reshape(-1)
+    x = np.asarray(budget, dtype=np.float64).reshape(-1)
     y = np.asarray(f1, dtype=np.float64).reshape(-1)
     if len(x) != len(y) or not len(x):
-        raise AlworkError(f"{what}: frames and f1 must be non-empty and of one length, got {len(x)} and {len(y)}")
+        raise AlworkError(f"{what}: budget and f1 must be non-empty and of one length, got {len(x)} and {len(y)}")
     if not (np.isfinite(x).all() and np.isfinite(y).all()):
-        raise AlworkError(f"{what}: frames and f1 must be finite")
+        raise AlworkError(f"{what}: budget and f1 must be finite")
     order = np.argsort(x, kind="stable")
     x, y = x[order], y[order]
     if (np.diff(x) == 0).any():
-        raise AlworkError(f"{what}: repeated frames value {x[1:][np.diff(x) == 0][0]:g}")
+        raise AlworkError(f"{what}: repeated budget value {x[1:][np.diff(x) == 0][0]:g}")
     return x, y
 
 
@@ -88,19 +91,20 @@ def _trapezoid_mean(x: np.ndarray, y: np.ndarray) -> np.ndarray:
     return area / (x[-1] - x[0])
 
 
-def aubc(frames, f1) -> float:
+def aubc(budget, f1) -> float:
     """Area under the budget curve, normalised by the budget range.
 
     Args:
-        frames: ``[R]`` acquired frames of each point (any order, no repeats).
+        budget: ``[R]`` labels acquired at each point, acquired frames or boxes (any
+            order, no repeats).
         f1: ``[R]`` F1 at each point.
 
     Returns:
-        Trapezoid area over the points sorted by frames, divided by
-        ``max(frames) - min(frames)``: the mean F1 over the budget range, in [0, 1].
+        Trapezoid area over the points sorted by budget, divided by
+        ``max(budget) - min(budget)``: the mean F1 over the budget range, in [0, 1].
         A single point returns its F1.
     """
-    x, y = _sorted_curve(frames, f1, "aubc")
+    x, y = _sorted_curve(budget, f1, "aubc")
     return float(_trapezoid_mean(x, y))
 
 
@@ -118,10 +122,10 @@ def _checked(counts: pd.DataFrame) -> pd.DataFrame:
         raise AlworkError(
             f"counts repeats frame {row['frame_key']!r} in {row['strategy']} seed {row['seed']} round {row['round']}"
         )
-    per_round = counts.groupby(["strategy", "seed", "round"])["acquired_frames"].nunique()
+    per_round = counts.groupby(["strategy", "seed", "round"])["budget"].nunique()
     if (per_round > 1).any():
         strategy, seed, rnd = per_round[per_round > 1].index[0]
-        raise AlworkError(f"{strategy} seed {seed} round {rnd} has more than one acquired_frames value")
+        raise AlworkError(f"{strategy} seed {seed} round {rnd} has more than one budget value")
     return counts
 
 
@@ -129,11 +133,11 @@ def curves(counts: pd.DataFrame) -> pd.DataFrame:
     """Learning curves: counts summed over test frames per run and round, with their F1.
 
     Returns:
-        ``strategy, seed, round, acquired_frames, tp, fp, fn, f1``, one row per
-        (strategy, seed, round), sorted by those.
+        ``strategy, seed, round, budget, tp, fp, fn, f1``, one row per
+        (strategy, seed, round), sorted by those (``budget`` as in ``counts``).
     """
     counts = _checked(counts)
-    keys = ["strategy", "seed", "round", "acquired_frames"]
+    keys = ["strategy", "seed", "round", "budget"]
     out = counts.groupby(keys, sort=True, as_index=False)[["tp", "fp", "fn"]].sum()
     out["f1"] = f1_of_counts(out["tp"], out["fp"], out["fn"])
     return out.reset_index(drop=True)
@@ -153,7 +157,7 @@ def common_rounds(counts: pd.DataFrame, strategies: Sequence[str] | None = None)
 
 
 def _run_arrays(run: pd.DataFrame, rounds: list[int], name: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``(frame_keys [F], counts [F, R*3], acquired_frames [R])`` of one run over ``rounds``.
+    """``(frame_keys [F], counts [F, R*3], budget [R])`` of one run over ``rounds``.
 
     Every round must hold the same test frames: the bootstrap weights a frame once for
     the whole curve.
@@ -169,7 +173,7 @@ def _run_arrays(run: pd.DataFrame, rounds: list[int], name: str) -> tuple[np.nda
         raise AlworkError(f"{name} does not evaluate the same test frames in every round")
     run = run.sort_values(["frame_key", "round"])
     c = run[["tp", "fp", "fn"]].to_numpy(dtype=np.float64).reshape(len(keys), len(rounds) * 3)
-    x = run.drop_duplicates("round").set_index("round").loc[rounds, "acquired_frames"]
+    x = run.drop_duplicates("round").set_index("round").loc[rounds, "budget"]
     return keys, c, x.to_numpy(dtype=np.float64)
 
 
@@ -179,7 +183,7 @@ def _aubc_rows(w: np.ndarray, c: np.ndarray, x: np.ndarray) -> np.ndarray:
     f1 = f1_of_counts(s[..., 0], s[..., 1], s[..., 2])
     order = np.argsort(x, kind="stable")
     if (np.diff(x[order]) == 0).any():
-        raise AlworkError("a run has two rounds with the same acquired_frames")
+        raise AlworkError("a run has two rounds with the same budget")
     return _trapezoid_mean(x[order], f1[:, order])
 
 
@@ -255,23 +259,23 @@ def paired_aubc(
     return pd.DataFrame(rows, columns=PAIRED_COLUMNS)
 
 
-def labels_needed(frames, f1, target: float) -> tuple[float, bool]:
-    """Acquired frames at which a learning curve first reaches ``target`` F1.
+def labels_needed(labels, f1, target: float) -> tuple[float, bool]:
+    """Labels (acquired frames, or boxes) at which a learning curve first reaches ``target`` F1.
 
-    The curve (points sorted by frames) is replaced by its running maximum, so a dip
+    The curve (points sorted by labels) is replaced by its running maximum, so a dip
     after an earlier high cannot make the need look larger or ambiguous. On the first
-    segment whose right end reaches ``target`` the frames are interpolated linearly in
-    log(frames), since learning curves are roughly linear in log labels; a segment
-    starting at 0 frames is interpolated linearly in frames (log 0 is undefined).
+    segment whose right end reaches ``target`` the labels are interpolated linearly in
+    log(labels), since learning curves are roughly linear in log labels; a segment
+    starting at 0 labels is interpolated linearly in labels (log 0 is undefined).
 
     Returns:
-        ``(frames, censored)``: ``(frames[0], False)`` when the first point already
-        reaches ``target``; ``(frames[-1], True)`` when no point does, read as "more
-        than frames[-1]".
+        ``(labels, censored)`` in the unit of ``labels``: ``(labels[0], False)`` when the
+        first point already reaches ``target``; ``(labels[-1], True)`` when no point
+        does, read as "more than labels[-1]".
     """
-    x, y = _sorted_curve(frames, f1, "labels_needed")
+    x, y = _sorted_curve(labels, f1, "labels_needed")
     if (x < 0).any():
-        raise AlworkError("labels_needed: frames must be >= 0")
+        raise AlworkError("labels_needed: labels must be >= 0")
     best = np.maximum.accumulate(y)
     hits = np.flatnonzero(best >= target)
     if not len(hits):

@@ -17,7 +17,8 @@ PLAN_TARGETS = (0.9, 0.95)  # the labels-saved table's fractions of the full-poo
 
 
 def frames_text(v: float) -> str:
-    """Acquired frames for a table: one decimal, 'never' where unreachable, 'n/a' for NaN."""
+    """Acquired labels (frames or boxes) for a table: one decimal, 'never' where
+    unreachable, 'n/a' for NaN."""
     if isinstance(v, float) and math.isnan(v):
         return "n/a"
     return "never" if math.isinf(v) else f"{v:.1f}"
@@ -36,7 +37,8 @@ def _count(k: int, noun: str) -> str:
 
 
 def plan_markdown(plan: pd.DataFrame) -> pd.DataFrame:
-    """:func:`planner.plan_table` as shown: frames by :func:`frames_text`, short seeds noted."""
+    """:func:`planner.plan_table` as shown: labels by :func:`frames_text`, short seeds noted
+    (the unit is the caller's heading: the columns keep their names in either unit)."""
     return pd.DataFrame({
         "strategy": plan["strategy"],
         "seeds": [f"{s}" + (f" (+{k} short)" if k else "") for s, k in zip(plan["seeds"], plan["seeds_short"])],
@@ -51,12 +53,23 @@ def plan_markdown(plan: pd.DataFrame) -> pd.DataFrame:
     })
 
 
-def method_line(anchor: bool) -> str:
+def plan_unit(plan: pd.DataFrame) -> str:
+    """The unit of a :func:`planner.plan_table`'s n columns (``'frames'`` or ``'boxes'``);
+    frames for a plan without a ``unit`` column (written before box budgets)."""
+    units = set(plan["unit"]) if "unit" in plan.columns else set()
+    if len(units) > 1:
+        raise AlworkError(f"a plan mixes units {', '.join(sorted(units))}")
+    return units.pop() if units else "frames"
+
+
+def method_line(anchor: bool, unit: str = "frames") -> str:
+    """How the plan is made, in one paragraph; n is acquired pool ``unit``."""
     through = " and the seed's full-pool reference" if anchor else ""
-    return (f"Per seed, f(n) = a - b n^-c fitted by least squares to the rounds >= 1 (at least "
+    per = "" if unit == "frames" else f" (n = acquired pool {unit})"
+    return (f"Per seed, f(n) = a - b n^-c{per} fitted by least squares to the rounds >= 1 (at least "
             f"{planner.MIN_ROUNDS}){through}; n* = (b / (a - target))^(1/c), never where a <= target. "
             "Across seeds: median, mean, min-max interval; status of the median "
-            "(interpolated: within the measured frames).")
+            f"(interpolated: within the measured {unit}).")
 
 
 def validation_summary(errors: pd.DataFrame) -> str:
@@ -77,10 +90,11 @@ def plan_section(table: pd.DataFrame, out: Path, notes: list[str]) -> list[str]:
         notes.append(f"no label budget plan: {exc}")
         return []
     plans.to_csv(out / "plan.csv", index=False)
+    unit = plan_unit(plans)
     lines = ["## Label budget plan", "",
-             "Acquired pool frames each strategy needs to reach a share of its seed's full-pool "
+             f"Acquired pool {unit} each strategy needs to reach a share of its seed's full-pool "
              f"`{plans['metric'].iloc[0]}`, read off a learning curve rather than the rounds run "
-             f"(`alwork plan STUDY --target 0.95`). {method_line(True)}", ""]
+             f"(`alwork plan STUDY --target 0.95`). {method_line(True, unit)}", ""]
     for t in PLAN_TARGETS:
         lines += [f"**{t:.0%} of the full pool**", "",
                   markdown_table(plan_markdown(plans[plans["target"] == t])), ""]

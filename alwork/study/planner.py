@@ -1,17 +1,18 @@
 """Label budget planner: a learning curve fitted per seed, and the labels a target needs.
 
 Pure functions of :func:`alwork.study.tables.rounds_table` (any DataFrame with the
-columns ``strategy, seed, round, acquired_frames`` and the metric will do).
+columns ``strategy, seed, round``, the budget axis' column and the metric will do).
 
 Model and conventions:
 
 - **The curve** is an inverse power law ``f(n) = a - b * n**(-c)`` with ``a`` the plateau
   (in [0, 1], the metric's range), ``b >= 0`` and ``c > 0``.
-- **n is acquired pool frames** (labeled by rounds >= 1), the x of
-  :func:`alwork.study.paired.labels_needed` and of the labels-saved table, so the
-  planner's numbers read in the same units. Round 0 sits at n = 0, where ``n**(-c)``
-  diverges, so it is measured but not fitted; a run needs :data:`MIN_ROUNDS` evaluated
-  rounds >= 1 (three parameters).
+- **n is the labels on the study's budget axis**
+  (:func:`alwork.study.tables.budget_axis`): acquired pool frames (labeled by rounds
+  >= 1), or their boxes for a study budgeted in boxes, the x of the paired AUBC, so the
+  planner's numbers read in the unit the rounds were charged in (``unit`` in the plan).
+  Round 0 sits at n = 0, where ``n**(-c)`` diverges, so it is measured but not fitted;
+  a run needs :data:`MIN_ROUNDS` evaluated rounds >= 1 (three parameters).
 - **The fit** is least squares per (strategy, seed): for each ``c`` on a log grid the
   best ``(a, b)`` is a linear least-squares problem solved in closed form within the
   bounds (the optimum of a convex quadratic is the unconstrained one, or lies on an edge
@@ -52,7 +53,16 @@ import pandas as pd
 from alwork.errors import AlworkError
 from alwork.study.budget import reference_values, require_metric
 from alwork.study.run import FULL
-from alwork.study.tables import BASELINE, TARGET_METRIC, URBAN_SPLIT, strategy_key
+from alwork.study.tables import (
+    BASELINE,
+    TARGET_METRIC,
+    URBAN_SPLIT,
+    BudgetAxis,
+    axis_unit,
+    budget_axis,
+    check_axis,
+    strategy_key,
+)
 
 __all__ = [
     "MIN_ROUNDS",
@@ -68,6 +78,7 @@ __all__ = [
     "labels_for_target",
     "check_target",
     "resolve_metric",
+    "resolve_axis",
     "seed_plan",
     "plan_table",
     "validate",
@@ -81,8 +92,9 @@ TOO_SHORT = "too few rounds"  # a run (or strategy) with fewer than MIN_ROUNDS f
 
 PLAN_COLUMNS = [
     "strategy", "metric", "threshold", "seeds", "seeds_short", "seeds_reached", "seeds_extrapolated",
-    "plateau", "n_median", "n_mean", "n_low", "n_high", "measured_to", "status",
+    "plateau", "n_median", "n_mean", "n_low", "n_high", "measured_to", "status", "unit",
 ]  # fmt: skip
+# Of a frame study; validate() names the fifth column after the study's budget axis.
 VALIDATE_COLUMNS = [
     "strategy", "seed", "fitted_rounds", "round", "acquired_frames", "measured", "predicted",
     "error", "abs_error", "rel_error",
@@ -92,7 +104,7 @@ VALIDATE_COLUMNS = [
 @dataclass(frozen=True)
 class PowerLaw:
     """A fitted ``f(n) = a - b * n**(-c)``; ``rmse`` of the fit in metric units over its
-    ``points`` rounds, ``n_last`` the largest fitted n (acquired frames)."""
+    ``points`` rounds, ``n_last`` the largest fitted n (acquired frames or boxes)."""
 
     a: float
     b: float
@@ -131,9 +143,9 @@ def _checked_points(n, y, what: str) -> tuple[np.ndarray, np.ndarray]:
     if not (np.isfinite(n).all() and np.isfinite(y).all()):
         raise AlworkError(f"{what}: n and values must be finite")
     if (n <= 0).any():
-        raise AlworkError(f"{what}: n must be > 0 (round 0, at 0 acquired frames, is not fitted)")
+        raise AlworkError(f"{what}: n must be > 0 (round 0, at 0 acquired labels, is not fitted)")
     if len(np.unique(n)) != len(n):
-        raise AlworkError(f"{what}: repeated n (two rounds at the same acquired frames)")
+        raise AlworkError(f"{what}: repeated n (two rounds at the same acquired labels)")
     if len(n) < MIN_ROUNDS:
         raise AlworkError(f"{what}: {len(n)} measured round(s) >= 1, the fit needs at least {MIN_ROUNDS}")
     return n, y
@@ -143,7 +155,8 @@ def fit(n, y, what: str = "fit") -> PowerLaw:
     """Least-squares inverse power law through the points ``(n [R], y [R])``.
 
     Args:
-        n: acquired frames of each round, > 0, distinct, at least :data:`MIN_ROUNDS`.
+        n: acquired frames (or boxes) of each round, > 0, distinct, at least
+            :data:`MIN_ROUNDS`.
         y: the metric at each, in [0, 1].
         what: names the curve in an error.
 
@@ -186,13 +199,13 @@ def fit(n, y, what: str = "fit") -> PowerLaw:
 
 
 def predict(law: PowerLaw, n) -> np.ndarray:
-    """``f(n) = a - b n^-c`` at acquired frames ``n [...]`` (> 0), same shape."""
+    """``f(n) = a - b n^-c`` at acquired labels ``n [...]`` (> 0, the fit's unit), same shape."""
     n = np.asarray(n, dtype=np.float64)
     return law.a - law.b * n ** (-law.c)
 
 
 def labels_for_target(law: PowerLaw, target: float) -> float:
-    """Acquired frames n* where the fitted curve reaches ``target``:
+    """Acquired labels n* (the fit's unit) where the fitted curve reaches ``target``:
     ``(b / (a - target)) ** (1 / c)``; 0 when the curve is flat at or above it (b = 0);
     ``inf`` when the plateau a is not above ``target`` (unreachable, never extrapolated)."""
     if not law.a > target:
@@ -223,10 +236,17 @@ def resolve_metric(table: pd.DataFrame, metric: str) -> str:
     return metric
 
 
-def _runs(table: pd.DataFrame, metric: str, strategies: Sequence[str] | None = None):
+def resolve_axis(table: pd.DataFrame, axis: str | None = None) -> BudgetAxis:
+    """The budget axis to fit on: ``axis`` if given, else the study's
+    (:func:`alwork.study.tables.budget_axis`, which refuses a study mixing units)."""
+    return budget_axis(table) if axis is None else check_axis(axis)
+
+
+def _runs(table: pd.DataFrame, metric: str, axis: BudgetAxis, strategies: Sequence[str] | None = None):
     """``(strategy, seed, rounds [R], n [R], y [R])`` of each run's evaluated rounds >= 1
-    sorted by round, the full-pool reference left out, runs in display order."""
-    missing = [c for c in ("strategy", "seed", "round", "acquired_frames") if c not in table.columns]
+    sorted by round, ``n`` the column ``axis``, the full-pool reference left out, runs in
+    display order."""
+    missing = [c for c in ("strategy", "seed", "round", axis) if c not in table.columns]
     if missing:
         raise AlworkError(f"the rounds table lacks column(s) {', '.join(missing)}")
     rows = table[(table["strategy"] != FULL) & table[metric].notna() & (table["round"] >= 1)]
@@ -236,7 +256,7 @@ def _runs(table: pd.DataFrame, metric: str, strategies: Sequence[str] | None = N
                   key=lambda sk: (strategy_key(sk[0]), sk[1]))
     for strategy, seed in keys:
         run = rows[(rows["strategy"] == strategy) & (rows["seed"] == seed)].sort_values("round")
-        yield (strategy, seed, run["round"].to_numpy(int), run["acquired_frames"].to_numpy(float),
+        yield (strategy, seed, run["round"].to_numpy(int), run[axis].to_numpy(float),
                run[metric].to_numpy(float))
 
 
@@ -255,8 +275,8 @@ def _thresholds(table: pd.DataFrame, metric: str, target: float | None, target_f
     return lambda seed: float(target) * float(refs.get(seed, fallback))
 
 
-def _anchors(table: pd.DataFrame, metric: str) -> dict[int, tuple[float, float]]:
-    """Per seed, ``(acquired frames, metric)`` of its full-pool reference: the point of
+def _anchors(table: pd.DataFrame, metric: str, axis: BudgetAxis) -> dict[int, tuple[float, float]]:
+    """Per seed, ``(acquired labels on axis, metric)`` of its full-pool reference: the point of
     every strategy's curve at which the whole pool is labeled (every strategy ends there,
     trained by the same rule), so a fit through it interpolates instead of guessing the
     plateau from a few early rounds."""
@@ -264,7 +284,7 @@ def _anchors(table: pd.DataFrame, metric: str) -> dict[int, tuple[float, float]]
     out = {}
     for seed, rows in full.groupby("seed"):
         last = rows.sort_values("round").iloc[-1]
-        out[int(seed)] = (float(last["acquired_frames"]), float(last[metric]))
+        out[int(seed)] = (float(last[axis]), float(last[metric]))
     return out
 
 
@@ -281,30 +301,34 @@ def seed_plan(
     target_f1: float | None = None,
     metric: str = TARGET_METRIC,
     anchor: bool = True,
+    axis: BudgetAxis | None = None,
 ) -> pd.DataFrame:
     """One fit per (strategy, seed) and the labels it needs (module docstring).
 
     With ``anchor`` (the default), each run's fit also goes through its seed's full-pool
-    reference (:func:`_anchors`), where the study has one.
+    reference (:func:`_anchors`), where the study has one. ``axis``: the rounds-table
+    column n is read from (default the study's, :func:`resolve_axis`).
 
     Returns:
         ``strategy, seed, rounds, n_last, threshold, a, b, c, rmse, n_star, status,
         anchored``: ``rounds`` the fitted rounds (the anchor not counted), ``n_last`` the
-        last fitted acquired frames (the anchor's where it was used),
-        ``n_star`` acquired frames (inf: unreachable), ``status`` interpolated /
+        last fitted n (the anchor's where it was used),
+        ``n_star`` acquired labels on ``axis`` (inf: unreachable), ``status`` interpolated /
         extrapolated / unreachable, or :data:`TOO_SHORT` (fit and n_star NaN) for a run
         with fewer than :data:`MIN_ROUNDS` evaluated rounds >= 1 (a study in progress:
         such runs are left out of the plan, not refused one by one).
 
     Raises:
         AlworkError: bad target (:func:`check_target`), unknown metric, no reference
-            for a fractional target, or no run with :data:`MIN_ROUNDS` rounds.
+            for a fractional target, a study mixing budget units, or no run with
+            :data:`MIN_ROUNDS` rounds.
     """
     metric = resolve_metric(table, metric)
+    axis = resolve_axis(table, axis)
     threshold_of = _thresholds(table, metric, target, target_f1)
-    anchors = _anchors(table, metric) if anchor else {}
+    anchors = _anchors(table, metric, axis) if anchor else {}
     rows, most = [], 0
-    for strategy, seed, _, n, y in _runs(table, metric):
+    for strategy, seed, _, n, y in _runs(table, metric, axis):
         threshold = threshold_of(seed)
         most = max(most, len(n))
         if len(n) < MIN_ROUNDS:
@@ -330,8 +354,10 @@ def plan_table(
     target_f1: float | None = None,
     metric: str = TARGET_METRIC,
     anchor: bool = True,
+    axis: BudgetAxis | None = None,
 ) -> pd.DataFrame:
-    """Per strategy, the acquired frames needed to reach the target (module docstring).
+    """Per strategy, the labels needed to reach the target, on the study's budget axis
+    (module docstring).
 
     Args:
         table: the study's rounds table.
@@ -340,25 +366,29 @@ def plan_table(
         metric: a rounds-table column (default the report's urban F1@0.5), or a bare
             metric name on the urban test split.
         anchor: fit through each seed's full-pool reference (:func:`seed_plan`).
+        axis: the budget axis (default the study's, :func:`resolve_axis`).
 
     Returns:
         One row per strategy in display order, the reference excluded: ``strategy,
         metric, threshold`` (mean over seeds), ``seeds`` (fitted), ``seeds_short`` (left
         out, :data:`TOO_SHORT`), ``seeds_reached, seeds_extrapolated, plateau`` (median
         fitted a), ``n_median, n_mean, n_low,
-        n_high`` (acquired frames; the interval is the min-max over seeds; inf where
-        unreachable), ``measured_to`` (median last measured acquired frames), ``status``
+        n_high`` (acquired labels in ``unit``; the interval is the min-max over seeds; inf
+        where unreachable), ``measured_to`` (median last measured n), ``status``
         (of the median: interpolated / extrapolated / unreachable; :data:`TOO_SHORT`
-        where no seed could be fitted, its numbers NaN).
+        where no seed could be fitted, its numbers NaN), ``unit`` (``'frames'`` or
+        ``'boxes'``: the axis the n columns are on).
     """
     metric = resolve_metric(table, metric)
-    seeds = seed_plan(table, target, target_f1, metric, anchor)
+    axis = resolve_axis(table, axis)
+    unit = axis_unit(axis)
+    seeds = seed_plan(table, target, target_f1, metric, anchor, axis)
     rows = []
     for strategy, runs in seeds.groupby("strategy", sort=False):
         own = runs[runs["status"] != TOO_SHORT]
         head = [strategy, metric, float(runs["threshold"].mean()), len(own), len(runs) - len(own)]
         if not len(own):
-            rows.append([*head, 0, 0, *[math.nan] * 6, TOO_SHORT])
+            rows.append([*head, 0, 0, *[math.nan] * 6, TOO_SHORT, unit])
             continue
         n = own["n_star"].to_numpy(float)
         median = float(np.median(n))
@@ -366,31 +396,32 @@ def plan_table(
         status = UNREACHABLE if math.isinf(median) else EXTRAPOLATED if median > measured else INTERPOLATED
         rows.append([*head, int(np.isfinite(n).sum()), int((own["status"] == EXTRAPOLATED).sum()),
                      float(np.median(own["a"])), median, float(np.mean(n)), float(n.min()), float(n.max()),
-                     measured, status])
+                     measured, status, unit])
     return pd.DataFrame(rows, columns=PLAN_COLUMNS)
 
 
 def validate(table: pd.DataFrame, metric: str = TARGET_METRIC, strategy: str = BASELINE,
-             anchor: bool = True) -> pd.DataFrame:
+             anchor: bool = True, axis: BudgetAxis | None = None) -> pd.DataFrame:
     """Hold-out check of the curve: each seed of ``strategy`` is fitted on the first half
     of its evaluated rounds >= 1 (``ceil(R / 2)``, at least :data:`MIN_ROUNDS`), and with
     ``anchor`` its full-pool reference as :func:`seed_plan` does, and predicts each later
-    round.
+    round; n on ``axis`` (default the study's, :func:`resolve_axis`).
 
     Returns:
-        One row per predicted round: ``strategy, seed, fitted_rounds, round,
-        acquired_frames, measured, predicted, error`` (predicted - measured, metric
-        units), ``abs_error``, ``rel_error`` (abs_error / measured; NaN where measured
-        is 0).
+        One row per predicted round: ``strategy, seed, fitted_rounds, round,`` n (the
+        column named by the axis: ``acquired_frames`` or ``acquired_boxes``), ``measured,
+        predicted, error`` (predicted - measured, metric units), ``abs_error``,
+        ``rel_error`` (abs_error / measured; NaN where measured is 0).
 
     Raises:
         AlworkError: no seed of ``strategy`` has a round left after the fitted ones
             (it needs at least :data:`MIN_ROUNDS` + 1 evaluated rounds >= 1).
     """
     metric = resolve_metric(table, metric)
-    anchors = _anchors(table, metric) if anchor else {}
+    axis = resolve_axis(table, axis)
+    anchors = _anchors(table, metric, axis) if anchor else {}
     rows, most = [], 0
-    for _, seed, rnd, n, y in _runs(table, metric, [strategy]):
+    for _, seed, rnd, n, y in _runs(table, metric, axis, [strategy]):
         most = max(most, len(n))
         k = max(MIN_ROUNDS, math.ceil(len(n) / 2))
         if len(n) - k < 1:
@@ -404,4 +435,5 @@ def validate(table: pd.DataFrame, metric: str = TARGET_METRIC, strategy: str = B
     if not rows:
         raise AlworkError(f"validation needs a seed of {strategy!r} with at least {MIN_ROUNDS + 1} evaluated "
                           f"rounds >= 1 of {metric!r} (the most any has: {most})")
-    return pd.DataFrame(rows, columns=VALIDATE_COLUMNS)
+    # The n column says its unit by name, as in the rounds table.
+    return pd.DataFrame(rows, columns=[axis if c == "acquired_frames" else c for c in VALIDATE_COLUMNS])

@@ -61,7 +61,10 @@ from alwork.study.tables import (
     HIGHWAY_SPLIT,
     TARGET_METRIC,
     URBAN_SPLIT,
+    BudgetAxis,
     acquired_frames,
+    axis_unit,
+    budget_axis,
     frame_counts,
     metric_columns,
     rounds_table,
@@ -80,6 +83,7 @@ __all__ = [
     "MIN_SEEDS",
     "study_experiments",
     "rounds_table",
+    "budget_axis",
     "metric_columns",
     "reference_values",
     "labels_saved",
@@ -162,17 +166,17 @@ def _short(column: str) -> str:
     return f"{split.replace('test_', '')} {name}"
 
 
-def _curve_markdown(table: pd.DataFrame, metric: str) -> pd.DataFrame:
+def _curve_markdown(table: pd.DataFrame, metric: str, axis: BudgetAxis = "acquired_frames") -> pd.DataFrame:
     """Rounds down, strategies across: the mean ``metric`` over seeds, with the mean
-    acquired frames of the non-reference runs at that round."""
-    summary = curve_summary(table, metric)
+    acquired labels on ``axis`` (frames or boxes) of the non-reference runs at that round."""
+    summary = curve_summary(table, metric, axis)
     runs = summary[summary["strategy"] != FULL]
     if not len(runs):
         return pd.DataFrame()
     wide = runs.pivot(index="round", columns="strategy", values="mean")
     wide = wide.reindex(columns=[s for s in strategies_in(runs)])
-    frames = runs.groupby("round")["x"].mean()
-    wide.insert(0, "frames", frames.map(lambda v: f"{v:.1f}"))
+    labels = runs.groupby("round")["x"].mean()
+    wide.insert(0, axis_unit(axis), labels.map(lambda v: f"{v:.1f}"))
     return wide.reset_index()
 
 
@@ -189,26 +193,27 @@ def _drive_lines(picked: pd.DataFrame) -> list[str]:
     return lines
 
 
-def _aubc_span(counts: pd.DataFrame) -> str:
-    """Which rounds (and acquired frames) the AUBC spans, in words."""
+def _aubc_span(counts: pd.DataFrame, unit: str = "frames") -> str:
+    """Which rounds (and acquired ``unit``: the ``budget`` of the paired counts, mean over
+    runs) the AUBC spans, in words: 'rounds 0 to 2 (0 to 1,700 acquired boxes), ...'."""
     if not len(counts):
         return ""
     rounds = common_rounds(counts)
-    frames = counts[counts["round"].isin(rounds)].groupby("round")["acquired_frames"].mean()
+    budget = counts[counts["round"].isin(rounds)].groupby("round")["budget"].mean()
     if not rounds:
         return ""
-    return (f"rounds {rounds[0]} to {rounds[-1]} ({frames.iloc[0]:.0f} to {frames.iloc[-1]:.0f} "
-            "acquired frames), the rounds every run has finished")
+    return (f"rounds {rounds[0]} to {rounds[-1]} ({budget.iloc[0]:,.0f} to {budget.iloc[-1]:,.0f} "
+            f"acquired {unit}), the rounds every run has finished")
 
 
-def _paired_section(paired: pd.DataFrame, span: str) -> list[str]:
+def _paired_section(paired: pd.DataFrame, span: str, unit: str = "frames") -> list[str]:
     shown = paired.copy()
     shown["aubc"] = shown["aubc"].map(lambda v: f"{v:.4f}")
     for col in ("aubc_diff", "ci_low", "ci_high"):  # signed: they are differences
         shown[col] = shown[col].map(lambda v: f"{v:+.4f}" if math.isfinite(v) else "n/a")
     lines = [
         "## Which rule saves labels: paired comparison with random", "",
-        "AUBC is the area under a run's urban test F1 curve against acquired frames "
+        f"AUBC is the area under a run's urban test F1 curve against acquired {unit} "
         f"(trapezoid, over {span or 'the rounds every run has finished'}), divided by the budget range: the "
         "mean F1 over the budget. Each strategy is compared with random seed by seed (a seed "
         "fixes the data, the round-0 model and the test frames); `aubc_diff` is the mean of "
@@ -263,7 +268,8 @@ def write_report(
     Files: ``rounds.csv`` (:func:`rounds_table`), ``labels_saved.csv``
     (:func:`labels_saved`), ``picks.csv`` (:func:`picks_table`, simulated data only),
     ``curves_frames.png`` / ``curves_boxes.png`` (urban F1@0.5, F1@0.7, AP against
-    acquired frames / boxes), ``urban_f1.png`` (urban F1@0.5 alone, for the README),
+    acquired frames / boxes), ``urban_f1.png`` (urban F1@0.5 alone against the study's
+    budget axis, for the README),
     ``forgetting.png`` (highway test F1@0.5 over rounds), ``mi_before.png`` (from
     ``mi_before_csv``, default ``out_dir/mi_before.csv``; skipped with a note when absent),
     ``picks.png``, ``timings.csv`` (minutes per round stage and strategy), ``plan.csv`` and
@@ -273,11 +279,22 @@ def write_report(
 
     ``config_text`` (the study TOML) is embedded as given; without it the report embeds
     the resolved config stored with the study's first experiment.
+
+    The paired AUBC, the plan and the goal are over the study's budget axis
+    (:func:`~alwork.study.tables.budget_axis`): acquired boxes for a study whose rounds
+    are budgeted in boxes, else acquired frames.
+
+    Raises:
+        AlworkError: an unknown study, or one whose AL rounds mix frame and box budgets
+            (before any file is written).
     """
     out = Path(out_dir)
     exps = study_experiments(engine, study)  # an unknown study fails before any file is written
-    out.mkdir(parents=True, exist_ok=True)
     table = rounds_table(engine, study)
+    # So does one mixing frame and box budgets: its AUBC and plan would have no one x-axis.
+    axis = budget_axis(table)
+    unit = axis_unit(axis)
+    out.mkdir(parents=True, exist_ok=True)
     _write_csv(out / "rounds.csv", table)
     times = time_summary(stage_seconds(engine, study))
     _write_csv(out / "timings.csv", times)
@@ -306,11 +323,11 @@ def write_report(
     _write_csv(out / "labels_saved.csv", saved)
     counts = {}
     for metric, iou in PAIRED_METRICS.items():
-        c = frame_counts(engine, study, URBAN_SPLIT, iou)
+        c = frame_counts(engine, study, URBAN_SPLIT, iou, axis)
         counts[metric] = c[c["strategy"] != FULL]
     try:
         paired = paired_table(counts, n_boot=BOOTSTRAP_REPLICATES, seed=0)
-        span = _aubc_span(counts["f1@0.5"])
+        span = _aubc_span(counts["f1@0.5"], unit)
     except AlworkError as exc:
         paired, span = paired_table({}), ""
         notes.append(f"no paired comparison: {exc}")
@@ -322,8 +339,9 @@ def write_report(
                lambda: plot_learning_curves(table, "acquired_frames"))
         figure("curves_boxes.png", "The same against the boxes labeled",
                lambda: plot_learning_curves(table, "acquired_boxes"))
-        figure("urban_f1.png", "Urban test F1 @ IoU 0.5 against the pool frames labeled",
-               lambda: plot_learning_curves(table, "acquired_frames", [TARGET_METRIC]))
+        # The README's figure: on the study's budget axis, as its AUBC.
+        figure("urban_f1.png", f"Urban test F1 @ IoU 0.5 against the pool {unit} labeled",
+               lambda: plot_learning_curves(table, axis, [TARGET_METRIC]))
     highway = f"{HIGHWAY_SPLIT} f1@0.5"
     if highway in table.columns:
         figure("forgetting.png", "Highway test F1 @ IoU 0.5 over rounds", lambda: plot_forgetting(table, highway))
@@ -366,7 +384,7 @@ def write_report(
         gallery_lines = []
         notes.append(f"no gallery: {exc}")
     report = _render(study, exps, table, saved, paired, span, figures, picks, _drive_lines(picked),
-                     mi_summary, notes, config_text, engine, times, plan_lines, gallery_lines)
+                     mi_summary, notes, config_text, engine, times, plan_lines, gallery_lines, axis)
     path = out / "report.md"
     atomic_write(path, report)
     return path
@@ -389,7 +407,9 @@ def _render(
     times: pd.DataFrame,
     plan_lines: Sequence[str] = (),
     gallery_lines: Sequence[str] = (),
+    axis: BudgetAxis = "acquired_frames",
 ) -> str:
+    unit = axis_unit(axis)
     seeds = sorted(exps["seed"].unique())
     strategies = strategies_in(exps)
     initial = table[table["round"] == 0]["labeled_frames"]
@@ -409,8 +429,11 @@ def _render(
         "is the full-pool reference (every pool frame labeled), the mean over seeds.",
         "",
     ]
+    if unit != "frames":
+        lines += [f"The study budgets its rounds in **{unit}**: the paired AUBC, the label budget "
+                  f"plan and the goal are taken over acquired {unit}.", ""]
     if len(paired):
-        lines += _paired_section(paired, span)
+        lines += _paired_section(paired, span, unit)
     lines += _training_section(table)
     if len(saved):
         lines += [
@@ -427,7 +450,7 @@ def _render(
             "",
             markdown_table(_saved_markdown(saved)),
             "",
-            goal_verdict(saved, paired),
+            goal_verdict(saved, paired, unit=unit),
             "",
         ]
     lines += plan_lines
@@ -436,7 +459,7 @@ def _render(
         lines += ["## Last round", "", "Mean ± std over seeds at the last round every seed of the "
                   "strategy has evaluated.", "", markdown_table(_final_markdown(final)), ""]
     if TARGET_METRIC in table.columns:
-        curve = _curve_markdown(table, TARGET_METRIC)
+        curve = _curve_markdown(table, TARGET_METRIC, axis)
         if len(curve):
             lines += [f"### `{TARGET_METRIC}` by round (mean over seeds)", "",
                       markdown_table(curve), ""]

@@ -15,12 +15,16 @@ Counting conventions (the same in every table and figure):
   keep the whole labeled set, initial set included). Round 0 sits at 0 acquired frames.
 - **Boxes** are a frame's ``n_boxes`` (every labeled object but DontCare), falling back
   to the count stored with the acquisition where the frame's is unknown.
+- **The budget axis** (:func:`budget_axis`) is the x of the AUBC and of the planner:
+  ``acquired_frames`` for a study whose rounds are budgeted in frames,
+  ``acquired_boxes`` for one budgeted in boxes (``[al] batch_boxes > 0``, CRB's
+  protocol): a strategy is judged on the unit its rounds were charged in.
 """
 
 from __future__ import annotations
 
 import re
-from typing import Any
+from typing import Any, Literal, get_args
 
 import numpy as np
 import pandas as pd
@@ -41,6 +45,10 @@ HIGHWAY_SPLIT = "test_highway"
 # never imports the evaluator and torch; a test checks they agree), in the order columns
 # and panels show them; any other stored metric follows, sorted.
 METRIC_ORDER = ("f1@0.5", "f1@0.7", "ap", "ap@0.7", "f1_bev@0.5", "ap_bev@0.7")
+
+BudgetAxis = Literal["acquired_frames", "acquired_boxes"]
+# The rounds table's column of each stored budget unit (rounds.budget_unit).
+AXIS_OF_UNIT: dict[str, BudgetAxis] = {"frames": "acquired_frames", "boxes": "acquired_boxes"}
 
 BASE_COLUMNS = [
     "study", "experiment", "strategy", "seed", "round", "round_strategy", "status",
@@ -197,11 +205,71 @@ def rounds_table(engine: Engine, study: str) -> pd.DataFrame:
     return table[BASE_COLUMNS + metric_cols]
 
 
-def frame_counts(engine: Engine, study: str, split: str = URBAN_SPLIT, iou: float = 0.5) -> pd.DataFrame:
+def budget_axis(table: pd.DataFrame) -> BudgetAxis:
+    """The study's budget axis: the rounds-table column its AUBC and plan are taken over.
+
+    Decided by the ``budget_unit`` of its AL rounds (round >= 1 of every strategy but the
+    full-pool reference, whose one round labels the whole pool and is stored as a frame
+    budget whatever the study's unit; round 0 has no budget). Rounds without a stored
+    unit say nothing and are skipped.
+
+    Args:
+        table: a :func:`rounds_table` (``strategy, round, budget_unit`` are read). A table
+            without ``budget_unit`` (built by hand, only the columns a caller reads) is
+            on frames, the axis of every study before box budgets.
+
+    Returns:
+        ``'acquired_boxes'`` when every AL round is budgeted in boxes,
+        ``'acquired_frames'`` when every one is in frames or none has run yet.
+
+    Raises:
+        AlworkError: the AL rounds mix frame and box budgets (or store an unknown unit):
+            an area over a mixed axis compares nothing, so no axis is guessed.
+    """
+    if "budget_unit" not in table.columns:
+        return "acquired_frames"
+    al = table[(table["round"] >= 1) & (table["strategy"] != FULL) & table["budget_unit"].notna()]
+    units = sorted(set(al["budget_unit"].astype(str)))
+    unknown = [u for u in units if u not in AXIS_OF_UNIT]
+    if unknown:
+        raise AlworkError(f"AL rounds with budget unit {', '.join(map(repr, unknown))}: "
+                          f"expected one of {', '.join(map(repr, AXIS_OF_UNIT))}")
+    if len(units) > 1:
+        parts = []
+        for unit in units:
+            own = al[al["budget_unit"] == unit]
+            strategies = ", ".join(sorted(own["strategy"].unique(), key=strategy_key))
+            parts.append(f"{len(own)} in {unit} ({strategies})")
+        raise AlworkError(
+            f"the study's AL rounds mix budget units: {' and '.join(parts)}; AUBC and the "
+            "label plan need one budget axis (run the frame and the box budgets as separate studies)"
+        )
+    return AXIS_OF_UNIT[units[0]] if units else "acquired_frames"
+
+
+def axis_unit(axis: BudgetAxis) -> str:
+    """The unit of a budget axis in words: ``'frames'`` or ``'boxes'``."""
+    return {v: k for k, v in AXIS_OF_UNIT.items()}[check_axis(axis)]
+
+
+def check_axis(axis: str) -> BudgetAxis:
+    """``axis`` itself, refused unless it is a :data:`BudgetAxis`."""
+    if axis not in get_args(BudgetAxis):
+        raise AlworkError(f"budget axis must be one of {', '.join(get_args(BudgetAxis))}, got {axis!r}")
+    return axis  # type: ignore[return-value]
+
+
+def frame_counts(
+    engine: Engine, study: str, split: str = URBAN_SPLIT, iou: float = 0.5, axis: BudgetAxis | None = None
+) -> pd.DataFrame:
     """Per-frame test counts of every evaluated round (``frame_results``): columns
-    ``strategy, seed, round, acquired_frames, frame_key, tp, fp, fn`` at 3D IoU ``iou`` on
+    ``strategy, seed, round, budget, frame_key, tp, fp, fn`` at 3D IoU ``iou`` on
     ``split``, the input of :mod:`alwork.study.paired` (empty where rounds stored none:
-    a database from before schema 2)."""
+    a database from before schema 2).
+
+    ``budget`` is the round's acquired frames or acquired boxes, the column ``axis`` of
+    the rounds table (default :func:`budget_axis` of the study, which refuses a study
+    mixing the two)."""
     from alwork.pool.schema import FrameResult
 
     exps = study_experiments(engine, study)
@@ -216,9 +284,11 @@ def frame_counts(engine: Engine, study: str, split: str = URBAN_SPLIT, iou: floa
         ).all()
     counts = pd.DataFrame(rows, columns=["experiment_id", "round", "frame_key", "tp", "fp", "fn"])
     counts = exps.merge(counts, on="experiment_id", how="inner")
-    acquired = rounds_table(engine, study)[["experiment", "round", "acquired_frames"]]
+    table = rounds_table(engine, study)
+    axis = budget_axis(table) if axis is None else check_axis(axis)
+    acquired = table[["experiment", "round", axis]].rename(columns={axis: "budget"})
     counts = counts.merge(acquired, on=["experiment", "round"], how="left")
-    columns = ["strategy", "seed", "round", "acquired_frames", "frame_key", "tp", "fp", "fn"]
+    columns = ["strategy", "seed", "round", "budget", "frame_key", "tp", "fp", "fn"]
     return counts[columns].sort_values(columns[:5], key=None).reset_index(drop=True)
 
 
