@@ -162,7 +162,7 @@ class Selection:
         frame_id: ``[K]`` the chosen frames' ids.
         score: ``[K]`` the score each was chosen with.
         frame_score: ``[N]`` the strategy's score of every candidate (higher = earlier),
-            stored in ``scores.score``.
+            stored in the round's ``frame_scores`` row (the array path; the SQL top-k stores none).
     """
 
     positions: np.ndarray

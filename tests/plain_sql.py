@@ -14,6 +14,7 @@ from contextlib import closing
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 from sqlalchemy.engine import make_url
 
 Target = str | Path  # a database URL, or the path of an SQLite file
@@ -135,3 +136,19 @@ def dump(target: Target) -> dict[str, list[tuple]]:
         return "1, 2" if len(columns(target, table)) > 1 else "1"
 
     return {t: q(target, f"SELECT * FROM {t} ORDER BY {ordered(t)}") for t in tables(target)}
+
+
+def unpack(frame_ids: bytes, scores: bytes) -> list[tuple[int, float | None]]:
+    """``[(frame id, score)]`` of one ``frame_scores`` row's blobs, decoded here from their
+    documented layout (int64 and float64, little endian), not through alwork; NaN read as
+    None, as a NULL would be."""
+    fids = np.frombuffer(bytes(frame_ids), dtype="<i8").tolist()
+    vals = np.frombuffer(bytes(scores), dtype="<f8").tolist()
+    assert len(fids) == len(vals), (len(fids), len(vals))
+    return [(f, None if v != v else v) for f, v in zip(fids, vals)]
+
+
+def frame_scores(target: Target) -> dict[int, list[tuple[int, float | None]]]:
+    """Round id -> :func:`unpack` of its ``frame_scores`` row, in stored order."""
+    rows = q(target, "SELECT round_id, frame_ids, scores FROM frame_scores ORDER BY round_id")
+    return {round_id: unpack(ids, values) for round_id, ids, values in rows}

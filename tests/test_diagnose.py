@@ -117,7 +117,7 @@ def _experiment(engine, name: str, seed: int, strategy: str, picks: list[list[st
                 s.add(Feature(round_id=rnd.id, frame_id=f.id, dim=1, vector=x.tobytes()))
                 # MI of a frame: its position plus the round (the scoring model changes).
                 s.add(Score(round_id=rnd.id, frame_id=f.id, se=1.0, mi=POSITIONS[key] + index + mi_offset,
-                            tv=None, aleatoric=None, softmax_entropy=0.5, n_detections=len(key), score=None))
+                            tv=None, aleatoric=None, softmax_entropy=0.5, n_detections=len(key)))
             for rank, key in enumerate(keys, start=1):
                 s.add(Acquisition(experiment_id=exp_id, round_id=rnd.id, frame_id=frames[key].id, rank=rank,
                                   score=None, n_boxes=1, labeled_at=utcnow()))

@@ -35,6 +35,8 @@ from alwork.study.gallery import (
     write_gallery,
 )
 
+import plain_sql
+
 STUDY = "gal"
 SEED = 3
 # 3 drives of 3 frames, batches of 4: mi_cap2 can take at most 2 frames of a drive.
@@ -104,10 +106,19 @@ def _sql(path: Path, query: str, *args) -> list[tuple]:
 def _round1(path: Path) -> pd.DataFrame:
     """Round 1's selections from the raw rows, by experiment and rank."""
     rows = _sql(path, """
-        SELECT e.name, q.rank, f.key, s.score, s.mi, s.n_detections, f.scenario, f.drive_id
+        SELECT e.name, q.rank, f.key, q.round_id, q.frame_id, q.score, s.mi, s.n_detections, f.scenario, f.drive_id
         FROM queries q JOIN rounds r ON r.id = q.round_id JOIN experiments e ON e.id = r.experiment_id
         JOIN frames f ON f.id = q.frame_id JOIN scores s ON s.round_id = q.round_id AND s.frame_id = q.frame_id
         WHERE r.round_index = 1 ORDER BY e.name, q.rank""")
+    # The frame score the round ranked by, from its blobs where it stored them (the array
+    # path), else the query's own score (the SQL top-k's heuristic value).
+    stored = {r: dict(pairs) for r, pairs in plain_sql.frame_scores(path).items()}
+
+    def ranked_by(round_id: int, frame_id: int, query_score: float | None) -> float | None:
+        value = stored.get(round_id, {}).get(frame_id)
+        return query_score if value is None else value
+
+    rows = [(*r[:3], ranked_by(*r[3:6]), *r[6:]) for r in rows]
     df = pd.DataFrame(rows, columns=["experiment", "rank", "frame_key", "score", "mi", "n_detections",
                                      "scenario", "drive_id"])
     df["strategy"] = df["experiment"].str.split("-").str[1]

@@ -1,11 +1,11 @@
-"""Schema migrations with Alembic: a database from before Alembic (schema 1, 2 or 3, only
-the ``alwork_schema.version`` marker) is recognised, refused while older than this
+"""Schema migrations with Alembic: a database from before Alembic (schema 1, 2, 3 or 4,
+only the ``alwork_schema.version`` marker) is recognised, refused while older than this
 alwork until ``alwork db upgrade`` stamps and migrates it in place keeping every row, and
 can run rounds afterwards; a new database is made at the head revision; a database from a
 newer alwork (a higher marker, an unknown revision) is refused by everything.
 
 The old databases are made the way the engine writes one today, then stripped of what
-schemas 2 and 3 added and of Alembic's version table, with plain SQL (sqlite3, psycopg;
+schemas 2, 3 and 4 added and of Alembic's version table, with plain SQL (sqlite3, psycopg;
 not through the package). The tests ending in ``_on_either_backend`` run on SQLite and
 PostgreSQL (``db_url``), so the revisions' SQL is checked on both.
 """
@@ -42,16 +42,17 @@ from alwork.pool.schema import SCHEMA_VERSION, Base
 import plain_sql
 from pool_driver import DeterministicBackend, frame_rows
 
-REVISIONS = ("0001_base", "0002_frame_results", "0003_frame_drives")  # schema 1, 2, 3
+REVISIONS = ("0001_base", "0002_frame_results", "0003_frame_drives", "0004_frame_scores")  # schema 1..4
 HEAD = REVISIONS[-1]
 VERSION_TABLE = "alembic_version"
 NEW_ROUND_COLUMNS = ("init", "train_steps")  # schema 2
 NEW_FRAME_COLUMNS = ("drive_id", "scenario")  # schema 3
-HEAD_IS = f"this alwork writes revision {HEAD} = schema 3"
-AT_HEAD = f"revision {HEAD} = schema 3 (current; {HEAD_IS})\n"
-NOTHING_TO_DO = f"already at revision {HEAD} = schema 3; nothing to do\n"
+HEAD_IS = f"this alwork writes revision {HEAD} = schema 4"
+AT_HEAD = f"revision {HEAD} = schema 4 (current; {HEAD_IS})\n"
+NOTHING_TO_DO = f"already at revision {HEAD} = schema 4; nothing to do\n"
 UP_2 = "upgraded: schema 1 -> 2 (revision 0002_frame_results)"
 UP_3 = "upgraded: schema 2 -> 3 (revision 0003_frame_drives)"
+UP_4 = "upgraded: schema 3 -> 4 (revision 0004_frame_scores)"
 
 
 def stamped(schema: int) -> str:
@@ -102,6 +103,22 @@ def schema_objects(db: Path) -> set[tuple[str, str, str]]:
     return set(q(db, "SELECT type, name, tbl_name FROM sqlite_master WHERE type IN ('table', 'index')"))
 
 
+def moved_scores(frame_score_rows: list) -> dict[tuple[int, int], float | None]:
+    """(round id, frame id) -> score of ``frame_scores`` rows (``(round_id, frame_ids,
+    scores)`` tuples or dicts), the blobs unpacked with plain numpy."""
+    rows = [(r["round_id"], r["frame_ids"], r["scores"]) if isinstance(r, dict) else r for r in frame_score_rows]
+    return {(r, f): v for r, ids, values in rows for f, v in plain_sql.unpack(ids, values)}
+
+
+def scores_as_schema_3(rows: dict[str, list[dict]]) -> dict[str, list[dict]]:
+    """``rows`` (a :func:`dump` of schema 4) with ``frame_scores`` folded back into
+    ``scores.score`` as schema 3 had it: each score row's value, or None where it has none."""
+    rows = dict(rows)
+    moved = moved_scores(rows.pop("frame_scores"))
+    rows["scores"] = [{**r, "score": moved.get((r["round_id"], r["frame_id"]))} for r in rows["scores"]]
+    return rows
+
+
 def differences_from_models(url: str) -> list:
     """What Alembic's autogenerate finds between the database and ``schema.py``: types,
     nullability, keys, uniques, indexes (empty: the database is the models' schema)."""
@@ -113,22 +130,49 @@ def differences_from_models(url: str) -> list:
         engine.dispose()
 
 
-def make_v2(db: Path, work: Path) -> None:
+# The column a heuristic round's scoring wrote into schema 3's scores.score (the
+# strategies of make_rounds that rank by a column): schema 3 stored it for every round.
+SCHEMA_3_SCORE_COLUMN = {"mi": "mi", "tv": "tv", "entropy": "se"}
+
+
+def to_schema_3(target: plain_sql.Target) -> list[str]:
+    """Plain SQL (both backends; SQLite takes DOUBLE PRECISION as REAL) giving a schema-4
+    database schema 3's ``scores.score`` in place of ``frame_scores``, as schema 3 wrote
+    it: the heuristic's value in a heuristic round, the select step's frame score (NULL
+    where NaN) in an array-path round; the column appended last, where schemas 1-3 had
+    it. The blobs are read now (with numpy) and their values written out as literals."""
+    statements = ["ALTER TABLE scores ADD COLUMN score DOUBLE PRECISION"]
+    statements += [f"UPDATE scores SET score = {column} WHERE round_id IN "
+                   f"(SELECT id FROM rounds WHERE strategy = '{strategy}')"
+                   for strategy, column in SCHEMA_3_SCORE_COLUMN.items()]
+    statements += [f"UPDATE scores SET score = {value!r} WHERE round_id = {round_id} AND frame_id = {frame_id}"
+                   for round_id, pairs in plain_sql.frame_scores(target).items()
+                   for frame_id, value in pairs if value is not None]
+    return [*statements, "DROP TABLE frame_scores"]
+
+
+def make_v3(db: Path, work: Path) -> None:
     """Experiment 'e' with rounds 0..3 done and round 4 waiting for labels, experiment 'f'
-    with round 0; then schema 3's additions (frames.drive_id, frames.scenario) and Alembic's
-    version table removed and the version set to 2."""
+    with round 0; then schema 4's frame_scores folded back into scores.score
+    (:func:`to_schema_3`), Alembic's version table removed and the version set to 3."""
     make_rounds(f"sqlite:///{db}", work)
+    plain_sql.execute(db, [*to_schema_3(db), f"DROP TABLE {VERSION_TABLE}", "UPDATE alwork_schema SET version = 3"])
+
+
+def make_v2(db: Path, work: Path) -> None:
+    """The database of :func:`make_v3`, also stripped of schema 3's additions
+    (frames.drive_id, frames.scenario), version 2."""
+    make_v3(db, work)
     with closing(sqlite3.connect(db)) as con:
         con.executescript(
             "ALTER TABLE frames DROP COLUMN drive_id;"
             "ALTER TABLE frames DROP COLUMN scenario;"
-            f"DROP TABLE {VERSION_TABLE};"
             "UPDATE alwork_schema SET version = 2;"
         )
 
 
 def make_rounds(url: str, work: Path) -> None:
-    """The rows of :func:`make_v2`, written by today's engine at ``url`` (any backend)."""
+    """The rows of :func:`make_v3`, written by today's engine at ``url`` (any backend)."""
     engine = open_db(url, create=True)
     try:
         create_experiment(engine, "e", 7, {"test": True})
@@ -190,6 +234,7 @@ def v1(tmp_path):
     assert q(db, "SELECT version FROM alwork_schema") == [(1,)]
     assert not set(NEW_ROUND_COLUMNS) & set(columns(db, "rounds"))
     assert not set(NEW_FRAME_COLUMNS) & set(columns(db, "frames"))
+    assert "score" in columns(db, "scores") and "frame_scores" not in plain_sql.tables(db)
     assert VERSION_TABLE not in plain_sql.tables(db)
     return f"sqlite:///{db}", db, work
 
@@ -202,6 +247,19 @@ def v2(tmp_path):
     assert q(db, "SELECT version FROM alwork_schema") == [(2,)]
     assert set(NEW_ROUND_COLUMNS) <= set(columns(db, "rounds"))
     assert not set(NEW_FRAME_COLUMNS) & set(columns(db, "frames"))
+    assert "score" in columns(db, "scores") and "frame_scores" not in plain_sql.tables(db)
+    return f"sqlite:///{db}", db, work
+
+
+@pytest.fixture
+def v3(tmp_path):
+    """(url, db path, workdir) of the version-3 database."""
+    db, work = tmp_path / "old3.sqlite", tmp_path / "work"
+    make_v3(db, work)
+    assert q(db, "SELECT version FROM alwork_schema") == [(3,)]
+    assert set(NEW_FRAME_COLUMNS) <= set(columns(db, "frames"))
+    assert columns(db, "scores")[-1] == "score" and "frame_scores" not in plain_sql.tables(db)
+    assert VERSION_TABLE not in plain_sql.tables(db)
     return f"sqlite:///{db}", db, work
 
 
@@ -225,9 +283,9 @@ def cli(capsys, *argv) -> tuple[int, str, str]:
 def test_the_history_is_one_revision_per_schema_version():
     hist = history()
     assert hist.revisions == REVISIONS and hist.head == HEAD
-    assert [hist.schema_of(r) for r in REVISIONS] == [1, 2, 3] and hist.schema_of("0004_x") is None
-    assert [hist.revision_of(v) for v in (1, 2, 3)] == list(REVISIONS)
-    assert SCHEMA_VERSION == 3
+    assert [hist.schema_of(r) for r in REVISIONS] == [1, 2, 3, 4] and hist.schema_of("0099_x") is None
+    assert [hist.revision_of(v) for v in (1, 2, 3, 4)] == list(REVISIONS)
+    assert SCHEMA_VERSION == 4
     with pytest.raises(AlworkError, match="schema 0, which no alwork ever wrote"):
         hist.revision_of(0)
 
@@ -260,7 +318,7 @@ def test_open_db_refuses_schema_1_with_one_line_and_changes_nothing(v1, capsys):
             open_db(url, create=create)
         message = str(info.value)
         assert "\n" not in message
-        assert f"{db} has schema 1, older than this alwork's 3" in message
+        assert f"{db} has schema 1, older than this alwork's 4" in message
         assert "run `alwork db upgrade`" in message
     # A command that opens the database says the same in one line, exit status 1.
     code, out, err = cli(capsys, "status", "e", "--db", url)
@@ -291,21 +349,22 @@ def test_db_upgrade_migrates_schema_1_in_place_keeping_every_row(v1, fresh, caps
     assert before["scores"] and before["acquisitions"] and before["metrics"] and before["queries"]
 
     code, out, err = cli(capsys, "db", "upgrade", "--db", url)
-    assert (code, out, err) == (0, "\n".join([stamped(1), UP_2, UP_3]) + "\n", "")
+    assert (code, out, err) == (0, "\n".join([stamped(1), UP_2, UP_3, UP_4]) + "\n", "")
 
-    # Every table of schema 1 holds the same rows, column for column (new ones aside).
+    # Every table of schema 1 holds the same rows, column for column (new ones aside;
+    # scores.score is read back from frame_scores, where it moved).
     after = dump(db, skip_round_columns=NEW_ROUND_COLUMNS, skip_frame_columns=NEW_FRAME_COLUMNS)
     assert after.pop("frame_results") == []
-    assert after == before
+    assert scores_as_schema_3(after) == before
     # The schema is the one a new database gets: same tables, indexes and columns, and
     # Alembic finds nothing between it and the models.
     assert schema_objects(db) == schema_objects(fresh)
-    for table in ("rounds", "frame_results", "frames"):
+    for table in ("rounds", "frame_results", "frames", "scores", "frame_scores"):
         assert sorted(columns(db, table)) == sorted(columns(fresh, table))
     assert differences_from_models(url) == []
     assert q(db, f"SELECT version_num FROM {VERSION_TABLE}") == [(HEAD,)]
     assert q(db, "SELECT id, version, alwork_version, created FROM alwork_schema") == [
-        (1, 3, __version__, created)]
+        (1, 4, __version__, created)]
     # Old frames have no drive and no scenario on record: each is its own drive.
     assert q(db, "SELECT COUNT(*) FROM frames WHERE drive_id IS NOT NULL OR scenario IS NOT NULL") == [(0,)]
 
@@ -342,7 +401,7 @@ def test_db_upgrade_migrates_schema_1_in_place_keeping_every_row(v1, fresh, caps
 
 def test_rounds_continue_on_the_upgraded_database(v1, tmp_path):
     url, db, work = v1
-    assert upgrade_db(url) == [stamped(1), UP_2, UP_3]
+    assert upgrade_db(url) == [stamped(1), UP_2, UP_3, UP_4]
     engine = open_db(url)
     backend = DeterministicBackend(work / "e")
     try:
@@ -385,37 +444,41 @@ def test_rounds_continue_on_the_upgraded_database(v1, tmp_path):
 @pytest.mark.parametrize(("old", "version", "failing"), [
     ("v1", 1, "0002_frame_results"),
     ("v1", 1, "0003_frame_drives"),  # revision 0002's changes, already made, go too
+    ("v1", 1, "0004_frame_scores"),  # and those of 0002 and 0003, the scores table rebuilt
     ("v2", 2, "0003_frame_drives"),
+    ("v2", 2, "0004_frame_scores"),
+    ("v3", 3, "0004_frame_scores"),
 ])
 def test_an_upgrade_that_fails_half_way_leaves_the_old_schema(old, version, failing, request, monkeypatch):
     url, db, _ = request.getfixturevalue(old)
-    before, schema, rounds, frames = dump(db), schema_objects(db), columns(db, "rounds"), columns(db, "frames")
+    before, schema = dump(db), schema_objects(db)
+    rounds, frames, scores = columns(db, "rounds"), columns(db, "frames"), columns(db, "scores")
 
     break_step(monkeypatch, failing)
     with pytest.raises(RuntimeError, match="disk full"):
         upgrade_db(url)
     # One transaction: the stamp, every revision and its marker are rolled back together.
     assert q(db, "SELECT version FROM alwork_schema") == [(version,)]
-    assert (columns(db, "rounds"), columns(db, "frames")) == (rounds, frames)
+    assert (columns(db, "rounds"), columns(db, "frames"), columns(db, "scores")) == (rounds, frames, scores)
     assert schema_objects(db) == schema and dump(db) == before
     assert VERSION_TABLE not in plain_sql.tables(db)
     monkeypatch.undo()
-    assert upgrade_db(url) == [stamped(version)] + [UP_2, UP_3][version - 1:]
+    assert upgrade_db(url) == [stamped(version)] + [UP_2, UP_3, UP_4][version - 1:]
 
 
 def test_db_upgrade_migrates_schema_2_keeping_every_row_and_frames_take_drives(v2, fresh, capsys):
     url, db, work = v2
     before = dump(db)
     assert len(before["frames"]) == (8 + 60 + 5 + 5) + (2 + 4 + 1 + 1)
-    with pytest.raises(AlworkError, match=f"{db} has schema 2, older than this alwork's 3"):
+    with pytest.raises(AlworkError, match=f"{db} has schema 2, older than this alwork's 4"):
         open_db(url)
 
-    assert cli(capsys, "db", "upgrade", "--db", url) == (0, f"{stamped(2)}\n{UP_3}\n", "")
-    assert dump(db, skip_frame_columns=NEW_FRAME_COLUMNS) == before
+    assert cli(capsys, "db", "upgrade", "--db", url) == (0, f"{stamped(2)}\n{UP_3}\n{UP_4}\n", "")
+    assert scores_as_schema_3(dump(db, skip_frame_columns=NEW_FRAME_COLUMNS)) == before
     assert schema_objects(db) == schema_objects(fresh)
     assert sorted(columns(db, "frames")) == sorted(columns(fresh, "frames"))
     assert q(db, "SELECT DISTINCT drive_id, scenario FROM frames") == [(None, None)]
-    assert q(db, "SELECT version FROM alwork_schema") == [(3,)]
+    assert q(db, "SELECT version FROM alwork_schema") == [(4,)]
 
     # New frames carry their drive; rounds go on.
     engine = open_db(url)
@@ -432,9 +495,67 @@ def test_db_upgrade_migrates_schema_2_keeping_every_row_and_frames_take_drives(v
         ("2011_09_26_drive_0005", "queue")]
 
 
+def test_db_upgrade_migrates_schema_3_moving_frame_scores(v3, fresh, capsys):
+    """scores.score moves to frame_scores, one row per round: its blobs unpack to exactly
+    the round's non-NULL (frame id, score) of schema 3, frame ids ascending; scores keeps
+    every other column value for value, its indexes as a new database's."""
+    url, db, work = v3
+    rounds_of_e = dict(q(db, "SELECT r.strategy, r.id FROM rounds r JOIN experiments e "
+                             "ON e.id = r.experiment_id WHERE e.name = 'e' AND r.round_index >= 1"))
+    # A NULL among a round's values (a heuristic the model lacks for a frame): left out.
+    mi_id = rounds_of_e["mi"]
+    plain_sql.execute(db, [f"UPDATE scores SET score = NULL WHERE round_id = {mi_id} AND frame_id = "
+                           f"(SELECT MIN(frame_id) FROM scores WHERE round_id = {mi_id})"])
+    before = dump(db)
+    moved: dict[int, list[tuple[int, float]]] = {}
+    for round_id, frame_id, score in q(db, "SELECT round_id, frame_id, score FROM scores "
+                                           "WHERE score IS NOT NULL ORDER BY round_id, frame_id"):
+        moved.setdefault(round_id, []).append((frame_id, score))
+    # Every round of 'e' that scored wrote scores.score under schema 3: the random round
+    # (array path) its score of every candidate, the heuristic rounds their heuristic's.
+    assert set(moved) == set(rounds_of_e.values()) and len(moved) == 4
+    for strategy, round_id in rounds_of_e.items():
+        (n_scored,) = q(db, "SELECT COUNT(*) FROM scores WHERE round_id = ?", round_id)[0]
+        assert len(moved[round_id]) == n_scored - (strategy == "mi") > 1
+    with pytest.raises(AlworkError, match=f"{db} has schema 3, older than this alwork's 4"):
+        open_db(url)
+
+    assert cli(capsys, "db", "upgrade", "--db", url) == (0, f"{stamped(3)}\n{UP_4}\n", "")
+    assert q(db, "SELECT COUNT(*) FROM frame_scores") == [(len(moved),)]
+    assert plain_sql.frame_scores(db) == moved
+    after = dump(db)
+    assert after["scores"] == [{k: v for k, v in r.items() if k != "score"} for r in before["scores"]]
+    assert scores_as_schema_3(after) == before
+    # The schema of a new database: the rebuilt scores table kept its top-k indexes, DESC
+    # and all; and Alembic finds nothing between it and the models.
+    assert schema_objects(db) == schema_objects(fresh)
+    for table in ("scores", "frame_scores"):
+        assert columns(db, table) == columns(fresh, table)
+    index_sql = "SELECT name, sql FROM sqlite_master WHERE type = 'index' AND tbl_name = ? ORDER BY name"
+    for table in ("scores", "frame_scores"):
+        assert q(db, index_sql, table) == q(fresh, index_sql, table)
+    assert differences_from_models(url) == []
+    assert q(db, "SELECT version FROM alwork_schema") == [(4,)]
+    assert q(db, f"SELECT version_num FROM {VERSION_TABLE}") == [(HEAD,)]
+
+    # Rounds go on: a random round of 'f' stores its score of each of its 4 candidates.
+    engine = open_db(url)
+    try:
+        r = run_round(engine, "f", DeterministicBackend(work / "f"), RoundPlan("random", Budget("frames", 2)))
+    finally:
+        engine.dispose()
+    assert (r.round_index, r.status, r.frames_acquired) == (1, "done", 2)
+    [(f_round,)] = q(db, "SELECT r.id FROM rounds r JOIN experiments e ON e.id = r.experiment_id "
+                         "WHERE e.name = 'f' AND r.round_index = 1")
+    assert [f for f, _ in plain_sql.frame_scores(db)[f_round]] == [
+        f for (f,) in q(db, "SELECT frame_id FROM scores WHERE round_id = ? ORDER BY frame_id", f_round)]
+    assert len(plain_sql.frame_scores(db)[f_round]) == 4
+
+
 def test_a_current_database_from_before_alembic_opens_as_it_is_and_upgrade_only_stamps_it(fresh, capsys):
-    """What every database written before Alembic at schema 3 is (db/alwork.sqlite): it is
-    used as it is, never written to on opening, and its first upgrade only stamps it."""
+    """A database at this alwork's schema with only the marker (what every one written
+    before Alembic at its then current schema 3 was, db/alwork.sqlite): it is used as it
+    is, never written to on opening, and its first upgrade only stamps it."""
     url = f"sqlite:///{fresh}"
     engine = open_db(url)
     try:
@@ -449,11 +570,11 @@ def test_a_current_database_from_before_alembic_opens_as_it_is_and_upgrade_only_
     open_db(url, create=True).dispose()
     assert cli(capsys, "status", "e", "--db", url)[0] == 0
     assert cli(capsys, "db", "current", "--db", url) == (
-        0, f"no revision yet (from before Alembic), schema 3 (current; `alwork db upgrade` stamps its "
+        0, f"no revision yet (from before Alembic), schema 4 (current; `alwork db upgrade` stamps its "
            f"revision; {HEAD_IS})\n", "")
     assert fresh.read_bytes() == raw
 
-    assert cli(capsys, "db", "upgrade", "--db", url) == (0, f"{stamped(3)}\n", "")
+    assert cli(capsys, "db", "upgrade", "--db", url) == (0, f"{stamped(4)}\n", "")
     assert q(fresh, f"SELECT version_num FROM {VERSION_TABLE}") == [(HEAD,)]
     assert dump(fresh) == before
     assert schema_objects(fresh) - schema == {("table", VERSION_TABLE, VERSION_TABLE),
@@ -470,7 +591,7 @@ def test_a_newer_schema_is_refused_by_open_db_and_by_upgrade(fresh, capsys):
         con.executescript("UPDATE alwork_schema SET version = 99;")
     before, raw = dump(fresh), fresh.read_bytes()
 
-    newer = r"written by a newer alwork \(schema 99 > 3\); upgrade alwork"
+    newer = r"written by a newer alwork \(schema 99 > 4\); upgrade alwork"
     with pytest.raises(AlworkError, match=newer):
         open_db(url)
     with pytest.raises(AlworkError, match=newer):
@@ -486,9 +607,9 @@ def test_a_newer_schema_is_refused_by_open_db_and_by_upgrade(fresh, capsys):
 
     code, out, err = cli(capsys, "db", "upgrade", "--db", url)
     assert (code, out) == (1, "")
-    assert err.count("\n") == 1 and "schema 99 > 3" in err and "Traceback" not in err
+    assert err.count("\n") == 1 and "schema 99 > 4" in err and "Traceback" not in err
     assert cli(capsys, "db", "current", "--db", url) == (
-        0, f"revision {HEAD} = schema 3, but alwork_schema says schema 99 (newer than this alwork; {HEAD_IS})\n", "")
+        0, f"revision {HEAD} = schema 4, but alwork_schema says schema 99 (newer than this alwork; {HEAD_IS})\n", "")
     assert dump(fresh) == before and fresh.read_bytes() == raw
     assert q(fresh, "SELECT version FROM alwork_schema") == [(99,)]
 
@@ -496,26 +617,26 @@ def test_a_newer_schema_is_refused_by_open_db_and_by_upgrade(fresh, capsys):
 def test_an_unknown_revision_is_refused_unchanged_on_either_backend(db_url, capsys):
     """A newer alwork's database: its head revision is not in this alwork's history."""
     open_db(db_url, create=True).dispose()
-    plain_sql.execute(db_url, [f"UPDATE {VERSION_TABLE} SET version_num = '0004_from_the_future'",
-                               "UPDATE alwork_schema SET version = 4"])
+    plain_sql.execute(db_url, [f"UPDATE {VERSION_TABLE} SET version_num = '0099_from_the_future'",
+                               "UPDATE alwork_schema SET version = 5"])
     before = plain_sql.dump(db_url)
 
-    newer = (r"written by a newer alwork \(revision 0004_from_the_future is not in this alwork's history, "
-             rf"whose newest is {HEAD} = schema 3\); upgrade alwork to open it")
+    newer = (r"written by a newer alwork \(revision 0099_from_the_future is not in this alwork's history, "
+             rf"whose newest is {HEAD} = schema 4\); upgrade alwork to open it")
     with pytest.raises(AlworkError, match=newer):
         open_db(db_url)
     with pytest.raises(AlworkError, match=newer):
         upgrade_db(db_url)
     code, out, err = cli(capsys, "db", "upgrade", "--db", db_url)
-    assert (code, out) == (1, "") and err.count("\n") == 1 and "0004_from_the_future" in err
+    assert (code, out) == (1, "") and err.count("\n") == 1 and "0099_from_the_future" in err
     assert cli(capsys, "db", "current", "--db", db_url) == (
-        0, "revision 0004_from_the_future, which this alwork does not know, schema 4 "
+        0, "revision 0099_from_the_future, which this alwork does not know, schema 5 "
            f"(newer than this alwork; {HEAD_IS})\n", "")
-    # Even with the marker left at 3, the revision alone is enough to refuse it.
-    plain_sql.execute(db_url, ["UPDATE alwork_schema SET version = 3"])
+    # Even with the marker left at 4, the revision alone is enough to refuse it.
+    plain_sql.execute(db_url, ["UPDATE alwork_schema SET version = 4"])
     with pytest.raises(AlworkError, match=newer):
         open_db(db_url)
-    plain_sql.execute(db_url, ["UPDATE alwork_schema SET version = 4"])
+    plain_sql.execute(db_url, ["UPDATE alwork_schema SET version = 5"])
     assert plain_sql.dump(db_url) == before
 
 
@@ -537,9 +658,9 @@ def test_db_current_on_a_bad_url_gives_one_line(capsys):
 
 # -- the same on either backend (SQLite, PostgreSQL) -------------------------------------------
 
-# What schema 1 lacked, as plain SQL both backends accept (DROP COLUMN: SQLite >= 3.35),
-# and no Alembic: a schema-1 database as alwork wrote it before Alembic.
-TO_SCHEMA_1 = (
+# What schema 1 lacked (after to_schema_3), as plain SQL both backends accept (DROP COLUMN:
+# SQLite >= 3.35), and no Alembic: a schema-1 database as alwork wrote it before Alembic.
+SCHEMA_3_TO_1 = (
     "ALTER TABLE frames DROP COLUMN drive_id",
     "ALTER TABLE frames DROP COLUMN scenario",
     "ALTER TABLE rounds DROP COLUMN init",
@@ -552,7 +673,7 @@ TO_SCHEMA_1 = (
 
 def make_v1_at(url: str, work: Path) -> None:
     make_rounds(url, work)
-    plain_sql.execute(url, TO_SCHEMA_1)
+    plain_sql.execute(url, [*to_schema_3(url), *SCHEMA_3_TO_1])
     assert plain_sql.q(url, "SELECT version FROM alwork_schema") == [(1,)]
 
 
@@ -567,7 +688,9 @@ def v1_anywhere(db_url, tmp_path):
 def _old_rows(url: str, upgraded: bool) -> dict[str, list[tuple]]:
     """Every table's rows as schema 1 had them (alwork_schema and Alembic's table aside).
     After the upgrade the columns schemas 2 and 3 added are cut off: ADD COLUMN appends
-    them, on both backends, so they are the last ones."""
+    them, on both backends, so they are the last ones; and scores.score, the last column of
+    scores until schema 4 moved it, is appended again from the frame_scores blobs (None
+    where they have no value)."""
     rows = plain_sql.dump(url)
     rows.pop("alwork_schema")
     rows.pop(VERSION_TABLE, None)
@@ -576,6 +699,9 @@ def _old_rows(url: str, upgraded: bool) -> dict[str, list[tuple]]:
         for table, new in (("rounds", NEW_ROUND_COLUMNS), ("frames", NEW_FRAME_COLUMNS)):
             assert tuple(plain_sql.columns(url, table)[-len(new):]) == new
             rows[table] = [r[:-len(new)] for r in rows[table]]
+        assert plain_sql.columns(url, "frame_scores") == ["round_id", "frame_ids", "scores"]
+        moved = moved_scores(rows.pop("frame_scores"))
+        rows["scores"] = [(*r, moved.get((r[0], r[1]))) for r in rows["scores"]]
     return rows
 
 
@@ -592,12 +718,12 @@ def test_db_upgrade_from_schema_1_on_either_backend(v1_anywhere, new_database, c
     before = _old_rows(url, upgraded=False)
     assert len(before["rounds"]) == 6 and before["scores"] and before["acquisitions"]
     assert {t: len(r) for t, r in before.items()}["frames"] == (8 + 60 + 5 + 5) + (2 + 4 + 1 + 1)
-    with pytest.raises(AlworkError, match=r"has schema 1, older than this alwork's 3; run `alwork db upgrade`"):
+    with pytest.raises(AlworkError, match=r"has schema 1, older than this alwork's 4; run `alwork db upgrade`"):
         open_db(url)
     assert cli(capsys, "db", "current", "--db", url) == (
         0, f"no revision yet (from before Alembic), schema 1 (older: run `alwork db upgrade`; {HEAD_IS})\n", "")
 
-    assert cli(capsys, "db", "upgrade", "--db", url) == (0, "\n".join([stamped(1), UP_2, UP_3]) + "\n", "")
+    assert cli(capsys, "db", "upgrade", "--db", url) == (0, "\n".join([stamped(1), UP_2, UP_3, UP_4]) + "\n", "")
     # Every row, value for value (and so every count), is still there.
     assert _old_rows(url, upgraded=True) == before
     # The schema a new database of the same kind gets: tables, columns, indexes; and
@@ -607,7 +733,7 @@ def test_db_upgrade_from_schema_1_on_either_backend(v1_anywhere, new_database, c
     _same_schema(url, fresh)
     assert differences_from_models(url) == []
     assert plain_sql.q(url, f"SELECT version_num FROM {VERSION_TABLE}") == [(HEAD,)]
-    assert plain_sql.q(url, "SELECT version, alwork_version FROM alwork_schema") == [(3, __version__)]
+    assert plain_sql.q(url, "SELECT version, alwork_version FROM alwork_schema") == [(4, __version__)]
     assert plain_sql.q(url, "SELECT r.round_index, r.init FROM rounds r JOIN experiments e "
                             "ON e.id = r.experiment_id WHERE e.name = 'e' ORDER BY r.round_index") == [
         (0, "scratch"), (1, "previous"), (2, "scratch"), (3, "previous"), (4, "scratch")]
@@ -630,13 +756,14 @@ def test_db_upgrade_from_schema_1_on_either_backend(v1_anywhere, new_database, c
 def test_an_upgrade_that_fails_half_way_changes_nothing_on_either_backend(v1_anywhere, monkeypatch):
     url, _ = v1_anywhere
     before = plain_sql.dump(url)
-    columns_before = {t: plain_sql.columns(url, t) for t in ("rounds", "frames")}
-    break_step(monkeypatch, "0003_frame_drives")
+    columns_before = {t: plain_sql.columns(url, t) for t in ("rounds", "frames", "scores")}
+    break_step(monkeypatch, "0004_frame_scores")
     with pytest.raises(RuntimeError, match="disk full"):
         upgrade_db(url)
-    # Both revisions' ALTER TABLEs and CREATE TABLE, and the stamp, are rolled back.
-    assert {t: plain_sql.columns(url, t) for t in ("rounds", "frames")} == columns_before
+    # Every revision's ALTER TABLEs, CREATE TABLEs and copied rows, and the stamp, are rolled back.
+    assert {t: plain_sql.columns(url, t) for t in ("rounds", "frames", "scores")} == columns_before
     assert "frame_results" not in plain_sql.tables(url) and VERSION_TABLE not in plain_sql.tables(url)
+    assert "frame_scores" not in plain_sql.tables(url)
     assert plain_sql.dump(url) == before
 
 
@@ -665,7 +792,7 @@ def test_the_history_replayed_on_an_empty_database_builds_the_models_schema_on_e
     open_db(fresh, create=True).dispose()
     _same_schema(db_url, fresh)
     assert differences_from_models(db_url) == []
-    assert plain_sql.q(db_url, "SELECT id, version FROM alwork_schema") == [(1, 3)]
+    assert plain_sql.q(db_url, "SELECT id, version FROM alwork_schema") == [(1, 4)]
     assert plain_sql.q(db_url, f"SELECT version_num FROM {VERSION_TABLE}") == [(HEAD,)]
     engine = open_db(db_url)
     try:
@@ -680,22 +807,24 @@ def test_downgrade_and_upgrade_again_keep_every_row_on_either_backend(v1_anywher
     rounds referred to by every other table: the rows referring to them must survive."""
     url, _ = v1_anywhere
     schema_1 = _old_rows(url, upgraded=False)
-    columns_1 = {t: plain_sql.columns(url, t) for t in ("rounds", "frames")}
+    columns_1 = {t: plain_sql.columns(url, t) for t in ("rounds", "frames", "scores")}
     indexes_1 = plain_sql.indexes(url)
-    assert upgrade_db(url) == [stamped(1), UP_2, UP_3]
+    assert upgrade_db(url) == [stamped(1), UP_2, UP_3, UP_4]
     upgraded = _old_rows(url, upgraded=True)
 
     engine = make_engine(url)
     try:
         assert downgrade(engine, "0001_base") == [
+            "downgraded: schema 4 -> 3 (to revision 0003_frame_drives)",
             "downgraded: schema 3 -> 2 (to revision 0002_frame_results)",
             "downgraded: schema 2 -> 1 (to revision 0001_base)"]
         assert _old_rows(url, upgraded=False) == schema_1
-        assert {t: plain_sql.columns(url, t) for t in ("rounds", "frames")} == columns_1
+        assert {t: plain_sql.columns(url, t) for t in ("rounds", "frames", "scores")} == columns_1
         assert plain_sql.indexes(url) == indexes_1
+        assert "frame_scores" not in plain_sql.tables(url)
         assert plain_sql.q(url, "SELECT version FROM alwork_schema") == [(1,)]
         assert plain_sql.q(url, f"SELECT version_num FROM {VERSION_TABLE}") == [("0001_base",)]
-        assert upgrade(engine) == [UP_2, UP_3]
+        assert upgrade(engine) == [UP_2, UP_3, UP_4]
     finally:
         engine.dispose()
     assert _old_rows(url, upgraded=True) == upgraded
@@ -726,5 +855,5 @@ def test_a_lost_connection_during_the_upgrade_is_one_line_and_a_rerun_finishes(p
     assert plain_sql.dump(pg_url) == before and VERSION_TABLE not in plain_sql.tables(pg_url)
 
     monkeypatch.undo()
-    assert cli(capsys, "db", "upgrade", "--db", pg_url) == (0, "\n".join([stamped(1), UP_2, UP_3]) + "\n", "")
+    assert cli(capsys, "db", "upgrade", "--db", pg_url) == (0, "\n".join([stamped(1), UP_2, UP_3, UP_4]) + "\n", "")
     assert _old_rows(pg_url, upgraded=True) == old

@@ -6,6 +6,7 @@ the driver's database, runs folder and working directory from the executor, not 
 the environment Ray was started in.
 """
 
+import math
 import os
 import sqlite3
 import sys
@@ -17,7 +18,7 @@ import pytest
 ray = pytest.importorskip("ray")
 
 from alwork.cli import main  # noqa: E402
-from alwork.pool.schema import SCORE_COLUMNS  # noqa: E402
+from alwork.pool.schema import SCORE_COLUMNS, unpack_frame_scores  # noqa: E402
 from test_study import TINY, _selections  # noqa: E402
 
 # The tiny study cut to two runs of one round each (random and mi of seed 0): phase 1
@@ -220,8 +221,13 @@ def _stored(db_file: Path) -> tuple[list[tuple], pd.DataFrame, pd.DataFrame]:
                                  ORDER BY q.rank""").fetchall()
         queries += con.execute("""SELECT round_index, status, pool_size, pool_mi_mean, frames_labeled,
                                   train_steps FROM rounds ORDER BY round_index""").fetchall()
-        scores = pd.read_sql(f"""SELECT f.key, {', '.join(f's.{c}' for c in SCORE_COLUMNS)}, s.n_detections, s.score
-                                 FROM scores s JOIN frames f ON f.id = s.frame_id ORDER BY f.key""", con)
+        scores = pd.read_sql(f"""SELECT s.round_id, s.frame_id, f.key, {', '.join(f's.{c}' for c in SCORE_COLUMNS)},
+                                 s.n_detections FROM scores s JOIN frames f ON f.id = s.frame_id ORDER BY f.key""", con)
+        # The strategy's frame score of each, from its round's blobs (NaN where none is stored).
+        stored = {int(r): dict(zip(*(a.tolist() for a in unpack_frame_scores(ids, values))))
+                  for r, ids, values in con.execute("SELECT round_id, frame_ids, scores FROM frame_scores")}
+        scores["frame_score"] = [stored.get(r, {}).get(f, math.nan)
+                                 for r, f in zip(scores.pop("round_id").tolist(), scores.pop("frame_id").tolist())]
         features = pd.read_sql("""SELECT f.key, x.dim, x.vector FROM features x JOIN frames f ON f.id = x.frame_id
                                   ORDER BY f.key""", con)
     return queries, scores, features

@@ -9,6 +9,7 @@ are checked with plain SQL (``plain_sql``: sqlite3 / psycopg), not through the p
 from __future__ import annotations
 
 import hashlib
+import math
 import os
 import subprocess
 import sys
@@ -34,9 +35,10 @@ from alwork.pool import (
 from alwork.pool.crash import CRASH_POINTS
 from alwork.pool.db import transaction
 from alwork.pool.selection import load_candidates, select_by_column_sql
-from alwork.pool.schema import Round
+from alwork.pool.schema import Round, pack_frame_scores, unpack_frame_scores
 from alwork.strategies import SelectContext
 
+import plain_sql
 from plain_sql import dump, q
 from pool_driver import BLOCK_ENV, DELAY_ENV, DeterministicBackend, make_experiment
 
@@ -168,6 +170,82 @@ def test_sql_top_k_equals_the_pure_strategy(exp):
     engine.dispose()
 
 
+def _frame_scores(db: str, round_index: int) -> list[tuple[int, float | None]]:
+    """(frame id, score) of a round's ``frame_scores`` row, by frame id (plain SQL and
+    numpy; NaN as None); empty where the round has none."""
+    [(round_id,)] = q(db, "SELECT id FROM rounds WHERE round_index = ?", round_index)
+    return plain_sql.frame_scores(db).get(round_id, [])
+
+
+def _stale_frame_scores(db: str, round_id: int, frame_ids: list[int]) -> None:
+    """Give round ``round_id`` a ``frame_scores`` row scoring ``frame_ids`` 999.0 (what a
+    round migrated from schema 3 mid-scoring carries), written as plain SQL."""
+    ids = np.asarray(frame_ids, dtype="<i8").tobytes().hex()
+    values = np.full(len(frame_ids), 999.0, dtype="<f8").tobytes().hex()
+    blob = (lambda h: f"decode('{h}', 'hex')") if plain_sql.is_postgres(db) else (lambda h: f"X'{h}'")
+    plain_sql.execute(db, [f"INSERT INTO frame_scores (round_id, frame_ids, scores) "
+                           f"VALUES ({round_id}, {blob(ids)}, {blob(values)})"])
+
+
+def test_frame_scores_pack_to_little_endian_int64_and_float64_and_back():
+    """The blobs' bytes, written out by hand: frame ids int64 and scores float64, little
+    endian, sorted by frame id, NaN kept; and unpacked to the same arrays."""
+    ids_blob, scores_blob = pack_frame_scores(np.array([7, 3]), np.array([math.nan, 0.5]))
+    assert ids_blob == b"\x03\x00\x00\x00\x00\x00\x00\x00" b"\x07\x00\x00\x00\x00\x00\x00\x00"
+    assert scores_blob == b"\x00\x00\x00\x00\x00\x00\xe0\x3f" b"\x00\x00\x00\x00\x00\x00\xf8\x7f"
+    assert len(ids_blob) == len(scores_blob) == 16
+    ids, scores = unpack_frame_scores(ids_blob, scores_blob)
+    assert ids.dtype == np.int64 and scores.dtype == np.float64
+    assert ids.tolist() == [3, 7] and scores[0] == 0.5 and math.isnan(scores[1])
+    # Large ids and negative, infinite scores survive too; nothing is nothing.
+    ids, scores = unpack_frame_scores(*pack_frame_scores([2**40, 1], [-math.inf, -1.25]))
+    assert ids.tolist() == [1, 2**40] and scores.tolist() == [-1.25, -math.inf]
+    assert pack_frame_scores([], []) == (b"", b"")
+    assert [a.tolist() for a in unpack_frame_scores(b"", b"")] == [[], []]
+
+
+def test_frame_scores_refuse_what_they_cannot_pack_or_unpack():
+    with pytest.raises(ValueError, match="must be"):
+        pack_frame_scores([1, 2], [0.5])
+    with pytest.raises(ValueError, match="given twice"):
+        pack_frame_scores([4, 1, 4], [0.1, 0.2, 0.3])
+    with pytest.raises(ValueError, match="integers"):
+        pack_frame_scores([1.5], [0.1])
+    with pytest.raises(ValueError, match="1 frame ids but 2 scores"):
+        unpack_frame_scores(bytes(8), bytes(16))
+    with pytest.raises(ValueError):
+        unpack_frame_scores(bytes(7), bytes(7))
+
+
+def test_frame_scores_are_the_array_paths_candidates_and_none_of_the_sql_top_k(exp):
+    """An array-path round (random) stores its strategy's score of every candidate in
+    ``frame_scores``, exactly; a heuristic's SQL top-k (mi) stores none: the column is it."""
+    url, db, work = exp
+    engine = open_db(url)
+    backend = DeterministicBackend(work)
+    try:
+        run_round(engine, "e", backend, RoundPlan("mi", Budget("frames", 3)))
+        assert _frame_scores(db, 1) == []
+        # Labels from people: the round stops after selecting, its candidates still the pool.
+        run_round(engine, "e", backend, RoundPlan("random", Budget("frames", 4), label_source="people"))
+        with transaction(engine) as s:
+            rnd = s.query(Round).filter_by(round_index=2).one()
+            strategy = STRATEGIES["random"]
+            cands = load_candidates(s, rnd, strategy)
+            sel = strategy.select(cands, Budget("frames", 4), SelectContext(SEED, 2, dict(rnd.strategy_options)))
+    finally:
+        engine.dispose()
+    want = sorted(zip(cands.frame_id.tolist(), sel.frame_score.tolist()))
+    assert len(want) == 60 - 3 and all(np.isfinite(v) for _, v in want)
+    assert _frame_scores(db, 2) == want
+    # The queries are the frames those scores ranked first, with the scores they were chosen by.
+    assert q(db, "SELECT x.frame_id, x.score FROM queries x JOIN rounds r ON r.id = x.round_id "
+                 "WHERE r.round_index = 2 ORDER BY x.rank") == list(zip(sel.frame_id.tolist(), sel.score.tolist()))
+    # One row, round 2's: 8 bytes a candidate in each blob.
+    assert q(db, "SELECT r.round_index, LENGTH(fs.frame_ids), LENGTH(fs.scores) FROM frame_scores fs "
+                 "JOIN rounds r ON r.id = fs.round_id") == [(2, 8 * len(want), 8 * len(want))]
+
+
 # -- crash safety --------------------------------------------------------------------------
 
 # (strategy, budget flag, amount): random exercises the seed, mi_diverse the features.
@@ -179,12 +257,20 @@ def _plan(strategy: str, flag: str, amount: int) -> RoundPlan:
     return RoundPlan(strategy, Budget("boxes" if flag == "--boxes" else "frames", amount), score_chunk=7)
 
 
+def _keyed_frame_scores(db: str, round_index: int) -> list[tuple[str, float | None]]:
+    """(frame key, score) of a round's frame scores, by key: frame ids differ between
+    databases, keys do not."""
+    keys = dict(q(db, "SELECT id, key FROM frames"))
+    return sorted((keys[f], v) for f, v in _frame_scores(db, round_index))
+
+
 ROUND1 = {
     "selection": lambda db: selection(db, 1),
     "scores": lambda db: q(
-        db, "SELECT f.key, s.se, s.mi, s.tv, s.aleatoric, s.softmax_entropy, s.n_detections, s.score "
+        db, "SELECT f.key, s.se, s.mi, s.tv, s.aleatoric, s.softmax_entropy, s.n_detections "
         "FROM scores s JOIN frames f ON f.id = s.frame_id JOIN rounds r ON r.id = s.round_id "
         "WHERE r.round_index = 1 ORDER BY f.key"),
+    "frame_scores": lambda db: _keyed_frame_scores(db, 1),
     "features": lambda db: q(
         db, "SELECT f.key, x.vector FROM features x JOIN frames f ON f.id = x.frame_id "
         "JOIN rounds r ON r.id = x.round_id WHERE r.round_index = 1 ORDER BY f.key"),
@@ -399,12 +485,46 @@ def test_round_stuck_on_a_score_the_model_lacks_can_switch_strategy(exp):
     with pytest.raises(AlworkError, match="60 pool frames have no 'aleatoric' score"):
         run_round(engine, "e", no_aleatoric, RoundPlan("aleatoric", Budget("frames", 3)))
     assert q(db, "SELECT status, strategy FROM rounds WHERE round_index = 1") == [("scoring", "aleatoric")]
+    # A frame score the old strategy left (a round migrated from schema 3 while scoring
+    # carries its scoring's scores.score) must not outlive the switch.
+    [(rid, fid)] = q(db, "SELECT round_id, MIN(frame_id) FROM scores GROUP BY round_id")
+    _stale_frame_scores(db, rid, [fid])
     result = run_round(engine, "e", no_aleatoric, RoundPlan("mi", Budget("frames", 3)))
     assert result.status == "done" and result.strategy == "mi"
     assert any("switched from aleatoric" in n for n in result.notes)
-    # The stored frame score follows the new strategy.
-    assert q(db, "SELECT COUNT(*) FROM scores WHERE NOT (score = mi OR (score IS NULL AND mi IS NULL))")[0][0] == 0
+    # What the round ranked by follows the new strategy: mi's SQL top-k stores no frame
+    # scores (the column is its score), and each query carries its frame's MI.
+    assert q(db, "SELECT COUNT(*) FROM frame_scores")[0][0] == 0
+    assert q(db, "SELECT COUNT(*), SUM(CASE WHEN x.score = s.mi THEN 1 ELSE 0 END) FROM queries x "
+                 "JOIN scores s ON s.round_id = x.round_id AND s.frame_id = x.frame_id")[0] == (3, 3)
     engine.dispose()
+
+
+def test_a_resumed_array_path_selection_replaces_frame_scores_already_there(exp):
+    """Killed before selecting, with frame scores already stored for the round (as a round
+    migrated from schema 3 mid-scoring has them): the resumed random round stores its own
+    score of every candidate, once, in place of those."""
+    url, db, work = exp
+    crashed = drive(url, work, "--strategy", "random", "--batch", "3", env={"ALWORK_CRASH_AT": "select:before"})
+    assert crashed.returncode == -9, crashed.stderr[-2000:]
+    assert q(db, "SELECT status FROM rounds WHERE round_index = 1") == [("scoring",)]
+    [(rid,)] = q(db, "SELECT id FROM rounds WHERE round_index = 1")
+    stale = q(db, "SELECT frame_id FROM scores WHERE round_id = ? ORDER BY frame_id LIMIT 2", rid)
+    _stale_frame_scores(db, rid, [f for (f,) in stale])
+    assert _frame_scores(db, 1) == [(f, 999.0) for (f,) in stale]
+    engine = open_db(url)
+    try:
+        result = run_round(engine, "e", DeterministicBackend(work), RoundPlan("random", Budget("frames", 3)))
+    finally:
+        engine.dispose()
+    assert (result.round_index, result.status) == (1, "done")
+    rows = _frame_scores(db, 1)
+    assert len(rows) == 60 and len({f for f, _ in rows}) == 60
+    assert all(v is not None and v != 999.0 for _, v in rows)
+    assert [f for f, _ in rows] == [f for (f,) in q(db, "SELECT frame_id FROM scores WHERE round_id = ? "
+                                                        "ORDER BY frame_id", rid)]
+    assert q(db, "SELECT COUNT(*) FROM frame_scores") == [(1,)]
+    check_invariants(db)
 
 
 # -- labels from people --------------------------------------------------------------------

@@ -63,10 +63,11 @@ class Backend(Protocol):
 
 
 def score_rows(
-    df: pd.DataFrame, chunk: Sequence[FrameRef], round_id: int, column: str | None
+    df: pd.DataFrame, chunk: Sequence[FrameRef], round_id: int
 ) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
     """Check a ``Backend.score`` table against the frames asked for; returns the rows for
-    the ``scores`` and ``features`` tables (``scores.score`` = ``column``'s value, if any).
+    the ``scores`` and ``features`` tables (the strategy's own frame score is the select
+    step's, in ``frame_scores``).
 
     Raises ValueError / TypeError: a backend breaking the protocol is a bug, not bad input.
     """
@@ -98,12 +99,11 @@ def score_rows(
     if np.isnan(n_det).any() or (n_det < 0).any() or (n_det != np.round(n_det)).any():
         raise ValueError("backend.score: n_detections must be integers >= 0")
     n_det_list = n_det.astype(np.int64).tolist()
-    chosen = columns[column] if column else [None] * n
-    keys = ("round_id", "frame_id", *SCORE_COLUMNS, "n_detections", "score")
+    keys = ("round_id", "frame_id", *SCORE_COLUMNS, "n_detections")
     scores = [
         dict(zip(keys, values))
         for values in zip(
-            itertools.repeat(round_id), got, *(columns[c] for c in SCORE_COLUMNS), n_det_list, chosen
+            itertools.repeat(round_id), got, *(columns[c] for c in SCORE_COLUMNS), n_det_list
         )
     ]
     features: list[dict[str, Any]] = []

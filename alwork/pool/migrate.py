@@ -8,7 +8,9 @@ per schema version, each naming the ``schema_version`` it brings a database to:
 - ``0002_frame_results``: schema 2, ``rounds.init`` and ``rounds.train_steps`` (old rounds:
   'previous' where they fine-tuned, else 'scratch'; steps unknown), ``frame_results``;
 - ``0003_frame_drives``: schema 3, ``frames.drive_id`` and ``frames.scenario`` (NULL for
-  old frames: each is its own drive).
+  old frames: each is its own drive);
+- ``0004_frame_scores``: schema 4, ``frame_scores`` (one row of blobs per round: every
+  non-NULL ``scores.score`` copied over), ``scores.score`` dropped.
 
 A database records where it stands twice, and every revision keeps the two in step:
 Alembic's revision (table ``alembic_version``) and the version marker

@@ -13,14 +13,14 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Literal
 
-from sqlalchemy import Engine, func, insert, select, update
+from sqlalchemy import Engine, delete, func, insert, select
 from sqlalchemy.orm import Session
 
 from alwork.errors import AlworkError, ConfigError
 from alwork.pool.acquire import update_label_counts
 from alwork.pool.db import transaction
 from alwork.pool.lock import DEFAULT_STALE_AFTER_S, ExperimentLock
-from alwork.pool.schema import INIT_POLICIES, Acquisition, Experiment, Frame, Round, Score, utcnow
+from alwork.pool.schema import INIT_POLICIES, Acquisition, Experiment, Frame, FrameScore, Round, utcnow
 from alwork.pool.store import get_experiment, latest_round, verify_checkpoint
 from alwork.strategies import Budget, check_options, get_strategy
 
@@ -230,8 +230,9 @@ def _reconcile_plan(s: Session, experiment: str, rnd: Round, plan: RoundPlan) ->
         )
         rnd.strategy, rnd.strategy_options = strategy.name, options
         rnd.budget_unit, rnd.budget = budget.unit, int(budget.amount)
-        score_col = Score.__table__.c[strategy.column] if strategy.column else None
-        s.execute(update(Score.__table__).where(Score.round_id == rnd.id).values(score=score_col))
+        # Frame scores are the select step's, so a round still scoring has none, unless it
+        # was migrated from schema 3: those are the old strategy's scores, not the new one's.
+        s.execute(delete(FrameScore).where(FrameScore.round_id == rnd.id))
     if plan.label_source is not None and plan.label_source != rnd.label_source:
         if rnd.status in ("scoring", "selected", "awaiting_labels"):
             rnd.label_source = plan.label_source

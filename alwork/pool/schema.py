@@ -1,8 +1,8 @@
 """The pool database's tables (SQLAlchemy 2.0 typed ORM).
 
-One experiment owns its frames, rounds and lock; a round owns its scores, features,
-queries, acquisitions, metrics and per-frame test results. The tables keep to portable types (no SQLite-only
-SQL), so the same schema runs on SQLite and PostgreSQL.
+One experiment owns its frames, rounds and lock; a round owns its scores, frame scores,
+features, queries, acquisitions, metrics and per-frame test results. The tables keep to
+portable types (no SQLite-only SQL), so the same schema runs on SQLite and PostgreSQL.
 
 Invariants the round engine keeps (and the crash tests check with plain SQL):
 
@@ -23,6 +23,8 @@ from __future__ import annotations
 from datetime import datetime, timezone
 from typing import Any
 
+import numpy as np
+from numpy.typing import ArrayLike
 from sqlalchemy import (
     JSON,
     BigInteger,
@@ -37,7 +39,9 @@ from sqlalchemy import (
 )
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
 
-SCHEMA_VERSION = 3  # 2: rounds.init, rounds.train_steps, frame_results; 3: frames.drive_id, frames.scenario
+# 2: rounds.init, rounds.train_steps, frame_results; 3: frames.drive_id, frames.scenario;
+# 4: frame_scores, one row of blobs per round (scores.score moved out)
+SCHEMA_VERSION = 4
 
 # Round statuses in the order a round passes through them. A round whose labels come
 # from people stops in 'awaiting_labels' between 'selected' and 'labeled'; round 0 (the
@@ -188,7 +192,12 @@ class Round(Base):
 
 
 class Score(Base):
-    """Every heuristic's score of one pool frame in one round (the model of round - 1)."""
+    """Every heuristic's score of one pool frame in one round (the model of round - 1).
+
+    The strategy's own frame score is not here but in :class:`FrameScore` (schema 4): it
+    is written once per selection, and an UPDATE of this wide, seven-index table rewrote
+    every row and every index entry of the pool.
+    """
 
     __tablename__ = "scores"
 
@@ -205,7 +214,6 @@ class Score(Base):
     aleatoric: Mapped[float | None]
     softmax_entropy: Mapped[float | None]
     n_detections: Mapped[int]
-    score: Mapped[float | None]  # the frame score the round's strategy ranked by
 
 
 # Top-k by any heuristic is one index range scan: ORDER BY <col> DESC, frame_id LIMIT k.
@@ -216,6 +224,79 @@ for _col in SCORE_COLUMNS:
         Score.__table__.c[_col].desc(),
         Score.__table__.c.frame_id,
     )
+
+
+class FrameScore(Base):
+    """The value the round's strategy ranked each candidate by: one row per array-path
+    round (schema 4), the candidates' frame ids and scores as two blobs.
+
+    ``frame_ids``: int64 little endian, ``[F]``, the candidates' frame ids ascending;
+    ``scores``: float64 little endian, ``[F]``, aligned with ``frame_ids``, NaN kept as NaN
+    (:func:`pack_frame_scores` / :func:`unpack_frame_scores` write and read them). Written
+    by the select step of an array-path selection (random, coreset, mi_tv, mi_diverse, any
+    strategy with a per-drive cap) in the transaction that stores its queries. The SQL
+    top-k path (a heuristic column, no drive cap) writes none: the column of
+    :class:`Score` is itself that value.
+
+    Why blobs, as :class:`Feature` stores vectors: every frame score of an array-path
+    selection is a function of what the database already stores (heuristic columns,
+    features, seed, round), and nobody reads it row by row. A row per candidate paid an
+    index entry and two foreign-key checks per candidate: 1.5 s to insert 99,000 on
+    PostgreSQL, two thirds of it those checks (0.5 s without them; a loaded 2-core
+    machine), in a select of 2.0-2.4 s against a goal of well under a second (issue 17).
+    One row is one single-row INSERT on both backends.
+    """
+
+    __tablename__ = "frame_scores"
+
+    round_id: Mapped[int] = mapped_column(
+        ForeignKey("rounds.id", ondelete="CASCADE"), primary_key=True
+    )
+    frame_ids: Mapped[bytes] = mapped_column(LargeBinary)  # int64 LE [F], ascending
+    scores: Mapped[bytes] = mapped_column(LargeBinary)  # float64 LE [F], NaN as NaN
+
+
+# The byte layout of FrameScore's blobs (schema 4; a change needs a revision).
+FRAME_ID_DTYPE = np.dtype("<i8")
+FRAME_SCORE_DTYPE = np.dtype("<f8")
+
+
+def pack_frame_scores(frame_ids: ArrayLike, scores: ArrayLike) -> tuple[bytes, bytes]:
+    """``(frame_ids_blob, scores_blob)`` of :class:`FrameScore` for candidates
+    ``frame_ids [F]`` (integers) scored ``scores [F]`` (floats, NaN allowed).
+
+    The pairs are sorted by frame id; ``frame_ids_blob`` is int64 little endian and
+    ``scores_blob`` float64 little endian, 8 * F bytes each, NaN and infinities kept.
+
+    Raises ValueError: not two 1-D arrays of one length, frame ids not integers, or one
+    given twice.
+    """
+    ids = np.asarray(frame_ids)
+    values = np.asarray(scores, dtype=np.float64)
+    if ids.ndim != 1 or values.shape != ids.shape:
+        raise ValueError(f"frame scores: frame_ids {ids.shape} and scores {values.shape} must be [F] and [F]")
+    if ids.size and not np.issubdtype(ids.dtype, np.integer):
+        raise ValueError(f"frame scores: frame ids must be integers, not {ids.dtype}")
+    ids = ids.astype(np.int64)
+    order = np.argsort(ids, kind="stable")
+    ids, values = ids[order], values[order]
+    if ids.size > 1 and not (np.diff(ids) > 0).all():
+        raise ValueError("frame scores: a frame id is given twice")
+    return ids.astype(FRAME_ID_DTYPE).tobytes(), values.astype(FRAME_SCORE_DTYPE).tobytes()
+
+
+def unpack_frame_scores(frame_ids_blob: bytes, scores_blob: bytes) -> tuple[np.ndarray, np.ndarray]:
+    """The inverse of :func:`pack_frame_scores`: ``(frame_ids [F] int64, scores [F]
+    float64)`` in native byte order, frame ids ascending, NaN where it was stored.
+
+    Raises ValueError: a blob not a whole number of 8-byte values, or the two of
+    different lengths.
+    """
+    ids = np.frombuffer(frame_ids_blob, dtype=FRAME_ID_DTYPE)
+    values = np.frombuffer(scores_blob, dtype=FRAME_SCORE_DTYPE)
+    if ids.shape != values.shape:
+        raise ValueError(f"frame scores: {ids.size} frame ids but {values.size} scores")
+    return ids.astype(np.int64), values.astype(np.float64)
 
 
 class Feature(Base):

@@ -12,7 +12,8 @@ import time
 from collections.abc import Callable, Iterator, Mapping
 from pathlib import Path
 
-from sqlalchemy import Engine, bindparam, delete, exists, func, insert, select, text, update
+import numpy as np
+from sqlalchemy import Engine, delete, exists, func, insert, select
 from sqlalchemy.orm import Session
 
 from alwork.errors import AlworkError
@@ -23,7 +24,19 @@ from alwork.pool.crash import crash_point
 from alwork.pool.db import transaction
 from alwork.pool.lock import ExperimentLock
 from alwork.pool.plan import RoundPlan
-from alwork.pool.schema import Experiment, Feature, Frame, FrameResult, Metric, Query, Round, Score, utcnow
+from alwork.pool.schema import (
+    Experiment,
+    Feature,
+    Frame,
+    FrameResult,
+    FrameScore,
+    Metric,
+    Query,
+    Round,
+    Score,
+    pack_frame_scores,
+    utcnow,
+)
 from alwork.pool.selection import load_candidates, pool_mi_mean, select_by_column_sql
 from alwork.pool.store import FRAME_REF_COLUMNS, FrameRef, eval_splits, frame_refs, get_round, verify_checkpoint
 from alwork.strategies import Budget, SelectContext, Strategy, drive_cap, get_strategy
@@ -142,7 +155,7 @@ class RoundSteps:
             if (chunk := next(pages, None)) is None:
                 break
             df = self.backend.score(checkpoint, chunk)
-            rows, feats = score_rows(df, chunk, self.round_id, strategy.column)
+            rows, feats = score_rows(df, chunk, self.round_id)
             with transaction(self.engine) as s:
                 self.lock.assert_held(s)
                 s.execute(insert(Score.__table__), rows)
@@ -166,7 +179,7 @@ class RoundSteps:
             if (chunk := next(pages, None)) is None:
                 break
             df = self.backend.score(checkpoint, chunk)
-            _, feats = score_rows(df, chunk, self.round_id, None)
+            _, feats = score_rows(df, chunk, self.round_id)
             if len(feats) != len(chunk):
                 raise AlworkError(
                     f"strategy {strategy.name!r} needs features of every labeled frame, "
@@ -372,30 +385,26 @@ def _frame_result_rows(per_frame: object, round_id: int, frames: list[FrameRef])
     return rows
 
 
-def _store_frame_scores(s: Session, round_id: int, frame_ids, values) -> None:
-    """``scores.score`` of the round's frames ``frame_ids [F]`` := ``values [F]`` (NaN: NULL).
+def _store_frame_scores(s: Session, round_id: int, frame_ids: np.ndarray, values: np.ndarray) -> None:
+    """Store ``values [F]`` (float64, NaN kept), the strategy's score of each of the
+    round's candidates ``frame_ids [F]``, as the round's one ``frame_scores`` row (two
+    little-endian blobs, frame ids ascending: :func:`~alwork.pool.schema.pack_frame_scores`).
 
-    On PostgreSQL one ``UPDATE ... FROM unnest(...)``: an executemany of 100,000 single-row
-    updates takes 3.6 s there (one statement each), against 0.7 s on SQLite in-process.
+    One single-row INSERT on both backends. Every frame score of an array-path selection
+    is a function of what the database already stores (heuristic columns, features, seed,
+    round) and nobody reads it row by row, while a row per candidate paid an index entry
+    and two foreign-key checks per candidate: 1.5 s for 99,000 candidates on PostgreSQL,
+    two thirds of it those checks (0.5 s without them; a loaded 2-core machine), in a
+    select of 2.0-2.4 s against a goal of well under a second (issue 17); this one row of
+    2 x 784 KB takes about 0.1 s there for 98,000 (most of it PostgreSQL trying to
+    compress the blobs), the whole select 0.5 s. The select step calls this in the
+    transaction that stores its queries, so a crashed select stored none and its rerun
+    stores them once. A row already there is replaced: a schema-3 round migrated while
+    still scoring carries the ``scores.score`` its scoring wrote.
     """
-    fids = [int(f) for f in frame_ids]
-    vals = [_finite_or_none(v) for v in values]
-    if s.get_bind().dialect.name == "postgresql":
-        s.execute(
-            text(
-                f"UPDATE {Score.__tablename__} SET score = u.v "
-                "FROM unnest(CAST(:f AS bigint[]), CAST(:v AS double precision[])) AS u(f, v) "
-                f"WHERE {Score.__tablename__}.round_id = :r AND {Score.__tablename__}.frame_id = u.f"
-            ),
-            {"f": fids, "v": vals, "r": round_id},
-        )
-        return
-    s.execute(
-        update(Score.__table__)
-        .where(Score.round_id == bindparam("b_round"), Score.frame_id == bindparam("b_frame"))
-        .values(score=bindparam("b_score")),
-        [{"b_round": round_id, "b_frame": f, "b_score": v} for f, v in zip(fids, vals)],
-    )
+    frame_ids_blob, scores_blob = pack_frame_scores(frame_ids, values)
+    s.execute(delete(FrameScore).where(FrameScore.round_id == round_id))
+    s.execute(insert(FrameScore.__table__).values(round_id=round_id, frame_ids=frame_ids_blob, scores=scores_blob))
 
 
 def _finite_or_none(v: float) -> float | None:

@@ -22,7 +22,7 @@ Figures are bare ``Figure`` objects on an Agg canvas, never pyplot (as in
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Collection, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -35,7 +35,8 @@ from matplotlib.cm import ScalarMappable
 from matplotlib.colors import Colormap, ListedColormap, Normalize
 from matplotlib.figure import Figure
 from matplotlib.patches import Polygon
-from sqlalchemy import Engine, func, select
+from sqlalchemy import Engine, select
+from sqlalchemy.orm import Session
 
 from alwork.bev import BevGrid
 from alwork.errors import AlworkError
@@ -43,7 +44,7 @@ from alwork.fileio import atomic_path
 from alwork.geometry import box_corners
 from alwork.markdown import markdown_table
 from alwork.pool.db import transaction
-from alwork.pool.schema import Frame, Query, Round, Score
+from alwork.pool.schema import Frame, FrameScore, Query, Round, unpack_frame_scores
 from alwork.pool.store import verify_checkpoint
 from alwork.study.run import FULL
 from alwork.study.tables import study_experiments
@@ -135,8 +136,9 @@ def round_picks(
     """Every frame round ``round_index`` selected, for each of ``strategies`` at ``seed``.
 
     Returns ``(picks, notes, seed)``: ``picks`` has :data:`PICK_COLUMNS`, rows by strategy
-    (in the order asked) then rank (1 = chosen first); ``score`` is ``scores.score``, the
-    frame score the round ranked by (the query's own score where that is NULL);
+    (in the order asked) then rank (1 = chosen first); ``score`` is the frame score the round
+    ranked by, read from the round's ``frame_scores`` blobs (the query's own score where
+    there is none: a heuristic's SQL top-k, whose query score is that heuristic's value);
     ``checkpoint_*`` the checkpoint of round ``round_index - 1``, the model that scored
     the pool. ``seed`` None takes the study's lowest seed. A strategy the study lacks, or
     whose round has not selected yet, is left out with a note.
@@ -165,22 +167,23 @@ def round_picks(
     ids = [int(by_strategy[s][0]) for s in asked]
     with transaction(engine, read_only=True) as s:
         rows = s.execute(
-            select(Round.experiment_id, Query.rank, Frame.key, Frame.path,
-                   func.coalesce(Score.score, Query.score), Frame.scenario, Frame.drive_id)
+            select(Round.experiment_id, Query.round_id, Query.frame_id, Query.rank, Frame.key, Frame.path,
+                   Query.score, Frame.scenario, Frame.drive_id)
             .join(Query, Query.round_id == Round.id)
             .join(Frame, Frame.id == Query.frame_id)
-            .outerjoin(Score, (Score.round_id == Query.round_id) & (Score.frame_id == Query.frame_id))
             .where(Round.experiment_id.in_(ids), Round.round_index == round_index)
             .order_by(Round.experiment_id, Query.rank)
         ).all()
+        stored = _round_frame_scores(s, {int(r.round_id) for r in rows})
         checkpoints = {
             int(e): (p, h) for e, p, h in s.execute(
                 select(Round.experiment_id, Round.checkpoint_path, Round.checkpoint_sha256)
                 .where(Round.experiment_id.in_(ids), Round.round_index == round_index - 1))
         }
     picked: dict[int, list[tuple[Any, ...]]] = {}
-    for r in rows:
-        picked.setdefault(int(r[0]), []).append(tuple(r[1:]))
+    for exp_id, round_id, frame_id, rank, key, path, query_score, scenario, drive in rows:
+        score = _ranked_by(stored.get(int(round_id)), int(frame_id), query_score)
+        picked.setdefault(int(exp_id), []).append((rank, key, path, score, scenario, drive))
     out = []
     for strategy in asked:
         exp_id, name = by_strategy[strategy]
@@ -189,14 +192,38 @@ def round_picks(
             continue
         ckpt = checkpoints.get(int(exp_id), (None, None))
         for rank, key, path, score, scenario, drive in picked[int(exp_id)]:
-            out.append((strategy, name, round_index, int(rank), key, path,
-                        math.nan if score is None else float(score), scenario, drive, *ckpt))
+            out.append((strategy, name, round_index, int(rank), key, path, score, scenario, drive, *ckpt))
     if not out:
         raise AlworkError(
             f"study {study!r}, seed {seed}: no round {round_index} has selected frames yet for "
             f"{', '.join(asked)} (run more of the study first)"
         )
     return pd.DataFrame(out, columns=PICK_COLUMNS), notes, int(seed)
+
+
+def _round_frame_scores(s: Session, round_ids: Collection[int]) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+    """Round id -> ``(frame_ids [F] int64 ascending, scores [F] float64)``, the stored
+    frame scores of those of ``round_ids`` that have any (array-path selections)."""
+    if not round_ids:
+        return {}
+    rows = s.execute(
+        select(FrameScore.round_id, FrameScore.frame_ids, FrameScore.scores)
+        .where(FrameScore.round_id.in_(sorted(round_ids)))
+    ).all()
+    return {int(r): unpack_frame_scores(ids, values) for r, ids, values in rows}
+
+
+def _ranked_by(stored: tuple[np.ndarray, np.ndarray] | None, frame_id: int, query_score: float | None) -> float:
+    """The frame score the round ranked ``frame_id`` by: its stored frame score (``stored``
+    as :func:`_round_frame_scores` gives one round's) where that is finite, else the
+    query's own score (a heuristic's SQL top-k stores none: its query score is the
+    heuristic's value); NaN where neither is there."""
+    if stored is not None:
+        ids, values = stored
+        i = int(np.searchsorted(ids, frame_id))
+        if i < ids.size and ids[i] == frame_id and math.isfinite(values[i]):
+            return float(values[i])
+    return math.nan if query_score is None else float(query_score)
 
 
 def top_picks(picks: pd.DataFrame, top: int = 4) -> pd.DataFrame:
