@@ -14,6 +14,7 @@ from alwork.cli import main
 from alwork.dataset import KittiDataset
 from alwork.errors import ConfigError
 from alwork.geometry import iou_bev
+from alwork.kitti import read_labels
 from alwork.seeding import numpy_rng
 from alwork.sim import (
     SCENARIOS,
@@ -310,11 +311,29 @@ def digests(out: Path) -> dict[str, str]:
     return result
 
 
+# label_2 is left out of the byte comparison: it is sim_gt's boxes taken into the camera
+# frame through numpy's BLAS, whose last bit depends on the CPU (FMA, vector width), and
+# KITTI text carries every bit (on this project's second machine one value of one
+# urban frame differed). sim_gt (the boxes in full precision), the point clouds and the
+# calib files pin the scenes bit for bit; the labels are checked against sim_gt instead.
+MACHINE_DEPENDENT = ("label_2/",)
+
+
 @pytest.mark.parametrize("domain, seed, frames", sorted(IID_DIGESTS))
 def test_iid_mode_writes_what_it_wrote_before_drives(tmp_path: Path, domain, seed, frames):
     write_dataset(tmp_path / "set", domain, frames, seed, None,
                   LidarConfig(beams=32, azimuth_resolution_deg=0.5))
-    assert digests(tmp_path / "set") == IID_DIGESTS[(domain, seed, frames)]
+    golden = {k: v for k, v in IID_DIGESTS[(domain, seed, frames)].items() if not k.startswith(MACHINE_DEPENDENT)}
+    got = digests(tmp_path / "set")
+    assert {k: v for k, v in got.items() if not k.startswith(MACHINE_DEPENDENT)} == golden
+    assert sorted(k for k in got if k.startswith("label_2/")) == [f"label_2/{i:06d}.txt" for i in range(frames)]
+    # Each label file holds sim_gt's objects, in order, boxes within float rounding.
+    training = tmp_path / "set" / "training"
+    for i in range(frames):
+        boxes, names, _ = read_labels(training / "label_2" / f"{i:06d}.txt", training / "calib" / f"{i:06d}.txt")
+        truth = json.loads((training / "sim_gt" / f"{i:06d}.json").read_text())
+        assert names == [o["name"] for o in truth]
+        np.testing.assert_allclose(boxes, np.array([o["box"] for o in truth]).reshape(-1, 7), rtol=0, atol=1e-9)
 
 
 # --------------------------------------------------------------------------- command line
