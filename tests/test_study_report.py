@@ -625,9 +625,9 @@ def test_a_box_studys_report_speaks_of_boxes(box_db):
 def test_the_aubc_span_names_the_unit():
     counts = pd.DataFrame({"strategy": "random", "seed": 0, "round": [0, 1, 2], "budget": [0, 850, 1700],
                            "frame_key": "k", "tp": 1, "fp": 0, "fn": 0})
-    assert rep._aubc_span(counts, "boxes") == (
+    assert rep.aubc_span(counts, "boxes") == (
         "rounds 0 to 2 (0 to 1,700 acquired boxes), the rounds every run has finished")
-    assert rep._aubc_span(counts.assign(budget=[0, 20, 40])) == (
+    assert rep.aubc_span(counts.assign(budget=[0, 20, 40])) == (
         "rounds 0 to 2 (0 to 40 acquired frames), the rounds every run has finished")
 
 
