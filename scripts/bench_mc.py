@@ -5,7 +5,10 @@
 Prints, for the default CPU configuration and for the paper grid (1000 x 600, widths
 64-512), ms per frame of: one deterministic pass, head-only MC at N = 10, 20, 40, and naive
 MC at N = 40 (N complete forward passes); the ratios MC40 / deterministic and naive /
-head-only; and the proposals the head sees. With ``--profile`` it also prints where the
+head-only; and the proposals the head sees. ``gemm40`` is the floor of the pruned MC head:
+its 40 passes' matrix products alone, on weight blocks gathered beforehand (no gather, no
+masking, no stacking), so ``floor/det`` = (det + gemm40) / det is the least MC40 / det any
+implementation of these multiply-adds with torch's GEMM reaches here. With ``--profile`` it also prints where the
 head-only MC time goes. Weights are untrained unless a checkpoint is given (the cost does
 not depend on the weights, only on the number of proposals, which is fixed by top-k).
 With ``--device cuda`` everything runs on the GPU and each timed call waits for it
@@ -47,6 +50,28 @@ def best_ms(fn, repeats: int, device: torch.device = torch.device("cpu")) -> flo
 
 
 @torch.no_grad()
+def gemm_floor_ms(head, h1: torch.Tensor, n: int, repeats: int, device: torch.device) -> float:
+    """ms of the ``n`` pruned passes' matmuls alone on ``h1 [R, F]`` (masks shared by the
+    rows, as mc_predict draws them): the weights' kept blocks are gathered before the clock."""
+    g = torch.Generator().manual_seed(0)
+    masks = head.draw_masks((n, 1, h1.shape[1]), g, h1.device)
+    outs = [head.cls, head.reg] + ([head.log_var] if head.log_var is not None else [])
+    w_out = torch.cat([o.weight for o in outs])
+    blocks = []
+    for i in range(n):
+        k1, k2, k3 = (torch.nonzero(m[i, 0]).flatten() for m in masks)
+        blocks.append((h1.index_select(1, k1).contiguous(),
+                       head.fc2.weight[k2][:, k1].contiguous(), head.fc3.weight[k3][:, k2].contiguous(),
+                       w_out[:, k3].contiguous()))
+
+    def run() -> None:
+        for x, w2, w3, wo in blocks:
+            torch.mm(torch.mm(torch.mm(x, w2.t()), w3.t()), wo.t())
+
+    return best_ms(run, repeats, device)
+
+
+@torch.no_grad()
 def naive_mc(model, bev: torch.Tensor, n: int, g: torch.Generator) -> None:
     """N complete passes: backbone, RPN, ROI features and head, every time."""
     for _ in range(n):
@@ -64,7 +89,8 @@ def bench(name: str, model, grid: BevGrid, frames: int, repeats: int, profile: b
     ])).to(device)
     one = bev[:1]
     with torch.no_grad():
-        proposals = model.features(one).counts[0]
+        feats = model.features(one)
+    proposals = feats.counts[0]
     row = {"config": name, "proposals": proposals}
     with torch.no_grad():
         row["det"] = best_ms(lambda: model(one), repeats, device)
@@ -73,7 +99,9 @@ def bench(name: str, model, grid: BevGrid, frames: int, repeats: int, profile: b
     g = torch.Generator().manual_seed(0)  # a CPU generator, as mc_predict's: masks are moved
     row["naive40"] = (best_ms(lambda: naive_mc(model, one, 40, g), max(1, repeats // 2), device)
                       if naive else float("nan"))
+    row["gemm40"] = gemm_floor_ms(model.head, feats.h1[:proposals], 40, repeats, device)
     row["mc40/det"] = row["mc40"] / row["det"]
+    row["floor/det"] = (row["det"] + row["gemm40"]) / row["det"]
     row["naive40/mc40"] = row["naive40"] / row["mc40"]
     if profile:
         from torch.profiler import ProfilerActivity, profile as prof
@@ -114,7 +142,8 @@ def main() -> None:
         paper = BevGrid(x_range=(0.0, 100.0), y_range=(-30.0, 30.0), resolution=0.1)
         pmodel = build_detector(ModelConfig(variant="epistemic", width_multiplier=1.0), paper, seed=0).to(device)
         rows.append(bench("paper 1000x600 x1.0", pmodel, paper, 1, 1, args.profile, not args.skip_naive))
-    cols = ["config", "proposals", "det", "mc10", "mc20", "mc40", "naive40", "mc40/det", "naive40/mc40"]
+    cols = ["config", "proposals", "det", "mc10", "mc20", "mc40", "naive40", "gemm40", "mc40/det",
+            "floor/det", "naive40/mc40"]
     print(f"\ntorch {torch.__version__}, {torch.get_num_threads()} threads; ms per frame (best of repeats)\n")
     print("| " + " | ".join(cols) + " |")
     print("|" + "---|" * len(cols))

@@ -29,7 +29,12 @@ def study(
     _, base = load_study(config)
     # Resolved once, before any run starts; every worker then runs on that device.
     dev, _ = resolve_runtime(base.runtime, device, f"{config}: runtime.device")
-    study_cfg, lines = run_study(config, db, workers, device=dev.type, executor=executor, address=address)
+    try:
+        study_cfg, lines = run_study(config, db, workers, device=dev.type, executor=executor, address=address)
+    except KeyboardInterrupt:
+        typer.echo("interrupted: every finished round step is kept in the database; "
+                   "run the same command to resume", err=True)
+        raise typer.Exit(130) from None
     out = Path(study_cfg.out) / study_cfg.name
     write_mi_before(study_cfg, plan_runs(study_cfg, base), db, out, device=dev.type)
     for line in lines:
