@@ -135,3 +135,35 @@ def corner_error_columns(residuals: Any) -> dict[str, np.ndarray]:
         out[f"sq_{a}"] = sq[:, :, j].sum(axis=1)
     out["sq"] = sq.sum(axis=(1, 2))
     return out
+
+
+def fit_known_heading(points: np.ndarray, box: np.ndarray, prior_lw: tuple[float, float] | None = None) -> np.ndarray:
+    """The box ``[7]`` a points-only estimator finds for one object, given its true heading.
+
+    ``points [P, 3]`` (m, LiDAR frame) are the object's own returns, ``box [7]`` its true
+    box (only its centre, to express the points in the box's axes, and its yaw are used).
+    Without ``prior_lw`` the box is the tightest one around the points along those axes
+    (every unseen side collapses onto the points). With ``prior_lw = (l, w)`` (m) each BEV
+    axis keeps the extreme nearer the sensor and extends ``l`` or ``w`` away from it, as a
+    detector with a size prior would: the near faces are what a LiDAR sees. The height
+    is the points' extent in both cases. This is an upper bound on what the points alone
+    tell about the box, not a detector: it separates the data's difficulty from the model's.
+    """
+    p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    if len(p) == 0:
+        raise ValueError("fit_known_heading: the object has no points")
+    x, y, z, _, _, _, yaw = (float(v) for v in box)
+    c, s = math.cos(yaw), math.sin(yaw)
+    d = p - (x, y, z)
+    local = np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1], d[:, 2]], axis=1)
+    lo, hi = local.min(0), local.max(0)
+    if prior_lw is not None:
+        sensor = np.array([c * -x + s * -y, -s * -x + c * -y])  # the origin in the box's axes
+        for j, size in enumerate(prior_lw):
+            if sensor[j] >= 0.0:  # the sensor on the + side: the + face is the one seen
+                lo[j] = hi[j] - size
+            else:
+                hi[j] = lo[j] + size
+    centre, size = (lo + hi) / 2.0, hi - lo
+    return np.array([x + c * centre[0] - s * centre[1], y + s * centre[0] + c * centre[1],
+                     z + centre[2], size[0], size[1], size[2], yaw])

@@ -11,6 +11,7 @@ import pandas as pd
 import pytest
 
 from alwork.localisation import (
+    fit_known_heading,
     DISTANCE_BINS,
     Correlation,
     binned_means,
@@ -184,3 +185,34 @@ def test_corner_error_columns_by_hand():
     assert c["sq_y"][0] == pytest.approx(4 * 0.16)
     assert c["sq_z"][0] == pytest.approx(4 * 0.04)
     assert c["sq"][0] == pytest.approx(4 * 0.25 + 4 * 0.04)
+
+
+def test_fit_of_a_near_face_alone_collapses_the_box_onto_it_without_a_prior():
+    # A 4 x 2 x 1.5 m car at x = 10 m, heading along x: the sensor at the origin sees only
+    # its rear face, x = 8 m, between z -0.5 and +0.7.
+    box = np.array([10.0, 0.0, 0.0, 4.0, 2.0, 1.5, 0.0])
+    pts = np.array([[8.0, -1.0, -0.5], [8.0, 1.0, 0.7], [8.0, 0.0, 0.0]])
+    np.testing.assert_allclose(fit_known_heading(pts, box), [8.0, 0.0, 0.1, 0.0, 2.0, 1.2, 0.0], atol=1e-12)
+
+
+def test_fit_with_a_size_prior_extends_away_from_the_sensor_on_each_axis():
+    box = np.array([10.0, 0.0, 0.0, 4.0, 2.0, 1.5, 0.0])
+    pts = np.array([[8.0, -1.0, -0.5], [8.0, 1.0, 0.7]])
+    np.testing.assert_allclose(fit_known_heading(pts, box, (4.0, 2.0)), [10.0, 0.0, 0.1, 4.0, 2.0, 1.2, 0.0],
+                               atol=1e-12)
+    # Turned a quarter (length along world y) on the far side of y: the seen face is y = 8.
+    turned = np.array([0.0, 10.0, 0.0, 4.0, 2.0, 1.5, math.pi / 2])
+    seen = np.array([[-1.0, 8.0, -0.5], [1.0, 8.0, 0.7]])
+    np.testing.assert_allclose(fit_known_heading(seen, turned, (4.0, 2.0)),
+                               [0.0, 10.0, 0.1, 4.0, 2.0, 1.2, math.pi / 2], atol=1e-12)
+    # A car behind the sensor (x < 0): its front face, x = -8, is the one seen.
+    behind = np.array([-10.0, 0.0, 0.0, 4.0, 2.0, 1.5, 0.0])
+    front = np.array([[-8.0, -1.0, -0.5], [-8.0, 1.0, 0.7]])
+    np.testing.assert_allclose(fit_known_heading(front, behind, (4.0, 2.0))[:2], [-10.0, 0.0], atol=1e-12)
+
+
+def test_fit_of_every_corner_recovers_the_box_and_refuses_no_points():
+    box = np.array([20.0, -5.0, 0.3, 4.2, 1.8, 1.5, 0.7])
+    np.testing.assert_allclose(fit_known_heading(box_corners(box), box), box, atol=1e-12)
+    with pytest.raises(ValueError, match="no points"):
+        fit_known_heading(np.zeros((0, 3)), box)
