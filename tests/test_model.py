@@ -399,6 +399,30 @@ def test_pruned_passes_equal_the_dense_ones_for_shared_masks():
         head.sample(h1, masks=head.draw_masks((6, 9, 32), gen(7), h1.device), pruned=True)
 
 
+def test_pruned_passes_handle_a_layer_that_keeps_no_unit_or_every_unit():
+    """Pass 0 drops every unit of fc2's output: fc3 sees only zeros, so its output is
+    ReLU(b3) scaled, whatever h1; pass 1 keeps everything: the deterministic layers with
+    every activation doubled at p = 0.5 (the inverted-dropout scale)."""
+    head = make_head(0.5).eval()
+    h1 = head.embed(torch.randn(5, 3, 2, 2, generator=gen(3)))
+    ones = torch.ones(2, 1, 32)
+    drop_fc2 = ones.clone()
+    drop_fc2[0] = 0.0
+    masks = (ones, drop_fc2, ones)
+    with torch.no_grad():
+        cls, offsets, log_var = head.sample(h1, masks=masks, pruned=True)
+        dense = head.sample(h1, masks=masks, pruned=False)
+        x3 = 2.0 * torch.relu(head.fc3.bias).expand(5, 32)  # pass 0 after fc3
+        torch.testing.assert_close(cls[0], head.cls(x3))
+        x = 2.0 * h1
+        x = 2.0 * torch.relu(head.fc2(x))
+        x = 2.0 * torch.relu(head.fc3(x))
+        torch.testing.assert_close(offsets[1], head.reg(x))
+        torch.testing.assert_close(log_var[1], head.log_var(x).clamp(-10, 10))
+    for d, p in zip(dense, (cls, offsets, log_var)):
+        torch.testing.assert_close(p, d, atol=1e-5, rtol=0)
+
+
 def test_head_train_mode_dropout_needs_generator_and_is_reproducible():
     head = make_head(0.5, aleatoric=False).train()
     h1 = head.embed(torch.randn(5, 3, 2, 2, generator=gen(1)))

@@ -102,23 +102,35 @@ class Head(nn.Module):
         kept units only: a dropped input unit adds nothing to the next layer, and a unit
         dropped after a layer need not be computed, so fc2 and fc3 shrink to the
         ``k_in x k_out`` blocks of kept units (about a quarter of their multiply-adds at
-        p = 0.5). The same sums as the dense path, over fewer zero terms."""
+        p = 0.5). The same sums as the dense path, over fewer zero terms.
+
+        At R ~ 100 rows each pass's matmuls take a fraction of a millisecond, so the
+        per-pass small operations cost as much as the arithmetic; they are cut to the
+        gathers and three addmm: the dropout scale is folded into the weights once
+        (``W (s x) = (s W) x``, and ReLU commutes with ``s > 0``), the kept units of all
+        passes come from one ``nonzero`` per layer, and the three output layers are one
+        matrix."""
         scale = 1.0 / (1.0 - self.p)
-        kept = [[torch.nonzero(m[i, 0]).flatten() for m in masks] for i in range(masks[0].shape[0])]
-        outs: list[list[Tensor]] = [[], [], []]
-        for k1, k2, k3 in kept:
-            x = h1.index_select(1, k1) * scale
-            w2 = self.fc2.weight.index_select(0, k2).index_select(1, k1)
-            x = F.relu(F.linear(x, w2, self.fc2.bias.index_select(0, k2))) * scale
-            w3 = self.fc3.weight.index_select(0, k3).index_select(1, k2)
-            x = F.relu(F.linear(x, w3, self.fc3.bias.index_select(0, k3))) * scale
-            outs[0].append(F.linear(x, self.cls.weight.index_select(1, k3), self.cls.bias))
-            outs[1].append(F.linear(x, self.reg.weight.index_select(1, k3), self.reg.bias))
-            if self.log_var is not None:
-                lv = F.linear(x, self.log_var.weight.index_select(1, k3), self.log_var.bias)
-                outs[2].append(lv.clamp(*self.log_var_clamp))
-        log_var = torch.stack(outs[2]) if self.log_var is not None else None
-        return torch.stack(outs[0]), torch.stack(outs[1]), log_var
+        kept = []
+        for m in masks:
+            m = m[:, 0]  # [N, F]
+            units = torch.nonzero(m)[:, 1].contiguous()  # row-major: pass by pass, ascending
+            kept.append(units.split(torch.count_nonzero(m, dim=1).tolist()))
+        outputs = [self.cls, self.reg] + ([self.log_var] if self.log_var is not None else [])
+        w2, w3 = self.fc2.weight * scale, self.fc3.weight * scale
+        w_out = torch.cat([o.weight for o in outputs]) * scale  # [2 + 24 (+ 24), F]
+        b_out = torch.cat([o.bias for o in outputs])
+        passes = []
+        for k1, k2, k3 in zip(*kept):
+            x = h1.index_select(1, k1)
+            x = torch.addmm(self.fc2.bias.index_select(0, k2), x,
+                            w2.index_select(0, k2).index_select(1, k1).t()).relu_()
+            x = torch.addmm(self.fc3.bias.index_select(0, k3), x,
+                            w3.index_select(0, k3).index_select(1, k2).t()).relu_()
+            passes.append(torch.addmm(b_out, x, w_out.index_select(1, k3).t()))
+        out = torch.stack(passes)  # [N, R, 2 + 24 (+ 24)]
+        log_var = out[..., 26:].clamp(*self.log_var_clamp) if self.log_var is not None else None
+        return out[..., :2], out[..., 2:26], log_var
 
     def sample(
         self,
