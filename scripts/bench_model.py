@@ -18,8 +18,9 @@ interleaved so load from other processes hits both alike; each time is the best 
 
 Printed (Markdown table): eval forward of 1 frame and of the training batch, the training
 step (forward + backward + Adam), the step's cost in eval forwards of its batch, and the
-speed-up current / original; and the backbone alone (eval forward, forward + backward),
-whose forward + backward over the whole eval forward is a floor under the step's ratio. A random BEV is a fair load: the cost does not depend on the
+speed-up current / original; and the convolutions alone (backbone and RPN head: eval
+forward, forward + backward), whose forward + backward over the whole eval forward is a
+floor under the step's ratio. A random BEV is a fair load: the cost does not depend on the
 scan, only on the grid and widths (proposal counts are capped by the config).
 With ``--device cuda`` every timed job ends with ``torch.cuda.synchronize`` before the
 clock is read (kernels run asynchronously); the anchor/ROI sampling and dropout streams
@@ -84,7 +85,7 @@ class Setup:
         self.gen = torch.Generator(device="cpu").manual_seed(1)
         self.device = device
         self.times: dict[str, list[float]] = {"forward 1": [], "forward B": [], "train step": [],
-                                              "backbone B": [], "backbone step": []}
+                                              "convolutions B": [], "convolutions step": []}
 
     def _sync(self) -> None:
         if self.device.type == "cuda":
@@ -103,24 +104,32 @@ class Setup:
         self.opt.step()
         self._sync()
 
-    def backbone_forward(self) -> None:
+    def convolutions(self) -> torch.Tensor:
+        """The detector's convolutions alone, backbone and RPN head; a scalar of them."""
+        features = self.det.backbone(self.bev)
+        objectness, deltas = self.det.rpn(features)
+        return features.float().square().mean() + objectness.square().mean() + deltas.square().mean()
+
+    def convolutions_forward(self) -> None:
         with torch.no_grad():
-            self.det.eval().backbone(self.bev)
+            self.det.eval()
+            self.convolutions()
         self._sync()
 
-    def backbone_step(self) -> None:
-        """Forward and backward of the backbone alone (no optimiser): the convolutions'
-        share of a step, which no change to the detector's other parts can lower."""
+    def convolutions_step(self) -> None:
+        """Forward and backward of the convolutions alone (no optimiser): their share of a
+        step, which no change to the detector's other parts (ROI align, targets, losses,
+        head, Adam) can lower."""
         self.det.train()
         self.det.zero_grad(set_to_none=True)
-        self.det.backbone(self.bev).float().square().mean().backward()
+        self.convolutions().backward()
         self._sync()
 
     def jobs(self) -> dict[str, Callable[[], None]]:
         b = self.bev.shape[0]
         jobs = {"forward 1": lambda: self.forward(1), "forward B": lambda: self.forward(b),
-                "train step": self.train_step, "backbone B": self.backbone_forward,
-                "backbone step": self.backbone_step}
+                "train step": self.train_step, "convolutions B": self.convolutions_forward,
+                "convolutions step": self.convolutions_step}
         if not self.original:
             return jobs
 
@@ -198,17 +207,18 @@ def main() -> None:
     print(f"\n| ms | {' | '.join(s.name for s in setups)} | current / original |")
     print("| --- | --- | --- | --- |")
     rows = [("eval forward, 1 frame", "forward 1"), (f"eval forward, {b} frames", "forward B"),
-            (f"train step, batch {b}", "train step"), (f"backbone alone, eval forward of {b}", "backbone B"),
-            (f"backbone alone, forward + backward of {b}", "backbone step")]
+            (f"train step, batch {b}", "train step"),
+            (f"convolutions alone (backbone + RPN), eval forward of {b}", "convolutions B"),
+            (f"convolutions alone, forward + backward of {b}", "convolutions step")]
     for label, key in rows:
         old, new = (s.best(key) for s in setups)
         print(f"| {label} | {old:.1f} | {new:.1f} | {new / old:.2f} |")
     per_fwd = [s.best("train step") / s.best("forward B") for s in setups]
     print(f"| train step / eval forward of its batch | {per_fwd[0]:.2f} | {per_fwd[1]:.2f} | |")
-    # A floor for the ratio above: the backbone's forward + backward alone, over the whole
-    # model's eval forward (the step also runs the RPN, the head, their losses and Adam).
-    floor = [s.best("backbone step") / s.best("forward B") for s in setups]
-    print(f"| backbone forward + backward / eval forward of the batch (floor) | {floor[0]:.2f} | {floor[1]:.2f} | |")
+    # A floor for the ratio above: the convolutions' forward + backward alone, over the
+    # whole model's eval forward (the step also runs ROI align, the head, the losses, Adam).
+    floor = [s.best("convolutions step") / s.best("forward B") for s in setups]
+    print(f"| convolutions forward + backward / eval forward of the batch (floor) | {floor[0]:.2f} | {floor[1]:.2f} | |")
     speedup = setups[0].best("train step") / setups[1].best("train step")
     print(f"\ntraining speed-up (original step / current step): {speedup:.2f}x")
 
