@@ -240,6 +240,30 @@ def test_rounds_restricted_to_common_rounds():
         paired_aubc(counts, rounds=[0, 1, 2])
 
 
+def test_a_run_with_round_0_only_is_left_out_of_the_span():
+    """A seed whose random run has round 0 alone (dropped half way) must not shrink every
+    run's span to round 0: before the fix every strategy read exactly 0 [0, 0]."""
+    complete = table(
+        rows("random", 0, [0, 10, 20], [F25, F50, F50]),  # (0.375 + 0.5) / 2 = 0.4375
+        rows("random", 1, [0, 10, 20], [F50, F50, F75]),  # 0.5625
+        rows("x", 0, [0, 10, 20], [F25, F50, F100]),  # 0.5625, diff +0.125
+        rows("x", 1, [0, 10, 20], [F50, F75, F75]),  # 0.6875, diff +0.125
+    )
+    counts = pd.concat([complete, table(rows("random", 2, [0], [F0]))], ignore_index=True)
+    assert common_rounds(counts) == [0, 1, 2]
+    out = paired_aubc(counts, n_boot=200)
+    pd.testing.assert_frame_equal(out, paired_aubc(complete, n_boot=200))
+    base, x = out.iloc[0], out.iloc[1]
+    assert (base["n_seeds"], base["aubc"]) == (2, pytest.approx(0.5))
+    assert (x["aubc_diff"], x["ci_low"], x["ci_high"]) == (pytest.approx(0.125),) * 3
+    started = table(rows("random", 0, [0], [F50]), rows("x", 0, [0], [F50]))
+    assert common_rounds(started) == []
+    with pytest.raises(AlworkError, match="at least one AL round"):
+        paired_aubc(started)
+    with pytest.raises(AlworkError, match="at least one AL round"):
+        paired_aubc(complete, rounds=[0])
+
+
 def test_mismatched_frames_name_the_seed():
     counts = table(
         rows("random", 0, [0, 10], [F25, F50]),

@@ -16,7 +16,10 @@ Method:
   (acquired frames or boxes) divided by the budget range, so it reads as the mean F1
   over that range and stays comparable between studies with different budgets. It is taken over the rounds
   every run completed (:func:`common_rounds`): a baseline that ran longer must not get
-  credit for its extra rounds.
+  credit for its extra rounds. A run that has finished no AL round (round 0 alone: just
+  started, or a seed dropped half way) is left out: its one point is the same model
+  every run of its seed starts from, and counting it would shrink every run's span to
+  round 0, an "area" of one point that reads as a difference of exactly zero.
 - A strategy is compared with the baseline seed by seed (the seed fixes the test frames
   and the starting model, so the paired difference cancels most of their noise); the
   estimate is the mean of the per-seed AUBC differences.
@@ -45,6 +48,7 @@ __all__ = [
     "aubc",
     "curves",
     "common_rounds",
+    "with_al_rounds",
     "paired_aubc",
     "labels_needed",
     "verdict",
@@ -143,16 +147,23 @@ def curves(counts: pd.DataFrame) -> pd.DataFrame:
     return out.reset_index(drop=True)
 
 
+def with_al_rounds(counts: pd.DataFrame) -> pd.DataFrame:
+    """``counts`` without the runs that have finished no AL round (round 0 alone)."""
+    return counts[counts.groupby(RUN)["round"].transform("max") > 0]
+
+
 def common_rounds(counts: pd.DataFrame, strategies: Sequence[str] | None = None) -> list[int]:
-    """Rounds run by every run (every seed of every strategy in ``strategies``, default
-    all), sorted; empty when there are none."""
+    """Rounds run by every run that has finished an AL round (every seed of every strategy
+    in ``strategies``, default all), sorted; empty when there are none."""
     counts = _checked(counts)
     if strategies is not None:
         unknown = sorted(set(strategies) - set(counts["strategy"]))
         if unknown:
             raise AlworkError(f"counts has no rows for strategy {', '.join(map(str, unknown))}")
         counts = counts[counts["strategy"].isin(list(strategies))]
-    per_run = counts.groupby(RUN)["round"].agg(lambda r: set(r.tolist()))
+    per_run = with_al_rounds(counts).groupby(RUN)["round"].agg(lambda r: set(r.tolist()))
+    if per_run.empty:
+        return []
     return sorted(int(r) for r in set.intersection(*per_run.tolist()))
 
 
@@ -218,8 +229,12 @@ def paired_aubc(
     if not (counts["strategy"] == baseline).any():
         raise AlworkError(f"counts has no rows for the baseline strategy {baseline!r}")
     rounds = sorted(int(r) for r in (common_rounds(counts) if rounds is None else rounds))
-    if not rounds:
-        raise AlworkError("no round is common to every run, so AUBC has nothing to compare")
+    if len(rounds) < 2:
+        raise AlworkError("AUBC needs round 0 and at least one AL round common to every run that "
+                          f"has finished an AL round; common rounds: {rounds or 'none'}")
+    counts = with_al_rounds(counts)
+    if not (counts["strategy"] == baseline).any():
+        raise AlworkError(f"the baseline strategy {baseline!r} has finished no AL round")
     runs = {}
     for (strategy, s), run in counts.groupby(RUN, sort=True):
         runs[strategy, s] = _run_arrays(run, rounds, f"{strategy} seed {s}")
