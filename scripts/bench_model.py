@@ -13,8 +13,10 @@ interleaved so load from other processes hits both alike; each time is the best 
   per-parameter loop (``train.fused_adam = false``), and (patched
   in for its jobs only) NMS that resolves every proposal before the top ones are cut and
   the IoU of every anchor with every box on broadcast ``[N, M, 2]`` slices;
-- ``current``: the library's defaults (``--set KEY=INT`` changes one integer model setting
-  of it, e.g. ``head_batch_size=128``).
+- ``current``: the library's defaults, with ``--paper`` as ``configs/paper.toml`` sets them
+  (``channels_last = false``: at widths 64-512 it slows the convolutions' backward);
+  ``--set KEY=INT`` changes one integer model setting of it, e.g. ``head_batch_size=128``
+  or ``channels_last=1``.
 
 Printed (Markdown table): eval forward of 1 frame and of the training batch, the training
 step (forward + backward + Adam), the step's cost in eval forwards of its batch, and the
@@ -173,7 +175,7 @@ def main() -> None:
         torch.set_num_threads(args.threads)
     if args.paper:
         grid = BevGrid(x_range=(0.0, 100.0), y_range=(-30.0, 30.0), z_range=(-3.5, 0.6), resolution=0.1)
-        cfg = ModelConfig(width_multiplier=1.0)
+        cfg = ModelConfig(width_multiplier=1.0, channels_last=False)  # as configs/paper.toml
     else:
         grid = BevGrid()
         cfg = ModelConfig()

@@ -71,7 +71,10 @@ class ModelConfig:
     # original "grid_sample" to float rounding, ~5x cheaper forward + backward).
     roi_align: Literal["gather", "grid_sample"] = "gather"
     # Convolution weights (hence activations) in channels-last layout: oneDNN's preferred
-    # layout on CPU, the same values to float rounding, the backbone ~25% faster.
+    # layout on CPU, the same values to float rounding. At the default widths (16-128) the
+    # eval forward is ~12 % faster and a training step the same; at the paper's (64-512)
+    # the convolutions' backward is ~2.5x slower on a CPU without AVX-512, so
+    # configs/paper.toml turns it off (scripts/bench_model.py, docs/model.md).
     channels_last: bool = True
     fc_width: int = 512
     dropout: float = 0.5
