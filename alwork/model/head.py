@@ -128,9 +128,8 @@ class Head(nn.Module):
             x = torch.addmm(self.fc3.bias.index_select(0, k3), x,
                             w3.index_select(0, k3).index_select(1, k2).t()).relu_()
             passes.append(torch.addmm(b_out, x, w_out.index_select(1, k3).t()))
-        out = torch.stack(passes)  # [N, R, 2 + 24 (+ 24)]
-        log_var = out[..., 26:].clamp(*self.log_var_clamp) if self.log_var is not None else None
-        return out[..., :2], out[..., 2:26], log_var
+        cls, reg, *log_var = torch.stack(passes).split([o.out_features for o in outputs], dim=-1)
+        return cls, reg, log_var[0].clamp(*self.log_var_clamp) if log_var else None
 
     def sample(
         self,
