@@ -3,7 +3,9 @@
 :class:`DetectorBackend` implements :class:`alwork.pool.Backend` with the real model. A
 frame's ``path`` is the KITTI split folder that holds it and its ``key`` ends in the frame
 id (``"pool_urban/000012"``). Encoded frames are cached in memory for the life of the
-backend, since a study scores the same pool every round.
+backend, since a study scores the same pool every round. Scores and evaluations go
+through :class:`alwork.memo.Memo` under the runs root (``run_dir``'s parent), so the runs
+of one seed compute round 0's evaluation and round 1's pool scores once between them.
 
 The backend runs on one device: ``settings.runtime.device`` unless ``device`` overrides it
 (the command line's ``--device``). It is resolved when first needed (a backend that only
@@ -13,7 +15,7 @@ refused before anything runs. Training uses ``settings.runtime.autocast`` there.
 
 from __future__ import annotations
 
-from dataclasses import replace
+from dataclasses import asdict, replace
 from functools import cached_property
 from pathlib import Path
 
@@ -25,6 +27,7 @@ from alwork.dataset import KittiDataset
 from alwork.eval.metrics import table_i
 from alwork.eval.run import frame_counts, frame_results, headline, predict
 from alwork.mc import as_detections, mc_over_samples
+from alwork.memo import Memo
 from alwork.pool.backend import Evaluation
 from alwork.pool.store import FrameRef
 from alwork.samples import Sample, load_sample
@@ -51,6 +54,7 @@ class DetectorBackend:
         self._datasets: dict[str, KittiDataset] = {}
         self._samples: dict[tuple[str, str], Sample] = {}
         self._model: tuple[str, object] | None = None
+        self.memo = Memo(self.run_dir.parent / "_memo")
 
     # ---- frames ---------------------------------------------------------------------
 
@@ -119,8 +123,24 @@ class DetectorBackend:
         n_initial = sum(1 for f in labeled if f.labeled_round == 0)
         return s.al.round_steps(len(labeled) - n_initial, n_initial, s.train.batch_size)
 
+    def _memo_key(self, kind: str, checkpoint: Path, frames: list[FrameRef]) -> str | None:
+        """The memo entry of ``kind`` for these frames (see :mod:`alwork.memo`)."""
+        s = self.settings
+        params = {"seed": s.seed, "grid": asdict(s.grid), "labels": asdict(s.labels),
+                  "scoring": asdict(s.scoring)}
+        runtime = {"device": self.device.type, "autocast": str(self.runtime.autocast_dtype(self.device))}
+        return self.memo.key(kind, checkpoint, [(f.path, frame_id_of(f)) for f in frames], params, runtime)
+
     def score(self, checkpoint: Path, frames: list[FrameRef]) -> pd.DataFrame:
         """MC-dropout scores of every heuristic per frame, plus pooled backbone features."""
+        key = self._memo_key("score", checkpoint, frames)
+        rows = self.memo.get(key)
+        if rows is None:
+            rows = self._score(checkpoint, frames)
+            self.memo.put(key, rows)
+        return rows.assign(frame_id=[ref.id for ref in frames])
+
+    def _score(self, checkpoint: Path, frames: list[FrameRef]) -> pd.DataFrame:
         s = self.settings.scoring
         model = self._detector(checkpoint)
         samples = self.samples(frames)
@@ -130,9 +150,8 @@ class DetectorBackend:
         mc = mc_over_samples(model, samples, s.mc_samples, self.settings.seed, s.batch_size,
                              score_threshold=s.prob_floor, progress=self._advance("score", len(samples)))
         rows = []
-        for ref, f in zip(frames, mc):
+        for f in mc:
             row = frame_scores(f, s)
-            row["frame_id"] = ref.id
             row["feature"] = f.pooled.cpu().numpy().astype(np.float32)
             rows.append(row)
         return pd.DataFrame(rows)
@@ -140,6 +159,17 @@ class DetectorBackend:
     def evaluate(self, checkpoint: Path, split: str, frames: list[FrameRef]) -> Evaluation:
         """Headline metrics on a test split and each frame's counts at 3D IoU 0.5 / 0.7;
         epistemic variants use fused MC detections."""
+        key = self._memo_key("evaluate", checkpoint, frames)
+        hit = self.memo.get(key)
+        metrics, counts = hit if hit is not None else self._evaluate(checkpoint, split, frames)
+        if hit is None:
+            self.memo.put(key, (metrics, counts))
+        counts = counts.copy()
+        counts.insert(0, "frame_id", [frames[i].id for i in counts.pop("frame")])
+        return Evaluation(dict(metrics), counts)
+
+    def _evaluate(self, checkpoint: Path, split: str, frames: list[FrameRef]) -> tuple[dict, pd.DataFrame]:
+        """``(headline metrics, per-frame counts by position in frames)``."""
         model = self._detector(checkpoint)
         samples = self.samples(frames)
         adv = self._advance(f"eval {split}", len(samples))
@@ -152,7 +182,4 @@ class DetectorBackend:
         results = frame_results(samples, dets)
         threshold = model.config.score_threshold
         counts = frame_counts(results, score_threshold=threshold)
-        counts.insert(0, "frame_id", [frames[i].id for i in counts.pop("frame")])
-        return Evaluation(headline(table_i(results, score_threshold=threshold)), counts)
-
-
+        return headline(table_i(results, score_threshold=threshold)), counts

@@ -33,6 +33,13 @@ SMALL = {"rpn_pre_nms_top_n_test": 200, "rpn_post_nms_top_n_test": 20, "fc_width
 METRIC_KEYS = {"f1@0.5", "f1@0.7", "ap", "ap@0.7", "f1_bev@0.5", "ap_bev@0.7"}
 
 
+@pytest.fixture(autouse=True)
+def no_memo(monkeypatch):
+    """These tests replace the model's outputs; the memo (alwork.memo) would hand back the
+    real ones computed earlier for the same checkpoint and frames."""
+    monkeypatch.setenv("ALWORK_MEMO", "0")
+
+
 @dataclass
 class World:
     refs: list  # FrameRefs of the three frames, pool ids 10, 11, 12

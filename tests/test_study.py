@@ -234,6 +234,44 @@ def test_a_killed_study_resumes_to_the_same_selections(finished, tmp_path):
     pd.testing.assert_frame_equal(_selections(db), _selections(db_ref))
 
 
+def _metrics(db: str) -> pd.DataFrame:
+    engine = open_db(db)
+    with engine.connect() as c:
+        return pd.read_sql(text(
+            "SELECT e.name, r.round_index, m.split, m.name AS metric, m.value FROM metrics m "
+            "JOIN rounds r ON r.id = m.round_id JOIN experiments e ON e.id = r.experiment_id "
+            "ORDER BY e.name, r.round_index, m.split, m.name"), c)
+
+
+def test_the_memo_shares_each_seeds_round_0_and_changes_no_selection_or_metric(finished, tmp_path):
+    """The finished study ran with the memo (alwork.memo): round 0's evaluation was
+    computed once per seed and split, not once per run; the same study without it selects
+    the same frames and logs the same metrics, bit for bit."""
+    tmp, _, db_ref, _ = finished
+    memo = tmp / "a" / "runs" / "_memo"
+    evaluated = _metrics(db_ref)[["name", "round_index", "split"]].drop_duplicates()
+    digests = pd.DataFrame(_sql(tmp / "a" / "alwork.sqlite",
+                                "SELECT e.name, r.round_index, r.checkpoint_sha256 FROM rounds r "
+                                "JOIN experiments e ON e.id = r.experiment_id"),
+                           columns=["name", "round_index", "sha256"])
+    evaluated = evaluated.merge(digests, on=["name", "round_index"])
+    # One entry per checkpoint and split: the 4 runs of a seed (random, mi, random_aa,
+    # full) share round 0's.
+    distinct = evaluated[["sha256", "split"]].drop_duplicates()
+    assert len(list(memo.glob("evaluate-*.pkl"))) == len(distinct)
+    round0 = evaluated[evaluated["round_index"] == 0]
+    assert round0["name"].nunique() == 8 and round0["sha256"].nunique() == 2
+    assert len(distinct) <= len(evaluated) - len(round0) + 2 * round0["split"].nunique()
+    cfg, db = _setup(tmp_path, "c")
+    env = dict(os.environ, ALWORK_RUNS=str(tmp_path / "c" / "runs"), ALWORK_MEMO="0")
+    out = subprocess.run([sys.executable, "-m", "alwork", "study", str(cfg), "--db", db],
+                         capture_output=True, text=True, env=env, cwd=tmp_path)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert not (tmp_path / "c" / "runs" / "_memo").exists()
+    pd.testing.assert_frame_equal(_selections(db), _selections(db_ref))
+    pd.testing.assert_frame_equal(_metrics(db), _metrics(db_ref))
+
+
 def test_diagnostics_read_the_finished_study(finished, monkeypatch):
     """The diagnostics agree with a recomputation from the raw rows: the batch spread
     from the stored features, and each heuristic's Spearman with the round-0 model's
