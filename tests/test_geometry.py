@@ -399,6 +399,38 @@ def test_points_in_rotated_box():
     assert inside[:, 0].tolist() == [True, True, False, False, True, False, True]
 
 
+def test_points_in_boxes_answers_as_the_test_of_every_point_against_every_box():
+    """The x-window shortcut changes no answer: against the plain test of all P x K pairs
+    (the formula the function had before it), on a crowd of boxes and points scattered
+    around and exactly on their faces and corners."""
+    rng = np.random.default_rng(3)
+    boxes = np.column_stack([rng.uniform(0, 40, 60), rng.uniform(-10, 10, 60), rng.uniform(-1, 1, 60),
+                             rng.uniform(0.5, 6, (60, 3)), rng.uniform(-math.pi, math.pi, 60)])
+    # And boxes turned so that a diagonal lies along x: a corner then sits at the very
+    # edge of the x-window the function searches (half the diagonal from the centre).
+    diagonal = np.array([[5.0, 2.0, 0.0, 4.0, 3.0, 1.5, -math.atan2(3.0, 4.0)],
+                         [9.0, -3.0, 0.5, 4.4, 1.8, 1.6, math.atan2(1.8, 4.4)]])
+    boxes = np.vstack([boxes, diagonal])
+    scattered = np.column_stack([rng.uniform(-2, 42, 20000), rng.uniform(-12, 12, 20000), rng.uniform(-3, 3, 20000)])
+    # Points on each box's corners and face centres, in the box's own frame then rotated.
+    signs = np.array([[sx, sy, sz] for sx in (-1, 0, 1) for sy in (-1, 0, 1) for sz in (-1, 0, 1)], float)
+    on = []
+    for b in boxes:
+        local = signs * (0.5 * b[3:6])
+        c, s = math.cos(b[6]), math.sin(b[6])
+        on.append(np.column_stack([b[0] + local[:, 0] * c - local[:, 1] * s,
+                                   b[1] + local[:, 0] * s + local[:, 1] * c, b[2] + local[:, 2]]))
+    points = np.vstack([scattered, *on])
+    d = points[:, None, :] - boxes[None, :, :3]
+    cos, sin = np.cos(boxes[:, 6]), np.sin(boxes[:, 6])
+    u, v = d[..., 0] * cos + d[..., 1] * sin, d[..., 1] * cos - d[..., 0] * sin
+    half = 0.5 * boxes[:, 3:6]
+    every_pair = (np.abs(u) <= half[:, 0]) & (np.abs(v) <= half[:, 1]) & (np.abs(d[..., 2]) <= half[:, 2])
+    got = g.points_in_boxes(points, boxes)
+    assert every_pair.sum() > 1000  # the crowd overlaps: many points in several boxes
+    np.testing.assert_array_equal(got, every_pair)
+
+
 def test_points_in_boxes_many_boxes_and_extra_columns():
     boxes = np.array(
         [[0.0, 0.0, 0.0, 2.0, 2.0, 2.0, math.pi / 4], [2.0, 0.0, 0.0, 2.0, 2.0, 2.0, 0.0]]
