@@ -11,8 +11,9 @@ everything it depends on and hands it to the next run that asks:
 - every frame's files (scan, label, calib) in the order asked, so another order, another
   label or another data set misses;
 - the settings that shape the result (``params``: seed, grid, label rules, scoring);
-- the device, autocast and torch's thread count and version, since float rounding
-  differs across them;
+- the device, autocast, the CPU (model and the kernels torch dispatches to), torch's
+  thread count and version, since float rounding differs across them (a cluster of
+  unlike nodes shares no entry between them);
 - alwork's own source: a result of other code is never reused.
 
 Entries live under ``<runs root>/_memo/``, one pickle per result, written atomically so
@@ -40,6 +41,24 @@ MEMO_ENV = "ALWORK_MEMO"
 def memo_enabled() -> bool:
     """False when ``$ALWORK_MEMO`` is ``0``."""
     return os.environ.get(MEMO_ENV, "1").strip() != "0"
+
+
+@functools.cache
+def cpu_identity() -> str:
+    """The CPU's model name (Linux: /proc/cpuinfo), architecture and torch's kernel level."""
+    import platform
+
+    import torch
+
+    model = ""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                model = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        model = platform.processor()
+    return f"{model} | {platform.machine()} | {torch.backends.cpu.get_cpu_capability()}"
 
 
 @functools.cache
@@ -105,7 +124,8 @@ class Memo:
             "checkpoint": file_digest(checkpoint),
             "frames": [[fid, *map(file_digest, frame_files(d, fid))] for d, fid in frames],
             "params": params,
-            "runtime": {**runtime, "threads": torch.get_num_threads(), "torch": torch.__version__},
+            "runtime": {**runtime, "threads": torch.get_num_threads(), "torch": torch.__version__,
+                        "cpu": cpu_identity()},
             "code": code_digest(),
         }
         blob = json.dumps(ident, sort_keys=True, default=str).encode()
