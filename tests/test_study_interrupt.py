@@ -32,7 +32,17 @@ def _alive(pid: int) -> bool:
     return Path(f"/proc/{pid}").exists() and "zombie" not in Path(f"/proc/{pid}/status").read_text()
 
 
-def test_sigint_to_the_study_process_ends_its_workers_and_starts_nothing_queued(tmp_path):
+@pytest.fixture
+def sigint_raises():
+    """SIGINT as a terminal's Ctrl-C meets Python: as KeyboardInterrupt. A shell without
+    job control starts its background jobs with SIGINT ignored, and Python then keeps it
+    ignored, so without this a suite started that way would wait out the runs."""
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    yield
+    signal.signal(signal.SIGINT, previous)
+
+
+def test_sigint_to_the_study_process_ends_its_workers_and_starts_nothing_queued(tmp_path, sigint_raises):
     runs = [Run(f"study-r{i}-s0", "random", 0, 1, settings=None) for i in range(3)]
 
     def interrupt_when_both_started() -> None:
