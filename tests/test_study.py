@@ -59,14 +59,15 @@ def _setup(tmp_path: Path, name: str) -> tuple[Path, str]:
     return cfg, f"sqlite:///{root}/alwork.sqlite"
 
 
+def _query(db: str, sql: str) -> pd.DataFrame:
+    with open_db(db).connect() as c:
+        return pd.read_sql(text(sql), c)
+
+
 def _selections(db: str) -> pd.DataFrame:
-    engine = open_db(db)
-    with engine.connect() as c:
-        return pd.read_sql(text(
-            "SELECT e.name, r.round_index, f.key, a.rank FROM acquisitions a "
-            "JOIN rounds r ON r.id = a.round_id JOIN experiments e ON e.id = a.experiment_id "
-            "JOIN frames f ON f.id = a.frame_id ORDER BY e.name, r.round_index, a.rank"
-        ), c)
+    return _query(db, "SELECT e.name, r.round_index, f.key, a.rank FROM acquisitions a "
+                      "JOIN rounds r ON r.id = a.round_id JOIN experiments e ON e.id = a.experiment_id "
+                      "JOIN frames f ON f.id = a.frame_id ORDER BY e.name, r.round_index, a.rank")
 
 
 def _sql(path: Path, query: str, *args) -> list[tuple]:
@@ -235,12 +236,9 @@ def test_a_killed_study_resumes_to_the_same_selections(finished, tmp_path):
 
 
 def _metrics(db: str) -> pd.DataFrame:
-    engine = open_db(db)
-    with engine.connect() as c:
-        return pd.read_sql(text(
-            "SELECT e.name, r.round_index, m.split, m.name AS metric, m.value FROM metrics m "
-            "JOIN rounds r ON r.id = m.round_id JOIN experiments e ON e.id = r.experiment_id "
-            "ORDER BY e.name, r.round_index, m.split, m.name"), c)
+    return _query(db, "SELECT e.name, r.round_index, m.split, m.name AS metric, m.value FROM metrics m "
+                      "JOIN rounds r ON r.id = m.round_id JOIN experiments e ON e.id = r.experiment_id "
+                      "ORDER BY e.name, r.round_index, m.split, m.name")
 
 
 def test_the_memo_shares_each_seeds_round_0_and_changes_no_selection_or_metric(finished, tmp_path):
