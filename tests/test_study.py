@@ -267,7 +267,7 @@ def test_the_memo_shares_each_seeds_round_0_and_changes_no_selection_or_metric(f
     assert out.returncode == 0, out.stderr[-2000:]
     assert not (tmp_path / "c" / "runs" / "_memo").exists()
     pd.testing.assert_frame_equal(_selections(db), _selections(db_ref))
-    pd.testing.assert_frame_equal(_metrics(db), _metrics(db_ref))
+    pd.testing.assert_frame_equal(_metrics(db), _metrics(db_ref), check_exact=True)
 
 
 def test_diagnostics_read_the_finished_study(finished, monkeypatch):
