@@ -160,10 +160,11 @@ class DetectorBackend:
         """Headline metrics on a test split and each frame's counts at 3D IoU 0.5 / 0.7;
         epistemic variants use fused MC detections."""
         key = self._memo_key("evaluate", checkpoint, frames)
-        hit = self.memo.get(key)
-        metrics, counts = hit if hit is not None else self._evaluate(checkpoint, split, frames)
-        if hit is None:
-            self.memo.put(key, (metrics, counts))
+        result = self.memo.get(key)
+        if result is None:
+            result = self._evaluate(checkpoint, split, frames)
+            self.memo.put(key, result)
+        metrics, counts = result
         counts = counts.copy()
         counts.insert(0, "frame_id", [frames[i].id for i in counts.pop("frame")])
         return Evaluation(dict(metrics), counts)

@@ -140,9 +140,7 @@ class Memo:
         try:
             with self._path(key).open("rb") as fh:
                 return pickle.load(fh)
-        except FileNotFoundError:
-            return None
-        except Exception:  # a truncated or foreign file: an entry is only ever a shortcut
+        except Exception:  # missing, truncated or foreign: an entry is only ever a shortcut
             return None
 
     def put(self, key: str | None, value: Any) -> None:
