@@ -133,11 +133,8 @@ class DetectorBackend:
 
     def score(self, checkpoint: Path, frames: list[FrameRef]) -> pd.DataFrame:
         """MC-dropout scores of every heuristic per frame, plus pooled backbone features."""
-        key = self._memo_key("score", checkpoint, frames)
-        rows = self.memo.get(key)
-        if rows is None:
-            rows = self._score(checkpoint, frames)
-            self.memo.put(key, rows)
+        rows = self.memo.get_or_compute(self._memo_key("score", checkpoint, frames),
+                                        lambda: self._score(checkpoint, frames))
         return rows.assign(frame_id=[ref.id for ref in frames])
 
     def _score(self, checkpoint: Path, frames: list[FrameRef]) -> pd.DataFrame:
@@ -159,12 +156,8 @@ class DetectorBackend:
     def evaluate(self, checkpoint: Path, split: str, frames: list[FrameRef]) -> Evaluation:
         """Headline metrics on a test split and each frame's counts at 3D IoU 0.5 / 0.7;
         epistemic variants use fused MC detections."""
-        key = self._memo_key("evaluate", checkpoint, frames)
-        result = self.memo.get(key)
-        if result is None:
-            result = self._evaluate(checkpoint, split, frames)
-            self.memo.put(key, result)
-        metrics, counts = result
+        metrics, counts = self.memo.get_or_compute(self._memo_key("evaluate", checkpoint, frames),
+                                                   lambda: self._evaluate(checkpoint, split, frames))
         counts = counts.copy()
         counts.insert(0, "frame_id", [frames[i].id for i in counts.pop("frame")])
         return Evaluation(dict(metrics), counts)

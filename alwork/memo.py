@@ -29,7 +29,7 @@ import hashlib
 import json
 import os
 import pickle
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any
 
@@ -149,3 +149,11 @@ class Memo:
         self.root.mkdir(parents=True, exist_ok=True)  # type: ignore[union-attr]
         with atomic_path(self._path(key)) as tmp, tmp.open("wb") as fh:
             pickle.dump(value, fh, protocol=pickle.HIGHEST_PROTOCOL)
+
+    def get_or_compute(self, key: str | None, compute: Callable[[], Any]) -> Any:
+        """The entry under ``key``, else ``compute()``, stored there for the next caller."""
+        value = self.get(key)
+        if value is None:
+            value = compute()
+            self.put(key, value)
+        return value
