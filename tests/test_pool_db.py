@@ -304,7 +304,9 @@ def test_processes_racing_for_a_stale_lock_leave_exactly_one_holder(db_url, tmp_
     winners = [line for line in lines if line.startswith("took over")]
     assert len(winners) == 1, lines
     # The old holder is named (not the new one: a bug once reported the winner's own pid).
-    assert re.fullmatch(r"took over the lock of pid 12345 on elsewhere \(no heartbeat for 60\d s\) \d+", winners[0])
+    # The heartbeat was left 600 s old; a loaded machine may take seconds more to start the racers.
+    took = re.fullmatch(r"took over the lock of pid 12345 on elsewhere \(no heartbeat for (\d+) s\) \d+", winners[0])
+    assert took and 600 <= int(took.group(1)) < 700, winners[0]
     winner_pid = int(winners[0].rsplit(" ", 1)[1])
     for line in lines:
         if line not in winners:
