@@ -177,3 +177,13 @@ class DetectorBackend:
         threshold = model.config.score_threshold
         counts = frame_counts(results, score_threshold=threshold)
         return headline(table_i(results, score_threshold=threshold)), counts
+
+
+def make_detector_backend(context) -> DetectorBackend:
+    """The ``detector`` entry point of ``alwork.backends``: alwork's own model
+    (``context``: :class:`alwork.plugins.BackendContext`; it takes no options)."""
+    from alwork.errors import ConfigError
+
+    if context.options:
+        raise ConfigError(f"backend.options: the detector backend takes none, got {sorted(context.options)}")
+    return DetectorBackend(context.settings, context.run_dir, progress=context.progress, device=context.device)

@@ -15,3 +15,7 @@ class ConfigError(AlworkError):
 
 class DataError(AlworkError):
     """A data file that cannot be read: wrong size, malformed line, NaN coordinates."""
+
+
+class PluginError(AlworkError):
+    """A plug-in (backend or strategy) that cannot be found, built or used as one."""

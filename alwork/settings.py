@@ -15,6 +15,7 @@ Sections and the dataclass that owns each::
     [data]                   # DataSettings: which frames form the labeled set, pool, tests
     [al]                     # ALSettings: strategy, budget per round, training per round
     [runtime]                # RuntimeSettings: device and autocast (where it runs, not what)
+    [backend]                # BackendSettings: which detector trains, scores, evaluates
 
 A missing section keeps its defaults; an unknown section or key is refused by name, and
 so is a value out of its range (each section's dataclass checks its own). Everything is
@@ -264,6 +265,25 @@ class RuntimeSettings:
         return torch.bfloat16 if self.autocast == "bf16" and device.type == "cuda" else None
 
 
+@dataclass(frozen=True)
+class BackendSettings:
+    """Which backend trains, scores and evaluates (the ``[backend]`` section).
+
+    ``factory``: ``"detector"`` (alwork's MC-dropout detector), another name registered
+    in the entry point group ``alwork.backends`` (``"external"`` ships with alwork), or
+    ``"package.module:callable"``. The callable gets an :class:`alwork.api.BackendContext`
+    and returns an object with ``score``, ``train`` and ``evaluate`` (docs/backends.md).
+    ``options``: handed to it as ``context.options``, as written.
+    """
+
+    factory: str = "detector"
+    options: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if not self.factory.strip():
+            raise ConfigError("backend.factory: must name a backend, got ''")
+
+
 @dataclass
 class Settings:
     """A complete experiment config (see module docstring)."""
@@ -278,6 +298,7 @@ class Settings:
     data: DataSettings = field(default_factory=DataSettings)
     al: ALSettings = field(default_factory=ALSettings)
     runtime: RuntimeSettings = field(default_factory=RuntimeSettings)
+    backend: BackendSettings = field(default_factory=BackendSettings)
 
     def __post_init__(self) -> None:
         # Sections that must agree: a grid the backbone cannot tile would otherwise only

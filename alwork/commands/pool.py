@@ -1,7 +1,8 @@
 """``alwork init / round / run / status / export / import-labels``: acquisition rounds.
 
 The round is the one place where database, model and disk meet: this module builds the
-:class:`alwork.backend.DetectorBackend` from the experiment's stored config and hands it
+experiment's backend (``[backend] factory``, :func:`alwork.plugins.make_backend`; alwork's
+:class:`alwork.backend.DetectorBackend` by default) from its stored config and hands it
 to the round engine of :mod:`alwork.pool`.
 """
 
@@ -80,15 +81,23 @@ def _summary(result) -> None:
         typer.echo(f"  waiting for labels of {r.waiting_for} frames: alwork export / alwork import-labels")
 
 
-def _backend(engine, name: str, progress, device: str | None, note: bool = True):
-    """The experiment's stored settings and a backend on ``device`` (``--device``; None:
-    the stored ``[runtime] device``), resolved here, before a round starts."""
-    from alwork.backend import DetectorBackend
-    from alwork.experiment import experiment_settings, runs_dir
+BackendOption = Annotated[
+    Optional[str],
+    typer.Option("--backend", help="Backend that trains, scores and evaluates: a registered name "
+                 "(detector, external, or a plug-in's) or package.module:factory (default: the config's [backend] factory)."),
+]
 
-    settings = experiment_settings(engine, name)
+
+def _backend(engine, name: str, progress, device: str | None, note: bool = True, spec: str | None = None):
+    """The experiment's stored settings (``spec``: ``--backend``, for this call) and its
+    backend on ``device`` (``--device``; None: the stored ``[runtime] device``), resolved
+    here, before a round starts."""
+    from alwork.experiment import experiment_settings, runs_dir
+    from alwork.plugins import make_backend, with_backend
+
+    settings = with_backend(experiment_settings(engine, name), spec)
     dev, _ = resolve_runtime(settings.runtime, device, f"experiment {name}: runtime.device", note)
-    return settings, DetectorBackend(settings, runs_dir(name), progress=progress, device=dev.type)
+    return settings, make_backend(settings, runs_dir(name), progress=progress, device=dev.type), dev.type
 
 
 def init(
@@ -97,15 +106,18 @@ def init(
     seed: Annotated[Optional[int], typer.Option(help="Override the config's seed.")] = None,
     db: DbOption = None,
     device: DeviceOption = None,
+    backend: BackendOption = None,
 ) -> None:
     """Create an experiment: its data (simulated or KITTI), labeled set, pool and test
-    splits; then train and evaluate round 0 on the initial (highway) labeled set."""
-    from alwork.experiment import init_experiment
+    splits; then train and evaluate round 0 on the initial (highway) labeled set.
+    ``--backend`` is stored with the experiment, as the config's [backend] factory."""
+    from alwork.experiment import init_experiment, runs_dir
+    from alwork.plugins import make_backend, with_backend
     from alwork.pool import run_round
     from alwork.progress import StageProgress
     from alwork.settings import load_settings
 
-    settings = load_settings(config)
+    settings = with_backend(load_settings(config), backend)
     if seed is not None:
         settings = replace(settings, seed=seed)
     # Checked before the experiment is created; the stored config keeps the file's
@@ -113,10 +125,11 @@ def init(
     dev, _ = resolve_runtime(settings.runtime, device, f"{config}: runtime.device")
     engine = _engine(db, create=True)
     with StageProgress() as progress:
+        # Built first: a backend that cannot be loaded or built refuses before any data.
+        made = make_backend(settings, runs_dir(name), progress=progress, device=dev.type)
         counts = init_experiment(engine, name, settings, progress)
         typer.echo(f"{name}: " + ", ".join(f"{k} {v}" for k, v in sorted(counts.items())))
-        _, backend = _backend(engine, name, progress, dev.type, note=False)
-        result = run_round(engine, name, backend, _plan(None, None, None), defaults=_defaults(settings),
+        result = run_round(engine, name, made, _plan(None, None, None), defaults=_defaults(settings),
                            progress=progress)
     _summary(result)
 
@@ -131,12 +144,14 @@ def round_(
     device: DeviceOption = None,
     score_workers: Annotated[int, typer.Option(min=1, help="MC-score the pool in this many shards, each a Ray task (1: in this process; more: pip install -e '.[ray]').")] = 1,
     address: Annotated[Optional[str], typer.Option(help="Ray cluster of the --score-workers tasks: auto, or ray://HOST:10001 (default: a local Ray).")] = None,
+    backend_spec: BackendOption = None,
 ) -> None:
     """Run exactly one round: MC-score the pool, store every heuristic, select within the
     budget, label, retrain, evaluate every test split. An interrupted round is finished."""
     from functools import partial
 
-    from alwork.backend import DetectorBackend
+    from alwork.experiment import runs_dir
+    from alwork.plugins import make_backend
     from alwork.pool import run_round
     from alwork.pool.shards import require_ray, sharded_scoring
     from alwork.progress import StageProgress
@@ -147,12 +162,12 @@ def round_(
         raise AlworkError("--address names a Ray cluster for the scoring shards: use it with --score-workers 2 or more")
     engine = _engine(db)
     with StageProgress() as progress:
-        settings, backend = _backend(engine, name, progress, device)
+        settings, backend, dev = _backend(engine, name, progress, device, spec=backend_spec)
         # Each shard's worker builds this backend itself (no progress bar there: the round
         # shows one per chunk) and loads the checkpoint from the verified path.
-        make = partial(DetectorBackend, settings, backend.run_dir, device=backend.runtime.device)
+        make = partial(make_backend, settings, runs_dir(name), device=dev)
         with sharded_scoring(backend, make, score_workers, align=settings.scoring.batch_size,
-                             device=backend.runtime.device, address=address) as scorer:
+                             device=dev, address=address) as scorer:
             result = run_round(engine, name, scorer, _plan(strategy, batch, boxes, max_per_drive, settings),
                                defaults=_defaults(settings),
                                progress=progress)
@@ -168,6 +183,7 @@ def run(
     max_per_drive: Annotated[Optional[int], typer.Option(min=1, help="At most this many frames per drive per round.")] = None,
     db: DbOption = None,
     device: DeviceOption = None,
+    backend_spec: BackendOption = None,
 ) -> None:
     """Run several rounds in a row (stops early at a round waiting for human labels)."""
     from alwork.pool import run_rounds
@@ -175,7 +191,7 @@ def run(
 
     engine = _engine(db)
     with StageProgress() as progress:
-        settings, backend = _backend(engine, name, progress, device)
+        settings, backend, _ = _backend(engine, name, progress, device, spec=backend_spec)
         run_rounds(engine, name, backend, rounds, _plan(strategy, batch, boxes, max_per_drive, settings),
                    defaults=_defaults(settings),
                    progress=progress, on_result=_summary)

@@ -7,7 +7,7 @@ from typing import Annotated, Optional
 
 import typer
 
-from alwork.commands.pool import DbOption
+from alwork.commands.pool import BackendOption, DbOption
 from alwork.commands.train import DeviceOption, resolve_runtime
 
 
@@ -18,10 +18,12 @@ def study(
     device: DeviceOption = None,
     executor: Annotated[str, typer.Option(help="Where the runs execute: local (processes on this machine) or ray (Ray tasks; pip install -e '.[ray]').")] = "local",
     address: Annotated[Optional[str], typer.Option(help="Ray cluster for --executor ray: auto, or ray://HOST:10001 (default: a local Ray on this machine).")] = None,
+    backend: BackendOption = None,
 ) -> None:
     """Run every (strategy, seed) of the study and a full-pool reference, each its own
     experiment in the database; resumable. Writes the report and prints where it is.
     With --executor ray every experiment is a Ray task (the database is all they share)."""
+    from alwork.plugins import with_backend
     from alwork.study.report import write_report
     from alwork.study.run import load_study, plan_runs, run_study, write_mi_before
     from alwork.pool import open_db
@@ -30,13 +32,14 @@ def study(
     # Resolved once, before any run starts; every worker then runs on that device.
     dev, _ = resolve_runtime(base.runtime, device, f"{config}: runtime.device")
     try:
-        study_cfg, lines = run_study(config, db, workers, device=dev.type, executor=executor, address=address)
+        study_cfg, lines = run_study(config, db, workers, device=dev.type, executor=executor, address=address,
+                                     backend=backend)
     except KeyboardInterrupt:
         typer.echo("interrupted: every finished round step is kept in the database; "
                    "run the same command to resume", err=True)
         raise typer.Exit(130) from None
     out = Path(study_cfg.out) / study_cfg.name
-    write_mi_before(study_cfg, plan_runs(study_cfg, base), db, out, device=dev.type)
+    write_mi_before(study_cfg, plan_runs(study_cfg, with_backend(base, backend)), db, out, device=dev.type)
     for line in lines:
         typer.echo(line)
     report = write_report(open_db(db), study_cfg.name, out, config_text=Path(config).read_text())

@@ -201,6 +201,8 @@ def _round0_paths(run: Run, runs_dir: Path) -> tuple[Path, Path]:
     sim = {k: v for k, v in asdict(s.sim).items() if k != "drives"}  # drives: pool and tests only
     key = {"seed": run.seed, "data": data, "sim": sim, "grid": asdict(s.grid), "model": asdict(s.model),
            "train": asdict(s.train), "labels": asdict(s.labels)}
+    if s.backend.factory != "detector":  # another model's round 0 is another file
+        key["backend"] = asdict(s.backend)
     digest = hashlib.sha256(json.dumps(key, sort_keys=True, default=str).encode()).hexdigest()[:16]
     return runs_dir / run.name / "round_000.pt", runs_dir / f"_round0-s{run.seed}-{digest}.pt"
 
@@ -245,8 +247,8 @@ def run_one(run: Run, db: str | None, threads: int | None = None, only_round0: b
 
 
 def _run_one(run: Run, engine, only_round0: bool, device: str | None = None) -> str:
-    from alwork.backend import DetectorBackend
     from alwork.experiment import experiment_settings, init_experiment, runs_dir, runs_root
+    from alwork.plugins import make_backend
     from alwork.pool import Budget, RoundPlan, run_round, status_table
     from alwork.pool.store import pool_size_at
     from alwork.progress import StageProgress
@@ -260,7 +262,7 @@ def _run_one(run: Run, engine, only_round0: bool, device: str | None = None) -> 
         # study begun before a default changed resumes as it was started.
         run = replace(run, settings=experiment_settings(engine, run.name))
         shown = _prefixed(progress, run.name)
-        backend = DetectorBackend(run.settings, runs_dir(run.name), progress=shown, device=device)
+        backend = make_backend(run.settings, runs_dir(run.name), progress=shown, device=device)
         _shared_round0(run, root)
         al = run.settings.al
         if run.strategy == FULL:
@@ -298,11 +300,15 @@ def _prefixed(progress, name: str):
 
 def run_study(path: str | Path, db: str | None = None, workers: int | None = None,
               device: str | None = None, executor: str | Executor = "local",
-              address: str | None = None) -> tuple[StudyConfig, list[str]]:
+              address: str | None = None, backend: str | None = None) -> tuple[StudyConfig, list[str]]:
     """Run (or resume) every experiment of the study; returns the study config and summaries.
     ``device`` (``--device``) overrides the config's ``[runtime] device`` for every run;
+    ``backend`` (``--backend``) its ``[backend] factory``, stored with each experiment;
     ``executor`` and ``address`` as for :func:`run_study_config`."""
+    from alwork.plugins import with_backend
+
     study, base = load_study(path)
+    base = with_backend(base, backend)
     return study, run_study_config(study, base, db, workers, device, executor, address)
 
 
@@ -415,11 +421,11 @@ def mi_before_adaptation(run: Run, db: str | None, device: str | None = None) ->
     import pandas as pd
     from sqlalchemy import select
 
-    from alwork.backend import DetectorBackend
     from alwork.experiment import runs_dir
+    from alwork.plugins import make_backend
     from alwork.pool import get_experiment, open_db, transaction
     from alwork.pool.schema import Frame
-    from alwork.pool.store import FrameRef, in_pool_at
+    from alwork.pool.store import FrameRef, get_round, in_pool_at
 
     engine = open_db(db)
     with transaction(engine, read_only=True) as s:
@@ -429,9 +435,11 @@ def mi_before_adaptation(run: Run, db: str | None, device: str | None = None) ->
             .order_by(Frame.id)
         ).scalars().all()
         refs = [FrameRef.from_row(r) for r in rows]
+        round0 = Path(get_round(s, exp, 0).checkpoint_path)
     engine.dispose()
-    backend = DetectorBackend(run.settings, runs_dir(run.name), device=device)
-    scores = backend.score(runs_dir(run.name) / "round_000.pt", refs)
+    backend = make_backend(run.settings, runs_dir(run.name), device=device)
+    # A plug-in's model may give neither score: the column is then NaN.
+    scores = backend.score(round0, refs).reindex(columns=["frame_id", "mi", "tv"])
     by_id = {r.id: r for r in refs}
     return pd.DataFrame({
         "seed": run.seed,
