@@ -145,17 +145,21 @@ def round_(
     score_workers: Annotated[int, typer.Option(min=1, help="MC-score the pool in this many shards, each a Ray task (1: in this process; more: pip install -e '.[ray]').")] = 1,
     address: Annotated[Optional[str], typer.Option(help="Ray cluster of the --score-workers tasks: auto, or ray://HOST:10001 (default: a local Ray).")] = None,
     backend_spec: BackendOption = None,
+    scores: Annotated[Optional[Path], typer.Option("--scores", help="Select from this score file (Parquet or CSV: frame_key or frame_id, score columns) instead of scoring with a model.")] = None,
 ) -> None:
     """Run exactly one round: MC-score the pool, store every heuristic, select within the
     budget, label, retrain, evaluate every test split. An interrupted round is finished."""
     from functools import partial
 
     from alwork.experiment import runs_dir
+    from alwork.external import FileScores, check_next_round
     from alwork.plugins import make_backend
     from alwork.pool import run_round
     from alwork.pool.shards import require_ray, sharded_scoring
     from alwork.progress import StageProgress
 
+    if scores is not None and score_workers > 1:
+        raise AlworkError("--scores reads the round's scores from a file: drop --score-workers")
     if score_workers > 1:
         require_ray(f"--score-workers {score_workers}")  # before the round opens anything
     elif address is not None:
@@ -163,6 +167,9 @@ def round_(
     engine = _engine(db)
     with StageProgress() as progress:
         settings, backend, dev = _backend(engine, name, progress, device, spec=backend_spec)
+        if scores is not None:
+            backend = FileScores(backend, scores)
+        check_next_round(engine, name, backend)
         # Each shard's worker builds this backend itself (no progress bar there: the round
         # shows one per chunk) and loads the checkpoint from the verified path.
         make = partial(make_backend, settings, runs_dir(name), device=dev)
@@ -186,12 +193,14 @@ def run(
     backend_spec: BackendOption = None,
 ) -> None:
     """Run several rounds in a row (stops early at a round waiting for human labels)."""
+    from alwork.external import check_next_round
     from alwork.pool import run_rounds
     from alwork.progress import StageProgress
 
     engine = _engine(db)
     with StageProgress() as progress:
         settings, backend, _ = _backend(engine, name, progress, device, spec=backend_spec)
+        check_next_round(engine, name, backend)
         run_rounds(engine, name, backend, rounds, _plan(strategy, batch, boxes, max_per_drive, settings),
                    defaults=_defaults(settings),
                    progress=progress, on_result=_summary)
