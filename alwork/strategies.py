@@ -448,16 +448,34 @@ def get_strategy(name: str) -> Strategy:
 
     ``<strategy>_cap<K>`` (for example ``mi_cap2``) is ``<strategy>`` with at most K frames
     per drive per round (the ``max_per_drive`` option, built into the name).
+
+    A name alwork does not ship is looked up among the plug-ins (the entry point group
+    ``alwork.strategies``, :mod:`alwork.plugins`); a built-in name always wins.
     """
+    from alwork.plugins import plugin_strategy, plugin_strategy_names
+
     if name in STRATEGIES:
         return STRATEGIES[name]
     m = _CAPPED.match(name)
     if m and m["base"] in STRATEGIES:
         return _capped(STRATEGIES[m["base"]], name, int(m["cap"]))
+    plugin = plugin_strategy(name)
+    if plugin is not None:
+        return plugin
+    if m and (base := plugin_strategy(m["base"])) is not None:
+        return _capped(base, name, int(m["cap"]))
+    plugins = plugin_strategy_names()
     raise AlworkError(
-        f"unknown strategy {name!r} (known: {', '.join(STRATEGIES)}; "
+        f"unknown strategy {name!r} (known: {', '.join([*STRATEGIES, *plugins])}; "
         "<strategy>_cap<K> caps it at K frames per drive per round)"
     )
+
+
+def strategy_names() -> list[str]:
+    """The built-in strategies, then the plug-ins' (what ``--strategy`` takes)."""
+    from alwork.plugins import plugin_strategy_names
+
+    return [*STRATEGIES, *(n for n in plugin_strategy_names() if n not in STRATEGIES)]
 
 
 def check_options(strategy: Strategy, options: Mapping[str, Any]) -> None:

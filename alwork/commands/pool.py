@@ -16,6 +16,15 @@ import typer
 
 from alwork.commands.train import DeviceOption, resolve_runtime
 from alwork.errors import AlworkError
+from alwork.strategies import strategy_names
+
+
+
+def strategy_help() -> str:
+    """``--strategy``'s help: the built-in rules and the installed plug-ins'. (Typer
+    evaluates this module's string annotations each time it builds the command.)"""
+    return ", ".join(strategy_names()) + " (<strategy>_cap<K>: at most K frames per drive)."
+
 
 DbOption = Annotated[
     Optional[str],
@@ -136,7 +145,7 @@ def init(
 
 def round_(
     name: Annotated[str, typer.Argument(help="Experiment name.")],
-    strategy: Annotated[Optional[str], typer.Option(help="random, entropy, mi, tv, aleatoric, mi_tv, softmax_entropy, coreset, mi_diverse.")] = None,
+    strategy: Annotated[Optional[str], typer.Option(help=strategy_help())] = None,
     batch: Annotated[Optional[int], typer.Option(min=1, help="Frames to label this round.")] = None,
     boxes: Annotated[Optional[int], typer.Option(min=1, help="Boxes to label this round (instead of --batch).")] = None,
     max_per_drive: Annotated[Optional[int], typer.Option(min=1, help="At most this many frames per drive this round (default: the config's strategy_options, else no cap).")] = None,
