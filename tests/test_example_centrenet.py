@@ -96,3 +96,27 @@ def test_the_example_package_installs_and_runs(tmp_path):
         subprocess.run([sys.executable, "-m", "alwork", *args, "--db", db], env=env, check=True,
                        capture_output=True, text=True)
     assert list(status_table(open_db(db), "e")["frames"]) == [3, 5, 7]
+
+
+STUDY = """
+[study]
+name = "cn"
+strategies = ["random", "mi_per_box"]
+seeds = [0]
+rounds = 2
+out = "{out}"
+"""
+
+
+@pytest.mark.slow
+def test_a_study_and_the_planner_run_on_the_example_detector(on_path, tmp_path, capsys):
+    db = f"sqlite:///{tmp_path}/a.sqlite"
+    config = tiny_config(tmp_path, OPTIONS + STUDY.format(out=tmp_path / "reports"))
+    # Ten pool frames: random's four rounds of two fit in it.
+    config.write_text(config.read_text().replace("pool_urban = 6", "pool_urban = 10"))
+    assert cli("study", config, "--db", db) == 0
+    assert (tmp_path / "reports" / "cn" / "report.md").is_file()
+    capsys.readouterr()
+    assert cli("plan", "cn", "--target", "0.9", "--metric", "f1_centre@2m", "--db", db) == 0
+    out = capsys.readouterr().out
+    assert "test_urban f1_centre@2m" in out and "| random | 1 |" in out

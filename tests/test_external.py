@@ -177,3 +177,20 @@ def test_score_file_checks_by_hand(tmp_path):
     path.write_text(json.dumps({"a": 1}))
     with pytest.raises(DataError, match="frame_key or frame_id"):
         read_score_file(path)
+
+
+def test_the_external_backends_options_are_checked(tmp_path):
+    from alwork.errors import ConfigError
+    from alwork.plugins import make_backend
+    from alwork.settings import BackendSettings, Settings
+
+    def build(**options):
+        return make_backend(Settings(backend=BackendSettings("external", options)), tmp_path)
+
+    with pytest.raises(ConfigError, match="backend.options.train: the external backend needs a train command"):
+        build(evaluate="eval")
+    with pytest.raises(ConfigError, match="unknown option 'score' of the external backend"):
+        build(train="t", evaluate="e", score="x")
+    backend = build(train="t", evaluate="e")
+    with pytest.raises(ConfigError, match="needs a score file template"):
+        backend.score_file(1)

@@ -130,3 +130,12 @@ def test_the_documented_minimal_backend_runs_two_rounds(tmp_path, monkeypatch, c
                       for c in f1)
     assert (tmp_path / "runs" / "e" / "round_002.json").is_file()
     assert "e round 1 [mi] done" in capsys.readouterr().out
+
+
+def test_study_backend_option_is_checked_before_anything_runs(tmp_path, monkeypatch, capsys):
+    monkeypatch.setenv("ALWORK_RUNS", str(tmp_path / "runs"))
+    config = tiny_config(tmp_path, '\n[study]\nname = "s"\nout = "%s"\n' % (tmp_path / "reports"))
+    assert cli("study", config, "--db", f"sqlite:///{tmp_path}/a.sqlite", "--backend", "nothere:make") == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["error: backend factory 'nothere:make': no module named 'nothere' (is its package installed?)"]
+    assert not (tmp_path / "data").exists() and not (tmp_path / "a.sqlite").exists()
