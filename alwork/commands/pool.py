@@ -93,7 +93,7 @@ def _summary(result) -> None:
 BackendOption = Annotated[
     Optional[str],
     typer.Option("--backend", help="Backend that trains, scores and evaluates: a registered name "
-                 "(detector, external, or a plug-in's) or package.module:factory (default: the config's [backend] factory)."),
+                 "(detector, external, or a plug-in's) or package.module:factory (default: the config's backend.factory)."),
 ]
 
 
@@ -119,7 +119,7 @@ def init(
 ) -> None:
     """Create an experiment: its data (simulated or KITTI), labeled set, pool and test
     splits; then train and evaluate round 0 on the initial (highway) labeled set.
-    ``--backend`` is stored with the experiment, as the config's [backend] factory."""
+    ``--backend`` is stored with the experiment, as its backend.factory."""
     from alwork.experiment import init_experiment, runs_dir
     from alwork.plugins import make_backend, with_backend
     from alwork.pool import run_round
