@@ -9,7 +9,7 @@ import pytest
 from plugin_helpers import cli, register, tiny_config
 
 from alwork.backend import DetectorBackend
-from alwork.errors import PluginError
+from alwork.errors import AlworkError, ConfigError, PluginError
 from alwork.plugins import backend_names, make_backend
 from alwork.pool import open_db, status_table
 from alwork.settings import BackendSettings, Settings
@@ -68,7 +68,7 @@ def test_a_registered_name_loads_its_entry_point(plugin, tmp_path):
 
 def test_the_builtin_detector_is_a_named_backend(tmp_path):
     assert isinstance(make_backend(Settings(), tmp_path), DetectorBackend)
-    with pytest.raises(Exception, match="takes none"):
+    with pytest.raises(ConfigError, match=r"backend.options: the detector backend takes none, got \['width'\]"):
         make_backend(_settings("detector", width=4), tmp_path)
 
 
@@ -100,7 +100,7 @@ def test_a_refused_backend_writes_nothing(plugin, tmp_path, monkeypatch, capsys)
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and err[0].startswith("error: ") and spec in err[0]
     assert not (tmp_path / "data").exists() and not (tmp_path / "runs").exists()
-    with pytest.raises(Exception, match="unknown experiment|no experiment"):
+    with pytest.raises(AlworkError, match="unknown experiment 'e'"):
         status_table(open_db(db), "e")
 
 
