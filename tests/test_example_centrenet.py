@@ -3,6 +3,7 @@ its rule, found by entry point, run init and two rounds through alwork's CLI; th
 variant pip-installs the package first."""
 
 import os
+import shutil
 import subprocess
 import sys
 import tomllib
@@ -85,8 +86,10 @@ def test_the_example_trains_the_same_weights_again(on_path, tmp_path):
 @pytest.mark.slow
 def test_the_example_package_installs_and_runs(tmp_path):
     target = tmp_path / "site"
+    # Built from a copy: a build leaves its egg-info beside the sources.
+    shutil.copytree(EXAMPLE, tmp_path / "pkg")
     subprocess.run([sys.executable, "-m", "pip", "install", "--quiet", "--no-deps", "--no-build-isolation",
-                    "--no-index", "--target", str(target), str(EXAMPLE)], check=True)
+                    "--no-index", "--target", str(target), str(tmp_path / "pkg")], check=True)
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(target), str(Path(__file__).parents[1])]),
            "ALWORK_RUNS": str(tmp_path / "runs"), "OMP_NUM_THREADS": "1"}
     db = f"sqlite:///{tmp_path}/a.sqlite"
