@@ -64,7 +64,10 @@ def read_score_file(path: str | Path) -> pd.DataFrame:
         else:
             raw = pd.read_csv(path, dtype={c: str for c in ID_COLUMNS}, keep_default_na=False,
                               na_values=["", "nan", "NaN", "NA"])
-    except (ValueError, OSError, ImportError) as exc:
+    except ImportError:
+        raise DataError(f"score file {path}: reading Parquet needs pyarrow (pip install 'alwork[parquet]'), "
+                        "or give a CSV") from None
+    except (ValueError, OSError) as exc:
         raise DataError(f"score file {path}: cannot be read ({type(exc).__name__}: {exc})") from None
     id_col = next((c for c in ID_COLUMNS if c in raw.columns), None)
     if id_col is None:
