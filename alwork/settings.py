@@ -162,6 +162,9 @@ class ALSettings:
     finetune_steps: int = 300  # epochs = 0 only
     label_source: Literal["oracle", "people"] = "oracle"
     strategy_options: dict[str, Any] = field(default_factory=dict)
+    # > 0: each round scores a seeded random subset of this many unlabeled frames and
+    # selects among them (alwork.candidates); 0: every unlabeled frame.
+    candidates: int = 0
 
     def __post_init__(self) -> None:
         # The strategy's name and options are checked by check_strategy when a config
@@ -177,6 +180,12 @@ class ALSettings:
         check_range("al", self, "min_steps", 1)
         check_range("al", self, "finetune_steps", 1)
         check_range("al", self, "finetune_lr", 0, lo_open=True)
+        check_range("al", self, "candidates", 0)
+        if 0 < self.candidates < self.batch_frames and self.batch_boxes == 0:
+            raise ConfigError(f"al.candidates: {self.candidates} candidates cannot fill a batch of "
+                              f"{self.batch_frames} frames (0: every pool frame)")
+        if self.candidates and self.strategy_options.get("candidates", self.candidates) != self.candidates:
+            raise ConfigError("al.candidates: set it there or in al.strategy_options, not both")
         if self.epochs > 0 and not self.finetune:
             raise ConfigError(
                 "al.finetune: false is version 1's spelling of init = 'scratch' and only "
@@ -188,6 +197,14 @@ class ALSettings:
         if self.batch_boxes > 0:
             return Budget("boxes", self.batch_boxes)
         return Budget("frames", self.batch_frames)
+
+    def round_options(self) -> dict[str, Any]:
+        """The strategy options a round stores: ``strategy_options``, with ``candidates``
+        when it is set (> 0), so that a resumed round scores the same subset."""
+        options = dict(self.strategy_options)
+        if self.candidates:
+            options["candidates"] = self.candidates
+        return options
 
     def round_init(self) -> str:
         """Where a round's training starts (a value of ``pool.schema.INIT_POLICIES``)."""

@@ -37,6 +37,7 @@ from typing import Any, Literal
 
 import numpy as np
 
+from alwork.candidates import CANDIDATES_OPTION, candidate_count
 from alwork.errors import AlworkError, ConfigError
 from alwork.kcenter import _sq_dist_to_rows, box_count_error, kcenter_greedy
 from alwork.seeding import numpy_rng
@@ -189,8 +190,9 @@ def _drive_codes(drive: Any, order: np.ndarray) -> np.ndarray | None:
     return out
 
 
-COMMON_OPTIONS = ("max_per_drive",)
-"""Options every strategy accepts (on top of its own ``Strategy.options``)."""
+COMMON_OPTIONS = ("max_per_drive", CANDIDATES_OPTION)
+"""Options every strategy accepts (on top of its own ``Strategy.options``); ``candidates``
+is read by the round engine (:mod:`alwork.candidates`), not by the strategies."""
 
 
 def drive_cap(options: Mapping[str, Any]) -> int | None:
@@ -461,7 +463,7 @@ def get_strategy(name: str) -> Strategy:
 
 
 def check_options(strategy: Strategy, options: Mapping[str, Any]) -> None:
-    """Refuse an option ``strategy`` does not take, and a bad ``max_per_drive``."""
+    """Refuse an option ``strategy`` does not take, and a bad ``max_per_drive`` or ``candidates``."""
     known_options = strategy.options + COMMON_OPTIONS
     unknown = sorted(set(options) - set(known_options))
     if unknown:
@@ -469,6 +471,7 @@ def check_options(strategy: Strategy, options: Mapping[str, Any]) -> None:
         raise ConfigError(f"strategy {strategy.name!r}: unknown option {unknown[0]!r} (known: {known})")
     try:
         drive_cap(options)
+        candidate_count(options)
     except ConfigError as exc:
         raise ConfigError(f"strategy {strategy.name!r}: {exc}") from None
 

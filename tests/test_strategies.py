@@ -421,13 +421,13 @@ def test_mi_diverse_candidates_scale_with_the_batch_and_scores_are_stored():
 
 
 def test_options_are_refused_where_a_strategy_takes_none_of_its_own():
-    # max_per_drive is every strategy's (COMMON_OPTIONS), so it is the one listed.
-    with pytest.raises(ConfigError, match=r"strategy 'mi': unknown option 'k' \(known: max_per_drive\)"):
+    # max_per_drive and candidates are every strategy's (COMMON_OPTIONS), so they are listed.
+    with pytest.raises(ConfigError, match=r"strategy 'mi': unknown option 'k' \(known: max_per_drive, candidates\)"):
         _sel("mi", Candidates.build([1], [1], {"mi": [0.5]}), k=3)
 
 
 def test_unknown_option_lists_every_known_option():
     two = Strategy("two", STRATEGIES["random"].select, "test double", options=("alpha", "beta"))
-    with pytest.raises(ConfigError, match=r"unknown option 'gamma' \(known: alpha, beta, max_per_drive\)"):
+    with pytest.raises(ConfigError, match=r"unknown option 'gamma' \(known: alpha, beta, max_per_drive, candidates\)"):
         check_options(two, {"gamma": 1, "alpha": 2})
     check_options(two, {"beta": 1})  # known options pass

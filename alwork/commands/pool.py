@@ -36,7 +36,7 @@ def _defaults(settings):
     al = settings.al
     return RoundPlan(
         strategy=al.strategy, budget=al.budget(), label_source=al.label_source,
-        init=al.round_init(), strategy_options=dict(al.strategy_options),
+        init=al.round_init(), strategy_options=al.round_options(),
     )
 
 
@@ -51,7 +51,7 @@ def _plan(strategy: str | None, batch: int | None, boxes: int | None,
     budget = Budget("boxes", boxes) if boxes is not None else Budget("frames", batch) if batch is not None else None
     options = None
     if max_per_drive is not None:
-        base = dict(settings.al.strategy_options) if settings is not None else {}
+        base = settings.al.round_options() if settings is not None else {}
         options = {**base, "max_per_drive": max_per_drive}
     return RoundPlan(strategy=strategy, budget=budget, strategy_options=options)
 

@@ -18,7 +18,8 @@ from sqlalchemy.orm import Session
 
 from alwork.errors import AlworkError
 from alwork.fileio import sha256_file
-from alwork.pool.acquire import pending_queries, record_labeling, update_label_counts
+from alwork.candidates import candidate_count, draw_candidates
+from alwork.pool.acquire import IN_CHUNK, chunks, pending_queries, record_labeling, update_label_counts
 from alwork.pool.backend import Backend, Evaluation, score_rows
 from alwork.pool.crash import crash_point
 from alwork.pool.db import transaction
@@ -108,33 +109,56 @@ class RoundSteps:
 
     # scoring ---------------------------------------------------------------------------
 
-    def _missing(self, rnd: Round, split: str, table: type[Score] | type[Feature], page: int) -> Iterator[list[FrameRef]]:
+    def _missing(self, rnd: Round, split: str, table: type[Score] | type[Feature], page: int,
+                 only: np.ndarray | None = None) -> Iterator[list[FrameRef]]:
         """Frames of ``split`` without a row in ``table`` for this round, ``page`` at a
-        time by ascending id (keyset pages: a million-frame pool is never held at once)."""
+        time by ascending id (keyset pages: a million-frame pool is never held at once);
+        with ``only`` (ascending frame ids), just those frames."""
         after = -1
         while True:
             with transaction(self.engine, read_only=True) as s:
                 done = exists().where(table.round_id == rnd.id, table.frame_id == Frame.id)
+                where = [Frame.experiment_id == rnd.experiment_id, Frame.split == split, Frame.id > after, ~done]
+                if only is not None:
+                    part = only[only > after][:IN_CHUNK]
+                    if not part.size:
+                        return
+                    where.append(Frame.id.in_([int(f) for f in part]))
                 rows = s.execute(
-                    select(*FRAME_REF_COLUMNS)
-                    .where(Frame.experiment_id == rnd.experiment_id, Frame.split == split,
-                           Frame.id > after, ~done)
-                    .order_by(Frame.id)
-                    .limit(page)
+                    select(*FRAME_REF_COLUMNS).where(*where).order_by(Frame.id).limit(page)
                 ).all()
             if not rows:
-                return
+                if only is None:
+                    return
+                after = int(part[-1])  # every frame of this part is scored already
+                continue
             after = rows[-1].id
             yield [FrameRef.from_row(r) for r in rows]
 
-    def _count_missing(self, rnd: Round, split: str, table: type[Score] | type[Feature]) -> int:
+    def _count_missing(self, rnd: Round, split: str, table: type[Score] | type[Feature],
+                       only: np.ndarray | None = None) -> int:
         with transaction(self.engine, read_only=True) as s:
             done = exists().where(table.round_id == rnd.id, table.frame_id == Frame.id)
-            return s.execute(
-                select(func.count()).where(
-                    Frame.experiment_id == rnd.experiment_id, Frame.split == split, ~done
-                )
-            ).scalar_one()
+            where = [Frame.experiment_id == rnd.experiment_id, Frame.split == split, ~done]
+            if only is None:
+                return s.execute(select(func.count()).where(*where)).scalar_one()
+            return sum(
+                s.execute(select(func.count()).where(*where, Frame.id.in_([int(f) for f in part]))).scalar_one()
+                for part in chunks(only, IN_CHUNK)
+            )
+
+    def _candidates(self, rnd: Round) -> np.ndarray | None:
+        """The pool frames this round scores (ascending ids), None for all of them
+        (:mod:`alwork.candidates`). The pool does not change while a round scores, so a
+        resumed round draws the same subset."""
+        n = candidate_count(rnd.strategy_options or {})
+        if n == 0:
+            return None
+        with transaction(self.engine, read_only=True) as s:
+            seed = s.get_one(Experiment, rnd.experiment_id).seed
+            ids = s.execute(select(Frame.id).where(Frame.experiment_id == rnd.experiment_id,
+                                                   Frame.split == "pool")).scalars().all()
+        return draw_candidates(ids, n, int(seed), rnd.round_index)
 
     def score(self) -> None:
         crash_point("score:before")
@@ -143,12 +167,13 @@ class RoundSteps:
             checkpoint = self._checkpoint(self._previous(s, rnd))
             strategy = self._strategy_of(rnd)
         page = max(1, int(self.plan.score_chunk))
-        total = self._count_missing(rnd, "pool", Score)
+        only = self._candidates(rnd)
+        total = self._count_missing(rnd, "pool", Score, only)
         if strategy.needs_features:
             total += self._count_missing(rnd, "labeled", Feature)
         first = True
         advance = self._advance(f"round {rnd.round_index}: scoring", total)
-        pages = self._missing(rnd, "pool", Score, page)
+        pages = self._missing(rnd, "pool", Score, page, only)
         # The stage's time includes fetching each page, not only the backend's work.
         while True:
             t0 = time.perf_counter()

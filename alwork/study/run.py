@@ -269,7 +269,7 @@ def _run_one(run: Run, engine, only_round0: bool, device: str | None = None) -> 
             plan = RoundPlan(strategy="random", budget=Budget("frames", pool), init=al.round_init())
         else:
             plan = RoundPlan(strategy=run.strategy, budget=al.budget(), init=al.round_init(),
-                             strategy_options=dict(al.strategy_options))
+                             strategy_options=al.round_options())
         table = status_table(engine, run.name)
         if table.empty or table["status"].iloc[0] != "done":
             # round 0, or the rest of it
