@@ -37,12 +37,12 @@ from typing import Any, Literal
 
 import numpy as np
 
-from alwork.candidates import CANDIDATES_OPTION, candidate_count
+from alwork.candidates import CANDIDATES_OPTION, Candidates, candidate_count
 from alwork.errors import AlworkError, ConfigError
 from alwork.kcenter import _sq_dist_to_rows, box_count_error, kcenter_greedy
 from alwork.seeding import numpy_rng
 
-__all__ = ["_sq_dist_to_rows", "kcenter_greedy"]  # re-exported: they lived here before
+__all__ = ["Candidates", "_sq_dist_to_rows", "kcenter_greedy"]  # re-exported: they lived here before
 
 BudgetUnit = Literal["frames", "boxes"]
 
@@ -62,87 +62,6 @@ class Budget:
 
     def __str__(self) -> str:
         return f"{self.amount} {self.unit}"
-
-
-@dataclass(frozen=True)
-class Candidates:
-    """The unlabeled pool frames a round chooses from, sorted by frame id.
-
-    Attributes:
-        frame_id: ``[N]`` int64, strictly increasing.
-        n_boxes: ``[N]`` int64 boxes per frame, -1 where unknown.
-        scores: column name -> ``[N]`` float64 (``se``, ``mi``, ``tv``, ...).
-        features: ``[N, D]`` pooled backbone features, or None.
-        labeled_features: ``[M, D]`` features of the labeled set (initial k-center
-            centres), or None.
-        drive: ``[N]`` int64 drive codes (equal code, same drive), -1 where a frame has
-            no drive (each such frame its own); None: no frame has one.
-    """
-
-    frame_id: np.ndarray
-    n_boxes: np.ndarray
-    scores: Mapping[str, np.ndarray] = field(default_factory=dict)
-    features: np.ndarray | None = None
-    labeled_features: np.ndarray | None = None
-    drive: np.ndarray | None = None
-
-    @classmethod
-    def build(
-        cls,
-        frame_id: Any,
-        n_boxes: Any = None,
-        scores: Mapping[str, Any] | None = None,
-        features: Any = None,
-        labeled_features: Any = None,
-        drive: Any = None,
-    ) -> Candidates:
-        """Validate shapes and sort everything by frame id (``n_boxes`` None: all unknown;
-        ``drive``: ``[N]`` drive ids, any hashable, None for a frame without a drive)."""
-        fid = np.asarray(frame_id, dtype=np.int64).reshape(-1)
-        order = np.argsort(fid, kind="stable")
-        fid = fid[order]
-        if fid.size and np.any(np.diff(fid) == 0):
-            raise ValueError("candidate frame ids repeat")
-        n = fid.size
-        boxes = (
-            np.full(n, -1, dtype=np.int64)
-            if n_boxes is None
-            else np.asarray(n_boxes, dtype=np.int64).reshape(-1)[order]
-        )
-        cols = {}
-        for name, values in (scores or {}).items():
-            arr = np.asarray(values, dtype=np.float64).reshape(-1)
-            if arr.size != n:
-                raise ValueError(f"score column {name!r} has {arr.size} values for {n} frames")
-            cols[name] = arr[order]
-        feats = None
-        if features is not None:
-            feats = np.asarray(features, dtype=np.float64)
-            if feats.ndim != 2 or feats.shape[0] != n:
-                raise ValueError(f"features must be [{n}, D], got {feats.shape}")
-            feats = feats[order]
-        lab = None
-        if labeled_features is not None:
-            lab = np.asarray(labeled_features, dtype=np.float64)
-            if lab.ndim != 2 or (feats is not None and lab.shape[0] and lab.shape[1] != feats.shape[1]):
-                raise ValueError(f"labeled features must be [M, D], got {lab.shape}")
-        return cls(fid, boxes, cols, feats, lab, _drive_codes(drive, order))
-
-    def __len__(self) -> int:
-        return int(self.frame_id.size)
-
-    def column(self, name: str) -> np.ndarray:
-        """A score column, refusing missing or non-finite values (ranking needs every one)."""
-        if name not in self.scores:
-            raise AlworkError(f"no {name!r} scores for this round's pool")
-        values = self.scores[name]
-        bad = ~np.isfinite(values)
-        if bad.any():
-            raise AlworkError(
-                f"{int(bad.sum())} pool frames have no {name!r} score (e.g. frame id "
-                f"{int(self.frame_id[bad][0])}); the model may not produce it"
-            )
-        return values
 
 
 @dataclass(frozen=True)
@@ -170,24 +89,6 @@ class Selection:
     frame_id: np.ndarray
     score: np.ndarray
     frame_score: np.ndarray
-
-
-def _drive_codes(drive: Any, order: np.ndarray) -> np.ndarray | None:
-    """``[N]`` int64 codes of ``drive`` (ids in input order) after ``order``: codes by
-    first appearance in frame-id order, so they do not depend on the input's row order;
-    None -> -1."""
-    if drive is None:
-        return None
-    ids = list(drive)
-    if len(ids) != order.size:
-        raise ValueError(f"drive has {len(ids)} values for {order.size} frames")
-    codes: dict[Any, int] = {}
-    out = np.full(order.size, -1, dtype=np.int64)
-    for j, i in enumerate(order):
-        d = ids[int(i)]
-        if d is not None:
-            out[j] = codes.setdefault(d, len(codes))
-    return out
 
 
 COMMON_OPTIONS = ("max_per_drive", CANDIDATES_OPTION)
@@ -375,6 +276,18 @@ def select_mi_diverse(cands: Candidates, budget: Budget, ctx: SelectContext) -> 
     return _selection(cands, top[pos], dist, mi)
 
 
+def _baseline(name: str) -> StrategyFn:
+    """``alwork.baselines.<name>``, imported when first called (it builds on this module)."""
+
+    def select(cands: Candidates, budget: Budget, ctx: SelectContext) -> Selection:
+        from alwork import baselines
+
+        return getattr(baselines, name)(cands, budget, ctx)
+
+    select.__name__ = name
+    return select
+
+
 @dataclass(frozen=True)
 class Strategy:
     """A registered strategy.
@@ -399,6 +312,20 @@ class Strategy:
     options: tuple[str, ...] = ()
 
 
+# The baselines (alwork.baselines): name, summary, needs, needs_features, options. A
+# hybrid loads every score column: the one its shortlist ranks by is an option.
+_HYBRID = (("se", "mi", "tv", "aleatoric", "softmax_entropy"), ("candidate_factor", "score"))
+_BASELINES = (
+    ("random_drive", "random, one frame per drive until every drive has one", (), False, ()),
+    ("count", "most detections above the scoring floor", ("n_detections",), False, ()),
+    ("typicality", "TypiClust: the densest frame of each k-means cluster of the features", (), True, ()),
+    ("hybrid", "uncertainty shortlist of 5x the batch, then one frame per drive first",
+     _HYBRID[0], False, _HYBRID[1]),
+    ("hybrid_kcenter", "uncertainty shortlist of 5x the batch, then k-center on features",
+     _HYBRID[0], True, _HYBRID[1]),
+)
+
+
 def _col(name: str, column: str, summary: str) -> Strategy:
     return Strategy(name, _column_strategy(column), summary, column=column, needs=(column,))
 
@@ -418,6 +345,8 @@ STRATEGIES: dict[str, Strategy] = {
                  needs_features=True),
         Strategy("mi_diverse", select_mi_diverse, "top candidates by MI, then k-center",
                  needs=("mi",), needs_features=True, options=("candidate_factor",)),
+        *(Strategy(name, _baseline(f"select_{name}"), summary, needs=needs, needs_features=feats, options=opts)
+          for name, summary, needs, feats, opts in _BASELINES),
     )
 }
 

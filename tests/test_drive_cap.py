@@ -112,6 +112,7 @@ def _pool(n: int = 48, n_drives: int = 6) -> Candidates:
     rng = numpy_rng(11, "test", "drive_cap")
     ids = np.arange(n)
     cols = {c: rng.random(n) for c in ("se", "mi", "tv", "aleatoric", "softmax_entropy")}
+    cols["n_detections"] = ((ids * 7) % 5).astype(float)  # for the count rule
     drive = [None if i % 5 == 4 else f"d{i * n_drives // n}" for i in ids]
     return Candidates.build(ids, 1 + ids % 4, cols, rng.normal(size=(n, 3)), rng.normal(size=(2, 3)),
                             drive=drive)
@@ -133,7 +134,8 @@ def test_the_cap_holds_for_every_strategy(name, budget):
             assert len(sel.frame_id) <= budget.amount
     uncapped = _sel(name, cands, budget)
     uncapped_drives = Counter(drive_of[f] for f in uncapped.frame_id.tolist() if drive_of[f] >= 0)
-    assert max(uncapped_drives.values()) > 1  # so cap 1 above did bind
+    if name not in ("random_drive", "hybrid"):  # those spread over drives by themselves
+        assert max(uncapped_drives.values()) > 1  # so cap 1 above did bind
 
 
 @pytest.mark.parametrize("name", sorted(STRATEGIES))

@@ -118,7 +118,8 @@ def test_box_budget_never_exceeded_and_filled_greedily(name):
         cands = Candidates.build(
             rng.permutation(1000)[:n],
             rng.integers(0, 9, n),
-            {c: rng.random(n) for c in ("se", "mi", "tv", "aleatoric", "softmax_entropy")},
+            {**{c: rng.random(n) for c in ("se", "mi", "tv", "aleatoric", "softmax_entropy")},
+             "n_detections": np.arange(n) % 3},
             features=rng.normal(size=(n, 3)),
             labeled_features=rng.normal(size=(4, 3)),
         )
@@ -130,7 +131,7 @@ def test_box_budget_never_exceeded_and_filled_greedily(name):
         if spent < budget.amount:
             # Greedy fill: nothing left out still fits.
             rest = np.setdiff1d(np.arange(n), sel.positions)
-            if name not in ("mi_diverse",):  # mi_diverse only considers its top candidates
+            if name not in ("mi_diverse", "hybrid", "hybrid_kcenter"):  # they fill from a shortlist
                 assert np.all(cands.n_boxes[rest] > budget.amount - spent)
 
 
@@ -140,6 +141,7 @@ def test_selection_ignores_input_row_order(name):
     n = 30
     ids = np.arange(100, 100 + n)
     cols = {c: np.round(rng.random(n), 1) for c in ("se", "mi", "tv", "aleatoric", "softmax_entropy")}
+    cols["n_detections"] = (ids % 3).astype(float)  # ties in the count
     feats = np.round(rng.normal(size=(n, 2)))  # coarse values: ties in distance too
     lab = np.zeros((1, 2))
     a = Candidates.build(ids, ids % 4, cols, feats, lab)

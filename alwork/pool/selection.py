@@ -83,8 +83,9 @@ def select_by_column_sql(
 
 def load_candidates(session: Session, rnd: Round, strategy: Strategy) -> Candidates:
     """The round's scored pool frames with the columns (and features) ``strategy`` reads,
-    and each frame's drive (``frames.drive_id``; NULL: its own drive)."""
-    cols = [Score.__table__.c[c] for c in strategy.needs]
+    each frame's drive (``frames.drive_id``; NULL: its own drive), and the labeled
+    frames' drives."""
+    cols = [Score.__table__.c[c] for c in strategy.needs]  # n_detections too (the count rule)
     rows = session.execute(
         select(Score.frame_id, Frame.n_boxes, Frame.drive_id, *cols)
         .join(Frame, Frame.id == Score.frame_id)
@@ -109,7 +110,11 @@ def load_candidates(session: Session, rnd: Round, strategy: Strategy) -> Candida
         lab = feature_vectors(session, rnd.id, Frame.experiment_id == rnd.experiment_id, Frame.split == "labeled")
         labeled = np.stack([lab[k] for k in sorted(lab)]) if lab else None
     drive = [r[2] for r in rows]
-    return Candidates.build(fid, n_boxes, scores, features, labeled, drive=drive)
+    labeled_drive = session.execute(
+        select(Frame.drive_id).where(Frame.experiment_id == rnd.experiment_id, Frame.split == "labeled")
+    ).scalars().all()
+    return Candidates.build(fid, n_boxes, scores, features, labeled, drive=drive,
+                            labeled_drive=labeled_drive)
 
 
 def feature_vectors(session: Session, round_id: int, *where: Any) -> dict[int, np.ndarray]:
