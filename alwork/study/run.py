@@ -29,13 +29,13 @@ from alwork.config import check_range, from_dict, load_toml
 from alwork.errors import AlworkError, ConfigError
 from alwork.fileio import atomic_path, atomic_write
 from alwork.settings import Settings, settings_from_dict
+from alwork.study.roles import FULL, check_design, seeds_of
 
 if TYPE_CHECKING:  # pandas loads in the functions that need it, not with the CLI
     import pandas as pd
 
     from alwork.study.executor import Executor
 
-FULL = "full"  # the strategy name of the full-pool reference run
 
 
 @dataclass(frozen=True)
@@ -57,6 +57,15 @@ class StudyConfig:
     # Test splits evaluated after every round; every other test split (highway
     # forgetting) only after round 0 and a run's last round.
     eval_every_round: tuple[str, ...] = ("test_urban",)
+    # Pre-registered rules (1 to 3 of the strategies, chosen before the run): they and the
+    # baselines they are compared with run on every seed, the other rules (exploratory)
+    # on exploratory_seeds (alwork.study.roles). (): none pre-registered.
+    primary: tuple[str, ...] = ()
+    exploratory_seeds: tuple[int, ...] = ()  # a subset of seeds; (): every seed
+    # The full-pool reference costs most on a large pool: it may run on fewer seeds (a
+    # subset of seeds; (): every seed). A seed without it is held to the mean ceiling of
+    # the others (alwork.study.budget).
+    full_pool_seeds: tuple[int, ...] = ()
 
     def __post_init__(self) -> None:
         # The name becomes experiment names and folder names: keep it to one path part.
@@ -83,6 +92,7 @@ class StudyConfig:
             raise ConfigError("study.strategies: list 'random_aa' or set aa_control = true, not both")
         if not self.out:
             raise ConfigError("study.out: must name a folder, got ''")
+        check_design(self)
 
 
 @dataclass(frozen=True)
@@ -128,6 +138,8 @@ def plan_runs(study: StudyConfig, base: Settings) -> list[Run]:
     for seed in study.seeds:
         data = replace(base.data, root=str(Path(base.data.root) / f"{study.name}-s{seed}"))
         for strategy in (*strategies_of(study), *((FULL,) if study.full_reference else ())):
+            if seed not in seeds_of(study, strategy):
+                continue
             al = replace(base.al, strategy=strategy)
             if strategy == FULL and al.epochs == 0:
                 # Version 1's fixed steps: the ceiling gets as many as a whole strategy run.
