@@ -56,3 +56,27 @@ def test_bad_designs_are_refused_with_the_key(tmp_path, study, message):
     with pytest.raises(ConfigError) as info:
         load_study(path)
     assert str(path) in str(info.value) and message in str(info.value)
+
+
+@pytest.mark.parametrize("name", ["highway_to_urban_v3", "highway_to_urban_fleet"])
+def test_the_v3_configs_hold_the_designs_sizes(name):
+    from pathlib import Path
+
+    from alwork.study.roles import CONFIRMATORY_BASELINES
+
+    path = Path(__file__).parents[1] / "configs" / f"{name}.toml"
+    study, base = load_study(path)
+    d = base.data
+    pool = d.urban_pool_frames() + d.pool_highway
+    assert d.pool_drives >= 100 and d.frames_per_drive == 10
+    assert base.al.batch_frames <= 0.03 * pool and study.rounds >= 4
+    assert study.rounds * base.al.batch_frames <= 0.15 * pool
+    assert d.test_urban_drives() >= 30 and d.test_urban_drives() * d.frames_per_drive >= 300
+    assert 0 < base.al.candidates < pool
+    runs = plan_runs(study, base)
+    seeds = {s: {r.seed for r in runs if r.strategy == s} for s in {r.strategy for r in runs}}
+    for rule in (*study.primary, *(b for b in CONFIRMATORY_BASELINES if b in seeds)):
+        assert len(seeds[rule]) >= 8
+    assert all(len(v) >= 4 for k, v in seeds.items() if k != FULL)
+    if name.endswith("fleet"):
+        assert d.pool_highway > d.urban_pool_frames()  # the known domain is most of the pool
