@@ -116,6 +116,9 @@ def finished(finished_tiny_study):
 def test_every_run_finishes_and_the_report_holds_its_rows(finished):
     tmp, _, db, stdout = finished
     assert "report:" in stdout
+    # What each rule picked, printed after the verdicts (2 seeds: no one-seed note).
+    assert "What each rule picked" in stdout and "| distinct drives |" in stdout
+    assert "One seed:" not in stdout
     report = tmp / "a" / "reports" / "tiny"
     for name in ("report.md", "rounds.csv", "labels_saved.csv", "paired.csv", "curves_frames.png",
                  "mi_before.csv"):

@@ -41,6 +41,7 @@ def study(
         typer.echo(line)
     report = write_report(open_db(db), study_cfg.name, out, config_text=Path(config).read_text())
     _echo_verdicts(out)
+    _echo_picks(open_db(db), study_cfg.name)
     typer.echo(f"report: {report}")
     typer.echo(f"figures and tables: {out}/")
 
@@ -58,6 +59,21 @@ def _echo_verdicts(out: Path) -> None:
         typer.echo("AUBC of urban F1@0.5 against random (paired by seed):")
         for line in verdict_lines(paired, "f1@0.5", min_seeds=MIN_SEEDS):
             typer.echo(f"  {line}")
+
+
+def _echo_picks(engine, name: str) -> None:
+    """What each rule picked (:func:`alwork.study.picks.pick_summary`), and what a
+    one-seed study can and cannot show."""
+    from alwork.markdown import markdown_table
+    from alwork.study.picks import one_seed_note, pick_summary
+    from alwork.study.tables import acquired_frames
+
+    summary = pick_summary(acquired_frames(engine, name))
+    if len(summary):
+        typer.echo("What each rule picked (all rounds; full: the whole pool):")
+        typer.echo(markdown_table(summary, digits=2))
+        for line in one_seed_note(int(summary["seeds"].max())):
+            typer.echo(line)
 
 
 def report(

@@ -125,3 +125,47 @@ def drives_per_round(frames: pd.DataFrame) -> pd.DataFrame:
     table = table.reindex(strategies_in(per_run))
     table.columns = [f"round {c}" for c in table.columns]
     return table.reset_index()
+
+
+def pick_summary(frames: pd.DataFrame) -> pd.DataFrame:
+    """What each rule picked, in the numbers one seed can show: per strategy, the seeds,
+    the frames and boxes per frame it acquired, the share of each domain and of each
+    scenario among its frames (pooled over seeds and rounds) and its distinct drives
+    (mean over seeds of the drives among a run's acquired frames; a frame without a drive
+    is one of its own). ``frames``: :func:`acquired_frames` rows; the 'full' row, the
+    whole pool, is the mix the rules choose from."""
+    if not len(frames):
+        return pd.DataFrame()
+    f = frames.assign(drive=frames["drive_id"].fillna("frame:" + frames["frame_key"].astype(str)))
+    domains = sorted(f["domain"].dropna().unique())
+    scenarios = sorted(f["scenario"].dropna().unique()) if "scenario" in f else []
+    rows = []
+    for strategy in strategies_in(f):
+        g = f[f["strategy"] == strategy]
+        row: dict[str, Any] = {
+            "strategy": strategy,
+            "seeds": g["seed"].nunique(),
+            "frames": len(g),
+            "boxes_per_frame": float(pd.to_numeric(g["n_boxes"], errors="coerce").mean()),
+            "distinct drives": float(g.groupby("seed")["drive"].nunique().mean()),
+        }
+        for d in domains:
+            row[f"{d} share"] = float((g["domain"] == d).mean())
+        known = g["scenario"].dropna() if scenarios else g["domain"].iloc[0:0]
+        for s in scenarios:
+            row[s] = float((known == s).mean()) if len(known) else math.nan
+        rows.append(row)
+    return pd.DataFrame(rows)
+
+
+def one_seed_note(n_seeds: int) -> list[str]:
+    """What a study of ``n_seeds`` seeds can and cannot show (empty for more than one)."""
+    if n_seeds != 1:
+        return []
+    return [
+        "One seed: the table above is what each rule chose on this seed's data (which domain,",
+        "scenarios, how many drives, how crowded the frames), and that it shows. It cannot",
+        "show which rule learns faster: a seed fixes the data, the round-0 model and the test",
+        "frames, so an AUBC difference of one seed is one draw with no interval. Verdicts need",
+        "several seeds (configs/highway_to_urban_v3.toml).",
+    ]
