@@ -37,6 +37,8 @@ MODULE_TESTS: dict[str, list[str]] = {
     "alwork/scoring.py": ["tests/test_scoring.py"],
     "alwork/uncertainty.py": ["tests/test_uncertainty.py"],
     "alwork/strategies.py": ["tests/test_strategies.py"],
+    "alwork/candidates.py": ["tests/test_strategies.py", "tests/test_candidates.py"],
+    "alwork/baselines.py": ["tests/test_baselines.py"],
     "alwork/model/losses.py": ["tests/test_losses.py", "tests/test_model.py"],
     "alwork/eval/metrics.py": ["tests/test_metrics.py", "tests/test_eval_labels.py"],
     "alwork/backend.py": ["tests/test_backend.py"],
