@@ -153,3 +153,10 @@ def test_count_and_random_drive_run_as_rounds(tmp_path):
                   "JOIN rounds r ON r.id = a.round_id WHERE r.round_index > 0 ORDER BY a.rank")
     assert [int(k) % 4 for r, k in keys if r == 1] == [3] * 5
     assert len([k for r, k in keys if r == 2]) == 5
+
+
+def test_every_registered_rule_gets_its_own_color_in_the_figures():
+    from alwork.study.figures import _colors
+
+    colors = _colors(list(STRATEGIES))
+    assert len({tuple(c) for c in colors.values()}) == len(STRATEGIES) + 1  # + the full pool

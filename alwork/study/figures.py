@@ -46,11 +46,15 @@ def _colors(strategies: Sequence[str]) -> dict[str, Any]:
 
     from alwork.strategies import STRATEGIES
 
-    cmap = colormaps["tab10"]
     known = list(STRATEGIES)
     unknown = sorted(s for s in strategies if s not in known and s != FULL)
+
+    def color(i: int) -> Any:
+        # tab10, then the light shades of tab20 (odd entries), so 20 rules stay apart.
+        return colormaps["tab10"](i) if i < 10 else colormaps["tab20"]((2 * (i - 10) + 1) % 20)
+
     colors: dict[str, Any] = {
-        s: cmap((known.index(s) if s in known else len(known) + unknown.index(s)) % 10)
+        s: color((known.index(s) if s in known else len(known) + unknown.index(s)) % 20)
         for s in strategies if s != FULL
     }
     colors[FULL] = "black"
