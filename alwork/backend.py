@@ -59,16 +59,19 @@ class DetectorBackend:
     # ---- frames ---------------------------------------------------------------------
 
     def samples(self, frames: list[FrameRef]) -> list[Sample]:
-        """Encoded frames in the order given (cached)."""
+        """Encoded frames in the order given (cached), labeled from each frame's
+        ``label_path`` where it has one."""
         s = self.settings
         out = []
         for ref in frames:
-            k = (ref.path, frame_id_of(ref))
+            # A frame's labels are its label_path (a copy of people's labels once imported:
+            # a correction is a new file, so a new cache entry).
+            k = (ref.path, frame_id_of(ref), ref.label_path)
             if k not in self._samples:
                 ds = self._datasets.get(ref.path)
                 if ds is None:
                     ds = self._datasets[ref.path] = KittiDataset(ref.path, require_labels=False)
-                self._samples[k] = load_sample(ds, k[1], s.grid, s.labels)
+                self._samples[k] = load_sample(ds, k[1], s.grid, s.labels, ref.label_path)
             out.append(self._samples[k])
         return out
 

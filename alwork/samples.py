@@ -113,13 +113,19 @@ def make_sample(
     )
 
 
-def load_sample(dataset: KittiDataset, frame_id: str, grid: BevGrid, rules: LabelRules) -> Sample:
-    """Read and encode one frame of a KITTI-layout data set."""
-    from alwork.kitti import in_camera_fov
+def load_sample(dataset: KittiDataset, frame_id: str, grid: BevGrid, rules: LabelRules,
+                label_path: str | None = None) -> Sample:
+    """Read and encode one frame of a KITTI-layout data set; its labels from
+    ``label_path`` where given (people's labels as the pool stores them), else from the
+    data set's own ``label_2`` file."""
+    from alwork.kitti import in_camera_fov, read_labels
 
     points = dataset.points(frame_id)
-    boxes, names, extras = dataset.labels(frame_id)
     calib = dataset.calib(frame_id)
+    if label_path is None:
+        boxes, names, extras = dataset.labels(frame_id)
+    else:
+        boxes, names, extras = read_labels(label_path, calib)
     in_fov = in_camera_fov(boxes, calib) if rules.camera_fov_only else None
     dontcare = np.asarray([n == "DontCare" for n in names], dtype=bool)
     bbox = np.asarray(extras.bbox, dtype=np.float64).reshape(-1, 4)[dontcare] if dontcare.any() else None

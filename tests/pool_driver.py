@@ -106,7 +106,7 @@ class DeterministicBackend:
         _delay()
         rows = []
         for f in frames:
-            k = int(f.key)
+            k = int(f.key.rsplit("/", 1)[-1])
             mi = ((k * 7919 + r * 104729) % 1009) / 1009 * 0.5
             row = {
                 "frame_id": f.id,

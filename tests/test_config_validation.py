@@ -278,9 +278,11 @@ def _rows(db) -> dict[str, list[tuple]]:
         return {t: con.execute(f"SELECT * FROM {t} ORDER BY 1").fetchall() for t in tables if t != "locks"}
 
 
-def test_import_labels_prints_a_sentence_and_refuses_a_negative_size(tmp_path, capsys):
+def test_import_labels_prints_a_sentence_and_refuses_a_negative_size(tmp_path, capsys, monkeypatch):
     """Before: a Python repr (`ImportResult(round_index=1, ...)`) was printed."""
     from alwork.pool import Budget, RoundPlan, export_queries, open_db, run_round
+
+    monkeypatch.setenv("ALWORK_RUNS", str(tmp_path / "runs"))  # where the copies go
 
     from pool_driver import DeterministicBackend, make_experiment
 
@@ -309,4 +311,5 @@ def test_import_labels_prints_a_sentence_and_refuses_a_negative_size(tmp_path, c
     (labels / f"{keys[1]}.txt").write_text(DONTCARE)
     assert main(["import-labels", "e", str(labels), "--db", url]) == 0
     out = capsys.readouterr().out
-    assert out == "e round 1: imported the labels of 1 frame; every query is labeled, finish the round with: alwork round e\n"
+    assert out == ("e round 1: imported the labels of 1 frame; every query is labeled, finish the round with: "
+                   f"alwork round e\n  not imported: 1 file already imported unchanged (first: {keys[0]}.txt)\n")

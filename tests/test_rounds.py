@@ -558,25 +558,25 @@ def test_people_label_exported_queries_and_the_round_waits_for_them(exp, tmp_pat
     labels.mkdir()
     keys = exported["key"].tolist()
     (labels / f"{keys[0]}.txt").write_text(_kitti_line() * 2 + _kitti_line("DontCare"))
-    partial = import_labels(engine, "e", labels)
+    partial = import_labels(engine, "e", labels, store=tmp_path / "store")
     assert (partial.imported, partial.missing, partial.status) == ([keys[0]], keys[1:], "awaiting_labels")
     assert q(db, "SELECT split, n_boxes, labeled_round FROM frames WHERE key = ?", keys[0]) == [("labeled", 2, 1)]
 
     (labels / f"{keys[1]}.txt").write_text("Car 0 0\n")  # malformed: nothing is imported
     before = dump(db)
     with pytest.raises(DataError, match=rf"{keys[1]}\.txt:1: expected 15 label fields"):
-        import_labels(engine, "e", labels)
+        import_labels(engine, "e", labels, store=tmp_path / "store")
     assert dump(db) == before
 
     for k in keys[1:]:
         (labels / f"{k}.txt").write_text(_kitti_line("Van"))
-    done = import_labels(engine, "e", labels)
+    done = import_labels(engine, "e", labels, store=tmp_path / "store")
     assert (done.missing, done.status) == ([], "labeled")
     final = run_round(engine, "e", backend)
     assert (final.status, final.frames_acquired, final.boxes_acquired) == ("done", 4, 5)
     check_invariants(db)
     with pytest.raises(AlworkError, match="no round of experiment 'e' is waiting for labels"):
-        import_labels(engine, "e", labels)
+        import_labels(engine, "e", labels, store=tmp_path / "store")
     engine.dispose()
 
 
@@ -615,7 +615,7 @@ def test_round_awaiting_people_can_be_finished_by_the_oracle(exp, tmp_path):
     labels = tmp_path / "labels"
     labels.mkdir()
     (labels / f"{keys[0]}.txt").write_text(_kitti_line())
-    import_labels(engine, "e", labels)
+    import_labels(engine, "e", labels, store=tmp_path / "store")
     result = run_round(engine, "e", backend, RoundPlan(label_source="oracle"))
     assert (result.status, result.frames_acquired) == ("done", 3)
     assert "labels now come from oracle" in result.notes[0]

@@ -215,15 +215,24 @@ def export(
 
 def import_labels(
     name: Annotated[str, typer.Argument(help="Experiment name.")],
-    label_dir: Annotated[Path, typer.Argument(help="Folder of KITTI label files for the exported frames.")],
+    label_dir: Annotated[Path, typer.Argument(help="Folder of KITTI label files for the exported frames, each at its label_file path (<frame key>.txt).")],
+    correct: Annotated[bool, typer.Option("--correct", help="Also replace the labels of frames already labeled whose file differs (recorded as a correction; the earlier labels stay in the history).")] = False,
     db: DbOption = None,
 ) -> None:
     """Import people's KITTI labels for the exported frames; the waiting round can then
-    be finished with alwork round."""
+    be finished with alwork round. Each file is copied into the experiment's store
+    (runs/NAME/labels) with its sha256: training reads the copy, checked first."""
     from alwork.pool import import_labels as run_import
+    from alwork.pool.labels import import_notes
 
-    result = run_import(_engine(db), name, label_dir)
+    result = run_import(_engine(db), name, label_dir, correct=correct)
     typer.echo(_import_summary(name, result, label_dir))
+    for note in import_notes(result):
+        typer.echo(f"  not imported: {note}")
+    if result.empty:
+        typer.echo(f"warning: {len(result.empty)} imported label file(s) hold no object (first: "
+                   f"{result.empty[0]}.txt); if those frames do show vehicles, fix the files and run: "
+                   f"alwork import-labels {name} {label_dir} --correct", err=True)
 
 
 def _import_summary(name: str, result, label_dir: Path) -> str:
@@ -232,7 +241,12 @@ def _import_summary(name: str, result, label_dir: Path) -> str:
         return f"{n} frame{'' if n == 1 else 's'}"
 
     head = f"{name} round {result.round_index}: imported the labels of {frames(len(result.imported))}"
+    corrected = getattr(result, "corrected", [])
+    if corrected:
+        head += f", corrected the labels of {frames(len(corrected))}"
     if result.missing:
         return (f"{head}; {frames(len(result.missing))} still without a label file in {label_dir} "
                 f"(first: {result.missing[0]}.txt), so the round keeps waiting for them")
+    if result.status != "labeled":
+        return f"{head}; the next training reads the corrected labels"
     return f"{head}; every query is labeled, finish the round with: alwork round {name}"

@@ -10,7 +10,9 @@ per schema version, each naming the ``schema_version`` it brings a database to:
 - ``0003_frame_drives``: schema 3, ``frames.drive_id`` and ``frames.scenario`` (NULL for
   old frames: each is its own drive);
 - ``0004_frame_scores``: schema 4, ``frame_scores`` (one row of blobs per round: every
-  non-NULL ``scores.score`` copied over), ``scores.score`` dropped.
+  non-NULL ``scores.score`` copied over), ``scores.score`` dropped;
+- ``0005_label_files``: schema 5, ``frames.label_sha256`` (NULL for old frames: their
+  labels are read where they are) and ``label_files``, the history of imported labels.
 
 A database records where it stands twice, and every revision keeps the two in step:
 Alembic's revision (table ``alembic_version``) and the version marker

@@ -40,8 +40,9 @@ from sqlalchemy import (
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
 
 # 2: rounds.init, rounds.train_steps, frame_results; 3: frames.drive_id, frames.scenario;
-# 4: frame_scores, one row of blobs per round (scores.score moved out)
-SCHEMA_VERSION = 4
+# 4: frame_scores, one row of blobs per round (scores.score moved out);
+# 5: frames.label_sha256, label_files (people's label files, copied and hashed)
+SCHEMA_VERSION = 5
 
 # Round statuses in the order a round passes through them. A round whose labels come
 # from people stops in 'awaiting_labels' between 'selected' and 'labeled'; round 0 (the
@@ -147,6 +148,9 @@ class Frame(Base):
     drive_id: Mapped[str | None] = mapped_column(String(64))
     # The simulated scenario type ('urban_street', 'parking_lot', ...); NULL if unknown.
     scenario: Mapped[str | None] = mapped_column(String(64))
+    # sha256 of ``label_path`` where alwork holds the file (a copy of people's labels,
+    # verified before every training); NULL where the data set's own file is read.
+    label_sha256: Mapped[str | None] = mapped_column(String(64))
 
     __table_args__ = (
         UniqueConstraint("experiment_id", "key", name="uq_frames_experiment_key"),
@@ -350,6 +354,29 @@ class Acquisition(Base):
         UniqueConstraint("experiment_id", "frame_id", name="uq_acquisitions_experiment_frame"),
         Index("ix_acquisitions_round_rank", "round_id", "rank"),
     )
+
+
+class LabelFile(Base):
+    """One label file people gave for a frame, as copied into the experiment's store.
+
+    Every import and every correction adds a row, so a frame's history of labels is
+    kept; the frame's ``label_path`` / ``label_sha256`` / ``n_boxes`` are its newest row's.
+    """
+
+    __tablename__ = "label_files"
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    experiment_id: Mapped[int] = mapped_column(ForeignKey("experiments.id", ondelete="CASCADE"))
+    frame_id: Mapped[int] = mapped_column(ForeignKey("frames.id", ondelete="CASCADE"))
+    round_index: Mapped[int]  # the round that labeled the frame
+    kind: Mapped[str] = mapped_column(String(16))  # 'import' | 'correction'
+    source: Mapped[str] = mapped_column(String(1000))  # the file the user gave
+    path: Mapped[str] = mapped_column(String(1000))  # the copy training reads
+    sha256: Mapped[str] = mapped_column(String(64))
+    n_boxes: Mapped[int]
+    imported_at: Mapped[datetime]
+
+    __table_args__ = (Index("ix_label_files_frame", "frame_id", "id"),)
 
 
 class Metric(Base):

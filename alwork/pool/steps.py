@@ -22,6 +22,7 @@ from alwork.pool.acquire import pending_queries, record_labeling, update_label_c
 from alwork.pool.backend import Backend, Evaluation, score_rows
 from alwork.pool.crash import crash_point
 from alwork.pool.db import transaction
+from alwork.pool.label_store import verify_label_files
 from alwork.pool.lock import ExperimentLock
 from alwork.pool.plan import RoundPlan
 from alwork.pool.schema import (
@@ -266,6 +267,7 @@ class RoundSteps:
             rnd = self._round(s)
             init = self._init_checkpoint(s, rnd)
             labeled = frame_refs(s, rnd.experiment_id, "labeled")
+            verify_label_files(s, rnd.experiment_id)  # people's labels, as imported
         planned = getattr(self.backend, "planned_steps", None)
         steps = planned(labeled, rnd.round_index, init is not None) if planned else None
         t0 = time.perf_counter()
