@@ -41,13 +41,19 @@ app.command("plan")(plan_cmd.plan)
 app.add_typer(db_cmd.app, name="db")
 
 
+def _print_version(value: bool) -> None:
+    # Eager: handled while the options are parsed, before Click asks for a command.
+    if value:
+        typer.echo(f"alwork {__version__}")
+        raise typer.Exit()
+
+
 @app.callback()
 def _root(
-    version: bool = typer.Option(False, "--version", help="Print the version and exit."),
+    version: bool = typer.Option(False, "--version", callback=_print_version, is_eager=True,
+                                 help="Print the version and exit."),
 ) -> None:
-    if version:
-        typer.echo(__version__)
-        raise typer.Exit()
+    """Active-learning workbench for LiDAR 3D vehicle detection (MC-dropout uncertainty)."""
 
 
 def main(argv: list[str] | None = None) -> int:

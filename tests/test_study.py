@@ -209,6 +209,10 @@ def test_running_a_finished_study_again_changes_nothing(finished):
                            capture_output=True, text=True, env=env, cwd=tmp)
     assert again.returncode == 0, again.stderr[-2000:]
     assert "report:" in again.stdout
+    # Each run's summary line is printed once (as the run finishes), not twice.
+    runs = [line.split(":", 1)[0] for line in (again.stdout + again.stderr).splitlines()
+            if " rounds, " in line and " frames labeled, " in line]
+    assert len(runs) == 2 * 4 and len(set(runs)) == len(runs), runs
     pd.testing.assert_frame_equal(_selections(db), before)
 
 

@@ -22,6 +22,17 @@ DbOption = Annotated[
 ]
 
 
+def strategy_help() -> str:
+    """The --strategy help: every strategy of the registry, by name."""
+    from alwork.strategies import STRATEGIES
+
+    return (f"Acquisition strategy (default: the config's al.strategy): {', '.join(STRATEGIES)}; "
+            "or <strategy>_cap<K>, at most K frames per drive per round.")
+
+
+STRATEGY_HELP = strategy_help()
+
+
 def _engine(db: str | None, create: bool = False):
     from alwork.pool import open_db
 
@@ -93,7 +104,7 @@ def _backend(engine, name: str, progress, device: str | None, note: bool = True)
 
 def init(
     name: Annotated[str, typer.Argument(help="Experiment name (unique in the database).")],
-    config: Annotated[Path, typer.Option(help="Experiment TOML, e.g. configs/highway_to_urban.toml.")],
+    config: Annotated[Path, typer.Option(help="Experiment TOML, e.g. configs/demo.toml; of a study config (one with a [study] table) its experiment part, without the study's per-seed data folders.")],
     seed: Annotated[Optional[int], typer.Option(help="Override the config's seed.")] = None,
     db: DbOption = None,
     device: DeviceOption = None,
@@ -103,9 +114,8 @@ def init(
     from alwork.experiment import init_experiment
     from alwork.pool import run_round
     from alwork.progress import StageProgress
-    from alwork.settings import load_settings
 
-    settings = load_settings(config)
+    settings = _experiment_config(config)
     if seed is not None:
         settings = replace(settings, seed=seed)
     # Checked before the experiment is created; the stored config keeps the file's
@@ -121,9 +131,29 @@ def init(
     _summary(result)
 
 
+def _experiment_config(config: Path):
+    """The settings of ``config``; of a study config, its experiment part (every table but
+    ``[study]``, which is still checked), with a note on stderr saying so."""
+    from alwork.config import load_toml
+    from alwork.settings import load_settings
+
+    if "study" not in load_toml(config):
+        return load_settings(config)
+    from alwork.settings import check_strategy
+    from alwork.study.run import load_study
+
+    _, settings = load_study(config)
+    try:
+        check_strategy(settings.al)
+    except AlworkError as exc:
+        raise AlworkError(f"{config}: {exc}") from None
+    typer.echo(f"note: {config} is a study config; init uses its experiment part (all but [study])", err=True)
+    return settings
+
+
 def round_(
     name: Annotated[str, typer.Argument(help="Experiment name.")],
-    strategy: Annotated[Optional[str], typer.Option(help="random, entropy, mi, tv, aleatoric, mi_tv, softmax_entropy, coreset, mi_diverse.")] = None,
+    strategy: Annotated[Optional[str], typer.Option(help=STRATEGY_HELP)] = None,
     batch: Annotated[Optional[int], typer.Option(min=1, help="Frames to label this round.")] = None,
     boxes: Annotated[Optional[int], typer.Option(min=1, help="Boxes to label this round (instead of --batch).")] = None,
     max_per_drive: Annotated[Optional[int], typer.Option(min=1, help="At most this many frames per drive this round (default: the config's strategy_options, else no cap).")] = None,
@@ -162,7 +192,7 @@ def round_(
 def run(
     name: Annotated[str, typer.Argument(help="Experiment name.")],
     rounds: Annotated[int, typer.Option(min=1, help="Rounds to run.")] = 1,
-    strategy: Annotated[Optional[str], typer.Option(help="Acquisition strategy (default: the config's).")] = None,
+    strategy: Annotated[Optional[str], typer.Option(help=STRATEGY_HELP)] = None,
     batch: Annotated[Optional[int], typer.Option(min=1, help="Frames per round.")] = None,
     boxes: Annotated[Optional[int], typer.Option(min=1, help="Boxes per round.")] = None,
     max_per_drive: Annotated[Optional[int], typer.Option(min=1, help="At most this many frames per drive per round.")] = None,
@@ -194,7 +224,34 @@ def status(
     counts = split_counts(engine, name)
     typer.echo(counts.to_string(index=False))
     typer.echo("")
-    typer.echo(table.to_string(index=False, float_format=lambda v: f"{v:.3f}") if len(table) else "no rounds yet")
+    typer.echo(_status_text(table) if len(table) else "no rounds yet")
+
+
+def _status_text(table) -> str:
+    """The rounds (``status_table``'s columns) in two tables that fit 100 columns: the
+    labeled counts per round, then one row per round and test split with its metrics
+    (one wide row per round grew by 30 columns with every test split)."""
+    from alwork.pool.report import BASE_COLUMNS, STATUS_METRICS
+
+    def fmt(v: float) -> str:
+        return f"{v:.3f}"
+
+    text = table[BASE_COLUMNS].to_string(index=False, float_format=fmt)
+    labels = list(STATUS_METRICS.values())
+    metric_columns = [c for c in table.columns if c not in BASE_COLUMNS]
+    if not metric_columns:
+        return text
+    rows = []
+    for _, r in table.iterrows():
+        for split in dict.fromkeys(c.rsplit(" ", 1)[0] for c in metric_columns):
+            values = {m: r.get(f"{split} {m}", float("nan")) for m in labels}
+            if any(v == v for v in values.values()):  # skip a split the round did not evaluate
+                rows.append({"round": r["round"], "split": split, **values})
+    if rows:
+        import pandas as pd
+
+        text += "\n\n" + pd.DataFrame(rows).to_string(index=False, float_format=fmt, na_rep="-")
+    return text
 
 
 def export(

@@ -30,15 +30,14 @@ def study(
     # Resolved once, before any run starts; every worker then runs on that device.
     dev, _ = resolve_runtime(base.runtime, device, f"{config}: runtime.device")
     try:
-        study_cfg, lines = run_study(config, db, workers, device=dev.type, executor=executor, address=address)
+        # Each run's summary line is printed (stderr) as the run finishes, so not again.
+        study_cfg, _ = run_study(config, db, workers, device=dev.type, executor=executor, address=address)
     except KeyboardInterrupt:
         typer.echo("interrupted: every finished round step is kept in the database; "
                    "run the same command to resume", err=True)
         raise typer.Exit(130) from None
     out = Path(study_cfg.out) / study_cfg.name
     write_mi_before(study_cfg, plan_runs(study_cfg, base), db, out, device=dev.type)
-    for line in lines:
-        typer.echo(line)
     report = write_report(open_db(db), study_cfg.name, out, config_text=Path(config).read_text())
     _echo_verdicts(out)
     typer.echo(f"report: {report}")

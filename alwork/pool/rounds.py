@@ -26,7 +26,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from sqlalchemy import Engine, select
+from sqlalchemy import Engine, func, select
 
 from alwork.pool.acquire import pending_queries
 from alwork.pool.backend import Backend
@@ -34,7 +34,7 @@ from alwork.pool.crash import check_crash_env, crash_point
 from alwork.pool.db import transaction
 from alwork.pool.lock import acquire_lock
 from alwork.pool.plan import RoundPlan, open_round, with_defaults
-from alwork.pool.schema import Experiment, Metric, Round
+from alwork.pool.schema import Experiment, Metric, Round, Score
 from alwork.pool.steps import Progress, RoundSteps
 from alwork.pool.store import get_experiment, verify_checkpoint
 from alwork.strategies import Budget, check_options, get_strategy
@@ -67,6 +67,13 @@ class RoundResult:
     train_steps: int | None = None  # optimiser steps it trained, when the backend says
 
 
+def no_detections_note(pool: int, round_index: int) -> str:
+    """The warning for a round whose model detected nothing in any of ``pool`` frames."""
+    return (f"the model of round {round_index - 1} found no vehicle in any of the {pool} pool frames, "
+            "so every uncertainty score is 0 and the selection is arbitrary; check its training "
+            "(train.steps, the labeled set) and the model's score_threshold")
+
+
 def round_result(engine: Engine, round_id: int, resumed_from: str | None, notes: list[str]) -> RoundResult:
     with transaction(engine) as s:
         rnd = s.get_one(Round, round_id)
@@ -79,6 +86,11 @@ def round_result(engine: Engine, round_id: int, resumed_from: str | None, notes:
         ):
             metrics.setdefault(split, {})[name] = value
         waiting = len(pending_queries(s, rnd.id)) if rnd.status == "awaiting_labels" else 0
+        scored, detections = s.execute(
+            select(func.count(), func.coalesce(func.sum(Score.n_detections), 0)).where(Score.round_id == rnd.id)
+        ).one()
+        if scored and not detections:
+            notes = [*notes, no_detections_note(int(scored), rnd.round_index)]
         return RoundResult(
             experiment=exp.name,
             round_index=rnd.round_index,

@@ -52,9 +52,15 @@ def require_metric(table: pd.DataFrame, column: str) -> None:
 
 def reference_values(table: pd.DataFrame, metric: str = TARGET_METRIC) -> pd.Series:
     """The full-pool reference value of ``metric`` per seed: each full run's value at its
-    last round that has the metric (round 1, everything labeled). Empty without one."""
+    last round that has the metric (round 1, everything labeled). Empty without one.
+
+    A reference of 0 or less (the model trained on the whole pool found nothing) is
+    none: every fraction of it is 0, which round 0 "reaches" with no label at all while
+    the planner's curve, whose plateau is 0, never does; so the report and ``plan`` both
+    see no target for that seed.
+    """
     require_metric(table, metric)
-    full = table[(table["strategy"] == FULL) & table[metric].notna()]
+    full = table[(table["strategy"] == FULL) & (table[metric] > 0)]
     last = full.sort_values("round").groupby("seed").tail(1)
     return last.set_index("seed")[metric].sort_index()
 

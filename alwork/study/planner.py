@@ -269,7 +269,7 @@ def _thresholds(table: pd.DataFrame, metric: str, target: float | None, target_f
         return lambda seed: float(target_f1)
     refs = reference_values(table, metric)
     if not len(refs):
-        raise AlworkError(f"the study has no evaluated full-pool reference of {metric!r}: "
+        raise AlworkError(f"the study has no evaluated full-pool reference of {metric!r} above 0: "
                           "give an absolute --target-f1 instead of --target")
     fallback = float(refs.mean())
     return lambda seed: float(target) * float(refs.get(seed, fallback))

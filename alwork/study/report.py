@@ -198,7 +198,8 @@ def write_report(
     if has_target:
         saved = labels_saved(table)
         if not len(reference_values(table, TARGET_METRIC)):
-            notes.append("no evaluated full-pool reference run: no ceiling, so no target to reach")
+            notes.append("no evaluated full-pool reference run with an urban F1@0.5 above 0: no ceiling, "
+                         "so no target to reach")
     else:
         saved = pd.DataFrame(columns=LABELS_SAVED_COLUMNS)
         notes.append(f"no round has {TARGET_METRIC!r} yet: no labels-saved table, no urban curves")
