@@ -143,3 +143,19 @@ def test_a_round_whose_model_finds_nothing_says_so(tmp_path):
         "score_threshold"]
     assert not any("found no vehicle" in n for n in seeing.notes)
 
+
+
+def test_a_target_round_0_already_reaches_needs_0_labels_in_the_report_and_in_plan():
+    """Round 0 at 0.5, then rounds that fall (a fit whose plateau is below the target):
+    the report read 0 frames, plan 'unreachable'."""
+    from alwork.study.budget import labels_saved
+    from alwork.study.planner import seed_plan
+
+    table = _study_table(0.5)
+    table.loc[(table["strategy"] == "random") & (table["round"] >= 1), "test_urban f1@0.5"] = [0.3, 0.25, 0.2]
+    table.loc[table["strategy"] == "full", "test_urban f1@0.5"] = 0.52
+    assert labels_saved(table)["frames"].tolist() == [0.0, 0.0]
+    row = seed_plan(table, target=0.9, anchor=False).iloc[0]
+    assert (row["n_star"], row["status"]) == (0.0, "interpolated")
+    # A target above round 0 is the fit's to answer: here, a falling curve never gets there.
+    assert seed_plan(table, target_f1=0.51, anchor=False).iloc[0]["status"] == "unreachable"

@@ -26,6 +26,9 @@ Model and conventions:
 - **Labels needed**: ``n* = (b / (a - target)) ** (1 / c)`` when ``a > target``;
   otherwise the fitted plateau is below the target and the need is infinite
   ("unreachable"): the curve is never extrapolated past its own plateau.
+- **Reached at round 0**: a run whose round 0 (n = 0) already measures the target
+  needs n* = 0 ("interpolated"), whatever its fit, as the report's labels-saved table
+  reads it.
 - **Marks**: a seed's n* is "interpolated" when it is at most the seed's last fitted
   n, the anchor's where it was used (the curve was measured from round 0 at n = 0 up to
   there) and "extrapolated" beyond.
@@ -260,6 +263,14 @@ def _runs(table: pd.DataFrame, metric: str, axis: BudgetAxis, strategies: Sequen
                run[metric].to_numpy(float))
 
 
+def _round0_values(table: pd.DataFrame, metric: str) -> dict[tuple[str, int], float]:
+    """``(strategy, seed) -> metric`` at round 0 of each run (the reference left out)."""
+    if "round" not in table.columns:
+        return {}
+    rows = table[(table["strategy"] != FULL) & (table["round"] == 0) & table[metric].notna()]
+    return {(str(s), int(k)): float(v) for s, k, v in zip(rows["strategy"], rows["seed"], rows[metric])}
+
+
 def _thresholds(table: pd.DataFrame, metric: str, target: float | None, target_f1: float | None):
     """A function seed -> the metric value to reach: ``target_f1``, or ``target`` times
     the seed's full-pool reference (the mean of the others' for a seed without one, as
@@ -327,6 +338,7 @@ def seed_plan(
     axis = resolve_axis(table, axis)
     threshold_of = _thresholds(table, metric, target, target_f1)
     anchors = _anchors(table, metric, axis) if anchor else {}
+    start = _round0_values(table, metric)
     rows, most = [], 0
     for strategy, seed, _, n, y in _runs(table, metric, axis):
         threshold = threshold_of(seed)
@@ -339,6 +351,8 @@ def seed_plan(
         law = fit(fn, fy, f"{strategy} seed {seed}")
         n_star = labels_for_target(law, threshold)
         status = UNREACHABLE if math.isinf(n_star) else INTERPOLATED if n_star <= law.n_last else EXTRAPOLATED
+        if start.get((strategy, seed), -math.inf) >= threshold:
+            n_star, status = 0.0, INTERPOLATED
         rows.append([strategy, seed, len(n), law.n_last, threshold, law.a, law.b, law.c, law.rmse,
                      n_star, status, len(fn) > len(n)])
     if most < MIN_ROUNDS:
