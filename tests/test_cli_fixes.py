@@ -33,10 +33,10 @@ def test_version_prints_the_version(capsys):
 
 @pytest.mark.parametrize("config", CONFIGS, ids=[c.name for c in CONFIGS])
 def test_init_reads_the_experiment_part_of_every_shipped_config(config):
-    from alwork.commands.pool import _experiment_config
+    from alwork.commands.pool import experiment_config
     from alwork.study.run import load_study
 
-    settings = _experiment_config(config)
+    settings = experiment_config(config)
     assert isinstance(settings, Settings)
     # The experiment part is what a study builds its runs from.
     assert settings == load_study(config)[1]
@@ -57,7 +57,7 @@ def test_init_refuses_an_unknown_study_key_and_runs_a_study_config(tmp_path, cap
     cfg.write_text(TINY.format(root=tmp_path))
     code, out, err = _run(capsys, "init", "x", "--config", cfg, "--db", url)
     assert code == 0, err
-    assert f"note: {cfg} is a study config; init uses its experiment part (all but [study])" in err
+    assert f"note: {cfg} is a study config; using its experiment part (all but [study])" in err
     assert out.startswith("x: ") and "x round 0 [initial] done" in out
 
 

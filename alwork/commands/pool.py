@@ -104,7 +104,7 @@ def _backend(engine, name: str, progress, device: str | None, note: bool = True)
 
 def init(
     name: Annotated[str, typer.Argument(help="Experiment name (unique in the database).")],
-    config: Annotated[Path, typer.Option(help="Experiment TOML, e.g. configs/demo.toml; of a study config (one with a [study] table) its experiment part, without the study's per-seed data folders.")],
+    config: Annotated[Path, typer.Option(help="Experiment TOML, e.g. configs/demo.toml; of a study config (one with a study table), its experiment part: every table but the study one.")],
     seed: Annotated[Optional[int], typer.Option(help="Override the config's seed.")] = None,
     db: DbOption = None,
     device: DeviceOption = None,
@@ -115,7 +115,7 @@ def init(
     from alwork.pool import run_round
     from alwork.progress import StageProgress
 
-    settings = _experiment_config(config)
+    settings = experiment_config(config)
     if seed is not None:
         settings = replace(settings, seed=seed)
     # Checked before the experiment is created; the stored config keeps the file's
@@ -131,13 +131,13 @@ def init(
     _summary(result)
 
 
-def _experiment_config(config: Path):
-    """The settings of ``config``; of a study config, its experiment part (every table but
-    ``[study]``, which is still checked), with a note on stderr saying so."""
+def experiment_config(config: Path | None):
+    """The settings of ``config`` (None: the defaults); of a study config, its experiment
+    part (every table but ``[study]``, which is still checked), with a note on stderr."""
     from alwork.config import load_toml
     from alwork.settings import load_settings
 
-    if "study" not in load_toml(config):
+    if config is None or "study" not in load_toml(config):
         return load_settings(config)
     from alwork.settings import check_strategy
     from alwork.study.run import load_study
@@ -147,7 +147,7 @@ def _experiment_config(config: Path):
         check_strategy(settings.al)
     except AlworkError as exc:
         raise AlworkError(f"{config}: {exc}") from None
-    typer.echo(f"note: {config} is a study config; init uses its experiment part (all but [study])", err=True)
+    typer.echo(f"note: {config} is a study config; using its experiment part (all but [study])", err=True)
     return settings
 
 

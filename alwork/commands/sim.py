@@ -10,7 +10,6 @@ import typer
 
 from alwork.errors import AlworkError, ConfigError
 from alwork.progress import progress_bar
-from alwork.settings import load_settings
 
 DEFAULT_FRAMES = 200
 
@@ -96,7 +95,9 @@ def sim(
         raise AlworkError("--frames and --drives: give one (i.i.d. frames or drives)")
     elif drives < 1:
         raise ConfigError(f"--drives: must be >= 1, got {drives}")
-    settings = load_settings(config)
+    from alwork.commands.pool import experiment_config
+
+    settings = experiment_config(config)
     domain_cfg = settings.sim.domain(domain)
     t0 = time.perf_counter()
     if drives is None:

@@ -63,10 +63,10 @@ def train(
     Running it again with the same OUT resumes; a checkpoint trained with another config
     is refused. A non-finite loss stops training and keeps the last good checkpoint.
     """
-    from alwork.settings import load_settings
+    from alwork.commands.pool import experiment_config
     from alwork.train import train as run_train
 
-    s = load_settings(config)
+    s = experiment_config(config)
     dev, autocast = resolve_runtime(s.runtime, device, f"{config}: runtime.device" if config else "runtime.device")
     samples = _samples(data, s.grid, s.labels, frames, "train frames")
     with progress_bar(s.train.steps, f"train {s.model.variant}") as advance:
