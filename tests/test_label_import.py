@@ -228,3 +228,27 @@ def test_training_samples_read_the_frames_label_path(tmp_path):
     assert own.count("Car") >= 1 and len(from_data.boxes) >= 1
     assert from_copy.boxes.shape == (0, 7)
     np.testing.assert_array_equal(from_copy.bev, from_data.bev)
+
+
+def test_an_import_that_fails_while_recording_leaves_no_copy_and_no_row(waiting, monkeypatch):
+    import alwork.pool.labels as labels_module
+
+    url, engine, keys, tmp = waiting
+    labels, store = tmp / "labels", tmp / "store"
+    for k in keys:
+        write(labels, k, CAR)
+    before = dump(url)
+
+    def fail(*args, **kwargs):
+        raise RuntimeError("disk full")
+
+    monkeypatch.setattr(labels_module, "record_labeling", fail)
+    with pytest.raises(RuntimeError, match="disk full"):
+        import_labels(engine, "e", labels, store=store)
+    assert {k: v for k, v in dump(url).items() if k != "locks"} == {
+        k: v for k, v in before.items() if k != "locks"}
+    assert [p for p in store.rglob("*") if p.is_file()] == []
+    monkeypatch.undo()
+    assert import_labels(engine, "e", labels, store=store).status == "labeled"
+    files = sorted(p.name for p in store.rglob("*") if p.is_file())
+    assert len(files) == 3 and not any(name.endswith(".tmp") for name in files)
