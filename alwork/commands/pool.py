@@ -21,9 +21,10 @@ from alwork.strategies import strategy_names
 
 
 def strategy_help() -> str:
-    """``--strategy``'s help: the built-in rules and the installed plug-ins'. (Typer
-    evaluates this module's string annotations each time it builds the command.)"""
-    return ", ".join(strategy_names()) + " (<strategy>_cap<K>: at most K frames per drive)."
+    """``--strategy``'s help: every rule of the registry and of the installed plug-ins, by
+    name. (Typer evaluates this module's string annotations each time it builds the command.)"""
+    return (f"Acquisition strategy (default: the config's al.strategy): {', '.join(strategy_names())}; "
+            "or <strategy>_cap<K>, at most K frames per drive per round.")
 
 
 DbOption = Annotated[
@@ -111,7 +112,7 @@ def _backend(engine, name: str, progress, device: str | None, note: bool = True,
 
 def init(
     name: Annotated[str, typer.Argument(help="Experiment name (unique in the database).")],
-    config: Annotated[Path, typer.Option(help="Experiment TOML, e.g. configs/highway_to_urban.toml.")],
+    config: Annotated[Path, typer.Option(help="Experiment TOML, e.g. configs/demo.toml; of a study config (one with a study table), its experiment part: every table but the study one.")],
     seed: Annotated[Optional[int], typer.Option(help="Override the config's seed.")] = None,
     db: DbOption = None,
     device: DeviceOption = None,
@@ -124,9 +125,8 @@ def init(
     from alwork.plugins import make_backend, with_backend
     from alwork.pool import run_round
     from alwork.progress import StageProgress
-    from alwork.settings import load_settings
 
-    settings = with_backend(load_settings(config), backend)
+    settings = with_backend(experiment_config(config), backend)
     if seed is not None:
         settings = replace(settings, seed=seed)
     # Checked before the experiment is created; the stored config keeps the file's
@@ -141,6 +141,26 @@ def init(
         result = run_round(engine, name, made, _plan(None, None, None), defaults=_defaults(settings),
                            progress=progress)
     _summary(result)
+
+
+def experiment_config(config: Path | None):
+    """The settings of ``config`` (None: the defaults); of a study config, its experiment
+    part (every table but ``[study]``, which is still checked), with a note on stderr."""
+    from alwork.config import load_toml
+    from alwork.settings import load_settings
+
+    if config is None or "study" not in load_toml(config):
+        return load_settings(config)
+    from alwork.settings import check_strategy
+    from alwork.study.run import load_study
+
+    _, settings = load_study(config)
+    try:
+        check_strategy(settings.al)
+    except AlworkError as exc:
+        raise AlworkError(f"{config}: {exc}") from None
+    typer.echo(f"note: {config} is a study config; using its experiment part (all but [study])", err=True)
+    return settings
 
 
 def round_(
@@ -193,7 +213,7 @@ def round_(
 def run(
     name: Annotated[str, typer.Argument(help="Experiment name.")],
     rounds: Annotated[int, typer.Option(min=1, help="Rounds to run.")] = 1,
-    strategy: Annotated[Optional[str], typer.Option(help="Acquisition strategy (default: the config's).")] = None,
+    strategy: Annotated[Optional[str], typer.Option(help=strategy_help())] = None,
     batch: Annotated[Optional[int], typer.Option(min=1, help="Frames per round.")] = None,
     boxes: Annotated[Optional[int], typer.Option(min=1, help="Boxes per round.")] = None,
     max_per_drive: Annotated[Optional[int], typer.Option(min=1, help="At most this many frames per drive per round.")] = None,
@@ -228,7 +248,34 @@ def status(
     counts = split_counts(engine, name)
     typer.echo(counts.to_string(index=False))
     typer.echo("")
-    typer.echo(table.to_string(index=False, float_format=lambda v: f"{v:.3f}") if len(table) else "no rounds yet")
+    typer.echo(_status_text(table) if len(table) else "no rounds yet")
+
+
+def _status_text(table) -> str:
+    """The rounds (``status_table``'s columns) in two tables that fit 100 columns: the
+    labeled counts per round, then one row per round and test split with its metrics
+    (one wide row per round grew by 30 columns with every test split)."""
+    from alwork.pool.report import BASE_COLUMNS, STATUS_METRICS
+
+    def fmt(v: float) -> str:
+        return f"{v:.3f}"
+
+    text = table[BASE_COLUMNS].to_string(index=False, float_format=fmt)
+    labels = list(STATUS_METRICS.values())
+    metric_columns = [c for c in table.columns if c not in BASE_COLUMNS]
+    if not metric_columns:
+        return text
+    rows = []
+    for _, r in table.iterrows():
+        for split in dict.fromkeys(c.rsplit(" ", 1)[0] for c in metric_columns):
+            values = {m: r.get(f"{split} {m}", float("nan")) for m in labels}
+            if any(v == v for v in values.values()):  # skip a split the round did not evaluate
+                rows.append({"round": r["round"], "split": split, **values})
+    if rows:
+        import pandas as pd
+
+        text += "\n\n" + pd.DataFrame(rows).to_string(index=False, float_format=fmt, na_rep="-")
+    return text
 
 
 def export(
@@ -249,15 +296,24 @@ def export(
 
 def import_labels(
     name: Annotated[str, typer.Argument(help="Experiment name.")],
-    label_dir: Annotated[Path, typer.Argument(help="Folder of KITTI label files for the exported frames.")],
+    label_dir: Annotated[Path, typer.Argument(help="Folder of KITTI label files for the exported frames, each at its label_file path (<frame key>.txt).")],
+    correct: Annotated[bool, typer.Option("--correct", help="Also replace the labels of frames already labeled whose file differs (recorded as a correction; the earlier labels stay in the history).")] = False,
     db: DbOption = None,
 ) -> None:
     """Import people's KITTI labels for the exported frames; the waiting round can then
-    be finished with alwork round."""
+    be finished with alwork round. Each file is copied into the experiment's store
+    (runs/NAME/labels) with its sha256: training reads the copy, checked first."""
     from alwork.pool import import_labels as run_import
+    from alwork.pool.labels import import_notes
 
-    result = run_import(_engine(db), name, label_dir)
+    result = run_import(_engine(db), name, label_dir, correct=correct)
     typer.echo(_import_summary(name, result, label_dir))
+    for note in import_notes(result):
+        typer.echo(f"  not imported: {note}")
+    if result.empty:
+        typer.echo(f"warning: {len(result.empty)} imported label file(s) hold no object (first: "
+                   f"{result.empty[0]}.txt); if those frames do show vehicles, fix the files and run: "
+                   f"alwork import-labels {name} {label_dir} --correct", err=True)
 
 
 def _import_summary(name: str, result, label_dir: Path) -> str:
@@ -266,7 +322,12 @@ def _import_summary(name: str, result, label_dir: Path) -> str:
         return f"{n} frame{'' if n == 1 else 's'}"
 
     head = f"{name} round {result.round_index}: imported the labels of {frames(len(result.imported))}"
+    corrected = getattr(result, "corrected", [])
+    if corrected:
+        head += f", corrected the labels of {frames(len(corrected))}"
     if result.missing:
         return (f"{head}; {frames(len(result.missing))} still without a label file in {label_dir} "
                 f"(first: {result.missing[0]}.txt), so the round keeps waiting for them")
+    if result.status != "labeled":
+        return f"{head}; the next training reads the corrected labels"
     return f"{head}; every query is labeled, finish the round with: alwork round {name}"
