@@ -22,7 +22,7 @@ from alwork.study.paired import (
     f1_of_counts,
     labels_needed,
     paired_aubc,
-    verdict,
+
 )
 
 F0, F25, F50, F75, F100 = (0, 1, 0), (1, 6, 0), (1, 2, 0), (3, 2, 0), (1, 0, 0)
@@ -316,20 +316,3 @@ def test_full_size_is_fast():
     assert len(out) == 5 and out["n_seeds"].tolist() == [3] * 5
 
 
-# --- verdict --------------------------------------------------------------------------
-
-
-def test_verdict_sentences():
-    assert verdict("x", 0.05, 0.01, 0.09, 3) == (
-        "x vs random: AUBC +0.050 [95 % CI +0.010, +0.090] from 3 seeds, better than random"
-    )
-    assert verdict("x", -0.05, -0.09, -0.01, 4).endswith("from 4 seeds, worse than random")
-    assert verdict("x", 0.01, -0.01, 0.03, 3).endswith("from 3 seeds, not distinguishable from random")
-    assert verdict("x", 0.05, 0.01, 0.09, 2, min_seeds=3) == (
-        "x vs random: AUBC +0.050 [95 % CI +0.010, +0.090] from 2 seeds; "
-        "fewer than 3 seeds, no verdict is possible"
-    )
-    assert "from 1 seed;" in verdict("x", 0.05, 0.05, 0.05, 1)
-    assert verdict("x", 0.05, 0.01, 0.09, 3, aa=(-0.02, 0.015)).endswith(
-        "better than random (A/A noise floor [-0.020, +0.015])"
-    )

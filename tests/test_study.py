@@ -163,13 +163,21 @@ def test_the_paired_table_and_the_per_frame_results_of_the_finished_study(finish
     tmp, _, db, _ = finished
     report = tmp / "a" / "reports" / "tiny"
     paired = pd.read_csv(report / "paired.csv")
-    assert list(paired.columns) == ["strategy", "metric", "n_seeds", "aubc", "aubc_diff", "ci_low", "ci_high"]
+    assert list(paired.columns) == ["strategy", "metric", "n_seeds", "aubc", "aubc_diff", "ci_low", "ci_high",
+                                     "p_holm", "role", "baseline", "t_low", "t_high", "p_t", "p_signflip",
+                                     "sd_diff", "mde"]
     assert sorted(zip(paired["strategy"], paired["metric"])) == sorted(
         (s, m) for s in ("random", "random_aa", "mi") for m in ("f1@0.5", "f1@0.7"))
     assert (paired["n_seeds"] == 2).all()
     base = paired[paired["strategy"] == "random"]
     assert (base[["aubc_diff", "ci_low", "ci_high"]] == 0).all().all()
     assert (paired["ci_low"] <= paired["aubc_diff"]).all() and (paired["aubc_diff"] <= paired["ci_high"]).all()
+    # random and its A/A draw pool into the baseline of mi; the A/A control is checked
+    # against random alone; no rule was pre-registered, so mi is exploratory.
+    roles = paired.drop_duplicates("strategy").set_index("strategy")
+    assert roles["role"].to_dict() == {"random": "baseline", "random_aa": "control", "mi": "exploratory"}
+    assert roles.loc["mi", "baseline"] == "random + random_aa" and roles.loc["random_aa", "baseline"] == "random"
+    assert paired["p_holm"].isna().all()  # no primary: nothing Holm-corrected
     text = (report / "report.md").read_text()
     assert "fewer than 3 seeds, no verdict is possible" in text
     assert "Goal met" not in text

@@ -611,7 +611,9 @@ def test_a_box_studys_report_speaks_of_boxes(box_db):
     out = tmp / "bx_report"
     text = rep.write_report(engine, "bx", out).read_text()
     paired = pd.read_csv(out / "paired.csv")
-    assert list(paired.columns) == ["strategy", "metric", "n_seeds", "aubc", "aubc_diff", "ci_low", "ci_high"]
+    assert list(paired.columns) == ["strategy", "metric", "n_seeds", "aubc", "aubc_diff", "ci_low", "ci_high",
+                                     "p_holm", "role", "baseline", "t_low", "t_high", "p_t", "p_signflip",
+                                     "sd_diff", "mde"]
     assert paired["aubc"].tolist() == pytest.approx([0.4, 0.3])
     assert "AUBC is the area under a run's urban test F1 curve against acquired boxes" in text
     assert "over rounds 0 to 2 (0 to 300 acquired boxes), the rounds every run has finished" in text

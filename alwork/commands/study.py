@@ -50,7 +50,7 @@ def _echo_verdicts(out: Path) -> None:
     import pandas as pd
 
     from alwork.study.budget import MIN_SEEDS
-    from alwork.study.paired import verdict_lines
+    from alwork.study.verdicts import verdict_lines
 
     path = out / "paired.csv"
     paired = pd.read_csv(path) if path.is_file() else pd.DataFrame()

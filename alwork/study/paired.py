@@ -1,4 +1,4 @@
-"""Paired statistics of an active-learning study: AUBC, its paired bootstrap, label needs.
+"""Paired statistics of an active-learning study: AUBC, its paired inference, label needs.
 
 Input is one long table ``counts`` with a row per (strategy, seed, round, test frame):
 ``strategy, seed, round, budget, frame_key, tp, fp, fn`` at one IoU threshold. ``budget``
@@ -22,15 +22,25 @@ Method:
   round 0, an "area" of one point that reads as a difference of exactly zero.
 - A strategy is compared with the baseline seed by seed (the seed fixes the test frames
   and the starting model, so the paired difference cancels most of their noise); the
-  estimate is the mean of the per-seed AUBC differences.
-- Its interval is a hierarchical percentile bootstrap with both sources of noise: the
-  seeds are resampled, and within each drawn seed its test frames are resampled
-  (multinomial weights), the same weights applied to the strategy, the baseline and
-  every round, since they all saw those very frames.
+  estimate is the mean of the per-seed AUBC differences. Where the A/A control (the
+  baseline drawn a second time) ran, a seed's baseline is the mean of its two draws,
+  which halves the selection noise of the baseline side; the A/A control itself is
+  compared with the baseline alone, and its interval is a check of calibration (it
+  should hold zero in 95 % of studies), not a threshold for the others.
+- The bootstrap interval is hierarchical: the seeds are resampled, and within each
+  drawn seed its test **drives** (multinomial weights on the drives, each frame taking
+  its drive's weight: consecutive frames of a drive are not independent), the same
+  weights applied to the strategy, the baseline and every round, since they all saw
+  those very frames. Frames without a drive count as drives of their own.
+- Beside it, the seed-level inference of :mod:`alwork.study.inference`: a paired t
+  interval and p-value over the per-seed differences, and the exact sign-flip p-value.
+  The pre-registered (primary) comparisons are Holm-corrected on the t p-values, with
+  their t interval at the Bonferroni level; every other comparison is exploratory and
+  uncorrected. Each row carries the minimum detectable effect at 80 % power
+  (:mod:`alwork.study.power`) from its observed seed spread.
 - Each strategy's bootstrap starts from ``default_rng(seed)``: its interval does not
   depend on which other strategies are in the table, and strategies with the same seeds
-  and frame counts see the same draws (common random numbers), so the A/A control's
-  interval is a fair noise floor for the others.
+  and drive counts see the same draws (common random numbers).
 """
 
 from __future__ import annotations
@@ -41,6 +51,8 @@ import numpy as np
 import pandas as pd
 
 from alwork.errors import AlworkError
+from alwork.study.inference import holm, sign_flip_p_value, t_interval, t_p_value
+from alwork.study.power import mde
 
 __all__ = [
     "COLUMNS",
@@ -50,13 +62,19 @@ __all__ = [
     "common_rounds",
     "with_al_rounds",
     "paired_aubc",
+    "paired_table",
+    "role_of",
     "labels_needed",
-    "verdict",
+    "AA_CONTROL",
+    "PAIRED_COLUMNS",
+    "PAIRED_CSV_COLUMNS",
 ]
 
 COLUMNS = ("strategy", "seed", "round", "budget", "frame_key", "tp", "fp", "fn")
 RUN = ["strategy", "seed"]
-PAIRED_COLUMNS = ["strategy", "n_seeds", "aubc", "aubc_diff", "ci_low", "ci_high"]
+AA_CONTROL = "random_aa"  # the A/A control's strategy name (alwork.strategies)
+PAIRED_COLUMNS = ["strategy", "n_seeds", "aubc", "aubc_diff", "ci_low", "ci_high", "p_holm", "role", "baseline",
+                  "t_low", "t_high", "p_t", "p_signflip", "sd_diff", "mde"]
 
 
 def f1_of_counts(tp, fp, fn) -> np.ndarray:
@@ -167,25 +185,34 @@ def common_rounds(counts: pd.DataFrame, strategies: Sequence[str] | None = None)
     return sorted(int(r) for r in set.intersection(*per_run.tolist()))
 
 
-def _run_arrays(run: pd.DataFrame, rounds: list[int], name: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``(frame_keys [F], counts [F, R*3], budget [R])`` of one run over ``rounds``.
+def _run_arrays(run: pd.DataFrame, rounds: list[int], name: str) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """``(frame_keys [F], counts [F, R*3], budget [R], drives [F])`` of one run over ``rounds``.
 
     Every round must hold the same test frames: the bootstrap weights a frame once for
-    the whole curve.
+    the whole curve. ``drives`` holds each frame's test drive (the ``drive`` column of
+    ``counts``); a frame without one (no column, or a missing value) is its own drive.
     """
     run = run[run["round"].isin(rounds)]
     have = set(run["round"].tolist())
     lacking = [r for r in rounds if r not in have]
     if lacking:
         raise AlworkError(f"{name} has no round {lacking[0]}")
-    keys = np.sort(run["frame_key"].unique())
-    per_round = run.groupby("round")["frame_key"].nunique()
-    if len(run) != len(keys) * len(rounds) or (per_round != len(keys)).any():
+    keys, frame = np.unique(run["frame_key"].to_numpy(), return_inverse=True)
+    # (frame, round) pairs are unique (checked), so F x R rows are each pair exactly once.
+    if len(run) != len(keys) * len(rounds):
         raise AlworkError(f"{name} does not evaluate the same test frames in every round")
-    run = run.sort_values(["frame_key", "round"])
-    c = run[["tp", "fp", "fn"]].to_numpy(dtype=np.float64).reshape(len(keys), len(rounds) * 3)
-    x = run.drop_duplicates("round").set_index("round").loc[rounds, "budget"]
-    return keys, c, x.to_numpy(dtype=np.float64)
+    rnd = np.searchsorted(np.asarray(rounds), run["round"].to_numpy())
+    c = np.zeros((len(keys), len(rounds), 3))
+    c[frame, rnd] = run[["tp", "fp", "fn"]].to_numpy(dtype=np.float64)
+    x = np.zeros(len(rounds))
+    x[rnd] = run["budget"].to_numpy(dtype=np.float64)
+    drives = np.array([f"frame:{k}" for k in keys], dtype=object)
+    if "drive" in run.columns:
+        given = np.empty(len(keys), dtype=object)
+        given[frame] = run["drive"].to_numpy()
+        has = pd.notna(given)
+        drives[has] = [f"drive:{d}" for d in given[has]]
+    return keys, c.reshape(len(keys), len(rounds) * 3), x, drives
 
 
 def _aubc_rows(w: np.ndarray, c: np.ndarray, x: np.ndarray) -> np.ndarray:
@@ -198,6 +225,77 @@ def _aubc_rows(w: np.ndarray, c: np.ndarray, x: np.ndarray) -> np.ndarray:
     return _trapezoid_mean(x[order], f1[:, order])
 
 
+Runs = dict[tuple[str, int], tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]
+
+
+def _seed_diff(runs: Runs, strategy: str, members: Sequence[str], s: int, w: np.ndarray) -> np.ndarray:
+    """``[B]`` AUBC of ``strategy`` minus the mean AUBC of the baseline ``members`` that ran
+    seed ``s``, all under the frame weights ``w [B, F]`` (the same test frames)."""
+    _, c, x, _ = runs[strategy, s]
+    base = [_aubc_rows(w, runs[m, s][1], runs[m, s][2]) for m in members if (m, s) in runs]
+    return _aubc_rows(w, c, x) - np.mean(base, axis=0)
+
+
+def _drive_bootstrap(runs: Runs, strategy: str, members: Sequence[str], paired: list[int],
+                     rng: np.random.Generator, n_boot: int) -> np.ndarray:
+    """``[n_boot]`` bootstrap means of the per-seed differences: seeds resampled, and in each
+    drawn seed its test drives (multinomial weights on the drives, each frame carrying its
+    drive's weight), the same weights for the strategy, the baseline and every round."""
+    n = len(paired)
+    drawn = rng.integers(0, n, size=(n_boot, n))
+    d = np.empty((n_boot, n))
+    for k, s in enumerate(paired):
+        # Only the draws that picked this seed need weights: n_boot x n_seeds x frames in all.
+        mask = drawn == k
+        _, group = np.unique(runs[members[0], s][3], return_inverse=True)
+        n_drives = int(group.max()) + 1
+        wd = rng.multinomial(n_drives, np.full(n_drives, 1.0 / n_drives), size=int(mask.sum()))
+        d[mask] = _seed_diff(runs, strategy, members, s, wd.astype(np.float64)[:, group])
+    return d.mean(axis=1)
+
+
+def _compare(runs: Runs, strategy: str, members: Sequence[str], n_boot: int, seed: int,
+             level: float, n_primary: int, role: str) -> dict:
+    """One strategy against the (pooled) baseline ``members``: the paired row's numbers."""
+    own = sorted(s for st, s in runs if st == strategy)
+    base_seeds = {s for st, s in runs if st == members[0]}
+    paired = [s for s in own if s in base_seeds]
+    row = dict(strategy=strategy, baseline=" + ".join(members), role=role, n_seeds=len(paired),
+               aubc=float(np.mean([_point(runs, strategy, s) for s in own])))
+    if not paired:
+        return row
+    for s in paired:
+        for m in members:
+            if (m, s) in runs and not np.array_equal(runs[strategy, s][0], runs[m, s][0]):
+                raise AlworkError(f"{strategy} and {m} were evaluated on different test frames for seed {s}")
+    d = np.array([float(_seed_diff(runs, strategy, members, s, np.ones((1, len(runs[strategy, s][0]))))[0])
+                  for s in paired])
+    boot = _drive_bootstrap(runs, strategy, members, paired, np.random.default_rng(seed), n_boot)
+    alpha = 1.0 - level
+    lo, hi = np.quantile(boot, [alpha / 2, 1.0 - alpha / 2])
+    m = n_primary if role == "primary" else 1
+    t_lo, t_hi = t_interval(d, 1.0 - alpha / m)
+    sd = float(d.std(ddof=1)) if len(d) > 1 else float("nan")
+    row.update(aubc_diff=float(d.mean()), ci_low=float(lo), ci_high=float(hi), t_low=t_lo, t_high=t_hi,
+               p_t=t_p_value(d), p_signflip=sign_flip_p_value(d, seed), sd_diff=sd,
+               mde=mde(sd, len(d), alpha, m=m) if np.isfinite(sd) else float("nan"))
+    return row
+
+
+def _point(runs: Runs, strategy: str, s: int) -> float:
+    _, c, x, _ = runs[strategy, s]
+    return float(_aubc_rows(np.ones((1, len(c))), c, x)[0])
+
+
+def role_of(strategy: str, baseline: str, primary: Sequence[str] = (), control: str | None = AA_CONTROL) -> str:
+    """``baseline``, ``control`` (the A/A control), ``primary`` (pre-registered) or ``exploratory``."""
+    if strategy == baseline:
+        return "baseline"
+    if control is not None and strategy == control:
+        return "control"
+    return "primary" if strategy in set(primary) else "exploratory"
+
+
 def paired_aubc(
     counts: pd.DataFrame,
     baseline: str = "random",
@@ -205,23 +303,36 @@ def paired_aubc(
     n_boot: int = 2000,
     seed: int = 0,
     level: float = 0.95,
+    primary: Sequence[str] = (),
+    control: str | None = AA_CONTROL,
 ) -> pd.DataFrame:
-    """AUBC of each strategy and its seed-paired difference to ``baseline``, with a CI.
+    """AUBC of each strategy and its seed-paired difference to the baseline, with inference.
 
     Args:
-        counts: per-frame counts (module docstring).
+        counts: per-frame counts (module docstring), with an optional ``drive`` column
+            (the test frame's drive; frames without one are their own drive).
         baseline: the strategy every other one is compared with.
         rounds: rounds the AUBC spans; default :func:`common_rounds` of all strategies.
         n_boot: bootstrap replicates.
-        seed: seed of each strategy's ``np.random.default_rng``.
-        level: coverage of the percentile interval.
+        seed: seed of each strategy's ``np.random.default_rng`` (bootstrap and sign flips).
+        level: coverage of the intervals (before the correction of the primaries).
+        primary: the pre-registered strategies; Holm corrects their comparisons.
+        control: the A/A control (a second draw of the baseline). Where it ran, each seed's
+            baseline AUBC is the mean of the two draws; the control itself is compared
+            with the baseline alone, a check of the intervals' calibration.
 
     Returns:
-        One row per strategy, baseline first then by name: ``strategy, n_seeds, aubc,
-        aubc_diff, ci_low, ci_high``. ``aubc`` is the mean over all the strategy's seeds
-        of its AUBC; ``n_seeds`` counts the seeds it shares with the baseline (the
-        baseline: its own), over which ``aubc_diff`` is the mean of per-seed differences.
-        The baseline reads diff 0 and interval [0, 0]; a strategy sharing no seed, NaN.
+        One row per strategy, baseline first then by name, with :data:`PAIRED_COLUMNS`.
+        ``aubc`` is the mean AUBC over the strategy's seeds; ``n_seeds`` the seeds it
+        shares with the baseline, over which ``aubc_diff`` is the mean of the per-seed
+        differences (``sd_diff`` their standard deviation). ``ci_low, ci_high``: the
+        hierarchical drive bootstrap; ``t_low, t_high``: the seed-level paired t interval,
+        at ``1 - (1 - level) / m`` for the m primaries (Bonferroni, Holm's first step);
+        ``p_t`` and ``p_signflip``: the paired t and exact sign-flip p-values; ``p_holm``:
+        ``p_t`` Holm-adjusted over the primaries (nan for the others, uncorrected); ``mde``:
+        the smallest difference the t test detects with 80 % power at that level from this
+        ``sd_diff`` and ``n_seeds`` (:func:`alwork.study.power.mde`). The baseline reads
+        diff 0 and intervals [0, 0]; a strategy sharing no seed, nan.
     """
     counts = _checked(counts)
     if not (0 < level < 1) or n_boot < 1:
@@ -235,43 +346,24 @@ def paired_aubc(
     counts = with_al_rounds(counts)
     if not (counts["strategy"] == baseline).any():
         raise AlworkError(f"the baseline strategy {baseline!r} has finished no AL round")
-    runs = {}
+    runs: Runs = {}
     for (strategy, s), run in counts.groupby(RUN, sort=True):
         runs[strategy, s] = _run_arrays(run, rounds, f"{strategy} seed {s}")
-    ones = {k: np.ones((1, len(v[0]))) for k, v in runs.items()}
-    point = {k: float(_aubc_rows(ones[k], c, x)[0]) for k, (_, c, x) in runs.items()}
+    names = {st for st, _ in runs}
+    pooled = [baseline, control] if control is not None and control in names and control != baseline else [baseline]
+    n_primary = len(set(primary) & (names - {baseline}))
     base_seeds = sorted(s for st, s in runs if st == baseline)
-    others = sorted({st for st, _ in runs} - {baseline})
-    alpha = (1.0 - level) / 2.0
-    rows = [[baseline, len(base_seeds), float(np.mean([point[baseline, s] for s in base_seeds])), 0.0, 0.0, 0.0]]
-    for strategy in others:
-        own = sorted(s for st, s in runs if st == strategy)
-        paired = [s for s in own if s in set(base_seeds)]
-        mean_aubc = float(np.mean([point[strategy, s] for s in own]))
-        if not paired:
-            rows.append([strategy, 0, mean_aubc, np.nan, np.nan, np.nan])
-            continue
-        for s in paired:
-            if not np.array_equal(runs[strategy, s][0], runs[baseline, s][0]):
-                raise AlworkError(f"{strategy} and {baseline} were evaluated on different test frames for seed {s}")
-        diff = float(np.mean([point[strategy, s] - point[baseline, s] for s in paired]))
-        rng = np.random.default_rng(seed)
-        n = len(paired)
-        drawn = rng.integers(0, n, size=(n_boot, n))
-        d = np.empty((n_boot, n))
-        for k, s in enumerate(paired):
-            # Each draw of a seed gets its own frame resample; only the draws that picked
-            # this seed need weights, so the work is n_boot x n_seeds x frames in all.
-            mask = drawn == k
-            n_frames = len(runs[baseline, s][0])
-            w = rng.multinomial(n_frames, np.full(n_frames, 1.0 / n_frames), size=int(mask.sum()))
-            w = w.astype(np.float64)
-            _, cs, xs = runs[strategy, s]
-            _, cb, xb = runs[baseline, s]
-            d[mask] = _aubc_rows(w, cs, xs) - _aubc_rows(w, cb, xb)
-        lo, hi = np.quantile(d.mean(axis=1), [alpha, 1.0 - alpha])
-        rows.append([strategy, n, mean_aubc, diff, float(lo), float(hi)])
-    return pd.DataFrame(rows, columns=PAIRED_COLUMNS)
+    rows = [dict(strategy=baseline, baseline=baseline, role="baseline", n_seeds=len(base_seeds),
+                 aubc=float(np.mean([_point(runs, baseline, s) for s in base_seeds])),
+                 aubc_diff=0.0, ci_low=0.0, ci_high=0.0, t_low=0.0, t_high=0.0)]
+    for strategy in sorted(names - {baseline}):
+        role = role_of(strategy, baseline, primary, control)
+        members = [baseline] if role == "control" else pooled
+        rows.append(_compare(runs, strategy, members, n_boot, seed, level, n_primary, role))
+    out = pd.DataFrame(rows).reindex(columns=PAIRED_COLUMNS)
+    is_primary = (out["role"] == "primary").to_numpy()
+    out.loc[is_primary, "p_holm"] = holm(out.loc[is_primary, "p_t"].to_numpy(dtype=np.float64))
+    return out
 
 
 def labels_needed(labels, f1, target: float) -> tuple[float, bool]:
@@ -306,72 +398,32 @@ def labels_needed(labels, f1, target: float) -> tuple[float, bool]:
     return float(x0 * (x1 / x0) ** t), False
 
 
-def verdict(
-    strategy: str,
-    diff: float,
-    ci_low: float,
-    ci_high: float,
-    n_seeds: int,
-    aa: tuple[float, float] | None = None,
-    min_seeds: int = 3,
-    baseline: str = "random",
-    level: float = 0.95,
-) -> str:
-    """One sentence on ``strategy``'s AUBC difference to the baseline.
-
-    Better / worse only when the interval excludes 0, and no verdict at all from fewer
-    than ``min_seeds`` seeds (the seed bootstrap cannot see seed-to-seed spread from so
-    few). ``aa``: the A/A control's interval, appended as the noise floor.
-    """
-    seeds = f"{n_seeds} seed" + ("" if n_seeds == 1 else "s")
-    head = (
-        f"{strategy} vs {baseline}: AUBC {diff:+.3f} [{level * 100:g} % CI {ci_low:+.3f}, {ci_high:+.3f}] from {seeds}"
-    )
-    if n_seeds < min_seeds:
-        text = f"{head}; fewer than {min_seeds} seeds, no verdict is possible"
-    elif ci_low > 0:
-        text = f"{head}, better than {baseline}"
-    elif ci_high < 0:
-        text = f"{head}, worse than {baseline}"
-    else:
-        text = f"{head}, not distinguishable from {baseline}"
-    if aa is not None:
-        text += f" (A/A noise floor [{aa[0]:+.3f}, {aa[1]:+.3f}])"
-    return text
+PAIRED_CSV_COLUMNS = ["strategy", "metric", *PAIRED_COLUMNS[1:]]
 
 
-AA_CONTROL = "random_aa"  # the A/A control's strategy name (alwork.strategies)
-PAIRED_CSV_COLUMNS = ["strategy", "metric", "n_seeds", "aubc", "aubc_diff", "ci_low", "ci_high"]
-
-
-def paired_table(counts_by_metric: dict[str, pd.DataFrame], **kwargs) -> pd.DataFrame:
+def paired_table(
+    counts_by_metric: dict[str, pd.DataFrame],
+    primary: Sequence[str] = (),
+    headline: str | None = None,
+    **kwargs,
+) -> pd.DataFrame:
     """:func:`paired_aubc` of each metric's counts (``{"f1@0.5": counts, ...}``), stacked
-    with a ``metric`` column: the study's ``paired.csv``. Metrics without counts are left out."""
+    with a ``metric`` column: the study's ``paired.csv``. Metrics without counts are left out.
+
+    The primaries are pre-registered on one metric, ``headline`` (default: the first of
+    ``counts_by_metric``): only there are they ``primary`` and Holm-corrected; on every
+    other metric their rows are exploratory, as every other rule's.
+    """
+    headline = headline if headline is not None else next(iter(counts_by_metric), None)
+    if counts_by_metric and headline not in counts_by_metric:
+        raise AlworkError(f"the headline metric {headline!r} is not among {', '.join(counts_by_metric)}")
     parts = []
     for metric, counts in counts_by_metric.items():
         if not len(counts):
             continue
-        table = paired_aubc(counts, **kwargs)
+        table = paired_aubc(counts, primary=primary if metric == headline else (), **kwargs)
         table.insert(1, "metric", metric)
         parts.append(table)
     if not parts:
         return pd.DataFrame(columns=PAIRED_CSV_COLUMNS)
     return pd.concat(parts, ignore_index=True)[PAIRED_CSV_COLUMNS]
-
-
-def verdict_lines(paired: pd.DataFrame, metric: str, baseline: str = "random", min_seeds: int = 3) -> list[str]:
-    """One :func:`verdict` per strategy but the baseline on ``metric``, the A/A control's
-    first, each carrying the A/A interval as the noise floor when the study has one."""
-    rows = paired[(paired["metric"] == metric) & (paired["strategy"] != baseline)]
-    aa_row = rows[rows["strategy"] == AA_CONTROL]
-    aa = (float(aa_row["ci_low"].iloc[0]), float(aa_row["ci_high"].iloc[0])) if len(aa_row) else None
-    ordered = pd.concat([aa_row, rows[rows["strategy"] != AA_CONTROL]])
-    lines = []
-    for r in ordered.itertuples(index=False):
-        if not r.n_seeds:
-            lines.append(f"{r.strategy}: no seed shared with {baseline}, no comparison")
-            continue
-        floor = None if r.strategy == AA_CONTROL else aa
-        lines.append(verdict(r.strategy, r.aubc_diff, r.ci_low, r.ci_high, int(r.n_seeds), floor,
-                             min_seeds=min_seeds, baseline=baseline))
-    return lines

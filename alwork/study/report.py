@@ -144,6 +144,7 @@ def write_report(
     out_dir: str | Path,
     config_text: str | None = None,
     mi_before_csv: str | Path | None = None,
+    primary: Sequence[str] = (),
 ) -> Path:
     """Write a study's tables, figures and ``report.md`` to ``out_dir``; return the report.
 
@@ -158,6 +159,9 @@ def write_report(
     ``plan_validation.csv`` (:mod:`alwork.study.plan_report`), ``gallery_<strategy>.png``
     (:func:`~alwork.study.gallery.write_gallery`); then
     ``report.md`` linking them by relative path.
+
+    ``primary``: the pre-registered rules, Holm-corrected in the paired table on its
+    headline metric (the first of :data:`PAIRED_METRICS`); every other rule is exploratory.
 
     ``config_text`` (the study TOML) is embedded as given; without it the report embeds
     the resolved config stored with the study's first experiment.
@@ -208,7 +212,7 @@ def write_report(
         c = frame_counts(engine, study, URBAN_SPLIT, iou, axis)
         counts[metric] = c[c["strategy"] != FULL]
     try:
-        paired = paired_table(counts, n_boot=BOOTSTRAP_REPLICATES, seed=0)
+        paired = paired_table(counts, primary=primary, n_boot=BOOTSTRAP_REPLICATES, seed=0)
         span = aubc_span(counts["f1@0.5"], unit)
     except AlworkError as exc:
         paired, span = paired_table({}), ""
@@ -380,7 +384,8 @@ def _render(
     lines += [
         "## Files", "",
         "- `rounds.csv`: every round of every experiment (labels, every metric on every test split)",
-        "- `paired.csv`: AUBC per strategy and metric, the paired difference to random and its 95 % interval",
+        "- `paired.csv`: AUBC per strategy and metric, the paired difference to random, its drive-bootstrap "
+        "and seed t intervals, t, sign-flip and Holm p-values, role and minimum detectable effect",
         "- `labels_saved.csv`: the labels-saved table, unrounded",
         "- `plan.csv`, `plan_validation.csv`: the label budget planner's fits and its hold-out check",
         "- `timings.csv`: minutes per round stage and strategy",

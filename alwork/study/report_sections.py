@@ -13,7 +13,8 @@ import pandas as pd
 
 from alwork.markdown import markdown_table
 from alwork.study.budget import MIN_SEEDS, curve_summary
-from alwork.study.paired import common_rounds, verdict_lines
+from alwork.study.paired import common_rounds
+from alwork.study.verdicts import summary_line, verdict_lines
 from alwork.study.picks import drives_per_round, scenario_shares
 from alwork.study.run import FULL
 from alwork.study.tables import BudgetAxis, axis_unit, strategies_in
@@ -108,26 +109,43 @@ def aubc_span(counts: pd.DataFrame, unit: str = "frames") -> str:
             f"acquired {unit}), the rounds every run has finished")
 
 
+PAIRED_SHOWN = ["strategy", "metric", "role", "n_seeds", "aubc", "aubc_diff", "ci_low", "ci_high",
+                "t_low", "t_high", "p_t", "p_signflip", "p_holm", "mde"]
+
+
 def paired_section(paired: pd.DataFrame, span: str, unit: str = "frames") -> list[str]:
-    shown = paired.copy()
+    shown = paired.reindex(columns=[c for c in PAIRED_SHOWN if c in paired.columns]).copy()
     shown["aubc"] = shown["aubc"].map(lambda v: f"{v:.4f}")
-    for col in ("aubc_diff", "ci_low", "ci_high"):  # signed: they are differences
-        shown[col] = shown[col].map(lambda v: f"{v:+.4f}" if math.isfinite(v) else "n/a")
+    for col in ("aubc_diff", "ci_low", "ci_high", "t_low", "t_high"):  # signed: they are differences
+        if col in shown:
+            shown[col] = shown[col].map(lambda v: f"{v:+.4f}" if math.isfinite(v) else "n/a")
+    for col in ("p_t", "p_signflip", "p_holm", "mde"):
+        if col in shown:
+            shown[col] = shown[col].map(lambda v: f"{v:.3f}" if math.isfinite(v) else "n/a")
+    baselines = ", ".join(f"`{b}`" for b in dict.fromkeys(paired.loc[paired["role"] != "baseline", "baseline"]))
     lines = [
         "## Which rule saves labels: paired comparison with random", "",
         f"AUBC is the area under a run's urban test F1 curve against acquired {unit} "
         f"(trapezoid, over {span or 'the rounds every run has finished'}), divided by the budget range: the "
-        "mean F1 over the budget. Each strategy is compared with random seed by seed (a seed "
-        "fixes the data, the round-0 model and the test frames); `aubc_diff` is the mean of "
-        "the per-seed differences, and its 95 % interval a hierarchical bootstrap (seeds "
-        "resampled, then each drawn seed's test frames, the same resample for both strategies "
-        "of a pair). `random_aa` is random run again with another selection seed: its "
-        "interval is the noise floor every other difference is read against.", "",
+        "mean F1 over the budget. Each strategy is compared seed by seed (a seed fixes the data, "
+        f"the round-0 model and the test frames) with {baselines or 'random'}: where the A/A control "
+        "(`random_aa`, random drawn again) ran, a seed's baseline is the mean of the two random "
+        "draws, and `random_aa` itself is compared with random alone. `aubc_diff` is the mean "
+        "of the per-seed differences. `ci_low`, `ci_high`: a hierarchical bootstrap (seeds "
+        "resampled, then each drawn seed's test drives, the same resample for every run of a "
+        "seed); `t_low`, `t_high`: the paired t interval over seeds, 95 % for exploratory rules "
+        "and at the Bonferroni level for the primaries; `p_t`: its p-value; `p_signflip`: the "
+        "exact sign-flip test over seeds (its smallest value is 2 / 2^seeds); `p_holm`: `p_t` "
+        "Holm-corrected over the pre-registered primary rules, on the headline metric only. "
+        "Every other comparison is **exploratory and uncorrected**. `mde`: the smallest "
+        "difference the t test detects with 80 % power from this many seeds and their observed "
+        "spread. The A/A row checks the intervals' calibration; it is not a threshold.", "",
         markdown_table(shown), "",
     ]
     for metric in dict.fromkeys(paired["metric"]):
         lines += [f"Verdicts on urban `{metric}`:", ""]
         lines += [f"- {line}" for line in verdict_lines(paired, metric, min_seeds=MIN_SEEDS)] + [""]
+        lines += [summary_line(paired, metric, min_seeds=MIN_SEEDS), ""]
     return lines
 
 

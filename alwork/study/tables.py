@@ -263,8 +263,8 @@ def frame_counts(
     engine: Engine, study: str, split: str = URBAN_SPLIT, iou: float = 0.5, axis: BudgetAxis | None = None
 ) -> pd.DataFrame:
     """Per-frame test counts of every evaluated round (``frame_results``): columns
-    ``strategy, seed, round, budget, frame_key, tp, fp, fn`` at 3D IoU ``iou`` on
-    ``split``, the input of :mod:`alwork.study.paired` (empty where rounds stored none:
+    ``strategy, seed, round, budget, frame_key, tp, fp, fn, drive`` at 3D IoU ``iou`` on
+    ``split`` (``drive``: the test frame's drive id, None for a frame without one), the input of :mod:`alwork.study.paired` (empty where rounds stored none:
     a database from before schema 2).
 
     ``budget`` is the round's acquired frames or acquired boxes, the column ``axis`` of
@@ -277,18 +277,18 @@ def frame_counts(
     with transaction(engine, read_only=True) as s:
         rows = s.execute(
             select(Round.experiment_id, Round.round_index, Frame.key, FrameResult.tp, FrameResult.fp,
-                   FrameResult.fn)
+                   FrameResult.fn, Frame.drive_id)
             .join(Round, Round.id == FrameResult.round_id)
             .join(Frame, Frame.id == FrameResult.frame_id)
             .where(Round.experiment_id.in_(ids), Frame.split == split, FrameResult.iou == iou)
         ).all()
-    counts = pd.DataFrame(rows, columns=["experiment_id", "round", "frame_key", "tp", "fp", "fn"])
+    counts = pd.DataFrame(rows, columns=["experiment_id", "round", "frame_key", "tp", "fp", "fn", "drive"])
     counts = exps.merge(counts, on="experiment_id", how="inner")
     table = rounds_table(engine, study)
     axis = budget_axis(table) if axis is None else check_axis(axis)
     acquired = table[["experiment", "round", axis]].rename(columns={axis: "budget"})
     counts = counts.merge(acquired, on=["experiment", "round"], how="left")
-    columns = ["strategy", "seed", "round", "budget", "frame_key", "tp", "fp", "fn"]
+    columns = ["strategy", "seed", "round", "budget", "frame_key", "tp", "fp", "fn", "drive"]
     return counts[columns].sort_values(columns[:5], key=None).reset_index(drop=True)
 
 
