@@ -249,6 +249,11 @@ def test_goal_met_needs_three_seeds_and_an_interval_above_zero(table):
     assert not_met.startswith("Goal not met: the best uncertainty strategy, mi,")
     assert "includes zero" in not_met
     assert rep.goal_verdict(saved).startswith("Goal not settled")  # no interval at all
+    # A paired table with the seed t interval is read by it, not by the bootstrap's.
+    seeded = above.assign(t_low=-0.002, t_high=0.06, role="primary")
+    assert rep.goal_verdict(saved, seeded).endswith(
+        "But its AUBC difference to random, seed t interval at the Holm-Bonferroni level [-0.002, +0.060], "
+        "includes zero: the saving is not distinguishable from noise.")
 
 
 def _curve(strategy: str, seed: int, f1: list[float], frames: list[int]) -> list[dict]:
@@ -284,6 +289,29 @@ def test_goal_undecided_when_random_falls_short_early():
     assert saved.loc["mi", "frames"] == pytest.approx(9.0)  # t = 0.45 / 0.5
     assert saved.loc["mi", "frames_vs_random_below"] == pytest.approx(0.9)  # random needs > 10
     assert rep.goal_verdict(saved.reset_index().assign(seeds=3)).startswith("Goal undecided:")
+
+
+def test_goal_missed_only_when_the_rules_ran_past_the_share_else_censored():
+    """Random needs 20 x 1.5 ** 0.5 = 24.5 frames for 95 %, so the goal allows 12.2: a rule
+    short of the target at 20 frames missed it; one stopped at 10 frames is censored."""
+    base = _curve("full", 0, [0.5, 1.0], [0, 100]) + _curve("random", 0, [0.5, 0.7, 0.9, 1.0], [0, 10, 20, 30])
+    far = rep.labels_saved(pd.DataFrame(base + _curve("mi", 0, [0.5, 0.6, 0.7], [0, 10, 20])), fractions=(0.95,))
+    assert rep.goal_verdict(far.assign(seeds=3)) == (
+        "Goal missed: no uncertainty strategy reached 95% of the full-pool test_urban f1@0.5 within the "
+        "rounds run (to 20.0 acquired frames), though every one ran past 50% of random's 24.5 (12.2).")
+    short = rep.labels_saved(pd.DataFrame(base + _curve("mi", 0, [0.5, 0.6], [0, 10])), fractions=(0.95,))
+    assert rep.goal_verdict(short.assign(seeds=3)) == (
+        "Goal not settled (censored): no uncertainty strategy reached 95% of the full-pool test_urban f1@0.5 "
+        "within the rounds run (to 10.0 acquired frames), short of 50% of random's 24.5 (12.2): the frames "
+        "the goal allows were never acquired.")
+    # Random itself short of the target (lower bound 20): half of its need is unknown.
+    unsure = _curve("full", 0, [0.5, 1.0], [0, 100]) + _curve("random", 0, [0.5, 0.7, 0.8], [0, 10, 20])
+    unsure = rep.labels_saved(pd.DataFrame(unsure + _curve("mi", 0, [0.5, 0.6, 0.7], [0, 10, 20])),
+                              fractions=(0.95,))
+    assert rep.goal_verdict(unsure.assign(seeds=3)).startswith(
+        "Goal not settled (censored): no uncertainty strategy reached 95% of the full-pool test_urban f1@0.5 "
+        "within the rounds run (to 20.0 acquired frames); random did not reach it on every seed either (its "
+        "need is more than 20.0)")
 
 
 def test_labels_saved_without_a_reference_reaches_nothing():

@@ -191,22 +191,30 @@ def goal_verdict(
     interval = _interval_of(paired, best, saved)
     if interval is None:
         return verdict.replace("Goal met", "Goal not settled", 1) + " No paired interval to back it."
-    lo, hi = interval
+    lo, hi, name = interval
     if lo > 0:
-        return verdict + f" Its AUBC difference to random is above zero (95 % CI [{lo:+.3f}, {hi:+.3f}])."
+        return verdict + f" Its AUBC difference to random is above zero ({name} [{lo:+.3f}, {hi:+.3f}])."
     return (verdict.replace("Goal met", "Goal not met", 1)
-            + f" But its AUBC difference to random, 95 % CI [{lo:+.3f}, {hi:+.3f}], includes zero:"
+            + f" But its AUBC difference to random, {name} [{lo:+.3f}, {hi:+.3f}], includes zero:"
             " the saving is not distinguishable from noise.")
 
 
-def _interval_of(paired: pd.DataFrame | None, strategy: str | None, saved: pd.DataFrame) -> tuple[float, float] | None:
+def _interval_of(paired: pd.DataFrame | None, strategy: str | None,
+                 saved: pd.DataFrame) -> tuple[float, float, str] | None:
     if paired is None or strategy is None or not len(paired):
         return None
     metric = str(saved["metric"].iloc[0]).split(" ")[-1]
     rows = paired[(paired["strategy"] == strategy) & (paired["metric"] == metric)]
-    if not len(rows) or not np.isfinite(rows["ci_low"].iloc[0]):
+    # The seed-level t interval where the table has one (at the Holm-Bonferroni level for
+    # a primary), else the bootstrap interval.
+    lo, hi = ("t_low", "t_high") if "t_low" in rows.columns else ("ci_low", "ci_high")
+    if not len(rows) or not np.isfinite(rows[lo].iloc[0]):
         return None
-    return float(rows["ci_low"].iloc[0]), float(rows["ci_high"].iloc[0])
+    name = "95 % CI"
+    if lo == "t_low":
+        primary = "role" in rows.columns and rows["role"].iloc[0] == "primary"
+        name = "seed t interval at the Holm-Bonferroni level" if primary else "95 % seed t interval"
+    return float(rows[lo].iloc[0]), float(rows[hi].iloc[0]), name
 
 
 def _verdict(saved: pd.DataFrame, fraction: float, share: float, unit: str = "frames") -> tuple[str, str | None]:
@@ -222,7 +230,7 @@ def _verdict(saved: pd.DataFrame, fraction: float, share: float, unit: str = "fr
     random_reached = not rnd[unit].isna().all()
     cands = at[~at["strategy"].isin(NOT_UNCERTAINTY) & at[unit].notna()]
     if not len(cands):
-        return f"Goal missed: no uncertainty strategy reached {target} within the rounds run.", None
+        return _none_reached(at, rnd, target, share, unit, random_reached), None
     column = f"{unit}_vs_random" if random_reached else f"{unit}_vs_random_below"
     cands = cands[cands[column].notna()]
     if not len(cands):
@@ -242,6 +250,35 @@ def _verdict(saved: pd.DataFrame, fraction: float, share: float, unit: str = "fr
     return (f"Goal undecided: {head}; random did not get there within its rounds (it needs "
             f"more than {bound:.1f}), so the share is under {ratio:.0%}, which does not settle "
             f"the goal of at most {share:.0%} (run more rounds).", best["strategy"])
+
+
+def _none_reached(at: pd.DataFrame, rnd: pd.DataFrame, target: str, share: float, unit: str,
+                  random_reached: bool) -> str:
+    """The goal when no uncertainty strategy reached the target: missed only where every one
+    of them ran to at least ``share`` of random's (measured) need; otherwise censored, since
+    the labels the goal allows were never acquired."""
+    unc = at[~at["strategy"].isin(NOT_UNCERTAINTY)]
+    ran = unc[f"{unit}_at_least"].dropna()
+    if not len(ran):
+        return f"Goal not measurable: no uncertainty strategy ran against {target}."
+    lo, hi = float(ran.min()), float(ran.max())
+    span = f"{lo:.1f}" if np.isclose(lo, hi) else f"{lo:.1f} to {hi:.1f}"
+    head = f"no uncertainty strategy reached {target} within the rounds run (to {span} acquired {unit})"
+    if random_reached:
+        need = float(rnd[unit].iloc[0])
+        if lo >= share * need:
+            return (f"Goal missed: {head}, though every one ran past {share:.0%} of random's "
+                    f"{need:.1f} ({share * need:.1f}).")
+        return (f"Goal not settled (censored): {head}, short of {share:.0%} of random's {need:.1f} "
+                f"({share * need:.1f}): the {unit} the goal allows were never acquired.")
+    bound = float(rnd[f"{unit}_at_least"].iloc[0])
+    if lo < share * bound:
+        return (f"Goal not settled (censored): {head}, short of {share:.0%} of random's need, which is "
+                f"itself censored (more than {bound:.1f}, so {share:.0%} of it is more than "
+                f"{share * bound:.1f}): the {unit} the goal allows were never acquired.")
+    return (f"Goal not settled (censored): {head}; random did not reach it on every seed either (its "
+            f"need is more than {bound:.1f}), so {share:.0%} of that need is unknown and may lie beyond "
+            "the rounds run.")
 
 
 def curve_summary(table: pd.DataFrame, metric: str, x: str = "acquired_frames") -> pd.DataFrame:
