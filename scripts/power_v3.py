@@ -30,6 +30,7 @@ import pandas as pd
 from scipy import stats
 
 from alwork.markdown import markdown_table
+from alwork.study.inference import holm, sign_flip_p_value, t_interval, t_p_value
 from alwork.study.paired import AA_CONTROL, aubc
 from alwork.study.power import mde, power, seeds_needed
 
@@ -64,7 +65,9 @@ def differences(per_run: pd.DataFrame) -> pd.DataFrame:
         d_random = (wide[strategy] - wide[BASELINE]).dropna()
         # The A/A control is compared with random alone, as in the paired table.
         d_pool = d_random if strategy == AA_CONTROL else (wide[strategy] - pool).dropna()
-        rows.append(dict(strategy=strategy, n=len(d_random), mean_diff=d_random.mean(),
+        lo, hi = t_interval(d_random)
+        rows.append(dict(strategy=strategy, n=len(d_random), mean_diff=d_random.mean(), t_low=lo, t_high=hi,
+                         p_t=t_p_value(d_random), p_signflip=sign_flip_p_value(d_random),
                          sd_vs_random=d_random.std(ddof=1), sd_vs_pool=d_pool.std(ddof=1)))
     return pd.DataFrame(rows)
 
@@ -89,9 +92,7 @@ def design_table(sds: dict[str, float]) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
-def metric_section(rounds: pd.DataFrame, metric: str) -> list[str]:
-    per_run, common = run_aubc(rounds, metric)
-    diffs = differences(per_run)
+def metric_section(diffs: pd.DataFrame, common: list[int], rounds: pd.DataFrame, metric: str) -> list[str]:
     rules = diffs[diffs["strategy"] != AA_CONTROL]
     n = int(rules["n"].min())
     by_random = pooled_sd(rules["sd_vs_random"], n)
@@ -104,9 +105,11 @@ def metric_section(rounds: pd.DataFrame, metric: str) -> list[str]:
     return [
         f"## `{metric}`: AUBC over rounds {common[0]} to {common[-1]} (acquired frames "
         f"{rounds.loc[rounds['round'] == common[-1], 'acquired_frames'].min():.0f} at the last)", "",
-        "Per rule: seeds, mean paired difference to random, and the SD over seeds of the paired "
-        "difference to random alone and to the mean of random and the A/A control (random_aa's "
-        "row: the A/A difference, the calibration check; it is not in the rules' SD).", "",
+        "Per rule: seeds, mean paired difference to random with its 95 % t interval over seeds, "
+        "the t and exact sign-flip p-values, `p_holm` (the t p-value Holm-corrected over every "
+        "rule and metric here: the study pre-registered none), and the SD over seeds of the "
+        "paired difference to random alone and to the mean of random and the A/A control "
+        "(random_aa's row: the A/A difference, the calibration check; not in the rules' SD).", "",
         markdown_table(diffs.round(4), digits=4), "",
         f"The rules' SD, pooled over the {len(rules)} rules ({by_random[2]} degrees of freedom): "
         f"{by_random[0]:.4f} against random (range {rules['sd_vs_random'].min():.4f} to "
@@ -129,8 +132,18 @@ def main() -> None:
              "the paired t test over seeds, two-sided, alpha 0.05, divided by m for Holm over m "
              "primaries (Holm's first step); 80 % power; `MDE m=k`: the smallest AUBC difference "
              "detected with 80 % power; `power +0.01 m=k`: the power for +0.01 AUBC.", ""]
+    sections = []
     for metric in args.metric or METRICS:
-        lines += metric_section(rounds, metric)
+        per_run, common = run_aubc(rounds, metric)
+        sections.append((metric, common, differences(per_run).assign(metric=metric)))
+    every = pd.concat([d for _, _, d in sections], ignore_index=True)
+    rule = (every["strategy"] != AA_CONTROL).to_numpy()
+    every["p_holm"] = float("nan")
+    every.loc[rule, "p_holm"] = holm(every.loc[rule, "p_t"].to_numpy())
+    for metric, common, _ in sections:
+        diffs = every[every["metric"] == metric].drop(columns="metric")
+        lines += metric_section(diffs[[c for c in diffs.columns if c not in ("sd_vs_random", "sd_vs_pool")]
+                                      + ["sd_vs_random", "sd_vs_pool"]], common, rounds, metric)
     print("\n".join(lines))
 
 
