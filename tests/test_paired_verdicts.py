@@ -77,7 +77,7 @@ def test_planted_gain_is_found_and_the_null_rule_ties():
     ordered = verdict_lines(paired, "f1@0.5")
     assert [line.split(" vs ")[0] for line in ordered] == ["random_aa", "null", "planted", "extra"]
     summary = summary_line(paired, "f1@0.5")
-    assert "Primary rules (Holm-corrected): better than random: planted (+0.0" in summary
+    assert "Primary rules (Holm-corrected): better than random + random_aa: planted (+0.0" in summary
     assert f"tied: null (gains above {null['t_high']:+.3f} ruled out" in summary
     assert "Exploratory rules (uncorrected): tied: extra" in summary
 
@@ -96,7 +96,7 @@ def test_few_seeds_give_no_verdict_and_a_lone_significant_exploratory_rule_is_fl
     # Four seeds: the sign-flip test cannot go below 2 / 16 = 0.125, and the verdict says so.
     assert row["p_signflip"] == pytest.approx(0.125)
     assert "better than random (exploratory, uncorrected for multiple comparisons); the sign-flip test " \
-           "does not confirm it (its smallest p from 4 seeds is 0.125)" in text
+           "cannot confirm it from 4 seeds (its smallest p is 0.125, the level 0.05)" in text
 
 
 def test_drives_not_frames_are_resampled():
@@ -158,3 +158,17 @@ def test_t_interval_coverage_is_near_95_percent_many_draws():
     assert 0.93 <= t_cov <= 0.97
     # The percentile bootstrap over 6 seeds is narrower than the t interval: it covers less.
     assert boot_cov < t_cov
+
+
+def test_a_primary_verdict_is_checked_by_the_sign_flip_at_the_corrected_level():
+    row = dict(strategy="x", baseline="random", role="primary", n_seeds=8, aubc_diff=0.012, t_low=0.002,
+               t_high=0.022, ci_low=0.004, ci_high=0.02, p_t=0.004, p_holm=0.012, p_signflip=0.031, mde=0.009)
+    alone = verdict(row, m=1)
+    assert alone.endswith("(t p = 0.004, Holm p = 0.012, sign-flip p = 0.031): better than random")
+    # With three primaries the sign-flip check is at 0.05 / 3 = 0.0167, which 0.031 misses.
+    assert verdict(row, m=3).endswith("better than random; the sign-flip test does not confirm it (p = 0.031, "
+                                      "the level 0.0167)")
+    worse = dict(row, aubc_diff=-0.012, t_low=-0.022, t_high=-0.002, p_signflip=0.0078, p_t=0.0004)
+    assert verdict(worse, m=3).endswith("(t p < 0.001, Holm p = 0.012, sign-flip p = 0.008): worse than random")
+    tie = dict(row, p_holm=0.2)
+    assert "a tie with random; it rules out a gain above +0.022 and a loss below +0.002 AUBC" in verdict(tie)

@@ -310,8 +310,8 @@ def test_goal_missed_only_when_the_rules_ran_past_the_share_else_censored():
                               fractions=(0.95,))
     assert rep.goal_verdict(unsure.assign(seeds=3)).startswith(
         "Goal not settled (censored): no uncertainty strategy reached 95% of the full-pool test_urban f1@0.5 "
-        "within the rounds run (to 20.0 acquired frames); random did not reach it on every seed either (its "
-        "need is more than 20.0)")
+        "within the rounds run (to 20.0 acquired frames); random's own need is censored too (more than 20.0: "
+        "not every seed reached the target)")
 
 
 def test_labels_saved_without_a_reference_reaches_nothing():

@@ -276,9 +276,9 @@ def _none_reached(at: pd.DataFrame, rnd: pd.DataFrame, target: str, share: float
         return (f"Goal not settled (censored): {head}, short of {share:.0%} of random's need, which is "
                 f"itself censored (more than {bound:.1f}, so {share:.0%} of it is more than "
                 f"{share * bound:.1f}): the {unit} the goal allows were never acquired.")
-    return (f"Goal not settled (censored): {head}; random did not reach it on every seed either (its "
-            f"need is more than {bound:.1f}), so {share:.0%} of that need is unknown and may lie beyond "
-            "the rounds run.")
+    return (f"Goal not settled (censored): {head}; random's own need is censored too (more than "
+            f"{bound:.1f}: not every seed reached the target), so {share:.0%} of it is unknown and may "
+            "lie beyond the rounds run.")
 
 
 def curve_summary(table: pd.DataFrame, metric: str, x: str = "acquired_frames") -> pd.DataFrame:

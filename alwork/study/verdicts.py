@@ -27,6 +27,12 @@ def _num(v, fmt: str = "+.3f") -> str:
     return format(float(v), fmt) if v is not None and math.isfinite(float(v)) else "n/a"
 
 
+def _p(v) -> str:
+    if v is None or not math.isfinite(float(v)):
+        return "n/a"
+    return "< 0.001" if float(v) < 0.001 else f"= {float(v):.3f}"
+
+
 def _decision(row, alpha: float) -> str:
     """'better', 'worse' or 'tie' from the row's (Holm-adjusted for primaries) p-value."""
     p = row["p_holm"] if row["role"] == "primary" else row["p_t"]
@@ -35,11 +41,12 @@ def _decision(row, alpha: float) -> str:
     return "better" if float(row["aubc_diff"]) > 0 else "worse"
 
 
-def verdict(row, min_seeds: int = 3, level: float = 0.95) -> str:
+def verdict(row, min_seeds: int = 3, level: float = 0.95, m: int = 1) -> str:
     """One sentence on a paired row (a mapping with the columns of ``paired.csv``).
 
     No verdict from fewer than ``min_seeds`` seeds, nor for a strategy sharing no seed
-    with the baseline.
+    with the baseline. ``m``: the number of primaries, the level of the sign-flip check
+    of a primary's verdict (``alpha / m``, as Holm's first step).
     """
     alpha = 1.0 - level
     n = int(row["n_seeds"])
@@ -51,10 +58,10 @@ def verdict(row, min_seeds: int = 3, level: float = 0.95) -> str:
     head = (f"{row['strategy']} vs {base} ({role}): AUBC {_num(row['aubc_diff'])}, "
             f"t interval ({t_level}) [{_num(row['t_low'])}, {_num(row['t_high'])}], drive bootstrap "
             f"[{_num(row['ci_low'])}, {_num(row['ci_high'])}], from {n} seed{'s' if n != 1 else ''}")
-    pvals = f"t p = {_num(row['p_t'], '.3f')}"
+    pvals = f"t p {_p(row['p_t'])}"
     if role == "primary":
-        pvals += f", Holm p = {_num(row['p_holm'], '.3f')}"
-    pvals += f", sign-flip p = {_num(row['p_signflip'], '.3f')}"
+        pvals += f", Holm p {_p(row['p_holm'])}"
+    pvals += f", sign-flip p {_p(row['p_signflip'])}"
     if n < min_seeds:
         return f"{head}; fewer than {min_seeds} seeds, no verdict is possible"
     if role == "control":
@@ -72,9 +79,12 @@ def verdict(row, min_seeds: int = 3, level: float = 0.95) -> str:
         if role == "exploratory":
             text += " (exploratory, uncorrected for multiple comparisons)"
         sign = row["p_signflip"]
-        if sign is None or not math.isfinite(float(sign)) or float(sign) >= alpha:
-            text += (f"; the sign-flip test does not confirm it (its smallest p from {n} seeds is "
-                     f"{2.0 / 2**n:.3g})")
+        check = alpha / m if role == "primary" else alpha
+        if 2.0 / 2**n >= check:
+            text += (f"; the sign-flip test cannot confirm it from {n} seeds (its smallest p is "
+                     f"{2.0 / 2**n:.3g}, the level {check:.3g})")
+        elif sign is None or not math.isfinite(float(sign)) or float(sign) >= check:
+            text += f"; the sign-flip test does not confirm it (p {_p(sign)}, the level {check:.3g})"
     return text
 
 
@@ -85,7 +95,8 @@ def verdict_lines(paired: pd.DataFrame, metric: str, baseline: str = "random", m
     rows = paired[(paired["metric"] == metric) & (paired["strategy"] != baseline)]
     order = {"control": 0, "primary": 1, "exploratory": 2}
     rows = rows.assign(_o=rows["role"].map(order).fillna(3)).sort_values(["_o", "strategy"], kind="stable")
-    return [verdict(r, min_seeds=min_seeds, level=level) for _, r in rows.iterrows()]
+    m = max(1, int((rows["role"] == "primary").sum()))
+    return [verdict(r, min_seeds=min_seeds, level=level, m=m) for _, r in rows.iterrows()]
 
 
 def summary_line(paired: pd.DataFrame, metric: str, baseline: str = "random", min_seeds: int = 3,
@@ -97,6 +108,7 @@ def summary_line(paired: pd.DataFrame, metric: str, baseline: str = "random", mi
     if not len(rows):
         return (f"On `{metric}` no rule has {min_seeds} or more seeds shared with {baseline}: "
                 "no verdict is possible.")
+    baseline = str(rows["baseline"].iloc[0])
     parts = []
     for role, label in (("primary", "Primary rules (Holm-corrected)"),
                         ("exploratory", "Exploratory rules (uncorrected)")):
