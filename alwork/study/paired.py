@@ -351,7 +351,7 @@ def paired_aubc(
         runs[strategy, s] = _run_arrays(run, rounds, f"{strategy} seed {s}")
     names = {st for st, _ in runs}
     pooled = [baseline, control] if control is not None and control in names and control != baseline else [baseline]
-    n_primary = len(set(primary) & (names - {baseline}))
+    n_primary = len(set(primary) & (names - {baseline, control}))
     base_seeds = sorted(s for st, s in runs if st == baseline)
     rows = [dict(strategy=baseline, baseline=baseline, role="baseline", n_seeds=len(base_seeds),
                  aubc=float(np.mean([_point(runs, baseline, s) for s in base_seeds])),
