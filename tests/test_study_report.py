@@ -249,6 +249,12 @@ def test_goal_met_needs_three_seeds_and_an_interval_above_zero(table):
     assert not_met.startswith("Goal not met: the best uncertainty strategy, mi,")
     assert "includes zero" in not_met
     assert rep.goal_verdict(saved).startswith("Goal not settled")  # no interval at all
+    # With primaries named, only they compete: here mi is exploratory and "other" the one
+    # primary, which has no row in the labels-saved table, so nothing reached the target.
+    exploratory = pd.concat([above.assign(role="exploratory"),
+                             pd.DataFrame([{"strategy": "other", "metric": "f1@0.5", "role": "primary"}])])
+    assert rep.goal_verdict(saved, exploratory) == "Goal not measurable: no primary rule ran against 95% of " \
+        "the full-pool test_urban f1@0.5."
     # A paired table with the seed t interval is read by it, not by the bootstrap's.
     seeded = above.assign(t_low=-0.002, t_high=0.06, role="primary")
     assert rep.goal_verdict(saved, seeded).endswith(

@@ -175,9 +175,13 @@ def goal_verdict(
     "Goal met" needs all of: every seed of that strategy reached the target, at least
     :data:`MIN_SEEDS` seeds, and its paired AUBC interval (``paired``, rows of
     :func:`alwork.study.paired.paired_aubc` with a ``metric`` column; the target's
-    metric is used) lying above zero. Where random never got there, a strategy that did
-    is compared with random's lower bound (its labels at the last round): the share is
-    then an upper bound."""
+    metric is used) lying above zero: its seed t interval where the table has one (for a
+    primary at the Holm-Bonferroni level). Where the paired table names primary rules
+    (``role``), only they compete for the goal; the others are exploratory. Where random
+    never got there, a strategy that did is compared with random's lower bound (its labels
+    at the last round): the share is then an upper bound. Where no strategy got there, the
+    goal is missed only if every one ran to ``share`` of random's measured need; else it
+    is censored (not settled)."""
     if unit not in ("frames", "boxes"):
         raise AlworkError(f"goal unit must be 'frames' or 'boxes', got {unit!r}")
     seeds = int(saved["seeds"].min()) if "seeds" in saved and len(saved) else 0
@@ -185,6 +189,21 @@ def goal_verdict(
         return (f"No verdict is possible: {seeds} seed{'s' if seeds != 1 else ''} per strategy, and a "
                 f"verdict needs at least {MIN_SEEDS} (one seed's curve moves by more than "
                 "strategies differ).")
+    primaries = _primaries(paired)
+    if primaries:
+        text = _goal(saved[saved["strategy"].isin([BASELINE, *primaries])], paired, fraction, share, unit)
+        return text.replace("uncertainty strategy", "primary rule")
+    return _goal(saved, paired, fraction, share, unit)
+
+
+def _primaries(paired: pd.DataFrame | None) -> list[str]:
+    """The pre-registered rules of a paired table (its ``role`` column), if any."""
+    if paired is None or "role" not in paired.columns:
+        return []
+    return sorted(set(paired.loc[paired["role"] == "primary", "strategy"]))
+
+
+def _goal(saved: pd.DataFrame, paired: pd.DataFrame | None, fraction: float, share: float, unit: str) -> str:
     verdict, best = _verdict(saved, fraction, share, unit)
     if not verdict.startswith("Goal met"):
         return verdict
