@@ -21,12 +21,13 @@ BUDGETS = (0, 20, 40, 60)
 SHARE = 5 / 6  # AUBC gain per unit of per-round gain on rounds >= 1
 
 
-def synthetic(rng, gains, n_seeds=8, n_drives=10, per_drive=3, seed_sd=0.006, frame_sd=0.02):
+def synthetic(rng, gains, n_seeds=8, n_drives=10, per_drive=3, seed_sd=0.006, frame_sd=0.02, exact=()):
     """Per-frame counts of a study: strategy name -> planted per-round gain.
 
     Each seed draws its test drives' difficulty (shared by every strategy of the seed)
     and, per strategy, a seed-level offset of its AL rounds (``seed_sd``: which frames a
-    rule happened to pick) and per-frame noise (``frame_sd``); round 0 is one model.
+    rule happened to pick) and per-frame noise (``frame_sd``); round 0 is one model. The
+    strategies in ``exact`` get neither, so comparisons with one of them are independent.
     """
     parts = []
     n_frames, n_rounds = n_drives * per_drive, len(BUDGETS)
@@ -35,8 +36,9 @@ def synthetic(rng, gains, n_seeds=8, n_drives=10, per_drive=3, seed_sd=0.006, fr
         drive_effect = np.repeat(rng.normal(0, 0.05, n_drives), per_drive)
         round0 = base[0] + drive_effect + rng.normal(0, frame_sd, n_frames)
         for name, gain in gains.items():
-            f = base[:, None] + drive_effect[None, :] + rng.normal(0, frame_sd, (n_rounds, n_frames))
-            f[1:] += gain + rng.normal(0, seed_sd)
+            noise = 0.0 if name in exact else 1.0
+            f = base[:, None] + drive_effect[None, :] + noise * rng.normal(0, frame_sd, (n_rounds, n_frames))
+            f[1:] += gain + noise * rng.normal(0, seed_sd)
             f[0] = round0
             f = np.clip(f, 0.01, 0.99)
             parts.append(pd.DataFrame(dict(
@@ -147,9 +149,15 @@ def coverage(draws, n_seeds, seed=0, n_boot=200):
 
 
 def test_t_interval_coverage_is_near_95_percent():
-    # 100 draws: a binomial 95 % has sd 0.022; a z interval on 4 seeds would cover ~86 %.
-    t_cov, _ = coverage(100, n_seeds=4, n_boot=10)
-    assert 0.89 <= t_cov <= 0.99
+    """200 independent comparisons in one table, each strategy against a noiseless random
+    (so no two share noise): a binomial 95 % has sd 0.015 there; a z interval on 4 seeds
+    would cover about 86 %."""
+    truth = 0.01
+    gains = {"random": 0.0, **{f"x{k:03d}": truth / SHARE for k in range(200)}}
+    counts = synthetic(np.random.default_rng(3), gains, n_seeds=4, n_drives=4, per_drive=1, exact=("random",))
+    rows = paired_aubc(counts, n_boot=1, control=None).iloc[1:]
+    covered = ((rows["t_low"] <= truth) & (truth <= rows["t_high"])).mean()
+    assert 0.91 <= covered <= 0.99
 
 
 @pytest.mark.slow
