@@ -249,6 +249,17 @@ def test_goal_met_needs_three_seeds_and_an_interval_above_zero(table):
     assert not_met.startswith("Goal not met: the best uncertainty strategy, mi,")
     assert "includes zero" in not_met
     assert rep.goal_verdict(saved).startswith("Goal not settled")  # no interval at all
+    # With primaries named, only they compete: here mi is exploratory and "other" the one
+    # primary, which has no row in the labels-saved table, so nothing reached the target.
+    exploratory = pd.concat([above.assign(role="exploratory"),
+                             pd.DataFrame([{"strategy": "other", "metric": "f1@0.5", "role": "primary"}])])
+    assert rep.goal_verdict(saved, exploratory) == "Goal not measurable: no primary rule ran against 95% of " \
+        "the full-pool test_urban f1@0.5."
+    # A paired table with the seed t interval is read by it, not by the bootstrap's.
+    seeded = above.assign(t_low=-0.002, t_high=0.06, role="primary")
+    assert rep.goal_verdict(saved, seeded).endswith(
+        "But its AUBC difference to random, seed t interval at the Holm-Bonferroni level [-0.002, +0.060], "
+        "includes zero: the saving is not distinguishable from noise.")
 
 
 def _curve(strategy: str, seed: int, f1: list[float], frames: list[int]) -> list[dict]:
@@ -284,6 +295,29 @@ def test_goal_undecided_when_random_falls_short_early():
     assert saved.loc["mi", "frames"] == pytest.approx(9.0)  # t = 0.45 / 0.5
     assert saved.loc["mi", "frames_vs_random_below"] == pytest.approx(0.9)  # random needs > 10
     assert rep.goal_verdict(saved.reset_index().assign(seeds=3)).startswith("Goal undecided:")
+
+
+def test_goal_missed_only_when_the_rules_ran_past_the_share_else_censored():
+    """Random needs 20 x 1.5 ** 0.5 = 24.5 frames for 95 %, so the goal allows 12.2: a rule
+    short of the target at 20 frames missed it; one stopped at 10 frames is censored."""
+    base = _curve("full", 0, [0.5, 1.0], [0, 100]) + _curve("random", 0, [0.5, 0.7, 0.9, 1.0], [0, 10, 20, 30])
+    far = rep.labels_saved(pd.DataFrame(base + _curve("mi", 0, [0.5, 0.6, 0.7], [0, 10, 20])), fractions=(0.95,))
+    assert rep.goal_verdict(far.assign(seeds=3)) == (
+        "Goal missed: no uncertainty strategy reached 95% of the full-pool test_urban f1@0.5 within the "
+        "rounds run (to 20.0 acquired frames), though every one ran past 50% of random's 24.5 (12.2).")
+    short = rep.labels_saved(pd.DataFrame(base + _curve("mi", 0, [0.5, 0.6], [0, 10])), fractions=(0.95,))
+    assert rep.goal_verdict(short.assign(seeds=3)) == (
+        "Goal not settled (censored): no uncertainty strategy reached 95% of the full-pool test_urban f1@0.5 "
+        "within the rounds run (to 10.0 acquired frames), short of 50% of random's 24.5 (12.2): the frames "
+        "the goal allows were never acquired.")
+    # Random itself short of the target (lower bound 20): half of its need is unknown.
+    unsure = _curve("full", 0, [0.5, 1.0], [0, 100]) + _curve("random", 0, [0.5, 0.7, 0.8], [0, 10, 20])
+    unsure = rep.labels_saved(pd.DataFrame(unsure + _curve("mi", 0, [0.5, 0.6, 0.7], [0, 10, 20])),
+                              fractions=(0.95,))
+    assert rep.goal_verdict(unsure.assign(seeds=3)).startswith(
+        "Goal not settled (censored): no uncertainty strategy reached 95% of the full-pool test_urban f1@0.5 "
+        "within the rounds run (to 20.0 acquired frames); random's own need is censored too (more than 20.0: "
+        "not every seed reached the target)")
 
 
 def test_labels_saved_without_a_reference_reaches_nothing():
@@ -611,7 +645,9 @@ def test_a_box_studys_report_speaks_of_boxes(box_db):
     out = tmp / "bx_report"
     text = rep.write_report(engine, "bx", out).read_text()
     paired = pd.read_csv(out / "paired.csv")
-    assert list(paired.columns) == ["strategy", "metric", "n_seeds", "aubc", "aubc_diff", "ci_low", "ci_high"]
+    assert list(paired.columns) == ["strategy", "metric", "n_seeds", "aubc", "aubc_diff", "ci_low", "ci_high",
+                                     "p_holm", "role", "baseline", "t_low", "t_high", "p_t", "p_signflip",
+                                     "sd_diff", "mde"]
     assert paired["aubc"].tolist() == pytest.approx([0.4, 0.3])
     assert "AUBC is the area under a run's urban test F1 curve against acquired boxes" in text
     assert "over rounds 0 to 2 (0 to 300 acquired boxes), the rounds every run has finished" in text
