@@ -41,7 +41,8 @@ def study(
         raise typer.Exit(130) from None
     out = Path(study_cfg.out) / study_cfg.name
     write_mi_before(study_cfg, plan_runs(study_cfg, with_backend(base, backend)), db, out, device=dev.type)
-    report = write_report(open_db(db), study_cfg.name, out, config_text=Path(config).read_text())
+    report = write_report(open_db(db), study_cfg.name, out, config_text=Path(config).read_text(),
+                          primary=study_cfg.primary)
     _echo_verdicts(out)
     _echo_picks(open_db(db), study_cfg.name)
     typer.echo(f"report: {report}")
@@ -82,11 +83,18 @@ def report(
     name: Annotated[str, typer.Argument(help="Study name (the name in its config's study table).")],
     out: Annotated[Optional[Path], typer.Option(help="Folder (default: reports/NAME).")] = None,
     db: DbOption = None,
+    config: Annotated[Optional[Path], typer.Option(help="The study's TOML: its pre-registered [study] primary rules are Holm-corrected (without it every rule is exploratory).")] = None,
 ) -> None:
     """Regenerate a study's CSV tables, figures and Markdown report from the database."""
     from alwork.pool import open_db
     from alwork.study.report import write_report
+    from alwork.study.run import load_study
 
+    primary: tuple[str, ...] = ()
+    config_text = None
+    if config is not None:
+        study_cfg, _ = load_study(config)
+        primary, config_text = study_cfg.primary, config.read_text()
     out = out or Path("reports") / name
-    path = write_report(open_db(db), name, out)
+    path = write_report(open_db(db), name, out, config_text=config_text, primary=primary)
     typer.echo(f"report: {path}")
