@@ -153,6 +153,13 @@ class DetectorBackend:
             rows.append(row)
         return pd.DataFrame(rows)
 
+    def detect(self, checkpoint: Path, frames: list[FrameRef]) -> list[tuple[np.ndarray, np.ndarray]]:
+        """The model's boxes per frame, one deterministic pass at its own score threshold:
+        ``(boxes[K, 7] LiDAR frame, scores[K])`` (the pre-labels of a labeling bundle)."""
+        model = self._detector(checkpoint)
+        dets = predict(model, self.samples(frames), progress=self._advance("detect", len(frames)))
+        return [(d.boxes, d.scores) for d in dets]
+
     def evaluate(self, checkpoint: Path, split: str, frames: list[FrameRef]) -> Evaluation:
         """Headline metrics on a test split and each frame's counts at 3D IoU 0.5 / 0.7;
         epistemic variants use fused MC detections."""

@@ -201,11 +201,16 @@ def export(
     name: Annotated[str, typer.Argument(help="Experiment name.")],
     round_index: Annotated[Optional[int], typer.Option("--round", help="Round (default: the latest with queries).")] = None,
     out: Annotated[Optional[Path], typer.Option(help="CSV to write (default: stdout).")] = None,
+    bundle: Annotated[Optional[Path], typer.Option(help="Write a labeling job here instead: point clouds, calibration, the model's pre-labels, a manifest and a Supervisely point-cloud project for CVAT (docs/labeling.md).")] = None,
     db: DbOption = None,
+    device: DeviceOption = None,
 ) -> None:
     """The round's queries (frames to label) as CSV with frame paths, for human labeling."""
     from alwork.pool import export_queries
 
+    if bundle is not None:
+        _export_bundle(name, round_index, bundle, db, device, out)
+        return
     table = export_queries(_engine(db), name, round_index, out)
     if out is None:
         typer.echo(table.to_csv(index=False), nl=False)
@@ -215,15 +220,54 @@ def export(
 
 def import_labels(
     name: Annotated[str, typer.Argument(help="Experiment name.")],
-    label_dir: Annotated[Path, typer.Argument(help="Folder of KITTI label files for the exported frames.")],
+    label_dir: Annotated[Optional[Path], typer.Argument(help="Folder of KITTI label files for the exported frames.")] = None,
+    bundle: Annotated[Optional[Path], typer.Option(help="Import the corrected job of an alwork export --bundle folder (its labels/) and count the annotation effort the pre-labels saved.")] = None,
+    supervisely: Annotated[Optional[Path], typer.Option(help="With --bundle: the corrected Supervisely point-cloud project (as CVAT exports it), converted into the bundle's labels/ first.")] = None,
     db: DbOption = None,
 ) -> None:
     """Import people's KITTI labels for the exported frames; the waiting round can then
     be finished with alwork round."""
     from alwork.pool import import_labels as run_import
 
+    if (label_dir is None) == (bundle is None):
+        raise AlworkError("give either a label folder or --bundle DIR")
+    if supervisely is not None and bundle is None:
+        raise AlworkError("--supervisely needs --bundle (the job it corrects)")
+    if bundle is not None:
+        _import_bundle(name, bundle, supervisely, db)
+        return
     result = run_import(_engine(db), name, label_dir)
     typer.echo(_import_summary(name, result, label_dir))
+
+
+def _export_bundle(name: str, round_index: int | None, bundle: Path, db: str | None, device: str | None,
+                   out: Path | None) -> None:
+    """``alwork export --bundle``: pre-labels from the backend's ``detect`` when it has one."""
+    from alwork.pool.bundle import export_bundle
+    from alwork.progress import StageProgress
+
+    if out is not None:
+        raise AlworkError("give either --out (a CSV) or --bundle (a labeling job), not both")
+    engine = _engine(db)
+    with StageProgress() as progress:
+        _, backend = _backend(engine, name, progress, device)
+        detect = getattr(backend, "detect", None)
+        frames = export_bundle(engine, name, bundle, detect, round_index)
+    n = sum(f.prelabels for f in frames)
+    typer.echo(f"wrote the labeling job of {len(frames)} frames ({n} pre-labels) to {bundle}: "
+               f"correct {bundle}/prelabels into {bundle}/labels (KITTI label_2), or import "
+               f"{bundle}/supervisely into CVAT; then alwork import-labels {name} --bundle {bundle}")
+
+
+def _import_bundle(name: str, bundle: Path, supervisely: Path | None, db: str | None) -> None:
+    from alwork.experiment import runs_dir
+    from alwork.pool.bundle import import_bundle
+
+    result, table = import_bundle(_engine(db), name, bundle, runs_dir(name), supervisely)
+    typer.echo(_import_summary(name, result, bundle / "labels"))
+    total = table.iloc[-1]
+    typer.echo(f"  effort on {len(table) - 1} frames: {total.kept} pre-labels kept, {total.moved} moved, "
+               f"{total.deleted} deleted, {total.added} boxes added (table: {bundle}/effort.csv)")
 
 
 def _import_summary(name: str, result, label_dir: Path) -> str:
