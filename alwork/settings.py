@@ -15,6 +15,7 @@ Sections and the dataclass that owns each::
     [data]                   # DataSettings: which frames form the labeled set, pool, tests
     [al]                     # ALSettings: strategy, budget per round, training per round
     [runtime]                # RuntimeSettings: device and autocast (where it runs, not what)
+    [cost]                   # alwork.cost.CostSettings: seconds of annotation per frame and box
 
 A missing section keeps its defaults; an unknown section or key is refused by name, and
 so is a value out of its range (each section's dataclass checks its own). Everything is
@@ -31,6 +32,7 @@ from typing import Any, Literal
 
 from alwork.bev import BevGrid
 from alwork.config import check_range, from_dict, load_toml
+from alwork.cost import CostSettings
 from alwork.errors import AlworkError, ConfigError
 from alwork.model import ModelConfig, check_grid
 from alwork.samples import LabelRules
@@ -278,6 +280,7 @@ class Settings:
     data: DataSettings = field(default_factory=DataSettings)
     al: ALSettings = field(default_factory=ALSettings)
     runtime: RuntimeSettings = field(default_factory=RuntimeSettings)
+    cost: CostSettings = field(default_factory=CostSettings)
 
     def __post_init__(self) -> None:
         # Sections that must agree: a grid the backbone cannot tile would otherwise only

@@ -10,6 +10,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from alwork.cost import CostSettings
 from alwork.errors import AlworkError
 from alwork.kitti import default_calib, read_labels, write_calib, write_labels, write_points
 from alwork.pool import Budget, RoundPlan, add_frames, create_experiment, open_db, run_round
@@ -177,10 +178,12 @@ def test_import_of_a_corrected_bundle_counts_the_effort_and_stores_it_with_the_r
     ann_path.write_text(json.dumps(ann))
     # The last frame: accepted as it came (an empty frame of the annotators would be []).
     (out / "labels" / f"{keys[2]}.txt").write_text((out / "prelabels" / f"{keys[2]}.txt").read_text())
-    result, table = import_bundle(engine, "e", out, runs, supervisely=out / "supervisely")
+    result, table = import_bundle(engine, "e", out, runs, supervisely=out / "supervisely", cost=CostSettings())
     assert (sorted(result.imported), result.missing, result.status) == (sorted(keys[1:]), [], "labeled")
     assert table[["kept", "moved", "deleted", "added"]].values.tolist() == [
         [1, 1, 1, 1], [2, 0, 1, 0], [3, 0, 0, 0], [6, 1, 2, 1]]
+    # 8 final boxes drawn from nothing: 720 s; checking 9 pre-labels and drawing 1: 216 s.
+    assert table["hours_saved"].iloc[-1] == pytest.approx(504 / 3600)
     stored = pd.read_csv(runs / "round_001_effort.csv")
     assert stored["key"].tolist() == [*keys, "total"]
     assert stored.equals(pd.read_csv(out / "effort.csv"))

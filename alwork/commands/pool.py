@@ -260,14 +260,17 @@ def _export_bundle(name: str, round_index: int | None, bundle: Path, db: str | N
 
 
 def _import_bundle(name: str, bundle: Path, supervisely: Path | None, db: str | None) -> None:
-    from alwork.experiment import runs_dir
+    from alwork.experiment import experiment_settings, runs_dir
     from alwork.pool.bundle import import_bundle
 
-    result, table = import_bundle(_engine(db), name, bundle, runs_dir(name), supervisely)
+    engine = _engine(db)
+    cost = experiment_settings(engine, name).cost
+    result, table = import_bundle(engine, name, bundle, runs_dir(name), supervisely, cost)
     typer.echo(_import_summary(name, result, bundle / "labels"))
     total = table.iloc[-1]
     typer.echo(f"  effort on {len(table) - 1} frames: {total.kept} pre-labels kept, {total.moved} moved, "
-               f"{total.deleted} deleted, {total.added} boxes added (table: {bundle}/effort.csv)")
+               f"{total.deleted} deleted, {total.added} boxes added; the pre-labels saved "
+               f"{total.hours_saved:.2f} h by the [cost] model (table: {bundle}/effort.csv)")
 
 
 def _import_summary(name: str, result, label_dir: Path) -> str:

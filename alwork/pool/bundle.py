@@ -32,6 +32,7 @@ import numpy as np
 import pandas as pd
 from sqlalchemy import Engine, select
 
+from alwork.cost import CostSettings
 from alwork.errors import AlworkError, DataError
 from alwork.fileio import atomic_write
 from alwork.pool.db import transaction
@@ -196,11 +197,12 @@ def frame_effort(bundle: Path, frames: Sequence[dict]) -> list[dict]:
 
 
 def import_bundle(engine: Engine, experiment: str, bundle: Path, runs_dir: Path,
-                  supervisely: Path | None = None) -> tuple[ImportResult, pd.DataFrame]:
+                  supervisely: Path | None = None, cost: CostSettings | None = None,
+                  ) -> tuple[ImportResult, pd.DataFrame]:
     """Import a bundle's corrected labels (``labels/``, or first converted from the
     corrected Supervisely project ``supervisely``) and store the effort table of every
     frame imported from it so far (``effort.csv`` in the bundle and
-    ``runs_dir/round_NNN_effort.csv``)."""
+    ``runs_dir/round_NNN_effort.csv``), with the hours saved by ``cost`` when given."""
     bundle = Path(bundle)
     manifest = read_manifest(bundle)
     if manifest.get("experiment") != experiment:
@@ -216,7 +218,7 @@ def import_bundle(engine: Engine, experiment: str, bundle: Path, runs_dir: Path,
         labels_from_supervisely(bundle, supervisely, frames)
     rows = frame_effort(bundle, frames)  # reads every file before anything is imported
     result = import_labels(engine, experiment, bundle / "labels")
-    table = effort_table(rows)
+    table = effort_table(rows, cost)
     atomic_write(bundle / "effort.csv", table.to_csv(index=False))
     Path(runs_dir).mkdir(parents=True, exist_ok=True)
     atomic_write(Path(runs_dir) / f"round_{int(manifest['round']):03d}_effort.csv", table.to_csv(index=False))

@@ -25,6 +25,8 @@ from dataclasses import asdict, dataclass
 import numpy as np
 import pandas as pd
 
+from alwork.cost import CostSettings
+
 # Centre and size in metres, heading in radians.
 KEPT_TOLERANCE = (0.01, 0.01, 0.01)
 MOVED_IOU = 0.7
@@ -94,9 +96,10 @@ def match_boxes(prelabels: np.ndarray, corrected: np.ndarray, moved_iou: float =
 EFFORT_COLUMNS = ("key", "rank", "prelabels", "labels", "kept", "moved", "deleted", "added")
 
 
-def effort_table(rows: Sequence[Mapping[str, object]]) -> pd.DataFrame:
+def effort_table(rows: Sequence[Mapping[str, object]], cost: CostSettings | None = None) -> pd.DataFrame:
     """Per-frame rows (``key``, ``rank`` and an :class:`Effort`'s counts under ``effort``)
-    as a table in rank order, with a last ``total`` row (``rank`` empty)."""
+    as a table in rank order, with a last ``total`` row (``rank`` empty); with ``cost``, a
+    column ``hours_saved`` (:meth:`alwork.cost.CostSettings.seconds_saved` / 3600)."""
     records = []
     total = Effort()
     for row in sorted(rows, key=lambda r: int(r["rank"])):  # type: ignore[call-overload]
@@ -108,4 +111,7 @@ def effort_table(rows: Sequence[Mapping[str, object]]) -> pd.DataFrame:
                     **asdict(total)})
     df = pd.DataFrame(records, columns=list(EFFORT_COLUMNS))
     df["rank"] = df["rank"].astype("Int64")
+    if cost is not None:
+        df["hours_saved"] = [cost.seconds_saved(r.kept, r.moved, r.deleted, r.added) / 3600.0
+                             for r in df.itertuples()]
     return df
