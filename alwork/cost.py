@@ -20,10 +20,14 @@ reports is only as good as these three numbers.
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+import math
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
+from typing import Any
 
 from alwork.config import check_range
+from alwork.errors import ConfigError
+from alwork.strategies import Budget
 
 
 @dataclass(frozen=True)
@@ -37,6 +41,13 @@ class CostSettings:
     def __post_init__(self) -> None:
         for name in ("seconds_per_frame", "seconds_per_box", "seconds_per_corrected_box"):
             check_range("cost", self, name, 0)
+
+    def budget(self, hours: float) -> Budget:
+        """A round budget of ``hours`` of labeling from nothing, priced by this model
+        (whole seconds: ``alwork round --hours``)."""
+        if not (isinstance(hours, (int, float)) and math.isfinite(hours) and hours > 0):
+            raise ConfigError(f"--hours must be a positive number of hours, got {hours!r}")
+        return Budget("seconds", max(1, round(hours * 3600)), self.seconds_per_frame, self.seconds_per_box)
 
     def frame_seconds(self, n_boxes: int) -> float:
         """Seconds to label a frame of ``n_boxes`` boxes from nothing."""
@@ -70,3 +81,13 @@ def frames_within(n_boxes: Iterable[int], hours: float, cost: CostSettings) -> l
             chosen.append(pos)
             left -= seconds
     return chosen
+
+
+def round_budget(unit: str, amount: int, config: Mapping[str, Any] | None) -> Budget:
+    """The budget a round stored (``rounds.budget_unit``, ``rounds.budget``); one in
+    seconds is priced by the experiment's stored ``[cost]`` (``config``: the experiment's
+    config as stored), so a resumed round selects as it was started."""
+    if unit != "seconds":
+        return Budget(unit, int(amount))  # type: ignore[arg-type]
+    cost = CostSettings(**dict((config or {}).get("cost") or {}))
+    return Budget("seconds", int(amount), cost.seconds_per_frame, cost.seconds_per_box)

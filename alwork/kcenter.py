@@ -68,8 +68,9 @@ def kcenter_greedy(
     Args:
         features: ``[N, D]`` candidate features.
         centres: ``[M, D]`` initial centres, or None.
-        costs: ``[N]`` box counts (used for a box budget).
-        budget: frames or boxes.
+        costs: ``[N]`` what each candidate costs the budget (:meth:`Budget.costs`: box
+            counts for a box budget, seconds for a budget in seconds).
+        budget: frames, boxes or seconds.
         drives, max_per_drive: ``[N]`` drive codes (-1: none) and the cap on picks per
             drive; a drive that has its share drops out of the remaining candidates.
 
@@ -87,7 +88,7 @@ def kcenter_greedy(
         d2 = _sq_dist_to_rows(x, mean)  # only to choose the first pick
     eligible = np.ones(n, dtype=bool)
     left = int(budget.amount)
-    if budget.unit == "boxes":
+    if budget.unit != "frames":
         if n and np.any(costs < 0):
             raise box_count_error()
         eligible &= costs <= left

@@ -13,7 +13,9 @@ or global random state, so a selection is a function of its inputs alone, bit fo
   ``numpy_rng(seed, 'select', 'aa', round_index)``: another draw, nothing else changed;
 - a budget is never exceeded. In frames, the first ``amount`` in rank order; in boxes,
   greedy in rank order, skipping a frame whose boxes would exceed what is left, until the
-  budget is spent (a frame with zero boxes costs nothing and is taken when reached).
+  budget is spent (a frame with zero boxes costs nothing and is taken when reached); in
+  seconds (``--hours``), the same greedy fill with a frame costing
+  ``ceil(seconds_per_frame + seconds_per_box * boxes)`` (:meth:`Budget.costs`).
 
 Strategies with a ``column`` rank by one stored score alone; the round engine runs those
 as an indexed ``ORDER BY <column> DESC, frame_id LIMIT k`` instead of loading the pool
@@ -43,23 +45,43 @@ from alwork.seeding import numpy_rng
 
 __all__ = ["_sq_dist_to_rows", "kcenter_greedy"]  # re-exported: they lived here before
 
-BudgetUnit = Literal["frames", "boxes"]
+BudgetUnit = Literal["frames", "boxes", "seconds"]
 
 
 @dataclass(frozen=True)
 class Budget:
-    """How much one round may label: ``amount`` frames or ``amount`` boxes."""
+    """How much one round may label: ``amount`` frames, boxes, or seconds of annotation
+    work; a seconds budget carries the cost model that prices a frame (``[cost]``,
+    :class:`alwork.cost.CostSettings`: ``seconds_per_frame``, ``seconds_per_box``)."""
 
     unit: BudgetUnit
     amount: int
+    seconds_per_frame: float = 0.0
+    seconds_per_box: float = 0.0
 
     def __post_init__(self) -> None:
-        if self.unit not in ("frames", "boxes"):
-            raise ConfigError(f"budget unit must be 'frames' or 'boxes', got {self.unit!r}")
+        if self.unit not in ("frames", "boxes", "seconds"):
+            raise ConfigError(f"budget unit must be 'frames', 'boxes' or 'seconds', got {self.unit!r}")
         if isinstance(self.amount, bool) or not isinstance(self.amount, (int, np.integer)) or self.amount < 1:
             raise ConfigError(f"budget must be a positive number of {self.unit}, got {self.amount!r}")
+        if self.unit == "seconds" and self.seconds_per_frame + self.seconds_per_box <= 0:
+            raise ConfigError("a budget in seconds needs a cost: seconds_per_frame or seconds_per_box > 0")
+
+    def costs(self, n_boxes: np.ndarray) -> np.ndarray:
+        """``[N]`` int64 what each frame of ``n_boxes[N]`` boxes costs this budget (boxes:
+        its boxes; seconds: ``ceil(seconds_per_frame + seconds_per_box * n)``; frames:
+        1), -1 where the box count is unknown (-1)."""
+        n = np.asarray(n_boxes, dtype=np.int64)
+        if self.unit == "frames":
+            return np.ones_like(n)
+        if self.unit == "boxes":
+            return n
+        seconds = np.ceil(self.seconds_per_frame + self.seconds_per_box * n.astype(np.float64))
+        return np.where(n < 0, -1, seconds.astype(np.int64))
 
     def __str__(self) -> str:
+        if self.unit == "seconds":
+            return f"{self.amount / 3600:.2f} hours"
         return f"{self.amount} {self.unit}"
 
 
@@ -274,7 +296,7 @@ def fill_in_order(cands: Candidates, order: np.ndarray, budget: Budget,
     """Positions of ``order`` (candidate positions, rank order) that fill ``budget``,
     at most ``max_per_drive`` per drive when given."""
     drives = None if cands.drive is None or max_per_drive is None else cands.drive[order]
-    picked = fill_budget(iter(cands.n_boxes[order]), budget, drives=drives, max_per_drive=max_per_drive)
+    picked = fill_budget(iter(budget.costs(cands.n_boxes[order])), budget, drives=drives, max_per_drive=max_per_drive)
     return order[np.asarray(picked, dtype=np.int64)]
 
 
@@ -347,7 +369,7 @@ def select_coreset(cands: Candidates, budget: Budget, ctx: SelectContext) -> Sel
     nearest centre when picked. Cost O(K N D) for K picks over N candidates.
     """
     feats, centres = _need_features(cands, "coreset")
-    pos, dist, initial = kcenter_greedy(feats, centres, cands.n_boxes, budget, drives=cands.drive,
+    pos, dist, initial = kcenter_greedy(feats, centres, budget.costs(cands.n_boxes), budget, drives=cands.drive,
                                         max_per_drive=drive_cap(ctx.options))
     return _selection(cands, pos, dist, initial)
 
@@ -368,7 +390,7 @@ def select_mi_diverse(cands: Candidates, budget: Budget, ctx: SelectContext) -> 
     batch = len(fill_in_order(cands, order, budget, cap))
     top = np.sort(order[: min(len(cands), int(np.ceil(factor * max(batch, 1))))])
     drives = None if cands.drive is None else cands.drive[top]
-    pos, dist, _ = kcenter_greedy(feats[top], centres, cands.n_boxes[top], budget, drives=drives,
+    pos, dist, _ = kcenter_greedy(feats[top], centres, budget.costs(cands.n_boxes[top]), budget, drives=drives,
                                   max_per_drive=cap)
     return _selection(cands, top[pos], dist, mi)
 

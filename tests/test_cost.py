@@ -40,3 +40,60 @@ def test_cost_section_is_read_and_checked(tmp_path):
     path.write_text("[cost]\nper_box = 1\n")
     with pytest.raises(ConfigError, match="per_box"):
         load_settings(path)
+
+
+# -- a round with a budget in hours ----------------------------------------------------------
+
+def _round_with(tmp_path, strategy: str, hours: float):
+    from alwork.pool import RoundPlan, open_db, run_round
+
+    from plain_sql import q
+    from pool_driver import DeterministicBackend, make_experiment
+
+    url = f"sqlite:///{tmp_path / 'al.sqlite'}"
+    make_experiment(url, "e", tmp_path / "work", seed=3)  # pool frame k holds k % 6 boxes
+    engine = open_db(url)
+    result = run_round(engine, "e", DeterministicBackend(tmp_path / "work"),
+                       RoundPlan(strategy, CostSettings().budget(hours)))
+    engine.dispose()
+    return url, result, q
+
+
+def test_a_round_with_hours_acquires_what_the_cost_model_buys_in_rank_order(tmp_path):
+    url, result, q = _round_with(tmp_path, "mi", 0.5)
+    # The pool by the round's MI, best first, and what 1800 s buy at 30 s + 90 s a box.
+    ranked = q(url, "SELECT f.id, f.n_boxes FROM scores s JOIN frames f ON f.id = s.frame_id "
+                    "JOIN rounds r ON r.id = s.round_id WHERE r.round_index = 1 ORDER BY s.mi DESC, f.id")
+    want = [ranked[i][0] for i in frames_within([n for _, n in ranked], 0.5, CostSettings())]
+    got = q(url, "SELECT a.frame_id FROM acquisitions a JOIN rounds r ON r.id = a.round_id "
+                 "WHERE r.round_index = 1 ORDER BY a.rank")
+    assert [f for (f,) in got] == want
+    boxes = dict(ranked)
+    assert sum(30 + 90 * boxes[f] for f in want) <= 1800
+    assert str(result.budget) == "0.50 hours" and result.frames_acquired == len(want)
+    assert q(url, "SELECT budget_unit, budget FROM rounds WHERE round_index = 1") == [("seconds", 1800)]
+
+
+def test_k_center_under_hours_never_spends_more_than_the_budget(tmp_path):
+    url, result, q = _round_with(tmp_path, "coreset", 0.3)
+    spent = q(url, "SELECT SUM(30 + 90 * f.n_boxes) FROM acquisitions a JOIN frames f ON f.id = a.frame_id "
+                   "JOIN rounds r ON r.id = a.round_id WHERE r.round_index = 1")[0][0]
+    assert 0 < spent <= 1080 and result.frames_acquired >= 1
+
+
+def test_hours_beyond_what_the_pool_costs_are_refused_before_the_round_opens(tmp_path):
+    from alwork.errors import AlworkError
+    from alwork.pool import RoundPlan, open_db, run_round
+
+    from plain_sql import q
+    from pool_driver import DeterministicBackend, make_experiment
+
+    url = f"sqlite:///{tmp_path / 'al.sqlite'}"
+    make_experiment(url, "e", tmp_path / "work", seed=3)
+    engine = open_db(url)
+    with pytest.raises(AlworkError, match=r"a budget of 100\.00 hours is more than labeling the whole pool costs"):
+        run_round(engine, "e", DeterministicBackend(tmp_path / "work"), RoundPlan("mi", CostSettings().budget(100)))
+    with pytest.raises(ConfigError, match="--hours must be a positive number of hours"):
+        CostSettings().budget(-1.0)
+    engine.dispose()
+    assert q(url, "SELECT COUNT(*) FROM rounds") == [(1,)]

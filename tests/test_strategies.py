@@ -204,7 +204,7 @@ def test_budget_accepts_only_positive_integers_and_prints_plainly():
     for amount in (True, 2.5, 0, -1):
         with pytest.raises(ConfigError, match=f"positive number of frames, got {amount!r}"):
             Budget("frames", amount)
-    with pytest.raises(ConfigError, match="'frames' or 'boxes', got 'pages'"):
+    with pytest.raises(ConfigError, match="'frames', 'boxes' or 'seconds', got 'pages'"):
         Budget("pages", 3)
 
 

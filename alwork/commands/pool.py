@@ -41,14 +41,17 @@ def _defaults(settings):
 
 
 def _plan(strategy: str | None, batch: int | None, boxes: int | None,
-          max_per_drive: int | None = None, settings=None):
+          max_per_drive: int | None = None, settings=None, hours: float | None = None):
     """Only what the user typed. ``--max-per-drive`` is added to the config's strategy
-    options (``[al] strategy_options``), so it is stored with the round like them."""
+    options (``[al] strategy_options``), so it is stored with the round like them.
+    ``--hours`` is priced by the experiment's ``[cost]`` (``settings``)."""
     from alwork.pool import Budget, RoundPlan
 
-    if batch is not None and boxes is not None:
-        raise AlworkError("give either --batch (frames) or --boxes, not both")
+    if sum(v is not None for v in (batch, boxes, hours)) > 1:
+        raise AlworkError("give one of --batch (frames), --boxes or --hours, not several")
     budget = Budget("boxes", boxes) if boxes is not None else Budget("frames", batch) if batch is not None else None
+    if hours is not None:
+        budget = settings.cost.budget(hours)
     options = None
     if max_per_drive is not None:
         base = dict(settings.al.strategy_options) if settings is not None else {}
@@ -126,6 +129,7 @@ def round_(
     strategy: Annotated[Optional[str], typer.Option(help="random, entropy, mi, tv, aleatoric, mi_tv, softmax_entropy, coreset, mi_diverse.")] = None,
     batch: Annotated[Optional[int], typer.Option(min=1, help="Frames to label this round.")] = None,
     boxes: Annotated[Optional[int], typer.Option(min=1, help="Boxes to label this round (instead of --batch).")] = None,
+    hours: Annotated[Optional[float], typer.Option(help="Hours of annotation to spend this round, priced by the config's [cost] (instead of --batch).")] = None,
     max_per_drive: Annotated[Optional[int], typer.Option(min=1, help="At most this many frames per drive this round (default: the config's strategy_options, else no cap).")] = None,
     db: DbOption = None,
     device: DeviceOption = None,
@@ -153,7 +157,7 @@ def round_(
         make = partial(DetectorBackend, settings, backend.run_dir, device=backend.runtime.device)
         with sharded_scoring(backend, make, score_workers, align=settings.scoring.batch_size,
                              device=backend.runtime.device, address=address) as scorer:
-            result = run_round(engine, name, scorer, _plan(strategy, batch, boxes, max_per_drive, settings),
+            result = run_round(engine, name, scorer, _plan(strategy, batch, boxes, max_per_drive, settings, hours),
                                defaults=_defaults(settings),
                                progress=progress)
     _summary(result)
@@ -165,6 +169,7 @@ def run(
     strategy: Annotated[Optional[str], typer.Option(help="Acquisition strategy (default: the config's).")] = None,
     batch: Annotated[Optional[int], typer.Option(min=1, help="Frames per round.")] = None,
     boxes: Annotated[Optional[int], typer.Option(min=1, help="Boxes per round.")] = None,
+    hours: Annotated[Optional[float], typer.Option(help="Hours of annotation per round, priced by the config's [cost].")] = None,
     max_per_drive: Annotated[Optional[int], typer.Option(min=1, help="At most this many frames per drive per round.")] = None,
     db: DbOption = None,
     device: DeviceOption = None,
@@ -176,7 +181,7 @@ def run(
     engine = _engine(db)
     with StageProgress() as progress:
         settings, backend = _backend(engine, name, progress, device)
-        run_rounds(engine, name, backend, rounds, _plan(strategy, batch, boxes, max_per_drive, settings),
+        run_rounds(engine, name, backend, rounds, _plan(strategy, batch, boxes, max_per_drive, settings, hours),
                    defaults=_defaults(settings),
                    progress=progress, on_result=_summary)
 

@@ -16,6 +16,7 @@ from typing import Any, Literal
 from sqlalchemy import Engine, delete, func, insert, select
 from sqlalchemy.orm import Session
 
+from alwork.cost import round_budget
 from alwork.errors import AlworkError, ConfigError
 from alwork.pool.acquire import update_label_counts
 from alwork.pool.db import transaction
@@ -91,10 +92,14 @@ def _check_budget(name: str, budget: Budget, stats: tuple[int, int, int | None, 
             )
         return
     if unknown:
+        kind = "a budget in hours" if budget.unit == "seconds" else "a box budget"
         raise AlworkError(
-            f"a box budget needs each frame's box count, and {unknown} pool frames have none "
+            f"{kind} needs each frame's box count, and {unknown} pool frames have none "
             "(labels from people?); use a frame budget (--batch)"
         )
+    if budget.unit == "seconds":
+        _check_seconds(budget, n, boxes, smallest)
+        return
     if budget.amount > boxes:
         raise AlworkError(
             f"a budget of {budget.amount} boxes is larger than the pool ({boxes} boxes in {n} frames)"
@@ -104,6 +109,18 @@ def _check_budget(name: str, budget: Budget, stats: tuple[int, int, int | None, 
             f"a budget of {budget.amount} boxes is smaller than every pool frame (the smallest "
             f"has {smallest} boxes)"
         )
+
+
+def _check_seconds(budget: Budget, n: int, boxes: int, smallest: int | None) -> None:
+    """A budget in seconds must fit the pool's cheapest frame and not exceed the pool."""
+    total = n * budget.seconds_per_frame + boxes * budget.seconds_per_box
+    if budget.amount > total:
+        raise AlworkError(f"a budget of {budget} is more than labeling the whole pool costs "
+                          f"({total / 3600:.2f} hours for {n} frames, {boxes} boxes by [cost])")
+    cheapest = int(budget.costs([smallest or 0])[0])
+    if cheapest > budget.amount:
+        raise AlworkError(f"a budget of {budget} is less than the cheapest pool frame costs "
+                          f"({cheapest} s by [cost])")
 
 
 def _create_initial_round(session: Session, exp: Experiment, lock: ExperimentLock) -> Round:
@@ -206,7 +223,8 @@ def _reconcile_plan(s: Session, experiment: str, rnd: Round, plan: RoundPlan) ->
     if rnd.round_index == 0:
         return []  # round 0 has no strategy; the plan is for the round after it
     notes: list[str] = []
-    stored_budget = Budget(rnd.budget_unit, int(rnd.budget or 0))  # type: ignore[arg-type]
+    stored_budget = round_budget(rnd.budget_unit, int(rnd.budget or 0),  # type: ignore[arg-type]
+                                 s.get_one(Experiment, rnd.experiment_id).config)
     strategy_changes = plan.strategy is not None and plan.strategy != rnd.strategy
     options_change = plan.strategy_options is not None and dict(plan.strategy_options) != dict(
         rnd.strategy_options or {}

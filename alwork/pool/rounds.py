@@ -28,6 +28,7 @@ from pathlib import Path
 
 from sqlalchemy import Engine, select
 
+from alwork.cost import round_budget
 from alwork.pool.acquire import pending_queries
 from alwork.pool.backend import Backend
 from alwork.pool.crash import check_crash_env, crash_point
@@ -85,7 +86,7 @@ def round_result(engine: Engine, round_id: int, resumed_from: str | None, notes:
             strategy=rnd.strategy,
             status=rnd.status,
             resumed_from=resumed_from,
-            budget=Budget(rnd.budget_unit, int(rnd.budget)) if rnd.budget_unit else None,  # type: ignore[arg-type]
+            budget=round_budget(rnd.budget_unit, int(rnd.budget), exp.config) if rnd.budget_unit else None,
             pool_size=rnd.pool_size,
             pool_mi_mean=rnd.pool_mi_mean,
             frames_acquired=rnd.frames_acquired,

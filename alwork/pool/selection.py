@@ -74,9 +74,11 @@ def select_by_column_sql(
     def costs() -> Iterator[int]:
         for f, v, nb in stream:
             taken.append((int(f), float(v)))
-            yield -1 if nb is None else int(nb)
+            yield int(budget.costs(np.array([-1 if nb is None else int(nb)]))[0])
 
-    chosen = fill_budget(costs(), budget, min_cost=int(smallest or 0))
+    # Costs grow with the box count, so the smallest frame's cost bounds every frame's.
+    min_cost = int(budget.costs(np.array([int(smallest or 0)]))[0])
+    chosen = fill_budget(costs(), budget, min_cost=min_cost)
     stream.close()
     return [taken[i] for i in chosen]
 

@@ -16,6 +16,7 @@ import numpy as np
 from sqlalchemy import Engine, delete, exists, func, insert, select
 from sqlalchemy.orm import Session
 
+from alwork.cost import round_budget
 from alwork.errors import AlworkError
 from alwork.fileio import sha256_file
 from alwork.pool.acquire import pending_queries, record_labeling, update_label_counts
@@ -39,7 +40,7 @@ from alwork.pool.schema import (
 )
 from alwork.pool.selection import load_candidates, pool_mi_mean, select_by_column_sql
 from alwork.pool.store import FRAME_REF_COLUMNS, FrameRef, eval_splits, frame_refs, get_round, verify_checkpoint
-from alwork.strategies import Budget, SelectContext, Strategy, drive_cap, get_strategy
+from alwork.strategies import SelectContext, Strategy, drive_cap, get_strategy
 
 # progress(stage, total) -> advance(n=1, info=""), as for the backend; None draws nothing.
 Progress = Callable[[str, int], Callable[..., None]]
@@ -200,7 +201,7 @@ class RoundSteps:
             rnd = self._round(s)
             exp = s.get_one(Experiment, rnd.experiment_id)
             strategy = self._strategy_of(rnd)
-            budget = Budget(rnd.budget_unit, int(rnd.budget))  # type: ignore[arg-type]
+            budget = round_budget(rnd.budget_unit, int(rnd.budget), exp.config)  # type: ignore[arg-type]
             options = dict(rnd.strategy_options or {})
             # The SQL top-k knows nothing of drives: a per-drive cap takes the array path
             # (the same ranking, tested equal without the cap).
