@@ -20,6 +20,7 @@ reports is only as good as these three numbers.
 
 from __future__ import annotations
 
+import json
 import math
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
@@ -89,5 +90,14 @@ def round_budget(unit: str, amount: int, config: Mapping[str, Any] | None) -> Bu
     config as stored), so a resumed round selects as it was started."""
     if unit != "seconds":
         return Budget(unit, int(amount))  # type: ignore[arg-type]
-    cost = CostSettings(**dict((config or {}).get("cost") or {}))
+    cost = stored_cost(config)
     return Budget("seconds", int(amount), cost.seconds_per_frame, cost.seconds_per_box)
+
+
+def stored_cost(config: Any) -> CostSettings:
+    """The ``[cost]`` of an experiment's stored config (a dict, or its JSON text); an
+    experiment stored before ``[cost]`` existed has the defaults."""
+    if isinstance(config, str):
+        config = json.loads(config)
+    section = config.get("cost") if isinstance(config, Mapping) else None
+    return CostSettings(**dict(section or {}))

@@ -97,3 +97,27 @@ def test_hours_beyond_what_the_pool_costs_are_refused_before_the_round_opens(tmp
         CostSettings().budget(-1.0)
     engine.dispose()
     assert q(url, "SELECT COUNT(*) FROM rounds") == [(1,)]
+
+
+# -- the planner's axis in hours -------------------------------------------------------------
+
+def test_a_study_budgeted_in_hours_is_planned_in_hours():
+    import pandas as pd
+
+    from alwork.study.planner import plan_table
+    from alwork.study.tables import budget_axis
+
+    metric = "test_urban f1@0.5"
+    rows = [{"strategy": "random", "seed": 0, "round": 0, "budget_unit": None, "acquired_frames": 0,
+             "acquired_boxes": 0, "acquired_hours": 0.0, metric: 0.2}]
+    for r, h in enumerate((1.0, 2.0, 3.0, 4.0, 5.0), start=1):
+        rows.append({"strategy": "random", "seed": 0, "round": r, "budget_unit": "seconds",
+                     "acquired_frames": 2 * r, "acquired_boxes": 37 * r, "acquired_hours": h,
+                     metric: 0.8 - 0.5 * h ** -0.7})
+    table = pd.DataFrame(rows)
+    assert budget_axis(table) == "acquired_hours"
+    plan = plan_table(table, target_f1=0.6, anchor=False).set_index("strategy")
+    # (0.5 / 0.2)^(1 / 0.7) = 3.7024 hours, within the 5 measured.
+    assert plan.loc["random", "unit"] == "hours"
+    assert plan.loc["random", "n_median"] == pytest.approx(3.70242, rel=1e-4)
+    assert plan.loc["random", "status"] == "interpolated"

@@ -310,6 +310,21 @@ def test_plan_prints_each_strategys_need(plan_db, capsys):
     assert code == 0 and "13.7" in random_line and "extrapolated" in random_line
 
 
+def test_plan_counts_hours_of_annotation_when_asked(plan_db, capsys):
+    from alwork.study.tables import rounds_table
+
+    table = rounds_table(open_db(plan_db), "pl")
+    # The experiments store no [cost]: 30 s a frame and 90 s a box, the defaults.
+    want = (table["acquired_frames"] * 30 + table["acquired_boxes"] * 90) / 3600
+    assert table["acquired_hours"].tolist() == pytest.approx(want.tolist())
+    assert table["acquired_hours"].max() > 0
+    code, out, err = run(capsys, "plan", "pl", "--target-f1", "0.6", "--no-anchor", "--axis", "hours", "--db", plan_db)
+    assert code == 0, err
+    assert out.startswith("Acquired pool hours each strategy of study pl needs to reach test_urban f1@0.5 = 0.6.")
+    code, _, err = run(capsys, "plan", "pl", "--target-f1", "0.6", "--axis", "pages", "--db", plan_db)
+    assert code == 1 and "budget axis must be one of" in err
+
+
 def test_plan_validate_prints_the_hold_out_error(plan_db, capsys):
     code, out, err = run(capsys, "plan", "pl", "--validate", "--no-anchor", "--db", plan_db)
     assert code == 0, err

@@ -30,6 +30,9 @@ def plan(
         help="Fit each curve through its seed's full-pool reference (the whole pool labeled).")] = True,
     validate: Annotated[bool, typer.Option(
         "--validate", help="Fit each seed of random on its first rounds and show the error on the rest.")] = False,
+    axis: Annotated[Optional[str], typer.Option(
+        help="Count labels in frames, boxes or hours (of annotation, by each experiment's [cost]) "
+             "(default: the unit the study's rounds were budgeted in).")] = None,
     db: DbOption = None,
 ) -> None:
     """Fit f(n) = a - b n^-c per seed (n = acquired pool frames, or boxes for a study
@@ -40,14 +43,17 @@ def plan(
     from alwork.markdown import markdown_table
     from alwork.pool import open_db
     from alwork.study import plan_report, planner
-    from alwork.study.tables import TARGET_METRIC, axis_unit, rounds_table
+    from alwork.study.tables import TARGET_METRIC, axis_unit, check_axis, rounds_table
 
     # Arguments first, so a mistyped target is refused before the database is opened.
     if not (validate and target is None and target_f1 is None):
         planner.check_target(target, target_f1)
+    if axis is not None:
+        axis = check_axis(f"acquired_{axis}")
     table = rounds_table(open_db(db), study)
     metric = planner.resolve_metric(table, metric or TARGET_METRIC)
-    axis = planner.resolve_axis(table)  # the study's: refuses one that mixes frame and box budgets
+    # The study's own unless --axis: refuses one that mixes frame and box budgets.
+    axis = planner.resolve_axis(table, axis)
     unit = axis_unit(axis)
     if target is not None or target_f1 is not None:
         result = planner.plan_table(table, target, target_f1, metric, anchor, axis)

@@ -18,7 +18,11 @@ Counting conventions (the same in every table and figure):
 - **The budget axis** (:func:`budget_axis`) is the x of the AUBC and of the planner:
   ``acquired_frames`` for a study whose rounds are budgeted in frames,
   ``acquired_boxes`` for one budgeted in boxes (``[al] batch_boxes > 0``, CRB's
-  protocol): a strategy is judged on the unit its rounds were charged in.
+  protocol), ``acquired_hours`` for one budgeted in hours of annotation: a strategy is
+  judged on the unit its rounds were charged in.
+- **Hours** are what labeling the acquired frames from nothing costs by each
+  experiment's stored ``[cost]`` (:class:`alwork.cost.CostSettings`):
+  ``(acquired_frames * seconds_per_frame + acquired_boxes * seconds_per_box) / 3600``.
 """
 
 from __future__ import annotations
@@ -30,6 +34,7 @@ import numpy as np
 import pandas as pd
 from sqlalchemy import Engine, func, select
 
+from alwork.cost import stored_cost
 from alwork.errors import AlworkError
 from alwork.pool.db import transaction
 from alwork.pool.schema import Acquisition, Experiment, Frame, Metric, Round
@@ -46,14 +51,15 @@ HIGHWAY_SPLIT = "test_highway"
 # and panels show them; any other stored metric follows, sorted.
 METRIC_ORDER = ("f1@0.5", "f1@0.7", "ap", "ap@0.7", "f1_bev@0.5", "ap_bev@0.7")
 
-BudgetAxis = Literal["acquired_frames", "acquired_boxes"]
+BudgetAxis = Literal["acquired_frames", "acquired_boxes", "acquired_hours"]
 # The rounds table's column of each stored budget unit (rounds.budget_unit).
-AXIS_OF_UNIT: dict[str, BudgetAxis] = {"frames": "acquired_frames", "boxes": "acquired_boxes"}
+AXIS_OF_UNIT: dict[str, BudgetAxis] = {"frames": "acquired_frames", "boxes": "acquired_boxes",
+                                       "seconds": "acquired_hours"}
 
 BASE_COLUMNS = [
     "study", "experiment", "strategy", "seed", "round", "round_strategy", "status",
     "budget_unit", "budget", "labeled_frames", "labeled_boxes", "acquired_frames",
-    "acquired_boxes", "urban_frames_labeled", "pool_mi_mean", "init", "train_steps",
+    "acquired_boxes", "acquired_hours", "urban_frames_labeled", "pool_mi_mean", "init", "train_steps",
 ]  # fmt: skip
 
 
@@ -157,6 +163,8 @@ def rounds_table(engine: Engine, study: str) -> pd.DataFrame:
             .where(Acquisition.experiment_id.in_(ids))
             .group_by(Acquisition.experiment_id, Round.round_index, Frame.domain)
         ).all()
+        costs = {i: stored_cost(c) for i, c in s.execute(
+            select(Experiment.id, Experiment.config).where(Experiment.id.in_(ids)))}
         metrics = s.execute(
             select(Metric.round_id, Metric.split, Metric.name, Metric.value)
             .join(Round, Round.id == Metric.round_id)
@@ -188,6 +196,9 @@ def rounds_table(engine: Engine, study: str) -> pd.DataFrame:
     table["acquired_frames"] = grouped["acq_frames"].cumsum()
     table["acquired_boxes"] = grouped["acq_boxes"].cumsum()
     table["urban_frames_labeled"] = grouped["urban"].cumsum()
+    per_frame = table["experiment_id"].map(lambda i: costs[i].seconds_per_frame)
+    per_box = table["experiment_id"].map(lambda i: costs[i].seconds_per_box)
+    table["acquired_hours"] = (table["acquired_frames"] * per_frame + table["acquired_boxes"] * per_box) / 3600.0
 
     m = pd.DataFrame(metrics, columns=["round_id", "split", "name", "value"])
     metric_cols: list[str] = []
@@ -248,8 +259,8 @@ def budget_axis(table: pd.DataFrame) -> BudgetAxis:
 
 
 def axis_unit(axis: BudgetAxis) -> str:
-    """The unit of a budget axis in words: ``'frames'`` or ``'boxes'``."""
-    return {v: k for k, v in AXIS_OF_UNIT.items()}[check_axis(axis)]
+    """The unit of a budget axis in words: ``'frames'``, ``'boxes'`` or ``'hours'``."""
+    return check_axis(axis).removeprefix("acquired_")
 
 
 def check_axis(axis: str) -> BudgetAxis:
