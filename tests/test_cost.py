@@ -121,3 +121,30 @@ def test_a_study_budgeted_in_hours_is_planned_in_hours():
     assert plan.loc["random", "unit"] == "hours"
     assert plan.loc["random", "n_median"] == pytest.approx(3.70242, rel=1e-4)
     assert plan.loc["random", "status"] == "interpolated"
+
+
+def test_the_labels_saved_table_says_how_many_hours_each_rule_saves():
+    import pandas as pd
+
+    from alwork.study.budget import labels_saved
+
+    metric = "test_urban f1@0.5"
+
+    def hours(frames, boxes):
+        return (frames * 30 + boxes * 90) / 3600
+
+    rows = [{"strategy": "full", "experiment": "t-full-s0", "seed": 0, "round": 1, "acquired_frames": 60,
+             "acquired_boxes": 600, "acquired_hours": hours(60, 600), metric: 1.0}]
+    for strategy, points in (("random", ((0, 0, 0.2), (10, 100, 0.5), (20, 200, 0.7), (40, 400, 0.9))),
+                             ("mi", ((0, 0, 0.2), (10, 80, 0.6), (20, 150, 0.9)))):
+        for r, (f, b, v) in enumerate(points):
+            rows.append({"strategy": strategy, "experiment": f"t-{strategy}-s0", "seed": 0, "round": r,
+                         "acquired_frames": f, "acquired_boxes": b, "acquired_hours": hours(f, b), metric: v})
+    saved = labels_saved(pd.DataFrame(rows), fractions=(0.9,)).set_index("strategy")
+    # Both reach 0.9 x 1.0 at a measured round: random at 40 frames / 400 boxes, 10.33 h;
+    # mi at 20 frames / 150 boxes, 3.92 h, so mi saves 6.42 h.
+    assert saved.loc["random", ["frames", "boxes"]].tolist() == [40.0, 400.0]
+    assert saved.loc["random", "hours"] == pytest.approx(37200 / 3600)
+    assert saved.loc["mi", "hours"] == pytest.approx(14100 / 3600)
+    assert saved.loc["mi", "hours_saved"] == pytest.approx(23100 / 3600)
+    assert saved.loc["random", "hours_saved"] == 0.0

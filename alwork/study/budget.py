@@ -33,7 +33,8 @@ CURVE_METRICS = ("f1@0.5", "f1@0.7", "ap")
 LABELS_SAVED_COLUMNS = [
     "strategy", "fraction", "metric", "reference", "threshold", "seeds", "seeds_reached",
     "frames", "boxes", "frames_at_least", "boxes_at_least", "frames_vs_random",
-    "boxes_vs_random", "frames_vs_random_below", "boxes_vs_random_below",
+    "boxes_vs_random", "frames_vs_random_below", "boxes_vs_random_below", "hours",
+    "hours_saved",
 ]  # fmt: skip
 
 # Strategies that rank by an uncertainty score: the ones the issue's goal is about.
@@ -72,6 +73,16 @@ def _crossing(curve: pd.DataFrame, metric: str, threshold: float) -> tuple[float
     return frames, float(np.interp(frames, x, curve["acquired_boxes"].to_numpy(dtype=float)))
 
 
+def _hours_at(curve: pd.DataFrame, frames: float) -> float:
+    """A run's acquired hours (``acquired_hours``, by its ``[cost]``) read off its
+    frames-to-hours line at ``frames``; NaN for a table without hours."""
+    if "acquired_hours" not in curve:
+        return math.nan
+    curve = curve.sort_values("acquired_frames")
+    return float(np.interp(frames, curve["acquired_frames"].to_numpy(dtype=float),
+                           curve["acquired_hours"].to_numpy(dtype=float)))
+
+
 def labels_saved(
     table: pd.DataFrame,
     target_metric: str = TARGET_METRIC,
@@ -95,7 +106,9 @@ def labels_saved(
     below; they equal ``frames`` / ``boxes`` when every seed reached it.
 
     ``*_vs_random`` divide by the baseline's numbers at the same fraction (NaN where
-    either is not reached or the baseline needed 0). Where the strategy reached the
+    either is not reached or the baseline needed 0); ``hours`` prices ``frames`` and
+    ``boxes`` by the study's ``[cost]`` and ``hours_saved`` is the baseline's hours less
+    the strategy's (NaN where either is not reached). Where the strategy reached the
     threshold and the baseline did not, ``*_vs_random_below`` is the strategy's need over
     the baseline's lower bound: the true share is smaller than that.
 
@@ -113,7 +126,7 @@ def labels_saved(
     for strategy in strategies_in(runs) if len(runs) else []:
         own = runs[runs["strategy"] == strategy]
         for fraction in fractions:
-            refs_used, frames, boxes, least_frames, least_boxes = [], [], [], [], []
+            refs_used, frames, boxes, least_frames, least_boxes, hours = [], [], [], [], [], []
             for (_, seed), curve in own.groupby(["experiment", "seed"], sort=True):
                 ref = float(refs.get(seed, fallback))
                 refs_used.append(ref)
@@ -122,6 +135,7 @@ def labels_saved(
                 if hit is not None:
                     frames.append(hit[0])
                     boxes.append(hit[1])
+                    hours.append(_hours_at(curve, hit[0]))
                 last = curve.iloc[-1]
                 f_least, b_least = hit if hit is not None else (last["acquired_frames"], last["acquired_boxes"])
                 least_frames.append(float(f_least))
@@ -142,8 +156,9 @@ def labels_saved(
                 # No reference, no threshold: nothing to bound.
                 "frames_at_least": float(np.mean(least_frames)) if n and not math.isnan(reference) else math.nan,
                 "boxes_at_least": float(np.mean(least_boxes)) if n and not math.isnan(reference) else math.nan,
+                "hours": float(np.mean(hours)) if reached else math.nan,
             })
-    out = pd.DataFrame(rows, columns=LABELS_SAVED_COLUMNS[:11])
+    out = pd.DataFrame(rows, columns=[*LABELS_SAVED_COLUMNS[:11], "hours"])
     base = out[out["strategy"] == baseline].set_index("fraction")
 
     def baseline_values(column: str) -> pd.Series:
@@ -158,6 +173,8 @@ def labels_saved(
         # Only where the baseline fell short: otherwise the exact share above applies.
         short = baseline_values(col).isna() & out[col].notna()
         out[f"{col}_vs_random_below"] = (out[col] / baseline_values(f"{col}_at_least")).where(short)
+    # Hours the baseline needs, less the strategy's: what the rule saves.
+    out["hours_saved"] = out["fraction"].map(base["hours"]) - out["hours"] if len(base) else math.nan
     return out[LABELS_SAVED_COLUMNS]
 
 
