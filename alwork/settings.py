@@ -134,7 +134,7 @@ class DataSettings:
 
 @dataclass(frozen=True)
 class ALSettings:
-    """One acquisition round: strategy, budget (frames or boxes), and how it retrains.
+    """One acquisition round: strategy, budget (frames, boxes or hours), and how it retrains.
 
     Training per round (``epochs`` > 0): start from the weights ``init`` names, then take
 
@@ -152,6 +152,7 @@ class ALSettings:
     strategy: str = "mi"
     batch_frames: int = 20
     batch_boxes: int = 0  # > 0: budget in labeled boxes instead of frames
+    batch_hours: float = 0.0  # > 0: budget in hours of annotation, priced by [cost]
     # Read by nothing (a study's [study] rounds and `alwork run --rounds` decide), but kept:
     # the configs stored in existing databases carry it, and reading is strict.
     rounds: int = 4
@@ -173,6 +174,9 @@ class ALSettings:
             raise ConfigError("al.strategy: must name a strategy, got ''")
         check_range("al", self, "batch_frames", 1)
         check_range("al", self, "batch_boxes", 0)
+        check_range("al", self, "batch_hours", 0)
+        if self.batch_boxes > 0 and self.batch_hours > 0:
+            raise ConfigError("al.batch_hours: give a budget in boxes (batch_boxes) or in hours, not both")
         check_range("al", self, "rounds", 1)
         check_range("al", self, "epochs", 0)
         check_range("al", self, "target_share", 0, 1, lo_open=True)
@@ -185,8 +189,12 @@ class ALSettings:
                 "applies with epochs = 0; set al.init instead"
             )
 
-    def budget(self) -> Budget:
-        """The round budget: ``batch_boxes`` boxes when set (> 0), else ``batch_frames``."""
+    def budget(self, cost: CostSettings | None = None) -> Budget:
+        """The round budget: ``batch_hours`` hours priced by ``cost`` (the ``[cost]``
+        section) when set (> 0), else ``batch_boxes`` boxes when set, else
+        ``batch_frames``."""
+        if self.batch_hours > 0:
+            return (cost or CostSettings()).budget(self.batch_hours)
         if self.batch_boxes > 0:
             return Budget("boxes", self.batch_boxes)
         return Budget("frames", self.batch_frames)

@@ -148,3 +148,15 @@ def test_the_labels_saved_table_says_how_many_hours_each_rule_saves():
     assert saved.loc["mi", "hours"] == pytest.approx(14100 / 3600)
     assert saved.loc["mi", "hours_saved"] == pytest.approx(23100 / 3600)
     assert saved.loc["random", "hours_saved"] == 0.0
+
+
+def test_al_batch_hours_is_a_round_budget_priced_by_the_cost_section(tmp_path):
+    from alwork.strategies import Budget
+
+    path = tmp_path / "h.toml"
+    path.write_text("[al]\nbatch_hours = 0.5\n[cost]\nseconds_per_frame = 20\n")
+    settings = load_settings(path)
+    assert settings.al.budget(settings.cost) == Budget("seconds", 1800, 20.0, 90.0)
+    path.write_text("[al]\nbatch_hours = 0.5\nbatch_boxes = 10\n")
+    with pytest.raises(ConfigError, match="al.batch_hours: give a budget in boxes"):
+        load_settings(path)

@@ -35,7 +35,7 @@ def _defaults(settings):
 
     al = settings.al
     return RoundPlan(
-        strategy=al.strategy, budget=al.budget(), label_source=al.label_source,
+        strategy=al.strategy, budget=al.budget(settings.cost), label_source=al.label_source,
         init=al.round_init(), strategy_options=dict(al.strategy_options),
     )
 
@@ -47,8 +47,10 @@ def _plan(strategy: str | None, batch: int | None, boxes: int | None,
     ``--hours`` is priced by the experiment's ``[cost]`` (``settings``)."""
     from alwork.pool import Budget, RoundPlan
 
-    if sum(v is not None for v in (batch, boxes, hours)) > 1:
-        raise AlworkError("give one of --batch (frames), --boxes or --hours, not several")
+    if batch is not None and boxes is not None:
+        raise AlworkError("give either --batch (frames) or --boxes, not both")
+    if hours is not None and (batch is not None or boxes is not None):
+        raise AlworkError(f"give either --hours or {'--batch' if batch is not None else '--boxes'}, not both")
     budget = Budget("boxes", boxes) if boxes is not None else Budget("frames", batch) if batch is not None else None
     if hours is not None:
         budget = settings.cost.budget(hours)

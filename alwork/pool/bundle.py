@@ -90,8 +90,7 @@ def export_bundle(engine: Engine, experiment: str, out: Path, detect: Detect | N
     verified against its stored hash). Everything is read and detected before the first
     file is written; an existing ``labels/`` folder is left as it is.
     """
-    from alwork.kitti import derive_extras, read_calib, read_points, write_labels
-    from alwork.kitti import LabelExtras
+    from alwork.kitti import LabelExtras, derive_extras, read_calib, read_points, write_labels
 
     out = Path(out)
     queries = export_queries(engine, experiment, round_index)
@@ -108,6 +107,8 @@ def export_bundle(engine: Engine, experiment: str, out: Path, detect: Detect | N
     drives = {r.id: r.drive_id for r in rows}
     ordered = [refs[i] for i in ids]
     dets = detect(checkpoint, ordered) if detect is not None else [(np.zeros((0, 7)), np.zeros(0))] * len(ordered)
+    if len(dets) != len(ordered):
+        raise ValueError(f"detect returned {len(dets)} frames' detections for {len(ordered)} frames")
     frames, items, payload = [], [], []
     for q, ref, (boxes, scores) in zip(queries.itertuples(), ordered, dets):
         cloud, calib_path = _frame_files(ref)

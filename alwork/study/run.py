@@ -142,7 +142,7 @@ def plan_runs(study: StudyConfig, base: Settings) -> list[Run]:
 def _check_pool_budget(study: StudyConfig, base: Settings) -> None:
     """Refuse, before anything runs, a study whose longest run would empty a simulated pool
     before its last round (a frame budget only; box budgets depend on the frames)."""
-    if base.data.source != "sim" or base.al.batch_boxes > 0:
+    if base.data.source != "sim" or base.al.batch_boxes > 0 or base.al.batch_hours > 0:
         return
     pool = base.data.urban_pool_frames() + base.data.pool_highway  # drives: pool_drives x frames_per_drive
     longest = max(rounds_of(study, s) for s in strategies_of(study))
@@ -268,7 +268,7 @@ def _run_one(run: Run, engine, only_round0: bool, device: str | None = None) -> 
             pool = pool_size_at(engine, run.name, 1)
             plan = RoundPlan(strategy="random", budget=Budget("frames", pool), init=al.round_init())
         else:
-            plan = RoundPlan(strategy=run.strategy, budget=al.budget(), init=al.round_init(),
+            plan = RoundPlan(strategy=run.strategy, budget=al.budget(run.settings.cost), init=al.round_init(),
                              strategy_options=dict(al.strategy_options))
         table = status_table(engine, run.name)
         if table.empty or table["status"].iloc[0] != "done":
