@@ -203,3 +203,55 @@ def test_export_refuses_a_folder_that_holds_something_else(job):
     with pytest.raises(AlworkError, match="is not a labeling bundle"):
         import_bundle(engine, "e", other, tmp / "runs")
     assert not (tmp / "runs").exists()
+
+
+TINY_PEOPLE = """
+seed = 0
+[grid]
+x_range = [0.0, 16.0]
+y_range = [-8.0, 8.0]
+[model]
+rpn_pre_nms_top_n_test = 200
+rpn_post_nms_top_n_test = 20
+[train]
+steps = 2
+[scoring]
+mc_samples = 2
+[data]
+root = "{root}/data"
+labeled_highway = 2
+pool_urban = 4
+test_highway = 1
+test_urban = 1
+[al]
+label_source = "people"
+batch_frames = 2
+"""
+
+
+@pytest.mark.slow
+def test_cli_exports_a_bundle_with_the_detectors_prelabels_and_imports_it(tmp_path, capsys, monkeypatch):
+    from alwork.cli import main
+
+    monkeypatch.chdir(tmp_path)  # runs/ goes here
+    cfg = tmp_path / "tiny.toml"
+    cfg.write_text(TINY_PEOPLE.format(root=tmp_path))
+    db = f"sqlite:///{tmp_path / 'al.sqlite'}"
+    assert main(["init", "t", "--config", str(cfg), "--db", db]) == 0
+    assert main(["round", "t", "--db", db]) == 0
+    capsys.readouterr()
+    assert main(["export", "t", "--bundle", "job", "--db", db]) == 0
+    out = capsys.readouterr().out
+    assert "wrote the labeling job of 2 frames (" in out and "alwork import-labels t --bundle job" in out
+    manifest = read_manifest(tmp_path / "job")
+    assert manifest["prelabels_from"]["round"] == 0
+    for f in manifest["frames"]:  # the count written is the count in the file
+        _, names, _ = read_labels(tmp_path / "job" / "prelabels" / f"{f['key']}.txt",
+                                  tmp_path / "job" / "calib" / f"{f['key']}.txt")
+        assert len(names) == f["prelabels"]
+    assert main(["import-labels", "t", "--bundle", "job", "--supervisely", "job/supervisely", "--db", db]) == 0
+    out = capsys.readouterr().out
+    assert "every query is labeled" in out and "effort on 2 frames:" in out
+    assert (tmp_path / "runs" / "t" / "round_001_effort.csv").is_file()
+    assert main(["import-labels", "t", "job", "--bundle", "job", "--db", db]) == 1
+    assert "give either a label folder or --bundle DIR" in capsys.readouterr().err
