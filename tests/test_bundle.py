@@ -128,9 +128,14 @@ def test_supervisely_project_has_the_structure_cvat_imports(job):
     export_bundle(engine, "e", out, _detect)
     assert _check_sly_project(out / "supervisely") == 9
     for f in read_manifest(out)["frames"]:
-        boxes, classes = read_annotation(out / "supervisely" / "ds0" / "ann" / f"{f['item']}.pcd.json")
-        np.testing.assert_array_equal(boxes, _detections(int(f["key"]))[0])
+        ann_path = out / "supervisely" / "ds0" / "ann" / f"{f['item']}.pcd.json"
+        boxes, classes = read_annotation(ann_path)
+        np.testing.assert_allclose(boxes, _detections(int(f["key"]))[0], atol=1e-12)
         assert classes == ["Car"] * 3
+        # Supervisely's axes: length along the cuboid's y, heading turned by -pi/2.
+        geometry = json.loads(ann_path.read_text())["figures"][0]["geometry"]
+        assert [geometry["dimensions"][a] for a in "xyz"] == [1.8, 4.0, 1.5]
+        assert geometry["rotation"]["z"] == pytest.approx(0.3 - np.pi / 2)
         points = _read_pcd(out / "supervisely" / "ds0" / "pointcloud" / f"{f['item']}.pcd")
         np.testing.assert_array_equal(points, np.fromfile(out / "velodyne" / f"{f['key']}.bin", "<f4").reshape(-1, 4))
     # Exported twice, byte for byte the same (keys derive from the job, not from chance).

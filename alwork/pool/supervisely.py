@@ -15,9 +15,12 @@ The files written here are the ones that importer reads::
                                      {"position", "rotation", "dimensions": {"x", "y", "z"}}}]}
 
 A cuboid is in the LiDAR frame (the point cloud's own): ``position`` its geometric centre,
-``rotation`` ``(0, 0, yaw)`` in radians, ``dimensions`` its size along the box's own axes,
-``x`` along the heading (length), ``y`` across it (width), ``z`` up (height). So a box
-``[x, y, z, l, w, h, yaw]`` is ``position (x, y, z)``, ``dimensions (l, w, h)``.
+``dimensions`` its size along the cuboid's own axes and ``rotation`` its Euler angles in
+radians. Supervisely's own KITTI 3D importer (the ``import-kitti-3d`` app) lays a vehicle's
+length along the cuboid's ``y`` axis: ``dimensions (w, l, h)`` and ``rotation (0, 0,
+yaw - pi/2)``, so that is what is written here: a box ``[x, y, z, l, w, h, yaw]`` is
+``position (x, y, z)``, ``dimensions (w, l, h)``, ``rotation (0, 0, yaw - pi/2)``, and
+:func:`read_annotation` inverts it.
 
 Keys are UUIDs derived (uuid5) from the job and the frame, so the same round exports the
 same files byte for byte.
@@ -68,6 +71,11 @@ def _key(*parts: object) -> str:
     return uuid.uuid5(_NAMESPACE, "/".join(map(str, parts))).hex
 
 
+def _wrap(angle: float) -> float:
+    """``angle`` in radians wrapped to [-pi, pi)."""
+    return float((angle + np.pi) % (2 * np.pi) - np.pi)
+
+
 def _vec(x: float, y: float, z: float) -> dict[str, float]:
     return {"x": float(x), "y": float(y), "z": float(z)}
 
@@ -94,8 +102,8 @@ def write_project(root: Path, job: str, items: Sequence[SlyItem], classes: Seque
             objects.append({"key": obj_key, "classTitle": cls, "tags": []})
             figures.append({
                 "key": fig_key, "objectKey": obj_key, "geometryType": "cuboid_3d",
-                "geometry": {"position": _vec(*box[:3]), "rotation": _vec(0.0, 0.0, box[6]),
-                             "dimensions": _vec(*box[3:6])},
+                "geometry": {"position": _vec(*box[:3]), "rotation": _vec(0.0, 0.0, _wrap(box[6] - np.pi / 2)),
+                             "dimensions": _vec(box[4], box[3], box[5])},
             })  # fmt: skip
         ann = {"description": "", "key": ann_key, "tags": [], "objects": objects, "figures": figures}
         atomic_write(root / DATASET / "ann" / f"{item.name}.pcd.json", json.dumps(ann, indent=1) + "\n")
@@ -135,7 +143,8 @@ def read_annotation(path: Path) -> tuple[np.ndarray, list[str]]:
                 raise DataError(f"{path}: figure {n} names object {fig['objectKey']!r}, which is not in 'objects'")
             g = fig["geometry"]
             p, r, d = (g[f] for f in ("position", "rotation", "dimensions"))
-            boxes.append([float(v) for v in (p["x"], p["y"], p["z"], d["x"], d["y"], d["z"], r["z"])])
+            boxes.append([float(v) for v in (p["x"], p["y"], p["z"], d["y"], d["x"], d["z"])]
+                         + [_wrap(float(r["z"]) + np.pi / 2)])
             classes.append(titles[fig["objectKey"]])
     except (KeyError, TypeError, ValueError) as exc:
         raise DataError(f"{path}: not a Supervisely point-cloud annotation ({type(exc).__name__}: {exc})") from None
