@@ -16,6 +16,7 @@ Sections and the dataclass that owns each::
     [al]                     # ALSettings: strategy, budget per round, training per round
     [runtime]                # RuntimeSettings: device and autocast (where it runs, not what)
     [backend]                # BackendSettings: which detector trains, scores, evaluates
+    [cost]                   # alwork.cost.CostSettings: seconds of annotation per frame and box
 
 A missing section keeps its defaults; an unknown section or key is refused by name, and
 so is a value out of its range (each section's dataclass checks its own). Everything is
@@ -32,6 +33,7 @@ from typing import Any, Literal
 
 from alwork.bev import BevGrid
 from alwork.config import check_range, from_dict, load_toml
+from alwork.cost import CostSettings
 from alwork.errors import AlworkError, ConfigError
 from alwork.model import ModelConfig, check_grid
 from alwork.samples import LabelRules
@@ -133,7 +135,7 @@ class DataSettings:
 
 @dataclass(frozen=True)
 class ALSettings:
-    """One acquisition round: strategy, budget (frames or boxes), and how it retrains.
+    """One acquisition round: strategy, budget (frames, boxes or hours), and how it retrains.
 
     Training per round (``epochs`` > 0): start from the weights ``init`` names, then take
 
@@ -151,6 +153,7 @@ class ALSettings:
     strategy: str = "mi"
     batch_frames: int = 20
     batch_boxes: int = 0  # > 0: budget in labeled boxes instead of frames
+    batch_hours: float = 0.0  # > 0: budget in hours of annotation, priced by [cost]
     # Read by nothing (a study's [study] rounds and `alwork run --rounds` decide), but kept:
     # the configs stored in existing databases carry it, and reading is strict.
     rounds: int = 4
@@ -175,6 +178,9 @@ class ALSettings:
             raise ConfigError("al.strategy: must name a strategy, got ''")
         check_range("al", self, "batch_frames", 1)
         check_range("al", self, "batch_boxes", 0)
+        check_range("al", self, "batch_hours", 0)
+        if self.batch_boxes > 0 and self.batch_hours > 0:
+            raise ConfigError("al.batch_hours: give a budget in boxes (batch_boxes) or in hours, not both")
         check_range("al", self, "rounds", 1)
         check_range("al", self, "epochs", 0)
         check_range("al", self, "target_share", 0, 1, lo_open=True)
@@ -193,8 +199,12 @@ class ALSettings:
                 "applies with epochs = 0; set al.init instead"
             )
 
-    def budget(self) -> Budget:
-        """The round budget: ``batch_boxes`` boxes when set (> 0), else ``batch_frames``."""
+    def budget(self, cost: CostSettings | None = None) -> Budget:
+        """The round budget: ``batch_hours`` hours priced by ``cost`` (the ``[cost]``
+        section) when set (> 0), else ``batch_boxes`` boxes when set, else
+        ``batch_frames``."""
+        if self.batch_hours > 0:
+            return (cost or CostSettings()).budget(self.batch_hours)
         if self.batch_boxes > 0:
             return Budget("boxes", self.batch_boxes)
         return Budget("frames", self.batch_frames)
@@ -316,6 +326,7 @@ class Settings:
     al: ALSettings = field(default_factory=ALSettings)
     runtime: RuntimeSettings = field(default_factory=RuntimeSettings)
     backend: BackendSettings = field(default_factory=BackendSettings)
+    cost: CostSettings = field(default_factory=CostSettings)
 
     def __post_init__(self) -> None:
         # Sections that must agree: a grid the backbone cannot tile would otherwise only

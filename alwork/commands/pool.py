@@ -46,20 +46,25 @@ def _defaults(settings):
 
     al = settings.al
     return RoundPlan(
-        strategy=al.strategy, budget=al.budget(), label_source=al.label_source,
+        strategy=al.strategy, budget=al.budget(settings.cost), label_source=al.label_source,
         init=al.round_init(), strategy_options=al.round_options(),
     )
 
 
 def _plan(strategy: str | None, batch: int | None, boxes: int | None,
-          max_per_drive: int | None = None, settings=None):
+          max_per_drive: int | None = None, settings=None, hours: float | None = None):
     """Only what the user typed. ``--max-per-drive`` is added to the config's strategy
-    options (``[al] strategy_options``), so it is stored with the round like them."""
+    options (``[al] strategy_options``), so it is stored with the round like them.
+    ``--hours`` is priced by the experiment's ``[cost]`` (``settings``)."""
     from alwork.pool import Budget, RoundPlan
 
     if batch is not None and boxes is not None:
         raise AlworkError("give either --batch (frames) or --boxes, not both")
+    if hours is not None and (batch is not None or boxes is not None):
+        raise AlworkError(f"give either --hours or {'--batch' if batch is not None else '--boxes'}, not both")
     budget = Budget("boxes", boxes) if boxes is not None else Budget("frames", batch) if batch is not None else None
+    if hours is not None:
+        budget = settings.cost.budget(hours)
     options = None
     if max_per_drive is not None:
         base = settings.al.round_options() if settings is not None else {}
@@ -168,6 +173,7 @@ def round_(
     strategy: Annotated[Optional[str], typer.Option(help=strategy_help())] = None,
     batch: Annotated[Optional[int], typer.Option(min=1, help="Frames to label this round.")] = None,
     boxes: Annotated[Optional[int], typer.Option(min=1, help="Boxes to label this round (instead of --batch).")] = None,
+    hours: Annotated[Optional[float], typer.Option(help="Hours of annotation to spend this round, priced by the config's [cost] (instead of --batch).")] = None,
     max_per_drive: Annotated[Optional[int], typer.Option(min=1, help="At most this many frames per drive this round (default: the config's strategy_options, else no cap).")] = None,
     db: DbOption = None,
     device: DeviceOption = None,
@@ -204,7 +210,7 @@ def round_(
         make = partial(make_backend, settings, runs_dir(name), device=dev)
         with sharded_scoring(backend, make, score_workers, align=settings.scoring.batch_size,
                              device=dev, address=address) as scorer:
-            result = run_round(engine, name, scorer, _plan(strategy, batch, boxes, max_per_drive, settings),
+            result = run_round(engine, name, scorer, _plan(strategy, batch, boxes, max_per_drive, settings, hours),
                                defaults=_defaults(settings),
                                progress=progress)
     _summary(result)
@@ -216,6 +222,7 @@ def run(
     strategy: Annotated[Optional[str], typer.Option(help=strategy_help())] = None,
     batch: Annotated[Optional[int], typer.Option(min=1, help="Frames per round.")] = None,
     boxes: Annotated[Optional[int], typer.Option(min=1, help="Boxes per round.")] = None,
+    hours: Annotated[Optional[float], typer.Option(help="Hours of annotation per round, priced by the config's [cost].")] = None,
     max_per_drive: Annotated[Optional[int], typer.Option(min=1, help="At most this many frames per drive per round.")] = None,
     db: DbOption = None,
     device: DeviceOption = None,
@@ -230,7 +237,7 @@ def run(
     with StageProgress() as progress:
         settings, backend, _ = _backend(engine, name, progress, device, spec=backend_spec)
         check_next_round(engine, name, backend)
-        run_rounds(engine, name, backend, rounds, _plan(strategy, batch, boxes, max_per_drive, settings),
+        run_rounds(engine, name, backend, rounds, _plan(strategy, batch, boxes, max_per_drive, settings, hours),
                    defaults=_defaults(settings),
                    progress=progress, on_result=_summary)
 
@@ -282,11 +289,16 @@ def export(
     name: Annotated[str, typer.Argument(help="Experiment name.")],
     round_index: Annotated[Optional[int], typer.Option("--round", help="Round (default: the latest with queries).")] = None,
     out: Annotated[Optional[Path], typer.Option(help="CSV to write (default: stdout).")] = None,
+    bundle: Annotated[Optional[Path], typer.Option(help="Write a labeling job here instead: point clouds, calibration, the model's pre-labels, a manifest and a Supervisely point-cloud project for CVAT (docs/labeling.md).")] = None,
     db: DbOption = None,
+    device: DeviceOption = None,
 ) -> None:
     """The round's queries (frames to label) as CSV with frame paths, for human labeling."""
     from alwork.pool import export_queries
 
+    if bundle is not None:
+        _export_bundle(name, round_index, bundle, db, device, out)
+        return
     table = export_queries(_engine(db), name, round_index, out)
     if out is None:
         typer.echo(table.to_csv(index=False), nl=False)
@@ -296,8 +308,10 @@ def export(
 
 def import_labels(
     name: Annotated[str, typer.Argument(help="Experiment name.")],
-    label_dir: Annotated[Path, typer.Argument(help="Folder of KITTI label files for the exported frames, each at its label_file path (<frame key>.txt).")],
+    label_dir: Annotated[Optional[Path], typer.Argument(help="Folder of KITTI label files for the exported frames, each at its label_file path (<frame key>.txt).")] = None,
     correct: Annotated[bool, typer.Option("--correct", help="Also replace the labels of frames already labeled whose file differs (recorded as a correction; the earlier labels stay in the history).")] = False,
+    bundle: Annotated[Optional[Path], typer.Option(help="Import the corrected job of an alwork export --bundle folder (its labels/) and count the annotation effort the pre-labels saved.")] = None,
+    supervisely: Annotated[Optional[Path], typer.Option(help="With --bundle: the corrected Supervisely point-cloud project (as CVAT exports it), converted into the bundle's labels/ first.")] = None,
     db: DbOption = None,
 ) -> None:
     """Import people's KITTI labels for the exported frames; the waiting round can then
@@ -306,6 +320,13 @@ def import_labels(
     from alwork.pool import import_labels as run_import
     from alwork.pool.labels import import_notes
 
+    if (label_dir is None) == (bundle is None):
+        raise AlworkError("give either a label folder or --bundle DIR")
+    if supervisely is not None and bundle is None:
+        raise AlworkError("--supervisely needs --bundle (the job it corrects)")
+    if bundle is not None:
+        _import_bundle(name, bundle, supervisely, db)
+        return
     result = run_import(_engine(db), name, label_dir, correct=correct)
     typer.echo(_import_summary(name, result, label_dir))
     for note in import_notes(result):
@@ -314,6 +335,39 @@ def import_labels(
         typer.echo(f"warning: {len(result.empty)} imported label file(s) hold no object (first: "
                    f"{result.empty[0]}.txt); if those frames do show vehicles, fix the files and run: "
                    f"alwork import-labels {name} {label_dir} --correct", err=True)
+
+
+def _export_bundle(name: str, round_index: int | None, bundle: Path, db: str | None, device: str | None,
+                   out: Path | None) -> None:
+    """``alwork export --bundle``: pre-labels from the backend's ``detect`` when it has one."""
+    from alwork.pool.bundle import export_bundle
+    from alwork.progress import StageProgress
+
+    if out is not None:
+        raise AlworkError("give either --out (a CSV) or --bundle (a labeling job), not both")
+    engine = _engine(db)
+    with StageProgress() as progress:
+        _, backend, _ = _backend(engine, name, progress, device)
+        detect = getattr(backend, "detect", None)
+        frames = export_bundle(engine, name, bundle, detect, round_index)
+    n = sum(f.prelabels for f in frames)
+    typer.echo(f"wrote the labeling job of {len(frames)} frames ({n} pre-labels) to {bundle}: "
+               f"correct {bundle}/prelabels into {bundle}/labels (KITTI label_2), or import "
+               f"{bundle}/supervisely into CVAT; then alwork import-labels {name} --bundle {bundle}")
+
+
+def _import_bundle(name: str, bundle: Path, supervisely: Path | None, db: str | None) -> None:
+    from alwork.experiment import experiment_settings, runs_dir
+    from alwork.pool.bundle import import_bundle
+
+    engine = _engine(db)
+    cost = experiment_settings(engine, name).cost
+    result, table = import_bundle(engine, name, bundle, runs_dir(name), supervisely, cost)
+    typer.echo(_import_summary(name, result, bundle / "labels"))
+    total = table.iloc[-1]
+    typer.echo(f"  effort on {len(table) - 1} frames: {total.kept} pre-labels kept, {total.moved} moved, "
+               f"{total.deleted} deleted, {total.added} boxes added; the pre-labels saved "
+               f"{total.hours_saved:.2f} h by the [cost] model (table: {bundle}/effort.csv)")
 
 
 def _import_summary(name: str, result, label_dir: Path) -> str:
