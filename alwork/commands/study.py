@@ -39,9 +39,10 @@ def study(
     write_mi_before(study_cfg, plan_runs(study_cfg, base), db, out, device=dev.type)
     for line in lines:
         typer.echo(line)
-    report = write_report(open_db(db), study_cfg.name, out, config_text=Path(config).read_text())
+    report = write_report(open_db(db), study_cfg.name, out, config_text=Path(config).read_text(), html=True)
     _echo_verdicts(out)
     typer.echo(f"report: {report}")
+    typer.echo(f"page: {out / 'report.html'}")
     typer.echo(f"figures and tables: {out}/")
 
 
@@ -64,11 +65,15 @@ def report(
     name: Annotated[str, typer.Argument(help="Study name (the name in its config's study table).")],
     out: Annotated[Optional[Path], typer.Option(help="Folder (default: reports/NAME).")] = None,
     db: DbOption = None,
+    html: Annotated[bool, typer.Option("--html", help="Also write report.html: tables, interactive curves, a viewer of the picks.")] = False,
+    detections: Annotated[Optional[int], typer.Option(min=0, help="With --html: picks per queue whose detections are recomputed (0: none; default 4).")] = None,
 ) -> None:
     """Regenerate a study's CSV tables, figures and Markdown report from the database."""
     from alwork.pool import open_db
     from alwork.study.report import write_report
 
     out = out or Path("reports") / name
-    path = write_report(open_db(db), name, out)
+    path = write_report(open_db(db), name, out, html=html, detect_top=detections)
     typer.echo(f"report: {path}")
+    if html:
+        typer.echo(f"page: {path.parent / 'report.html'}")

@@ -144,6 +144,8 @@ def write_report(
     out_dir: str | Path,
     config_text: str | None = None,
     mi_before_csv: str | Path | None = None,
+    html: bool = False,
+    detect_top: int | None = None,
 ) -> Path:
     """Write a study's tables, figures and ``report.md`` to ``out_dir``; return the report.
 
@@ -158,6 +160,10 @@ def write_report(
     ``plan_validation.csv`` (:mod:`alwork.study.plan_report`), ``gallery_<strategy>.png``
     (:func:`~alwork.study.gallery.write_gallery`); then
     ``report.md`` linking them by relative path.
+
+    With ``html``, also ``report.html`` (:mod:`alwork.study.html_report`: the same tables,
+    interactive curves and a viewer of the picks; ``detect_top`` picks per queue get their
+    detections recomputed, default :data:`~alwork.study.html_report.DETECT_TOP`).
 
     ``config_text`` (the study TOML) is embedded as given; without it the report embeds
     the resolved config stored with the study's first experiment.
@@ -269,6 +275,11 @@ def write_report(
                      mi_summary, notes, config_text, engine, times, plan_lines, gallery_lines, axis)
     path = out / "report.md"
     atomic_write(path, report)
+    if html:
+        from alwork.study.html_report import DETECT_TOP, study_page, write_html
+
+        top = DETECT_TOP if detect_top is None else detect_top
+        write_html(study_page(engine, study, table, paired, saved, list(notes), top, exps=exps), out)
     return path
 
 

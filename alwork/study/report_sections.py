@@ -108,11 +108,17 @@ def aubc_span(counts: pd.DataFrame, unit: str = "frames") -> str:
             f"acquired {unit}), the rounds every run has finished")
 
 
-def paired_section(paired: pd.DataFrame, span: str, unit: str = "frames") -> list[str]:
+def paired_markdown(paired: pd.DataFrame) -> pd.DataFrame:
+    """The paired table as the report shows it: AUBC to 4 decimals, differences signed."""
     shown = paired.copy()
     shown["aubc"] = shown["aubc"].map(lambda v: f"{v:.4f}")
     for col in ("aubc_diff", "ci_low", "ci_high"):  # signed: they are differences
         shown[col] = shown[col].map(lambda v: f"{v:+.4f}" if math.isfinite(v) else "n/a")
+    return shown
+
+
+def paired_section(paired: pd.DataFrame, span: str, unit: str = "frames") -> list[str]:
+    shown = paired_markdown(paired)
     lines = [
         "## Which rule saves labels: paired comparison with random", "",
         f"AUBC is the area under a run's urban test F1 curve against acquired {unit} "

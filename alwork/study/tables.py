@@ -127,8 +127,11 @@ def metric_columns(table: pd.DataFrame) -> list[str]:
     return [c for c in table.columns if c not in BASE_COLUMNS]
 
 
-def rounds_table(engine: Engine, study: str) -> pd.DataFrame:
+def rounds_table(engine: Engine, study: str, exps: pd.DataFrame | None = None) -> pd.DataFrame:
     """Every round of every experiment of ``study``, one row each.
+
+    ``exps`` (rows of :func:`study_experiments`) takes those experiments instead of the
+    study's: one experiment's page reads its rounds through the same table.
 
     Columns: :data:`BASE_COLUMNS` (``labeled_*`` the whole labeled set after the round,
     ``acquired_*`` the pool frames labeled by rounds 1..r and their boxes,
@@ -137,7 +140,7 @@ def rounds_table(engine: Engine, study: str) -> pd.DataFrame:
     (NaN where a round has not been evaluated yet). Rows are ordered by strategy
     (random first, full last), seed and round.
     """
-    exps = study_experiments(engine, study)
+    exps = study_experiments(engine, study) if exps is None else exps
     ids = [int(i) for i in exps["experiment_id"]]
     with transaction(engine, read_only=True) as s:
         rounds = s.execute(
@@ -292,12 +295,15 @@ def frame_counts(
     return counts[columns].sort_values(columns[:5], key=None).reset_index(drop=True)
 
 
-def acquired_frames(engine: Engine, study: str, include_initial: bool = False) -> pd.DataFrame:
+def acquired_frames(
+    engine: Engine, study: str, include_initial: bool = False, exps: pd.DataFrame | None = None
+) -> pd.DataFrame:
     """One row per frame a study's rounds acquired: ``experiment, strategy, seed, round,
     frame_key, path, domain, n_boxes, drive_id, scenario`` (round 0's initial set only
     with ``include_initial``). ``drive_id`` is None for a frame without a drive (i.i.d.:
-    its own), ``scenario`` None where unknown (KITTI, databases before schema 3)."""
-    exps = study_experiments(engine, study)
+    its own), ``scenario`` None where unknown (KITTI, databases before schema 3).
+    ``exps`` as in :func:`rounds_table`."""
+    exps = study_experiments(engine, study) if exps is None else exps
     ids = [int(i) for i in exps["experiment_id"]]
     with transaction(engine, read_only=True) as s:
         q = (

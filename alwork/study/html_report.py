@@ -1,0 +1,210 @@
+"""``report.html``: a study's (or one experiment's) report as one page a person opens.
+
+The page is self-contained: its script, style and data are inside the one file, so it
+opens from disk with no network. The data is one JSON object (:func:`study_page`,
+:func:`experiment_page`) in a ``<script type="application/json" id="alwork-data">``
+element; ``alwork/study/html/report.js`` draws it with the browser's canvas (the curves,
+the bird's-eye views, the coverage and mix charts) and builds the tables from it.
+
+Why plain canvas and no plotting library: a page of a 1,000-frame pool holds about a
+thousand scans, and the scans are most of its bytes; plotly's offline bundle alone is
+about 3.5 MB and bokeh's about 1 MB before any data, and both keep one object per drawn
+mark, where the viewer redraws one frame's ~1,500 points and boxes on a click. The
+script here is ~20 kB and draws a frame in a few milliseconds.
+
+The tables are the Markdown report's, from the same functions: the paired table
+(:func:`~alwork.study.paired.paired_table`, shown by
+:func:`~alwork.study.report_sections.paired_markdown`), labels saved
+(:func:`~alwork.study.budget.labels_saved`, :func:`~alwork.study.report_sections.saved_markdown`)
+and the label budget plan (:func:`~alwork.study.planner.plan_table`,
+:func:`~alwork.study.plan_report.plan_markdown`). Each table carries its stored values
+(``rows``, what the CSV files hold) and the strings the Markdown shows (``display``); a
+table cell shows the string and keeps the value in its ``data-value`` attribute.
+"""
+
+from __future__ import annotations
+
+import html
+import json
+from datetime import datetime, timezone
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import pandas as pd
+from sqlalchemy import Engine, select
+
+import alwork
+from alwork.errors import AlworkError
+from alwork.fileio import atomic_write
+from alwork.pool.db import transaction
+from alwork.study import html_data as hd
+from alwork.study.budget import MIN_SEEDS, goal_verdict
+from alwork.study.paired import verdict_lines
+from alwork.study.picks import sim_objects
+from alwork.study.tables import (
+    BudgetAxis,
+    acquired_frames,
+    axis_unit,
+    budget_axis,
+    metric_columns,
+    rounds_table,
+)
+
+DETECT_TOP = 4  # picks per queue whose detections are recomputed for the viewer
+CURVE_COLUMNS = ["strategy", "seed", "round", "acquired_frames", "acquired_boxes", "labeled_frames"]
+DATA_ID = "alwork-data"
+
+
+def _curves(table: pd.DataFrame) -> dict[str, Any]:
+    """The learning curves' points: one row per (strategy, seed, round) with its labels and
+    every metric (the rounds table's columns, NaN as None)."""
+    cols = CURVE_COLUMNS + metric_columns(table)
+    return hd.table_payload(table[cols] if len(table) else pd.DataFrame(columns=cols))
+
+
+def _plans(table: pd.DataFrame, notes: list[str]) -> dict[str, Any] | None:
+    from alwork.study import planner
+    from alwork.study.plan_report import PLAN_TARGETS, plan_markdown
+
+    try:
+        plans = pd.concat([planner.plan_table(table, target=t).assign(target=t) for t in PLAN_TARGETS],
+                          ignore_index=True)
+    except AlworkError:
+        return None  # the Markdown report notes why
+    shown = plan_markdown(plans)
+    shown.insert(0, "target", [f"{t:.0%}" for t in plans["target"]])
+    return hd.table_payload(plans, shown)
+
+
+def _viewer(engine: Engine, exps: pd.DataFrame, picked: pd.DataFrame, detect_top: int,
+            notes: list[str]) -> dict[str, Any]:
+    """The picks viewer, coverage and mix parts of a page (see :mod:`alwork.study.html_data`)."""
+    queue = hd.queue_rows(engine, exps)
+    frames, dets = hd.frame_views(engine, queue, detect_top, notes)
+    pool = hd.pool_frames(engine, exps)
+    objects = sim_objects(picked) if len(picked) else pd.DataFrame(columns=["strategy", "name", "distance"])
+    pool_objects = sim_objects(pool.assign(strategy="pool")) if len(pool) else objects.iloc[0:0]
+    queues = []
+    for (seed, rnd, strategy, experiment), rows in queue.groupby(["seed", "round", "strategy", "experiment"],
+                                                               sort=True):
+        queues.append({"seed": int(seed), "round": int(rnd), "strategy": str(strategy), "experiment": experiment,
+                       "picks": [{"ref": hd.frame_ref(p, k), "rank": int(r), "score": hd._clean(s)}
+                                 for p, k, r, s in zip(rows["path"], rows["frame_key"], rows["rank"], rows["score"])]})
+    grid = None
+    if len(exps):
+        from alwork.experiment import experiment_settings
+
+        g = experiment_settings(engine, str(exps["experiment"].iloc[0])).grid
+        grid = {"x_range": list(g.x_range), "y_range": list(g.y_range)}
+    return {"queues": queues, "ranks": hd.other_ranks(engine, exps, queue), "frames": frames,
+            "detections": dets, "detect_top": detect_top, "grid": grid, "point_scale": hd.POINT_SCALE,
+            "coverage": hd.coverage(picked, pool), "mix": hd.mix(objects, pool_objects)}
+
+
+def study_page(
+    engine: Engine,
+    study: str,
+    table: pd.DataFrame,
+    paired: pd.DataFrame,
+    saved: pd.DataFrame,
+    notes: list[str],
+    detect_top: int = DETECT_TOP,
+    exps: pd.DataFrame | None = None,
+) -> dict[str, Any]:
+    """The page's data for ``study``: ``table`` its :func:`rounds_table`, ``paired`` and
+    ``saved`` the paired and labels-saved tables the Markdown report wrote; ``notes``
+    gathers what could not be shown. ``exps`` restricts the page to those experiments
+    (one experiment's page)."""
+    from alwork.study.report_sections import paired_markdown, saved_markdown
+    from alwork.study.tables import study_experiments
+
+    exps = study_experiments(engine, study) if exps is None else exps
+    axis: BudgetAxis = budget_axis(table)
+    verdicts = []
+    for metric in dict.fromkeys(paired["metric"]) if len(paired) else ():
+        verdicts += [f"{metric}: {line}" for line in verdict_lines(paired, metric, min_seeds=MIN_SEEDS)]
+    if len(saved):
+        verdicts.append(goal_verdict(saved, paired, unit=axis_unit(axis)))
+    picked = acquired_frames(engine, study, exps=exps)
+    own_notes: list[str] = []
+    page = {
+        "title": study, "kind": "study", "alwork": alwork.__version__,
+        "generated": f"{datetime.now(timezone.utc):%Y-%m-%d %H:%M} UTC",
+        "axis": axis, "unit": axis_unit(axis),
+        "seeds": sorted(int(s) for s in exps["seed"].unique()),
+        "strategies": [str(s) for s in dict.fromkeys(table["strategy"])] if len(table) else [],
+        "verdicts": verdicts,
+        "tables": {
+            "paired": hd.table_payload(paired, paired_markdown(paired) if len(paired) else None),
+            "labels_saved": hd.table_payload(saved, saved_markdown(saved) if len(saved) else None),
+        },
+        "curves": _curves(table),
+        **_viewer(engine, exps, picked, detect_top, own_notes),
+    }
+    plans = _plans(table, own_notes) if len(saved) else None
+    if plans is not None:
+        page["tables"]["plan"] = plans
+    notes.extend(own_notes)
+    page["notes"] = list(notes)
+    return page
+
+
+def experiment_page(engine: Engine, experiment: str, detect_top: int = DETECT_TOP) -> dict[str, Any]:
+    """The page's data for one experiment: its rounds, curve and each round's picks (no
+    paired or labels-saved tables: they compare rules).
+
+    Raises:
+        AlworkError: no experiment of that name.
+    """
+    from alwork.pool.schema import Experiment
+    from alwork.study.tables import stored_config_of
+
+    with transaction(engine, read_only=True) as s:
+        exp = s.execute(select(Experiment).where(Experiment.name == experiment)).scalar_one_or_none()
+        if exp is None:
+            raise AlworkError(f"no experiment {experiment!r} in the database (alwork init creates one)")
+        config = stored_config_of(exp)
+        al = config.get("al") if isinstance(config.get("al"), dict) else {}
+        exps = pd.DataFrame([(exp.id, exp.name, str(al.get("strategy") or "?"), int(config.get("seed", exp.seed)))],
+                            columns=["experiment_id", "experiment", "strategy", "seed"])
+    table = rounds_table(engine, experiment, exps=exps)
+    empty = pd.DataFrame(columns=["strategy", "metric"])
+    notes: list[str] = [] if len(table) else ["no round has started yet"]
+    page = study_page(engine, experiment, table, empty, empty, notes, detect_top, exps=exps)
+    page["kind"] = "experiment"
+    return page
+
+
+def _asset(name: str) -> str:
+    return (resources.files("alwork.study") / "html" / name).read_text(encoding="utf-8")
+
+
+def render(page: dict[str, Any]) -> str:
+    """The page as one HTML document: the data as JSON (``</`` escaped so that no string
+    in it can end the script element), then the style and the script inline."""
+    data = json.dumps(page, allow_nan=False, separators=(",", ":")).replace("</", "<\\/")
+    title = html.escape(f"{page['kind'].capitalize()} {page['title']}")
+    return (
+        "<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\">"
+        f"<title>{title}</title>\n<style>\n{_asset('report.css')}\n</style></head>\n"
+        f"<body><h1>{title}</h1><div id=\"app\"></div>\n"
+        f"<script type=\"application/json\" id=\"{DATA_ID}\">{data}</script>\n"
+        f"<script>\n{_asset('report.js')}\n</script>\n</body></html>\n"
+    )
+
+
+def read_page_data(text: str) -> dict[str, Any]:
+    """The JSON data embedded in a page :func:`render` wrote (the tests' way back)."""
+    start = text.index(f'id="{DATA_ID}">') + len(f'id="{DATA_ID}">')
+    end = text.index("</script>", start)
+    return json.loads(text[start:end])  # JSON reads the escaped "<\\/" back as "</"
+
+
+def write_html(page: dict[str, Any], out_dir: str | Path) -> Path:
+    """Write ``out_dir/report.html`` (atomically) and return its path."""
+    path = Path(out_dir) / "report.html"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write(path, render(page))
+    return path
+
