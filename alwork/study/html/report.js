@@ -32,6 +32,7 @@
     if (typeof v === "number") return Number.isInteger(v) ? String(v) : v.toFixed(digits === undefined ? 3 : digits);
     return String(v);
   }
+  const score = (v) => (typeof v === "number" ? v.toPrecision(4) : "n/a");  // the gallery's 4 significant digits
   function records(t) {
     return t.rows.map((r) => Object.fromEntries(t.columns.map((c, i) => [c, r[i]])));
   }
@@ -196,7 +197,7 @@
       if (!q) return;
       q.picks.forEach((p, i) => {
         const f = D.frames[p.ref] || {};
-        const b = el("button", { "data-ref": p.ref, text: `#${p.rank} ${f.key || p.ref}  ${fmt(p.score, 4)}` });
+        const b = el("button", { "data-ref": p.ref, text: `#${p.rank} ${f.key || p.ref}  ${score(p.score)}` });
         b.onclick = () => show(q, i);
         list.appendChild(b);
       });
@@ -214,7 +215,7 @@
       info.setAttribute("data-ref", p.ref);
       const line = (k, v, id) => info.appendChild(el("div", id ? { id: id } : {}, el("b", { text: k + ": " }), String(v)));
       line("frame", f.key || p.ref, "frame-key");
-      line("score", fmt(p.score, 4), "frame-score");
+      line("score", score(p.score), "frame-score");
       line("rank", `${p.rank} of ${q.picks.length} (${q.strategy})`);
       line("drive", f.drive === null || f.drive === undefined ? "none (i.i.d.)" : f.drive);
       line("scenario", f.scenario || "n/a");
