@@ -26,7 +26,10 @@ def study(
     from alwork.study.run import load_study, plan_runs, run_study, write_mi_before
     from alwork.pool import open_db
 
+    from alwork.tracking import load_tracking, sync_study
+
     _, base = load_study(config)
+    tracking = load_tracking(config)  # a bad [tracking] section fails before any run
     # Resolved once, before any run starts; every worker then runs on that device.
     dev, _ = resolve_runtime(base.runtime, device, f"{config}: runtime.device")
     try:
@@ -40,6 +43,8 @@ def study(
     for line in lines:
         typer.echo(line)
     report = write_report(open_db(db), study_cfg.name, out, config_text=Path(config).read_text(), html=True)
+    if tracking.backend != "none" and sync_study(open_db(db), study_cfg.name, tracking, out):
+        typer.echo(f"tracked: {tracking.backend} at {tracking.tracking_uri} (experiment {tracking.experiment})")
     _echo_verdicts(out)
     typer.echo(f"report: {report}")
     typer.echo(f"page: {out / 'report.html'}")

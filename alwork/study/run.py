@@ -114,6 +114,7 @@ def rounds_of(study: StudyConfig, strategy: str) -> int:
 def load_study(path: str | Path) -> tuple[StudyConfig, Settings]:
     data = load_toml(path)
     study = from_dict(StudyConfig, data.pop("study", {}), f"{path}: study")
+    data.pop("tracking", None)  # where runs are mirrored (alwork.tracking), not what they compute
     return study, settings_from_dict(data, str(path))
 
 
