@@ -2,7 +2,7 @@
 input of the report page's tests (tests/test_html_report.py, tests/test_html_browser.py).
 
 Pool frame i of every seed has a scan of points on a ring of radius 5 + (i % 30) metres
-(``POINTS`` of them, so the page's thinning has something to thin), one Car at
+(``POINTS`` of them, plus ``clutter`` uniform ones if asked), one Car at
 (10 + i % 40, 2) metres and a ``sim_gt`` file; it belongs to drive ``d{i % 3}``. Round
 r >= 1 of a rule queues ``per_round`` frames: by descending frame score, where ``mi``
 scores frame i as i and ``random`` as (7 i mod n) / n; each round stores every
@@ -26,7 +26,7 @@ POINTS = 400
 TEST_FRAMES = 4
 
 
-def write_pool(root: Path, n: int) -> Path:
+def write_pool(root: Path, n: int, clutter: int = 0) -> Path:
     split = root / "pool_urban"
     for folder in ("velodyne", "label_2", "calib", "sim_gt"):
         (split / folder).mkdir(parents=True, exist_ok=True)
@@ -36,7 +36,13 @@ def write_pool(root: Path, n: int) -> Path:
         fid = f"{i:06d}"
         radius = 5.0 + i % 30
         pts = np.stack([radius * np.cos(angles), radius * np.sin(angles), np.full(POINTS, -1.0),
-                        np.full(POINTS, 0.5)], axis=1).astype(np.float32)
+                        np.full(POINTS, 0.5)], axis=1)
+        if clutter:  # points all over the grid: one per cell survives, so the page's cap binds
+            rng = np.random.default_rng(i)
+            extra = np.column_stack([rng.uniform(0, 70, clutter), rng.uniform(-40, 40, clutter),
+                                     np.full(clutter, -1.0), np.full(clutter, 0.5)])
+            pts = np.concatenate([pts, extra])
+        pts = pts.astype(np.float32)
         kitti.write_points(split / "velodyne" / f"{fid}.bin", pts)
         box = np.array([[10.0 + i % 40, 2.0, -0.9, 4.0, 1.8, 1.6, 0.1]])
         kitti.write_labels(split / "label_2" / f"{fid}.txt", box, ["Car"], calib)
@@ -52,13 +58,15 @@ def frame_score(strategy: str, i: int, n: int) -> float:
 
 
 def build_study(tmp: Path, study: str = "pg", seeds: dict[str, tuple[int, ...]] | None = None, n: int = 12,
-                rounds: int = 2, per_round: int = 3, unit: str = "frames", full: bool = True) -> object:
-    """``seeds``: strategy -> its seeds (default random and mi on seeds 0 and 1)."""
+                rounds: int = 2, per_round: int = 3, unit: str = "frames", full: bool = True,
+                clutter: int = 0) -> object:
+    """``seeds``: strategy -> its seeds (default random and mi on seeds 0 and 1);
+    ``clutter`` extra points per scan spread uniformly over 70 x 80 m."""
     engine = open_db(f"sqlite:///{tmp}/{study}.sqlite", create=True)
     seeds = seeds or {"random": (0, 1), "mi": (0, 1)}
     every = sorted({s for v in seeds.values() for s in v})
     runs = dict(seeds, **({"full": tuple(every)} if full else {}))
-    pools = {s: write_pool(tmp / "data" / f"s{s}", n) for s in every}
+    pools = {s: write_pool(tmp / "data" / f"s{s}", n, clutter) for s in every}
     for strategy, own in runs.items():
         for seed in own:
             name = f"{study}-{strategy}-s{seed}"

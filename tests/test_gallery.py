@@ -292,3 +292,39 @@ def test_draw_frame_puts_x_up_y_left_and_colours_detections_by_mi():
     np.testing.assert_allclose(outlines[1].get_edgecolor(), MI_CMAP(norm(0.05)))
     np.testing.assert_allclose(outlines[2].get_edgecolor(), MI_CMAP(norm(0.2)))
     assert mappable.norm is norm
+
+
+def test_the_report_page_carries_the_galleries_detections(study_db, tmp_path):
+    """The page's viewer recomputes the detections of its best-ranked picks as the gallery
+    does: the same boxes, probabilities and MI, keyed by experiment, round and frame; a
+    study copied without its checkpoints is drawn without them and says so once."""
+    from alwork.study.html_data import bev_boxes, frame_ref
+    from alwork.study.html_report import study_page
+    from alwork.study.tables import rounds_table
+
+    empty = pd.DataFrame(columns=["strategy", "metric"])
+    engine = open_db(f"sqlite:///{study_db}")
+    try:
+        picks, _, _ = round_picks(engine, STUDY, strategies=("random", "mi", "mi_cap2"))
+        top = top_picks(picks, 2)
+        panels = load_panels(engine, top)
+        page = study_page(engine, STUDY, rounds_table(engine, STUDY), empty, empty, [], detect_top=2)
+    finally:
+        engine.dispose()
+    assert len(page["detections"]) == len(top) == 6
+    for row, panel in zip(top.itertuples(index=False), [p for ps in panels.values() for p in ps]):
+        det = page["detections"][f"{row.experiment}|1|{frame_ref(row.path, row.frame_key)}"]
+        assert det["boxes"] == bev_boxes(panel.det_boxes)
+        assert det["mi"] == pytest.approx(panel.det_mi, abs=1e-5)
+        assert det["p"] == pytest.approx(panel.det_p, abs=1e-4)
+    url = _copy(study_db, tmp_path / "no_checkpoint.sqlite",
+                f"UPDATE rounds SET checkpoint_path = '{tmp_path}/gone.pt' WHERE round_index = 0")
+    engine = open_db(url)
+    try:
+        notes: list[str] = []
+        page = study_page(engine, STUDY, rounds_table(engine, STUDY), empty, empty, notes, detect_top=2)
+    finally:
+        engine.dispose()
+    assert page["detections"] == {} and len(page["frames"]) == len(picks["frame_key"].unique())
+    assert [n for n in notes if "without detections" in n] == [n for n in notes if "queues" in n]
+    assert sum("3 queues drawn without detections" in n for n in notes) == 1

@@ -133,8 +133,10 @@ def test_studies_of_one_seed_a_dropped_seed_and_box_budgets_render(tmp_path, cas
 
 
 @pytest.mark.slow  # writing the 1,000 frames' files takes most of its ~20 s
-def test_a_1000_frame_pool_renders_under_8_mb_and_30_s(tmp_path):
-    engine = build_study(tmp_path, seeds={"random": (0,), "mi": (0,)}, n=1000, rounds=2, per_round=100)
+def test_a_1000_frame_pool_renders_under_8_mb_and_60_s(tmp_path):
+    # Every scan holds more occupied cells than the page keeps: each frame at its cap.
+    engine = build_study(tmp_path, seeds={"random": (0,), "mi": (0,)}, n=1000, rounds=2, per_round=100,
+                         clutter=3000)
     from alwork.study.html_report import study_page
     from alwork.study.tables import rounds_table
 
@@ -145,8 +147,10 @@ def test_a_1000_frame_pool_renders_under_8_mb_and_30_s(tmp_path):
     seconds = time.perf_counter() - start
     data = read_page_data(text)
     assert len(data["frames"]) == 1000  # the full reference queues the whole pool
+    assert {len(hd.decode_points(f["points"])) for f in data["frames"].values()} == {hd.MAX_POINTS}
+    print(f"1,000-frame pool page: {len(text.encode()) / 1e6:.2f} MB, built in {seconds:.1f} s")  # pytest -s
     assert len(text.encode()) < 8_000_000, len(text)
-    assert seconds < 30.0, seconds
+    assert seconds < 60.0, seconds
     engine.dispose()
 
 

@@ -39,7 +39,7 @@ from alwork.study.picks import VEHICLE_CLASSES
 
 POINT_SCALE = 20.0  # int16 units per metre: 5 cm steps, +-1638 m
 POINT_CELL = 0.2  # metres: one point kept per occupied BEV cell of this size
-MAX_POINTS = 1500  # per frame, after the cell thinning: the page's size is mostly points
+MAX_POINTS = 1000  # per frame, after the cell thinning: 5.3 kB of base64 each, most of a page's bytes
 DISTANCE_BINS = (0.0, 10.0, 20.0, 30.0, 40.0, 50.0, 60.0, 80.0, math.inf)  # metres
 QUEUE_COLUMNS = ["experiment", "strategy", "seed", "round", "rank", "frame_id", "frame_key", "path",
                  "score", "domain", "n_boxes", "drive_id", "scenario", "checkpoint_path", "checkpoint_sha256"]
@@ -171,8 +171,12 @@ def encode_points(points: np.ndarray, x_range: tuple[float, float], y_range: tup
     inside = ((pts[:, 0] >= x_range[0]) & (pts[:, 0] < x_range[1])
               & (pts[:, 1] >= y_range[0]) & (pts[:, 1] < y_range[1]))
     pts = pts[inside]
-    cells = np.floor(pts / POINT_CELL).astype(np.int64)
-    _, first = np.unique(cells, axis=0, return_index=True) if len(cells) else (None, np.zeros(0, np.int64))
+    # One integer per cell (row-major over the y range): a 1-D unique, far faster than
+    # np.unique over rows.
+    width = int(np.ceil((y_range[1] - y_range[0]) / POINT_CELL)) + 1
+    cells = (np.floor((pts[:, 0] - x_range[0]) / POINT_CELL).astype(np.int64) * width
+             + np.floor((pts[:, 1] - y_range[0]) / POINT_CELL).astype(np.int64))
+    _, first = np.unique(cells, return_index=True)
     pts = pts[np.sort(first)]
     if len(pts) > max_points:
         pts = pts[np.linspace(0, len(pts) - 1, max_points).round().astype(np.int64)]
@@ -275,7 +279,8 @@ def frame_views(
     gt_ignored}`` (points as :func:`encode_points`, on the grid of the first experiment
     that queued it; ``gt`` its vehicles as :func:`bev_boxes`, ``gt_ignored`` per box,
     None where not known). ``detections``: ``"<experiment>|<round>|<ref>" -> {boxes, p,
-    mi}`` for the ``detect_top`` best-ranked picks of each queue (0: none): the fused MC
+    mi}`` for the ``detect_top`` best-ranked picks of each queue of the lowest seed (0:
+    none): the fused MC
     detections of the model that scored that round, recomputed
     (:func:`~alwork.study.gallery.load_panels`); where that model cannot be read, a note
     says so and the frame is drawn without them."""
@@ -299,7 +304,10 @@ def frame_views(
             "points": encode_points(points, grid.x_range, grid.y_range), "gt": bev_boxes(gt),
             "gt_ignored": None if ignored is None else [bool(v) for v in ignored]}
 
-    top = queue[queue["rank"] <= detect_top] if detect_top > 0 else queue.iloc[0:0]
+    # The lowest seed's queues only, as the gallery draws one seed: an MC pass per frame
+    # for every seed of a 10-rule, 4-seed study would take longer than its report.
+    first_seed = queue["seed"].min() if len(queue) else None
+    top = queue[(queue["rank"] <= detect_top) & (queue["seed"] == first_seed)] if detect_top > 0 else queue.iloc[0:0]
     failed: list[str] = []
     for (experiment, rnd), rows in top.groupby(["experiment", "round"], sort=False):
         try:

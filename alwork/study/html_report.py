@@ -8,9 +8,10 @@ the bird's-eye views, the coverage and mix charts) and builds the tables from it
 
 Why plain canvas and no plotting library: a page of a 1,000-frame pool holds about a
 thousand scans, and the scans are most of its bytes; plotly's offline bundle alone is
-about 3.5 MB and bokeh's about 1 MB before any data, and both keep one object per drawn
-mark, where the viewer redraws one frame's ~1,500 points and boxes on a click. The
-script here is ~20 kB and draws a frame in a few milliseconds.
+4.8 MB (``plotly.min.js`` of plotly 7.2.0) and bokeh's 1.3 MB (``bokeh.min.js`` of bokeh
+3.9.2, 2.0 MB with its widgets and tables) before any data, and both keep one object per
+drawn mark, where the viewer redraws one frame's 1,000 points and its boxes on a click.
+The script here is 20 kB (docs/report.md).
 
 The tables are the Markdown report's, from the same functions: the paired table
 (:func:`~alwork.study.paired.paired_table`, shown by

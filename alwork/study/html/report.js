@@ -174,7 +174,8 @@
     s.appendChild(el("div", { class: "viewer" }, list, bev, info));
     s.appendChild(el("p", { class: "note", text: `Points: one per occupied ${"0.2"} m cell (subsampled); green: ` +
       "ground-truth vehicles (dotted: ignored); coloured: the detections of the model that scored the round, by " +
-      `their MI (recomputed for the ${D.detect_top} best-ranked picks of each queue); rings every 10 m; the ego ` +
+      `their MI (recomputed for the ${D.detect_top} best-ranked picks of each queue of seed ${D.seeds[0]}); rings ` +
+      "every 10 m; the ego " +
       "vehicle at the origin, facing up (+x)." }));
     const fill = (sel, values) => {
       const keep = sel.value; sel.innerHTML = "";
