@@ -52,11 +52,27 @@ class TrackingConfig:
 
 
 def load_tracking(path: str | Path) -> TrackingConfig:
-    """The ``[tracking]`` section of a config file (defaults where it has none)."""
+    """The ``[tracking]`` section of a config file (defaults where it has none).
+
+    Raises:
+        ConfigError: a bad section, or ``backend = "mlflow"`` without MLflow installed
+            (found here, before a study runs, not when it has finished).
+    """
     data = load_toml(path).get("tracking", {})
     if not isinstance(data, dict):
         raise ConfigError(f"{path}: tracking: must be a table")
-    return from_dict(TrackingConfig, data, f"{path}: tracking: ")
+    cfg = from_dict(TrackingConfig, data, f"{path}: tracking: ")
+    if cfg.backend == "mlflow":
+        _mlflow_client(f"{path}: ")
+    return cfg
+
+
+def _mlflow_client(where: str = "") -> Any:
+    try:
+        from mlflow.tracking import MlflowClient
+    except ImportError:
+        raise ConfigError(f"{where}tracking.backend = 'mlflow' needs MLflow: pip install -e '.[tracking]'") from None
+    return MlflowClient
 
 
 def metric_key(column: str) -> str:
@@ -96,17 +112,14 @@ def sync_study(engine: Engine, study: str, cfg: TrackingConfig, report_dir: str 
     """
     if cfg.backend == "none":
         return []
-    try:
-        from mlflow.tracking import MlflowClient
-    except ImportError:
-        raise ConfigError("tracking.backend = 'mlflow' needs MLflow: pip install -e '.[tracking]'") from None
+    client_class = _mlflow_client()
     uri = _uri(cfg.tracking_uri)
     if uri.startswith("file:"):
         # MLflow 3 keeps its folder store behind this opt-out (its only switch is the
         # environment); the folder is what [tracking]'s default promises.
         os.environ.setdefault("MLFLOW_ALLOW_FILE_STORE", "true")
     try:
-        return _sync(MlflowClient(tracking_uri=uri), engine, study, cfg, report_dir)
+        return _sync(client_class(tracking_uri=uri), engine, study, cfg, report_dir)
     except Exception as exc:  # noqa: BLE001 - any tracker failure: the study's data is safe in the database
         warn(f"tracking: could not write to {cfg.tracking_uri} ({type(exc).__name__}: {exc}); "
              "the study goes on, and its results are in the database")

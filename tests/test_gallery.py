@@ -325,6 +325,7 @@ def test_the_report_page_carries_the_galleries_detections(study_db, tmp_path):
         page = study_page(engine, STUDY, rounds_table(engine, STUDY), empty, empty, notes, detect_top=2)
     finally:
         engine.dispose()
-    assert page["detections"] == {} and len(page["frames"]) == len(picks["frame_key"].unique())
+    assert page["detections"] == {}
+    assert set(page["frames"]) == {frame_ref(p, k) for p, k in zip(picks["path"], picks["frame_key"])}
     assert [n for n in notes if "without detections" in n] == [n for n in notes if "queues" in n]
     assert sum("3 queues drawn without detections" in n for n in notes) == 1

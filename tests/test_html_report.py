@@ -162,11 +162,11 @@ def test_cli_report_html_and_experiment_page(tmp_path):
                               "--detections", "0"])
     assert res.exit_code == 0, res.output
     assert f"page: {tmp_path / 'rep' / 'report.html'}" in res.output
-    res = runner.invoke(app, ["status", "pg-mi-s0", "--db", db, "--html", str(tmp_path / "exp")])
+    res = runner.invoke(app, ["status", "pg-mi-s0", "--db", db, "--html", "--out", str(tmp_path / "exp")])
     assert res.exit_code == 0, res.output
     data = read_page_data((tmp_path / "exp" / "report.html").read_text())
     assert data["kind"] == "experiment" and [q["round"] for q in data["queues"]] == [1, 2]
-    res = runner.invoke(app, ["status", "nope", "--db", db, "--html", str(tmp_path / "x")])
+    res = runner.invoke(app, ["status", "nope", "--db", db, "--html", "--out", str(tmp_path / "x")])
     assert res.exit_code == 1 and not (tmp_path / "x").exists()
 
 

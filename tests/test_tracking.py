@@ -116,3 +116,13 @@ def test_a_study_config_may_carry_a_tracking_section(tmp_path):
     study, _ = load_study(path)
     assert study.name == "demo"
     assert load_tracking(path) == TrackingConfig(backend="mlflow", tracking_uri="elsewhere")
+
+
+def test_mlflow_missing_is_refused_when_the_config_is_read(tmp_path, monkeypatch):
+    import sys
+
+    path = tmp_path / "c.toml"
+    path.write_text('[tracking]\nbackend = "mlflow"\n')
+    monkeypatch.setitem(sys.modules, "mlflow.tracking", None)  # import fails as if not installed
+    with pytest.raises(ConfigError, match=r"c.toml: tracking.backend = 'mlflow' needs MLflow: pip install"):
+        load_tracking(path)

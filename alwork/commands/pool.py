@@ -184,17 +184,18 @@ def run(
 def status(
     name: Annotated[str, typer.Argument(help="Experiment name.")],
     db: DbOption = None,
-    html: Annotated[Optional[Path], typer.Option("--html", help="Also write the experiment's page (rounds, curve, each round's picks) to this folder's report.html.")] = None,
+    html: Annotated[bool, typer.Option("--html", help="Also write the experiment's page (rounds, curve, each round's picks): OUT/report.html.")] = False,
+    out: Annotated[Optional[Path], typer.Option(help="With --html: the page's folder (default: reports/NAME).")] = None,
 ) -> None:
     """Table of rounds: labeled frames and boxes, F1 at IoU 0.5 / 0.7 and AP per test
     split, mean MI of the pool."""
     from alwork.pool import split_counts, status_table
 
     engine = _engine(db)
-    if html is not None:
+    if html:
         from alwork.study.html_report import experiment_page, write_html
 
-        typer.echo(f"page: {write_html(experiment_page(engine, name), html)}")
+        typer.echo(f"page: {write_html(experiment_page(engine, name), out or Path('reports') / name)}")
     table = status_table(engine, name)
     counts = split_counts(engine, name)
     typer.echo(counts.to_string(index=False))
