@@ -313,7 +313,7 @@ def test_the_report_page_carries_the_galleries_detections(study_db, tmp_path):
         engine.dispose()
     assert len(page["detections"]) == len(top) == 6
     for row, panel in zip(top.itertuples(index=False), [p for ps in panels.values() for p in ps]):
-        det = page["detections"][f"{row.experiment}|1|{frame_ref(row.path, row.frame_key)}"]
+        det = page["detections"][f"{row.experiment}|1|{frame_ref(SEED, row.frame_key)}"]
         assert det["boxes"] == bev_boxes(panel.det_boxes)
         assert det["mi"] == pytest.approx(panel.det_mi, abs=1e-5)
         assert det["p"] == pytest.approx(panel.det_p, abs=1e-4)
@@ -326,6 +326,6 @@ def test_the_report_page_carries_the_galleries_detections(study_db, tmp_path):
     finally:
         engine.dispose()
     assert page["detections"] == {}
-    assert set(page["frames"]) == {frame_ref(p, k) for p, k in zip(picks["path"], picks["frame_key"])}
+    assert set(page["frames"]) == {frame_ref(SEED, k) for k in picks["frame_key"]}
     assert [n for n in notes if "without detections" in n] == [n for n in notes if "queues" in n]
     assert sum("3 queues drawn without detections" in n for n in notes) == 1

@@ -92,6 +92,20 @@ def test_the_curve_and_the_viewer_draw(page):
     assert _drawn_pixels(browser, "bev-canvas") > 3000
 
 
+def test_hovering_a_dot_names_its_strategy_seed_round_labels_and_value(page):
+    browser, _ = page
+    text = browser.execute_script("""
+        const c = document.getElementById('curve-canvas'), r = c.getBoundingClientRect();
+        const h = c.hits.find((h) => h.row.strategy === 'mi' && h.row.seed === 1 && h.row.round === 2);
+        c.dispatchEvent(new MouseEvent('mousemove', {clientX: r.left + h.x * r.width / c.width,
+                                                     clientY: r.top + h.y * r.height / c.height}));
+        const tip = document.getElementById('curve-tip');
+        return tip.style.display === 'block' ? tip.textContent : null;""")
+    # mi's round 2 of seed 1: 6 frames acquired; per test frame tp = min(2, 12 // 4) = 2,
+    # fp = 2 (seed 1), fn = 0: F1 = 4 / 6.
+    assert text == "mi, seed 1, round 2\n6 frames, 6 boxes acquired\ntest_urban f1@0.5 = 0.667"
+
+
 def test_clicking_the_second_pick_shows_that_frame_and_its_score(page):
     browser, _ = page
     from selenium.webdriver.support.ui import Select

@@ -45,10 +45,11 @@ QUEUE_COLUMNS = ["experiment", "strategy", "seed", "round", "rank", "frame_id", 
                  "score", "domain", "n_boxes", "drive_id", "scenario", "checkpoint_path", "checkpoint_sha256"]
 
 
-def frame_ref(path: str, key: str) -> str:
-    """A frame's identity across experiments: its data folder and key (the experiments of
-    one seed share their frames' files; each has its own ``frames`` rows)."""
-    return f"{path}|{key}"
+def frame_ref(seed: int, key: str) -> str:
+    """A frame's identity across the experiments of a seed: the seed and the frame's key.
+    The runs of one seed simulate the same frames (each into its own folder, with its own
+    ``frames`` rows), so one key of one seed is one frame, drawn once in the page."""
+    return f"{int(seed)}|{key}"
 
 
 def _clean(value: Any) -> Any:
@@ -128,14 +129,15 @@ def other_ranks(engine: Engine, exps: pd.DataFrame, queue: pd.DataFrame) -> dict
             select(Round.id, Round.experiment_id, Round.round_index).where(Round.experiment_id.in_(ids)))}
         wanted = {round_of[(id_of[x], int(r))] for x, r in zip(queue["experiment"], queue["round"])}
         stored = _round_frame_scores(s, wanted)
-        refs = {int(i): frame_ref(p, k) for i, p, k in s.execute(
-            select(Frame.id, Frame.path, Frame.key).where(Frame.experiment_id.in_(ids)))}
+        seed_of = dict(zip(exps["experiment_id"].astype(int), exps["seed"].astype(int)))
+        refs = {int(i): frame_ref(seed_of[int(e)], k) for i, e, k in s.execute(
+            select(Frame.id, Frame.experiment_id, Frame.key).where(Frame.experiment_id.in_(ids)))}
     out: dict[str, dict[str, dict[str, Any]]] = {}
     for (seed, rnd), group in queue.groupby(["seed", "round"], sort=True):
-        here = list(dict.fromkeys(frame_ref(p, k) for p, k in zip(group["path"], group["frame_key"])))
+        here = list(dict.fromkeys(frame_ref(seed, k) for k in group["frame_key"]))
         table: dict[str, dict[str, Any]] = {ref: {} for ref in here}
         for (experiment, strategy), own in group.groupby(["experiment", "strategy"], sort=False):
-            in_queue = {frame_ref(p, k): int(r) for p, k, r in zip(own["path"], own["frame_key"], own["rank"])}
+            in_queue = {frame_ref(seed, k): int(r) for k, r in zip(own["frame_key"], own["rank"])}
             by_score, n = _score_ranks(stored.get(round_of[(id_of[experiment], int(rnd))]), refs)
             for ref in here:
                 table[ref][str(strategy)] = {"rank": in_queue.get(ref), "score_rank": by_score.get(ref), "of": n}
@@ -298,7 +300,7 @@ def frame_views(
 
     def remember(row: Any, points: np.ndarray, gt: np.ndarray, ignored: np.ndarray | None) -> None:
         grid = grid_of(row.experiment)
-        frames[frame_ref(row.path, row.frame_key)] = {
+        frames[frame_ref(row.seed, row.frame_key)] = {
             "key": row.frame_key, "domain": row.domain, "drive": _clean(row.drive_id),
             "scenario": _clean(row.scenario), "n_boxes": _clean(row.n_boxes),
             "points": encode_points(points, grid.x_range, grid.y_range), "gt": bev_boxes(gt),
@@ -318,7 +320,7 @@ def frame_views(
         flat = [p for ps in panels.values() for p in ps]
         ordered = [r for s in panels for r in rows[rows["strategy"] == s].itertuples(index=False)]
         for row, panel in zip(ordered, flat):
-            ref = frame_ref(row.path, row.frame_key)
+            ref = frame_ref(row.seed, row.frame_key)
             if ref not in frames:
                 remember(row, panel.points, panel.gt_boxes, panel.gt_ignored)
             dets[f"{experiment}|{rnd}|{ref}"] = {
@@ -328,7 +330,7 @@ def frame_views(
         more = f" and {len(failed) - 1} more" if len(failed) > 1 else ""
         notes.append(f"{len(failed)} queues drawn without detections: {failed[0]}{more}")
     for row in queue.itertuples(index=False):
-        if frame_ref(row.path, row.frame_key) not in frames:
+        if frame_ref(row.seed, row.frame_key) not in frames:
             points, gt = _read_frame(row.path, row.frame_key)
             remember(row, points, gt, None)
     return frames, dets

@@ -90,8 +90,8 @@ def _viewer(engine: Engine, exps: pd.DataFrame, picked: pd.DataFrame, detect_top
     for (seed, rnd, strategy, experiment), rows in queue.groupby(["seed", "round", "strategy", "experiment"],
                                                                sort=True):
         queues.append({"seed": int(seed), "round": int(rnd), "strategy": str(strategy), "experiment": experiment,
-                       "picks": [{"ref": hd.frame_ref(p, k), "rank": int(r), "score": hd._clean(s)}
-                                 for p, k, r, s in zip(rows["path"], rows["frame_key"], rows["rank"], rows["score"])]})
+                       "picks": [{"ref": hd.frame_ref(seed, k), "rank": int(r), "score": hd._clean(s)}
+                                 for k, r, s in zip(rows["frame_key"], rows["rank"], rows["score"])]})
     grid = None
     if len(exps):
         from alwork.experiment import experiment_settings

@@ -85,7 +85,8 @@
     s.appendChild(el("p", { class: "note", text: "Lines: mean over seeds at each round; bands: min to max over " +
       "seeds; dots: each seed's round (hover for its numbers); dashed: the full-pool reference (mean over seeds)." }));
     let hits = [];
-    const draw = () => { hits = drawCurves(canvas, curveRows, mSel.value, xSel.value); };
+    // The hover targets, also on the canvas element so that a test can find a dot.
+    const draw = () => { hits = drawCurves(canvas, curveRows, mSel.value, xSel.value); canvas.hits = hits; };
     mSel.onchange = draw; xSel.onchange = draw;
     draw();
     canvas.addEventListener("mousemove", (ev) => {
@@ -120,11 +121,13 @@
     const sx = (v) => L + (v - x0) / (x1 - x0) * (W - L - R), sy = (v) => H - B - (v - y0) / (y1 - y0) * (H - T - B);
     ctx.strokeStyle = "#888"; ctx.fillStyle = "#333"; ctx.font = "12px sans-serif"; ctx.lineWidth = 1;
     ctx.beginPath(); ctx.moveTo(L, T); ctx.lineTo(L, H - B); ctx.lineTo(W - R, H - B); ctx.stroke();
-    for (let i = 0; i <= 5; i++) {
-      const vy = y0 + (y1 - y0) * i / 5, vx = x0 + (x1 - x0) * i / 5;
-      ctx.fillText(vy.toFixed(2), 8, sy(vy) + 4);
-      ctx.fillText(x1 - x0 < 10 ? vx.toFixed(1) : String(Math.round(vx)), sx(vx) - 10, H - B + 16);
-    }
+    // Ticks at 1, 2 or 5 times a power of ten, about five per axis.
+    const step = (span) => { const p = 10 ** Math.floor(Math.log10(span / 5)), f = span / 5 / p;
+      return p * (f < 1.5 ? 1 : f < 3.5 ? 2 : 5); };
+    const label = (v, st) => (st >= 1 ? String(Math.round(v)) : v.toFixed(Math.min(4, Math.ceil(-Math.log10(st)))));
+    const yt = step(y1 - y0), xt = step(x1 - x0);
+    for (let v = Math.ceil(y0 / yt) * yt; v <= y1 + 1e-9; v += yt) ctx.fillText(label(v, yt), 8, sy(v) + 4);
+    for (let v = Math.ceil(x0 / xt) * xt; v <= x1 + 1e-9; v += xt) ctx.fillText(label(v, xt), sx(v) - 8, H - B + 16);
     ctx.fillText(axis.replace("_", " "), (W - R) / 2, H - 8);
     const hits = [];
     const strategies = [...new Set(pts.map((r) => r.strategy))];
