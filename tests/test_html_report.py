@@ -132,7 +132,6 @@ def test_studies_of_one_seed_a_dropped_seed_and_box_budgets_render(tmp_path, cas
     engine.dispose()
 
 
-@pytest.mark.slow  # writing the 1,000 frames' files takes most of its ~20 s
 def test_a_1000_frame_pool_renders_under_8_mb_and_60_s(tmp_path):
     # Every scan holds more occupied cells than the page keeps: each frame at its cap.
     engine = build_study(tmp_path, seeds={"random": (0,), "mi": (0,)}, n=1000, rounds=2, per_round=100,
