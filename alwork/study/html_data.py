@@ -52,7 +52,7 @@ def frame_ref(seed: int, key: str) -> str:
     return f"{int(seed)}|{key}"
 
 
-def _clean(value: Any) -> Any:
+def plain_value(value: Any) -> Any:
     """A value JSON can hold: NaN and infinities as None, numpy scalars as Python's."""
     if value is None or value is pd.NA:
         return None
@@ -68,7 +68,7 @@ def table_payload(df: pd.DataFrame, display: pd.DataFrame | None = None) -> dict
     ``display`` (the strings the Markdown report shows, where it formats the table)."""
     out: dict[str, Any] = {
         "columns": [str(c) for c in df.columns],
-        "rows": [[_clean(v) for v in row] for row in df.itertuples(index=False)],
+        "rows": [[plain_value(v) for v in row] for row in df.itertuples(index=False)],
     }
     if display is not None:
         out["display_columns"] = [str(c) for c in display.columns]
@@ -261,8 +261,8 @@ def mix(objects: pd.DataFrame, pool_objects: pd.DataFrame) -> dict[str, Any]:
         v = o[o["name"].isin(VEHICLE_CLASSES)]
         hist = np.histogram(v["distance"].to_numpy(dtype=np.float64), bins=edges)[0] if len(v) else np.zeros(len(edges) - 1)
         return {"strategy": label, "objects": int(len(o)), "vehicles": int(len(v)),
-                "class_share": [_clean(float((o["name"] == c).mean())) if len(o) else None for c in classes],
-                "distance_share": [_clean(float(h / len(v))) if len(v) else None for h in hist]}
+                "class_share": [plain_value(float((o["name"] == c).mean())) if len(o) else None for c in classes],
+                "distance_share": [plain_value(float(h / len(v))) if len(v) else None for h in hist]}
 
     rows = [row("pool", pool_objects)] if len(pool_objects) else []
     for strategy in strategies_in(objects) if len(objects) else []:
@@ -301,8 +301,8 @@ def frame_views(
     def remember(row: Any, points: np.ndarray, gt: np.ndarray, ignored: np.ndarray | None) -> None:
         grid = grid_of(row.experiment)
         frames[frame_ref(row.seed, row.frame_key)] = {
-            "key": row.frame_key, "domain": row.domain, "drive": _clean(row.drive_id),
-            "scenario": _clean(row.scenario), "n_boxes": _clean(row.n_boxes),
+            "key": row.frame_key, "domain": row.domain, "drive": plain_value(row.drive_id),
+            "scenario": plain_value(row.scenario), "n_boxes": plain_value(row.n_boxes),
             "points": encode_points(points, grid.x_range, grid.y_range), "gt": bev_boxes(gt),
             "gt_ignored": None if ignored is None else [bool(v) for v in ignored]}
 

@@ -64,7 +64,7 @@ def _curves(table: pd.DataFrame) -> dict[str, Any]:
     return hd.table_payload(table[cols] if len(table) else pd.DataFrame(columns=cols))
 
 
-def _plans(table: pd.DataFrame, notes: list[str]) -> dict[str, Any] | None:
+def _plans(table: pd.DataFrame) -> dict[str, Any] | None:
     from alwork.study import planner
     from alwork.study.plan_report import PLAN_TARGETS, plan_markdown
 
@@ -90,7 +90,7 @@ def _viewer(engine: Engine, exps: pd.DataFrame, picked: pd.DataFrame, detect_top
     for (seed, rnd, strategy, experiment), rows in queue.groupby(["seed", "round", "strategy", "experiment"],
                                                                sort=True):
         queues.append({"seed": int(seed), "round": int(rnd), "strategy": str(strategy), "experiment": experiment,
-                       "picks": [{"ref": hd.frame_ref(seed, k), "rank": int(r), "score": hd._clean(s)}
+                       "picks": [{"ref": hd.frame_ref(seed, k), "rank": int(r), "score": hd.plain_value(s)}
                                  for k, r, s in zip(rows["frame_key"], rows["rank"], rows["score"])]})
     grid = None
     if len(exps):
@@ -143,7 +143,7 @@ def study_page(
         "curves": _curves(table),
         **_viewer(engine, exps, picked, detect_top, own_notes),
     }
-    plans = _plans(table, own_notes) if len(saved) else None
+    plans = _plans(table) if len(saved) else None
     if plans is not None:
         page["tables"]["plan"] = plans
     notes.extend(own_notes)
@@ -199,7 +199,7 @@ def read_page_data(text: str) -> dict[str, Any]:
     """The JSON data embedded in a page :func:`render` wrote (the tests' way back)."""
     start = text.index(f'id="{DATA_ID}">') + len(f'id="{DATA_ID}">')
     end = text.index("</script>", start)
-    return json.loads(text[start:end])  # JSON reads the escaped "<\\/" back as "</"
+    return json.loads(text[start:end])  # JSON reads the escape "<\\/" back as "</"
 
 
 def write_html(page: dict[str, Any], out_dir: str | Path) -> Path:
