@@ -155,3 +155,21 @@ def test_the_pages_tables_equal_the_csv_files(page, name):
     first = browser.find_elements("css selector", f"#table-{name} tr[data-row]")[0]
     cells = [td.text for td in first.find_elements("tag name", "td")]
     assert "| " + " | ".join(cells) + " |" in md
+
+
+def test_an_experiments_page_loads_and_draws_its_picks(browser, tmp_path):
+    from alwork.pool import open_db
+    from alwork.study.html_report import experiment_page, write_html
+
+    build_study(tmp_path, seeds={"mi": (0,)}, full=False).dispose()
+    engine = open_db(f"sqlite:///{tmp_path}/pg.sqlite")
+    try:
+        path = write_html(experiment_page(engine, "pg-mi-s0", detect_top=0), tmp_path / "exp")
+    finally:
+        engine.dispose()
+    browser.get(path.as_uri())
+    assert [e for e in browser.get_log("browser") if e["level"] == "SEVERE"] == []
+    assert browser.title == "Experiment pg-mi-s0"
+    assert browser.find_elements("css selector", "table.data[id^='table-']") == []  # nothing to compare
+    assert _drawn_pixels(browser, "curve-canvas") > 1000 and _drawn_pixels(browser, "bev-canvas") > 3000
+    assert browser.find_element("id", "frame-key").text == "frame: pool_urban/000011"
