@@ -34,7 +34,7 @@ import pandas as pd
 from sqlalchemy import Engine, select
 
 from alwork.config import from_dict, load_toml
-from alwork.errors import ConfigError
+from alwork.errors import AlworkError, ConfigError
 
 STUDY_TAG = "alwork.study"
 EXPERIMENT_TAG = "alwork.experiment"
@@ -113,6 +113,12 @@ def sync_study(engine: Engine, study: str, cfg: TrackingConfig, report_dir: str 
     if cfg.backend == "none":
         return []
     client_class = _mlflow_client()
+    from alwork.study.tables import study_experiments
+
+    try:
+        study_experiments(engine, study)
+    except AlworkError:
+        return []  # nothing of the study in the database yet: nothing to mirror
     uri = _uri(cfg.tracking_uri)
     if uri.startswith("file:"):
         # MLflow 3 keeps its folder store behind this opt-out (its only switch is the

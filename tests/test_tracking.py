@@ -97,6 +97,13 @@ def test_an_unreachable_tracker_warns_once_and_the_study_goes_on(tracked, monkey
     assert len(warnings) == 1 and "http://127.0.0.1:9" in warnings[0]
 
 
+def test_a_study_not_in_the_database_yet_mirrors_nothing_and_warns_nothing(tracked):
+    engine, cfg, _ = tracked
+    warnings = []
+    assert sync_study(engine, "other", cfg, warn=warnings.append) == [] and warnings == []
+    assert _client(cfg).get_experiment_by_name("t") is None
+
+
 def test_tracking_off_does_nothing_and_the_section_is_checked(tmp_path):
     assert sync_study(None, "pg", TrackingConfig()) == []  # type: ignore[arg-type]
     path = tmp_path / "c.toml"

@@ -23,12 +23,12 @@ def study(
     experiment in the database; resumable. Writes the report and prints where it is.
     With --executor ray every experiment is a Ray task (the database is all they share)."""
     from alwork.study.report import write_report
+    from alwork.errors import AlworkError
     from alwork.study.run import load_study, plan_runs, run_study, write_mi_before
     from alwork.pool import open_db
-
     from alwork.tracking import load_tracking, sync_study
 
-    _, base = load_study(config)
+    study_cfg, base = load_study(config)
     tracking = load_tracking(config)  # a bad [tracking] section fails before any run
     # Resolved once, before any run starts; every worker then runs on that device.
     dev, _ = resolve_runtime(base.runtime, device, f"{config}: runtime.device")
@@ -38,6 +38,12 @@ def study(
         typer.echo("interrupted: every finished round step is kept in the database; "
                    "run the same command to resume", err=True)
         raise typer.Exit(130) from None
+    except AlworkError:
+        # A run failed: its siblings' finished rounds still go to the tracker (the rerun
+        # that resumes the study adds the rest, once).
+        if tracking.backend != "none":
+            sync_study(open_db(db), study_cfg.name, tracking)
+        raise
     out = Path(study_cfg.out) / study_cfg.name
     write_mi_before(study_cfg, plan_runs(study_cfg, base), db, out, device=dev.type)
     for line in lines:
