@@ -25,10 +25,13 @@ def study(
     With --executor ray every experiment is a Ray task (the database is all they share)."""
     from alwork.plugins import with_backend
     from alwork.study.report import write_report
+    from alwork.errors import AlworkError
     from alwork.study.run import load_study, plan_runs, run_study, write_mi_before
     from alwork.pool import open_db
+    from alwork.tracking import load_tracking, sync_study
 
-    _, base = load_study(config)
+    study_cfg, base = load_study(config)
+    tracking = load_tracking(config)  # a bad [tracking] section fails before any run
     # Resolved once, before any run starts; every worker then runs on that device.
     dev, _ = resolve_runtime(base.runtime, device, f"{config}: runtime.device")
     try:
@@ -39,13 +42,22 @@ def study(
         typer.echo("interrupted: every finished round step is kept in the database; "
                    "run the same command to resume", err=True)
         raise typer.Exit(130) from None
+    except AlworkError:
+        # A run failed: its siblings' finished rounds still go to the tracker (the rerun
+        # that resumes the study adds the rest, once).
+        if tracking.backend != "none":
+            sync_study(open_db(db), study_cfg.name, tracking)
+        raise
     out = Path(study_cfg.out) / study_cfg.name
     write_mi_before(study_cfg, plan_runs(study_cfg, with_backend(base, backend)), db, out, device=dev.type)
     report = write_report(open_db(db), study_cfg.name, out, config_text=Path(config).read_text(),
-                          primary=study_cfg.primary)
+                          primary=study_cfg.primary, html=True)
+    if tracking.backend != "none" and sync_study(open_db(db), study_cfg.name, tracking, out):
+        typer.echo(f"tracked: {tracking.backend} at {tracking.tracking_uri} (experiment {tracking.experiment})")
     _echo_verdicts(out)
     _echo_picks(open_db(db), study_cfg.name)
     typer.echo(f"report: {report}")
+    typer.echo(f"page: {out / 'report.html'}")
     typer.echo(f"figures and tables: {out}/")
 
 
@@ -84,6 +96,8 @@ def report(
     out: Annotated[Optional[Path], typer.Option(help="Folder (default: reports/NAME).")] = None,
     db: DbOption = None,
     config: Annotated[Optional[Path], typer.Option(help="The study's TOML: its pre-registered [study] primary rules are Holm-corrected (without it every rule is exploratory).")] = None,
+    html: Annotated[bool, typer.Option("--html", help="Also write report.html: tables, interactive curves, a viewer of the picks.")] = False,
+    detections: Annotated[Optional[int], typer.Option(min=0, help="With --html: picks per queue whose detections are recomputed (0: none; default 4).")] = None,
 ) -> None:
     """Regenerate a study's CSV tables, figures and Markdown report from the database."""
     from alwork.pool import open_db
@@ -96,5 +110,8 @@ def report(
         study_cfg, _ = load_study(config)
         primary, config_text = study_cfg.primary, config.read_text()
     out = out or Path("reports") / name
-    path = write_report(open_db(db), name, out, config_text=config_text, primary=primary)
+    path = write_report(open_db(db), name, out, config_text=config_text, primary=primary, html=html,
+                        detect_top=detections)
     typer.echo(f"report: {path}")
+    if html:
+        typer.echo(f"page: {path.parent / 'report.html'}")

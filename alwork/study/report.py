@@ -145,6 +145,8 @@ def write_report(
     config_text: str | None = None,
     mi_before_csv: str | Path | None = None,
     primary: Sequence[str] = (),
+    html: bool = False,
+    detect_top: int | None = None,
 ) -> Path:
     """Write a study's tables, figures and ``report.md`` to ``out_dir``; return the report.
 
@@ -162,6 +164,10 @@ def write_report(
 
     ``primary``: the pre-registered rules, Holm-corrected in the paired table on its
     headline metric (the first of :data:`PAIRED_METRICS`); every other rule is exploratory.
+
+    With ``html``, also ``report.html`` (:mod:`alwork.study.html_report`: the same tables,
+    interactive curves and a viewer of the picks; ``detect_top`` picks per queue get their
+    detections recomputed, default :data:`~alwork.study.html_report.DETECT_TOP`).
 
     ``config_text`` (the study TOML) is embedded as given; without it the report embeds
     the resolved config stored with the study's first experiment.
@@ -274,6 +280,11 @@ def write_report(
                      mi_summary, notes, config_text, engine, times, plan_lines, gallery_lines, axis)
     path = out / "report.md"
     atomic_write(path, report)
+    if html:
+        from alwork.study.html_report import DETECT_TOP, study_page, write_html
+
+        top = DETECT_TOP if detect_top is None else detect_top
+        write_html(study_page(engine, study, table, paired, saved, list(notes), top, exps=exps), out)
     return path
 
 

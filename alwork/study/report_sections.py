@@ -116,7 +116,9 @@ PAIRED_SHOWN = ["strategy", "metric", "role", "n_seeds", "aubc", "aubc_diff", "c
                 "t_low", "t_high", "p_t", "p_signflip", "p_holm", "mde"]
 
 
-def paired_section(paired: pd.DataFrame, span: str, unit: str = "frames") -> list[str]:
+def paired_markdown(paired: pd.DataFrame) -> pd.DataFrame:
+    """The paired table as the report shows it: the :data:`PAIRED_SHOWN` columns it has,
+    AUBC to 4 decimals, differences and bounds signed, p-values and MDE to 3."""
     shown = paired.reindex(columns=[c for c in PAIRED_SHOWN if c in paired.columns]).copy()
     shown["aubc"] = shown["aubc"].map(lambda v: f"{v:.4f}")
     for col in ("aubc_diff", "ci_low", "ci_high", "t_low", "t_high"):  # signed: they are differences
@@ -125,6 +127,11 @@ def paired_section(paired: pd.DataFrame, span: str, unit: str = "frames") -> lis
     for col in ("p_t", "p_signflip", "p_holm", "mde"):
         if col in shown:
             shown[col] = shown[col].map(lambda v: f"{v:.3f}" if math.isfinite(v) else "n/a")
+    return shown
+
+
+def paired_section(paired: pd.DataFrame, span: str, unit: str = "frames") -> list[str]:
+    shown = paired_markdown(paired)
     baselines = ", ".join(f"`{b}`" for b in dict.fromkeys(paired.loc[paired["role"] != "baseline", "baseline"]))
     lines = [
         "## Which rule saves labels: paired comparison with random", "",
