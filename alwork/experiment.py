@@ -26,6 +26,7 @@ from sqlalchemy import Engine
 from alwork.config import to_dict
 from alwork.dataset import KittiDataset
 from alwork.errors import AlworkError, ConfigError
+from alwork.names import check_name, path_under
 from alwork.pool import (
     add_frames,
     count_kitti_boxes,
@@ -113,14 +114,17 @@ def runs_root() -> Path:
 
 
 def runs_dir(name: str) -> Path:
-    """One experiment's checkpoint folder."""
-    return runs_root() / name
+    """One experiment's checkpoint folder (``name`` checked to be a plain name, the
+    folder to lie inside :func:`runs_root`)."""
+    root = runs_root()
+    return path_under(root, root / check_name(name), "runs folder")
 
 
 def _simulate(settings: Settings, name: str, progress=None) -> list[tuple[SplitSpec, Path]]:
     from alwork.sim import write_dataset, write_drives
 
-    root = Path(settings.data.root).resolve() / name
+    base = Path(settings.data.root)
+    root = path_under(base, base / check_name(name), "data.root")
     drive_cfg = settings.drive_config()
     drive_dict = _as_stored(drive_cfg)
     out = []
@@ -228,6 +232,7 @@ def init_experiment(engine: Engine, name: str, settings: Settings, progress=None
     An experiment whose creation was interrupted before its frames were added (they go
     in one transaction, all or none) is completed rather than refused.
     """
+    check_name(name)
     exists = False
     with transaction(engine, read_only=True) as s:
         try:

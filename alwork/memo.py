@@ -34,6 +34,7 @@ from pathlib import Path
 from typing import Any
 
 from alwork.fileio import atomic_path, sha256_file
+from alwork.names import path_under
 
 MEMO_ENV = "ALWORK_MEMO"
 
@@ -132,7 +133,7 @@ class Memo:
         return f"{kind}-{hashlib.sha256(blob).hexdigest()}"
 
     def _path(self, key: str) -> Path:
-        return self.root / f"{key}.pkl"
+        return path_under(self.root, self.root / f"{key}.pkl", "memo")
 
     def get(self, key: str | None) -> Any | None:
         if key is None or self.root is None:

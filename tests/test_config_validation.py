@@ -196,7 +196,7 @@ out = "{root}/reports"
     ('strategies = ["mi", "mi"]', "study.strategies: 'mi' is listed twice"),
     ("rounds = 0", "study.rounds: must be >= 1, got 0"),
     ("workers = 0", "study.workers: must be >= 1, got 0"),
-    ('name = "a/b"', "study.name: must be letters, digits, '_', '.' or '-' (not first), got 'a/b'"),
+    ('name = "a/b"', "study.name: must be letters, digits, '.', '_' or '-', starting with a letter or digit (one folder name), got 'a/b'"),
     ('name = ""', "study.name: must be letters"),
 ])
 def test_study_with_a_bad_study_value_exits_1_before_any_run(tmp_path, capsys, line, message):

@@ -101,10 +101,12 @@ def init(
     """Create an experiment: its data (simulated or KITTI), labeled set, pool and test
     splits; then train and evaluate round 0 on the initial (highway) labeled set."""
     from alwork.experiment import init_experiment
+    from alwork.names import check_name
     from alwork.pool import run_round
     from alwork.progress import StageProgress
     from alwork.settings import load_settings
 
+    check_name(name)  # before the database file is created
     settings = load_settings(config)
     if seed is not None:
         settings = replace(settings, seed=seed)

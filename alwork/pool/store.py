@@ -13,6 +13,7 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from alwork.errors import AlworkError
+from alwork.names import check_name
 from alwork.fileio import sha256_file
 from alwork.pool.db import transaction
 from alwork.pool.schema import TRAIN_SPLITS, Experiment, Frame, Round, is_test_split, utcnow
@@ -53,8 +54,7 @@ def check_split(split: str) -> str:
 
 def create_experiment(engine: Engine, name: str, seed: int, config: Mapping[str, Any]) -> int:
     """Insert a new experiment; returns its id. A taken name is an error."""
-    if not name or len(name) > 200:
-        raise AlworkError(f"experiment name must be 1 to 200 characters, got {name!r}")
+    check_name(name)
     try:
         with transaction(engine) as s:
             exp = Experiment(name=name, seed=int(seed), config=dict(config), created=utcnow())
@@ -66,7 +66,9 @@ def create_experiment(engine: Engine, name: str, seed: int, config: Mapping[str,
 
 
 def get_experiment(session: Session, name: str) -> Experiment:
-    """The experiment called ``name``; an unknown name lists the known ones."""
+    """The experiment called ``name``; an unknown name lists the known ones, a name that
+    is no plain name (:func:`alwork.names.check_name`) is refused as such."""
+    check_name(name)
     exp = session.execute(select(Experiment).where(Experiment.name == name)).scalar_one_or_none()
     if exp is None:
         known = session.execute(select(Experiment.name).order_by(Experiment.name)).scalars().all()

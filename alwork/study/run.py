@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import re
 import shutil
 import sys
 import time
@@ -28,6 +27,7 @@ from typing import TYPE_CHECKING
 from alwork.config import check_range, from_dict, load_toml
 from alwork.errors import AlworkError, ConfigError
 from alwork.fileio import atomic_path, atomic_write
+from alwork.names import STUDY_MAX, check_name
 from alwork.settings import Settings, settings_from_dict
 
 if TYPE_CHECKING:  # pandas loads in the functions that need it, not with the CLI
@@ -60,10 +60,7 @@ class StudyConfig:
 
     def __post_init__(self) -> None:
         # The name becomes experiment names and folder names: keep it to one path part.
-        if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_.-]*", self.name):
-            raise ConfigError(
-                f"study.name: must be letters, digits, '_', '.' or '-' (not first), got {self.name!r}"
-            )
+        check_name(self.name, "study.name", STUDY_MAX)
         for key, one in (("strategies", "strategy"), ("seeds", "seed")):
             values = getattr(self, key)
             if not values:
