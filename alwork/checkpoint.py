@@ -9,6 +9,7 @@ written atomically: a crash mid-write leaves the previous checkpoint intact.
 from __future__ import annotations
 
 import hashlib
+import io
 import json
 from pathlib import Path
 from typing import Any
@@ -60,8 +61,12 @@ def save_checkpoint(path: str | Path, payload: dict[str, Any]) -> None:
     payload["format"] = FORMAT
     payload["config_hash"] = config_hash(payload["config"])
     payload["weights_hash"] = weights_hash(payload["model_state"])
+    # Serialised in memory, then written by Python: torch's own file writer reports a full
+    # disk as a RuntimeError without errno, which atomic_path could not tell from a bug.
+    buffer = io.BytesIO()
+    torch.save(payload, buffer)
     with atomic_path(path) as tmp:
-        torch.save(payload, tmp)
+        tmp.write_bytes(buffer.getbuffer())
 
 
 def load_checkpoint(path: str | Path) -> dict[str, Any]:

@@ -18,6 +18,7 @@ from alwork.commands import sim as sim_cmd
 from alwork.commands import study as study_cmd
 from alwork.commands import train as train_cmd
 from alwork.errors import AlworkError
+from alwork.stopping import handling_signals, interrupted_line
 
 app = typer.Typer(
     name="alwork",
@@ -51,19 +52,44 @@ def _root(
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Run the CLI on ``argv`` (default: ``sys.argv[1:]``) and return the exit status."""
+    """Run the CLI on ``argv`` (default: ``sys.argv[1:]``) and return the exit status.
+
+    SIGTERM is handled as Ctrl-C (:mod:`alwork.stopping`): one line on what was kept and
+    how to resume, exit 130 (SIGINT) or 143 (SIGTERM). An operating-system error no
+    command mapped still gives one line naming the path, exit 1.
+    """
     try:
-        app(args=argv, prog_name="alwork")
+        with handling_signals():
+            app(args=argv, prog_name="alwork")
     except SystemExit as exc:  # Typer ends every run with SystemExit
+        if _from_interrupt(exc):  # Typer turns KeyboardInterrupt into a silent exit 130
+            return _interrupted()
         code = exc.code
         return code if isinstance(code, int) else (0 if code is None else 1)
     except AlworkError as exc:
         typer.echo(f"error: {exc}", err=True)
         return 1
     except KeyboardInterrupt:
-        typer.echo("interrupted", err=True)
-        return 130
+        return _interrupted()
+    except OSError as exc:
+        typer.echo(f"error: {exc.filename or 'a file'}: {exc.strerror or exc}", err=True)
+        return 1
     return 0
+
+
+def _from_interrupt(exc: BaseException) -> bool:
+    seen: BaseException | None = exc
+    while seen is not None:
+        if isinstance(seen, KeyboardInterrupt):
+            return True
+        seen = seen.__cause__ or seen.__context__
+    return False
+
+
+def _interrupted() -> int:
+    line, code = interrupted_line()
+    typer.echo(line, err=True)
+    return code
 
 
 def entry() -> None:

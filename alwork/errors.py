@@ -15,3 +15,7 @@ class ConfigError(AlworkError):
 
 class DataError(AlworkError):
     """A data file that cannot be read: wrong size, malformed line, NaN coordinates."""
+
+
+class NoSpaceError(AlworkError):
+    """The disk (or a quota) filled while writing: nothing half-written was kept."""

@@ -26,6 +26,7 @@ from sqlalchemy import Engine
 from alwork.config import to_dict
 from alwork.dataset import KittiDataset
 from alwork.errors import AlworkError, ConfigError
+from alwork.fileio import remove_stale_temps
 from alwork.names import check_name, path_under
 from alwork.pool import (
     add_frames,
@@ -127,6 +128,7 @@ def _simulate(settings: Settings, name: str, progress=None) -> list[tuple[SplitS
     root = path_under(base, base / check_name(name), "data.root")
     drive_cfg = settings.drive_config()
     drive_dict = _as_stored(drive_cfg)
+    remove_stale_temps(root)  # what a killed init left
     out = []
     for spec in sim_splits(settings):
         folder = root / spec.name
@@ -229,19 +231,15 @@ def apply_drive_ids(rows: list[dict[str, Any]], path: str | Path) -> int:
 def init_experiment(engine: Engine, name: str, settings: Settings, progress=None) -> dict[str, int]:
     """Create experiment ``name``: its data, frames and splits. Returns frames per split.
 
-    An experiment whose creation was interrupted before its frames were added (they go
-    in one transaction, all or none) is completed rather than refused.
+    Resumable: an experiment whose creation was interrupted (before its frames were
+    added: they go in one transaction, all or none; or before its round 0 was done) is
+    continued when the config is the same, and refused naming the first difference
+    when it is not. One whose round 0 is done is refused as existing.
     """
     check_name(name)
-    exists = False
-    with transaction(engine, read_only=True) as s:
-        try:
-            get_experiment(s, name)
-            exists = True
-        except AlworkError:
-            pass
-    if exists and split_counts(engine, name)["frames"].sum() > 0:
-        raise AlworkError(f"experiment {name!r} already exists (alwork status {name})")
+    state = _init_state(engine, name, settings)
+    if state == "frames":
+        return {r.split: int(r.frames) for r in split_counts(engine, name).itertuples()}
     if settings.data.source == "sim":
         splits, source = _simulate(settings, name, progress), "sim"
     else:
@@ -249,13 +247,48 @@ def init_experiment(engine: Engine, name: str, settings: Settings, progress=None
     rows = [r for spec, folder in splits for r in frame_rows(spec, folder, source)]
     if settings.data.kitti_drive_ids:
         apply_drive_ids(rows, settings.data.kitti_drive_ids)  # refused here: nothing written
-    if not exists:
+    if state == "new":
         create_experiment(engine, name, settings.seed, to_dict(settings))
     add_frames(engine, name, rows)
     counts: dict[str, int] = {}
     for r in rows:
         counts[r["split"]] = counts.get(r["split"], 0) + 1
     return counts
+
+
+def _init_state(engine: Engine, name: str, settings: Settings) -> str:
+    """How far ``init`` got: ``new``, ``created`` (no frames yet) or ``frames`` (round 0
+    not done); a different config or a done round 0 is refused."""
+    from sqlalchemy import select
+
+    from alwork.checkpoint import first_difference
+    from alwork.pool.schema import Round
+
+    with transaction(engine, read_only=True) as s:
+        try:
+            exp = get_experiment(s, name)
+        except AlworkError:
+            return "new"
+        stored = json_value(exp.config)
+        round0 = s.execute(select(Round.status).where(Round.experiment_id == exp.id,
+                                                      Round.round_index == 0)).scalar_one_or_none()
+    if round0 == "done":
+        raise AlworkError(f"experiment {name!r} already exists (alwork status {name})")
+    given = _as_stored(settings)
+    diff = first_difference(stored, given)
+    if diff is not None:
+        raise AlworkError(
+            f"experiment {name!r} was begun with another config ({diff}: "
+            f"{_at(stored, diff)!r} there, {_at(given, diff)!r} now); rerun init with that "
+            "config to finish it, or choose another name")
+    return "frames" if split_counts(engine, name)["frames"].sum() > 0 else "created"
+
+
+def _at(config: Any, dotted: str) -> Any:
+    """The value at ``a.b.c`` of a nested dict (None where a key is missing)."""
+    for key in dotted.split("."):
+        config = config.get(key) if isinstance(config, dict) else None
+    return config
 
 
 def experiment_settings(engine: Engine, name: str) -> Settings:

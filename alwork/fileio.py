@@ -1,18 +1,105 @@
-"""Files written whole or not at all, and their hashes.
+"""Files written whole or not at all, their hashes, and what a failed write means.
 
 Every file alwork writes for others to read (KITTI files, checkpoints, reports, tables)
 goes through :func:`atomic_path`: written beside its target under a temporary name and
 renamed over it, so a reader or a rerun after a crash never sees half a file.
+
+:func:`writing` is the one place an operating-system error of a write becomes a user's
+one line: a full disk or quota (``ENOSPC``, ``EDQUOT``) is :class:`NoSpaceError`, "no
+space left on DEVICE while writing WHAT", any other (a folder where a file should be, a
+read-only file system, no permission) names the path and the reason. The temporary names
+carry the writer's process id, so :func:`remove_stale_temps` can clear what a killed
+writer left without touching a running one's.
 """
 
 from __future__ import annotations
 
+import errno
 import hashlib
 import os
+import re
 import secrets
+import shutil
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
+
+from alwork.errors import AlworkError, NoSpaceError
+
+NO_SPACE = (errno.ENOSPC, errno.EDQUOT)
+# ".<name>.<pid>.<hex>.tmp" (atomic_path) and "<name>.tmp-<pid>-<random>" (folders).
+_TEMP = re.compile(r"^\..+\.(?P<pid>\d+)\.[0-9a-f]{8}\.tmp$|^.+\.tmp-(?P<dpid>\d+)-[^/]+$")
+
+
+def device_of(path: str | Path) -> str:
+    """The mount point holding ``path`` (or its nearest existing parent)."""
+    p = Path(path).absolute()
+    while not p.exists() and p != p.parent:
+        p = p.parent
+    p = p.resolve()
+    while not os.path.ismount(p) and p != p.parent:
+        p = p.parent
+    return str(p)
+
+
+def write_error(exc: OSError, what: str, path: str | Path) -> AlworkError:
+    """The one-line error of ``exc``, raised while writing ``what`` at ``path``."""
+    if exc.errno in NO_SPACE:
+        return NoSpaceError(f"no space left on {device_of(path)} while writing {what}; "
+                            "nothing half-written was kept, free some space and run the command again")
+    where = f" ({exc.filename})" if exc.filename and str(exc.filename) not in what else ""
+    return AlworkError(f"cannot write {what}{where}: {exc.strerror or exc}")
+
+
+@contextmanager
+def writing(what: str, path: str | Path) -> Iterator[None]:
+    """A block that writes ``what`` (words for the user) at ``path``: an OSError inside
+    becomes :func:`write_error`'s line; a full disk met deeper down is restated as
+    writing ``what``."""
+    try:
+        yield
+    except NoSpaceError:
+        raise NoSpaceError(f"no space left on {device_of(path)} while writing {what}; nothing "
+                           "half-written was kept, free some space and run the command again") from None
+    except OSError as exc:
+        raise write_error(exc, what, path) from None
+
+
+def temp_dir_prefix(name: str) -> str:
+    """The prefix of a temporary folder built beside ``name`` (``tempfile.mkdtemp``)."""
+    return f"{name}.tmp-{os.getpid()}-"
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def remove_stale_temps(folder: str | Path, stem: str | None = None) -> list[Path]:
+    """Remove the temporary files and folders in ``folder`` (those for target ``stem``
+    only, if given) whose writer is no longer running (killed: no cleanup ran); returns
+    what was removed."""
+    folder = Path(folder)
+    removed = []
+    if not folder.is_dir():
+        return removed
+    for p in folder.iterdir():
+        m = _TEMP.match(p.name)
+        if stem is not None and not p.name.startswith((stem, f".{stem}")):
+            continue
+        if m is None or _alive(int(m.group("pid") or m.group("dpid"))):
+            continue
+        if p.is_dir() and not p.is_symlink():
+            shutil.rmtree(p, ignore_errors=True)
+        else:
+            p.unlink(missing_ok=True)
+        removed.append(p)
+    return removed
 
 
 @contextmanager
@@ -25,12 +112,13 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
     """
     path = Path(path)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp")
-    try:
-        yield tmp
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+    with writing(str(path), path):
+        try:
+            yield tmp
+            os.replace(tmp, path)
+        except BaseException:
+            tmp.unlink(missing_ok=True)
+            raise
 
 
 def atomic_write(path: str | Path, data: bytes | str) -> None:

@@ -16,6 +16,7 @@ seed = 0
 x_range = [0.0, 16.0]
 y_range = [-8.0, 8.0]
 [model]
+width_multiplier = 0.25
 rpn_pre_nms_top_n_test = 100
 rpn_post_nms_top_n_test = 10
 [train]
@@ -50,10 +51,13 @@ def cli(capsys, *argv) -> tuple[int, str, str]:
 
 
 def one_line(err: str, *parts: str) -> None:
-    """``err`` is one line, no traceback, holding every one of ``parts``."""
-    assert err.count("\n") == 1 and "Traceback" not in err, err
+    """``err`` ends with one line holding every one of ``parts``, after nothing but
+    progress lines: no traceback, no second message."""
+    lines = err.rstrip("\n").split("\n")
+    assert "Traceback" not in err and err.endswith("\n"), err
+    assert all(" (" in line and "/" in line for line in lines[:-1]), err  # "stage: i/n (t s)"
     for p in parts:
-        assert p in err, err
+        assert p in lines[-1], err
 
 
 def temp_files(*roots: Path) -> list[Path]:
@@ -87,3 +91,43 @@ def pool_invariants(db_file: Path) -> None:
         for path, digest in con.execute("SELECT checkpoint_path, checkpoint_sha256 FROM rounds "
                                         "WHERE checkpoint_path IS NOT NULL"):
             assert sha256_file(path) == digest, path
+
+
+class SmallDisk:
+    """tmpfs file systems of a given size, mounted for one test (root only; the test is
+    skipped where mounting is not allowed) and unmounted after it."""
+
+    def __init__(self, base: Path) -> None:
+        self.base = base
+        self.mounted: list[Path] = []
+
+    def mount(self, name: str, size: str) -> Path:
+        import subprocess
+
+        import pytest
+
+        where = self.base / name
+        where.mkdir()
+        done = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(where)],
+                              capture_output=True, text=True)
+        if done.returncode != 0:
+            pytest.skip(f"cannot mount a tmpfs here ({done.stderr.strip() or done.returncode})")
+        self.mounted.append(where)
+        return where
+
+    @staticmethod
+    def fill(where: Path, leave: int = 0) -> Path:
+        """Fill ``where`` up to ``leave`` bytes of free space; returns the filler file."""
+        import os
+
+        filler = where / "filler"
+        free = os.statvfs(where).f_bavail * os.statvfs(where).f_frsize
+        with filler.open("wb") as fh:
+            fh.write(b"\0" * max(0, free - leave))
+        return filler
+
+    def unmount_all(self) -> None:
+        import subprocess
+
+        for where in reversed(self.mounted):
+            subprocess.run(["umount", "-l", str(where)], capture_output=True)

@@ -26,8 +26,11 @@ def test_init_writes_splits_and_stores_the_resolved_config(tmp_path):
     assert table.loc["pool", "frames"] == 3 and table.loc["pool", "boxes"] > 0
     assert experiment_settings(engine, "e") == s
     assert (tmp_path / "data" / "e" / "pool_urban" / "manifest.json").exists()
-    with pytest.raises(AlworkError, match="already exists"):
-        init_experiment(engine, "e", s)
+    # No round 0 yet: an init interrupted there continues, adding no frame twice.
+    assert init_experiment(engine, "e", s) == counts
+    assert split_counts(engine, "e").set_index("split").loc["pool", "frames"] == 3
+    with pytest.raises(AlworkError, match=r"begun with another config \(seed: 4 there, 5 now\)"):
+        init_experiment(engine, "e", replace(s, seed=5))
 
 
 def test_an_experiment_interrupted_before_its_frames_is_completed(tmp_path):

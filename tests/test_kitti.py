@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from alwork import kitti
-from alwork.errors import DataError
+from alwork.errors import AlworkError, DataError
 from alwork.geometry import points_in_boxes
 from alwork.kitti import Calib, LabelExtras
 
@@ -380,7 +380,7 @@ def test_writers_are_atomic(tmp_path, monkeypatch):
         raise OSError("disk full")
 
     monkeypatch.setattr(kitti.os, "replace", fail)
-    with pytest.raises(OSError, match="disk full"):
+    with pytest.raises(AlworkError, match=f"cannot write {path}: .*disk full"):
         kitti.write_points(path, np.ones((5, 4)))
     # the old file is intact and the temporary one is gone
     np.testing.assert_array_equal(kitti.read_points(path), np.zeros((3, 4)))

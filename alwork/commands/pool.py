@@ -15,6 +15,7 @@ import typer
 
 from alwork.commands.train import DeviceOption, resolve_runtime
 from alwork.errors import AlworkError
+from alwork.stopping import say_kept
 
 DbOption = Annotated[
     Optional[str],
@@ -85,8 +86,10 @@ def _backend(engine, name: str, progress, device: str | None, note: bool = True)
     the stored ``[runtime] device``), resolved here, before a round starts."""
     from alwork.backend import DetectorBackend
     from alwork.experiment import experiment_settings, runs_dir
+    from alwork.fileio import remove_stale_temps
 
     settings = experiment_settings(engine, name)
+    remove_stale_temps(runs_dir(name))  # what a killed checkpoint writer left
     dev, _ = resolve_runtime(settings.runtime, device, f"experiment {name}: runtime.device", note)
     return settings, DetectorBackend(settings, runs_dir(name), progress=progress, device=dev.type)
 
@@ -107,6 +110,8 @@ def init(
     from alwork.settings import load_settings
 
     check_name(name)  # before the database file is created
+    say_kept(f"the data written so far and every finished step are kept; run the same "
+             f"alwork init {name} to continue")
     settings = load_settings(config)
     if seed is not None:
         settings = replace(settings, seed=seed)
@@ -148,6 +153,7 @@ def round_(
     elif address is not None:
         raise AlworkError("--address names a Ray cluster for the scoring shards: use it with --score-workers 2 or more")
     engine = _engine(db)
+    say_kept(f"every finished step of the round is kept in the database; run alwork round {name} to finish it")
     with StageProgress() as progress:
         settings, backend = _backend(engine, name, progress, device)
         # Each shard's worker builds this backend itself (no progress bar there: the round

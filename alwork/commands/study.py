@@ -9,6 +9,7 @@ import typer
 
 from alwork.commands.pool import DbOption
 from alwork.commands.train import DeviceOption, resolve_runtime
+from alwork.stopping import say_kept
 
 
 def study(
@@ -29,12 +30,8 @@ def study(
     _, base = load_study(config)
     # Resolved once, before any run starts; every worker then runs on that device.
     dev, _ = resolve_runtime(base.runtime, device, f"{config}: runtime.device")
-    try:
-        study_cfg, lines = run_study(config, db, workers, device=dev.type, executor=executor, address=address)
-    except KeyboardInterrupt:
-        typer.echo("interrupted: every finished round step is kept in the database; "
-                   "run the same command to resume", err=True)
-        raise typer.Exit(130) from None
+    say_kept("every finished round step is kept in the database; run the same command to resume")
+    study_cfg, lines = run_study(config, db, workers, device=dev.type, executor=executor, address=address)
     out = Path(study_cfg.out) / study_cfg.name
     write_mi_before(study_cfg, plan_runs(study_cfg, base), db, out, device=dev.type)
     for line in lines:

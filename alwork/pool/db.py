@@ -38,7 +38,8 @@ from sqlalchemy.orm import Session
 from sqlalchemy.pool import StaticPool
 
 from alwork import __version__
-from alwork.errors import AlworkError
+from alwork.errors import AlworkError, NoSpaceError
+from alwork.fileio import device_of
 from alwork.pool.schema import ALL_TABLES, SCHEMA_VERSION, Base, SchemaInfo, utcnow
 
 if TYPE_CHECKING:
@@ -394,9 +395,16 @@ def _database_error(engine: Engine, exc: DBAPIError) -> AlworkError | None:
             f"lost the connection to the database at {_where(engine.url)} ({_reason(exc)}); "
             "each step is recorded whole or not at all, so run the command again to resume"
         )
+    text = str(exc.orig).lower() if exc.orig is not None else str(exc).lower()
+    if _is_disk_full(exc, text):
+        path = sqlite_file(engine.url)
+        device = device_of(path) if path is not None else f"the database server at {_where(engine.url)}"
+        return NoSpaceError(
+            f"no space left on {device} while writing the database; the transaction was rolled "
+            "back (nothing half-written), free some space and run the command again"
+        )
     if not isinstance(exc, OperationalError):
         return None
-    text = str(exc.orig).lower() if exc.orig is not None else str(exc).lower()
     if engine.dialect.name == "sqlite" and ("locked" in text or "busy" in text):
         return DatabaseUnavailable(
             f"the database stayed locked by another process for {BUSY_TIMEOUT_MS // 1000} s; "
@@ -405,6 +413,12 @@ def _database_error(engine: Engine, exc: DBAPIError) -> AlworkError | None:
     if "readonly" in text or "read-only" in text:
         return AlworkError("the database is read-only; alwork needs to write to it")
     return None
+
+
+def _is_disk_full(exc: DBAPIError, text: str) -> bool:
+    # SQLite: SQLITE_FULL; PostgreSQL: SQLSTATE 53100 (disk_full) or ENOSPC in the message.
+    return ("database or disk is full" in text or "no space left on device" in text
+            or getattr(exc.orig, "sqlstate", None) == "53100")
 
 
 def _is_disconnect(exc: OperationalError) -> bool:

@@ -42,6 +42,7 @@ import alwork
 from alwork import kitti
 from alwork.config import to_dict
 from alwork.errors import AlworkError, ConfigError
+from alwork.fileio import remove_stale_temps, temp_dir_prefix, writing
 from alwork.sim.classes import VEHICLE_CLASSES
 from alwork.sim.drive import simulate_drive
 from alwork.sim.scenarios import SCENARIOS, DriveConfig, sample_scenario
@@ -86,7 +87,7 @@ def _publish(tmp: Path, out: Path) -> None:
     if not out.exists():
         os.rename(tmp, out)
         return
-    old = Path(tempfile.mkdtemp(prefix=f"{out.name}.old-", dir=out.parent))
+    old = Path(tempfile.mkdtemp(prefix=temp_dir_prefix(out.name), dir=out.parent))
     os.rename(out, old / out.name)
     try:
         os.rename(tmp, out)
@@ -116,8 +117,18 @@ def _write(out: Path, overwrite: bool, head: dict[str, Any],
     as ``000000 ..`` under ``out`` atomically; the manifest is ``head``, the counts,
     ``tail`` and ``frame_info``."""
     _check_target(out, overwrite)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f"{out.name}.tmp-", dir=out.parent))
+    with writing(f"the data set {out}", out):
+        out.parent.mkdir(parents=True, exist_ok=True)
+        remove_stale_temps(out.parent, out.name)
+        tmp = Path(tempfile.mkdtemp(prefix=temp_dir_prefix(out.name), dir=out.parent))
+        return _write_into(tmp, out, overwrite, head, frames, n_frames, thresholds, progress, tail)
+
+
+def _write_into(tmp: Path, out: Path, overwrite: bool, head: dict[str, Any],
+                frames: Iterable[tuple[SimFrame, dict[str, Any]]], n_frames: int,
+                thresholds: tuple[float, float], progress: Callable[[int], None] | None,
+                tail: dict[str, Any] | None) -> dict[str, Any]:
+    """:func:`_write`'s work in the temporary folder ``tmp``, published to ``out`` at the end."""
     try:
         split_dir = tmp / SPLIT
         for folder in FOLDERS:
