@@ -36,6 +36,7 @@ from alwork.pool import (
     split_counts,
     transaction,
 )
+from alwork.pool.crash import crash_point
 from alwork.pool.store import json_value
 from alwork.seeding import derive_seed
 from alwork.settings import Settings, stored_settings
@@ -249,6 +250,7 @@ def init_experiment(engine: Engine, name: str, settings: Settings, progress=None
         apply_drive_ids(rows, settings.data.kitti_drive_ids)  # refused here: nothing written
     if state == "new":
         create_experiment(engine, name, settings.seed, to_dict(settings))
+        crash_point("init:created")
     add_frames(engine, name, rows)
     counts: dict[str, int] = {}
     for r in rows:

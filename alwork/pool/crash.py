@@ -9,7 +9,11 @@ Points are ``<step>:<phase>``. ``before``: the step is about to start (the previ
 status is committed). ``inside``: inside the step's first writing transaction, its rows
 sent to the database, before COMMIT. ``after``: the step's final commit is done.
 ``score:chunk`` follows the first committed chunk of scores; ``evaluate:split`` the first
-test split's committed metrics.
+test split's committed metrics. ``sim:frame`` follows a simulated data set's first frame
+(its temporary folder in place), ``init:created`` the experiment's row, before its frames.
+
+``ALWORK_CRASH_SIGNAL=TERM`` (or ``INT``) sends that signal instead of SIGKILL: the way
+a service manager or Ctrl-C stops the process, which may then clean up.
 """
 
 from __future__ import annotations
@@ -20,8 +24,10 @@ import signal
 from alwork.errors import ConfigError
 
 ENV_VAR = "ALWORK_CRASH_AT"
+SIGNAL_VAR = "ALWORK_CRASH_SIGNAL"
 
 CRASH_POINTS = (
+    "sim:frame", "init:created",
     "lock:after",
     "score:before", "score:inside", "score:chunk",
     "select:before", "select:inside", "select:after",
@@ -37,11 +43,14 @@ def check_crash_env() -> None:
     target = os.environ.get(ENV_VAR)
     if target and target not in CRASH_POINTS:
         raise ConfigError(f"{ENV_VAR}={target!r} is not a crash point (known: {', '.join(CRASH_POINTS)})")
+    sig = os.environ.get(SIGNAL_VAR)
+    if sig and sig not in ("KILL", "TERM", "INT"):
+        raise ConfigError(f"{SIGNAL_VAR}={sig!r}: must be KILL, TERM or INT")
 
 
 def crash_point(point: str) -> None:
-    """Die with SIGKILL if ``ALWORK_CRASH_AT`` names ``point``."""
+    """Die with SIGKILL (or ``ALWORK_CRASH_SIGNAL``) if ``ALWORK_CRASH_AT`` names ``point``."""
     if point not in CRASH_POINTS:
         raise ValueError(f"unknown crash point {point!r}")
     if os.environ.get(ENV_VAR) == point:
-        os.kill(os.getpid(), signal.SIGKILL)
+        os.kill(os.getpid(), getattr(signal, f"SIG{os.environ.get(SIGNAL_VAR) or 'KILL'}"))

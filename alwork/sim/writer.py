@@ -142,6 +142,10 @@ def _write_into(tmp: Path, out: Path, overwrite: bool, head: dict[str, Any],
             frame_id = f"{i:06d}"
             write_frame(split_dir, frame_id, frame, calib, thresholds)
             frame_info.append({"frame_id": frame_id, **info})
+            if i == 0:
+                from alwork.pool.crash import crash_point  # tests only: not loaded up front
+
+                crash_point("sim:frame")
             per_class.update(frame.names)
             vehicle_points += [int(n) for name, n in zip(frame.names, frame.num_points)
                                if name in VEHICLE_CLASSES]

@@ -1,0 +1,178 @@
+"""SIGTERM and Ctrl-C: the command stops finishing nothing half-way, says in one line
+what was kept and how to resume, exits 143 (SIGTERM) or 130 (SIGINT); the same command
+then completes, with the pool's invariants and no temporary file left. ``init`` resumes
+as a round does; a second init with another config is refused naming the difference."""
+
+from __future__ import annotations
+
+import os
+import signal
+import sqlite3
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from faults import cli, one_line, pool_invariants, table_rows, temp_files, tiny_config
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _alwork(work: Path, *argv: str, env: dict | None = None, wait: bool = True):
+    full = {**os.environ, "PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1",
+            "ALWORK_RUNS": str(work / "runs"), **(env or {})}
+    cmd = [sys.executable, "-m", "alwork", *argv]
+    if not wait:
+        return subprocess.Popen(cmd, cwd=work, env=full, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    return subprocess.run(cmd, cwd=work, env=full, capture_output=True, text=True, timeout=300)
+
+
+def _init(work: Path, env: dict | None = None):
+    return _alwork(work, "init", "e", "--config", str(work / "tiny.toml"), "--db", f"sqlite:///{work}/a.sqlite",
+                   env=env)
+
+
+def _stop_at(point: str, sig: str = "TERM") -> dict:
+    return {"ALWORK_CRASH_AT": point, "ALWORK_CRASH_SIGNAL": sig}
+
+
+def _check_finished(work: Path, rounds: int) -> None:
+    db = work / "a.sqlite"
+    pool_invariants(db)
+    with sqlite3.connect(db) as con:
+        assert con.execute("SELECT status FROM rounds ORDER BY round_index").fetchall() == [("done",)] * rounds
+        assert con.execute("SELECT COUNT(*) FROM frames").fetchone() == (6,)
+    assert temp_files(work / "data", work / "runs") == []
+
+
+# Each case runs alwork twice in a subprocess (about 25 s on a loaded 2-core machine):
+# one stage of init and one step of a round by default, every other under -m slow.
+INIT_FAST = ["train:inside"]
+INIT_SLOW = ["sim:frame", "init:created", "train:before", "train:after", "evaluate:split", "evaluate:after", "done:inside"]
+
+
+@pytest.mark.parametrize("point", INIT_FAST + [pytest.param(p, marks=pytest.mark.slow) for p in INIT_SLOW])
+def test_sigterm_at_a_stage_of_init_keeps_what_is_done_and_the_same_init_finishes(tmp_path, point):
+    tiny_config(tmp_path)
+    stopped = _init(tmp_path, _stop_at(point))
+    assert stopped.returncode == 143, stopped.stderr
+    one_line(stopped.stderr, "interrupted by SIGTERM: the data written so far and every finished step are "
+             "kept; run the same alwork init e to continue")
+    assert temp_files(tmp_path / "data", tmp_path / "runs") == []
+    again = _init(tmp_path)
+    assert again.returncode == 0, again.stderr
+    assert "e round 0 [initial] done" in again.stdout
+    _check_finished(tmp_path, 1)
+
+
+@pytest.mark.slow
+def test_the_temporary_folder_of_a_killed_init_is_removed_by_the_next(tmp_path):
+    tiny_config(tmp_path)
+    killed = _init(tmp_path, _stop_at("sim:frame", "KILL"))
+    assert killed.returncode == -signal.SIGKILL
+    assert len(temp_files(tmp_path / "data")) == 1  # SIGKILL: no clean-up ran
+    again = _init(tmp_path)
+    assert again.returncode == 0, again.stderr
+    _check_finished(tmp_path, 1)
+
+
+def test_an_init_begun_with_another_config_is_refused_naming_the_difference(tmp_path, capsys, monkeypatch):
+    from alwork.experiment import init_experiment
+    from alwork.pool import open_db
+    from alwork.settings import load_settings
+
+    cfg = tiny_config(tmp_path)
+    engine = open_db(f"sqlite:///{tmp_path}/a.sqlite", create=True)
+    init_experiment(engine, "e", load_settings(cfg))  # as if stopped before round 0
+    engine.dispose()
+    before = table_rows(tmp_path / "a.sqlite")
+    monkeypatch.setenv("ALWORK_RUNS", str(tmp_path / "runs"))
+    code, _, err = cli(capsys, "init", "e", "--config", cfg, "--seed", "7", "--db", f"sqlite:///{tmp_path}/a.sqlite")
+    assert code == 1
+    one_line(err, "error: experiment 'e' was begun with another config (seed: 0 there, 7 now)")
+    assert table_rows(tmp_path / "a.sqlite") == before and not (tmp_path / "runs").exists()
+
+
+def test_sigterm_in_process_rolls_back_and_says_what_was_kept(tmp_path, capsys, monkeypatch):
+    """The handler itself: SIGTERM delivered while a command runs becomes the one line
+    and status 143, and the previous handler is back afterwards."""
+    import alwork.commands.pool as pool_cmd
+
+    def stopped_by_a_service_manager(**kwargs):
+        os.kill(os.getpid(), signal.SIGTERM)
+        time.sleep(5)  # the handler raises before this ends
+        raise AssertionError("SIGTERM was not handled")
+
+    monkeypatch.setattr(pool_cmd, "_engine", lambda db, create=False: stopped_by_a_service_manager())
+    previous = signal.getsignal(signal.SIGTERM)
+    code, _, err = cli(capsys, "status", "e")
+    assert code == 143
+    one_line(err, "interrupted by SIGTERM: every step finished so far is kept; run the same command again to resume")
+    assert signal.getsignal(signal.SIGTERM) is previous
+
+
+ROUND_FAST = ["score:chunk"]
+ROUND_SLOW = ["train:inside", "select:inside", "label:after", "evaluate:split", "done:before"]
+
+
+@pytest.fixture(scope="module")
+def after_init(tmp_path_factory):
+    work = tmp_path_factory.mktemp("round0")
+    tiny_config(work)
+    done = _init(work)
+    assert done.returncode == 0, done.stderr
+    return work
+
+
+def _copy(src: Path, dst: Path) -> Path:
+    import shutil
+
+    shutil.copytree(src, dst / "w", symlinks=True)
+    # The config names the data by absolute path: the copy reads the original's frames,
+    # which nothing here writes.
+    with sqlite3.connect(dst / "w" / "a.sqlite") as con:
+        con.execute("UPDATE rounds SET checkpoint_path = replace(checkpoint_path, ?, ?)",
+                    (str(src), str(dst / "w")))
+    return dst / "w"
+
+
+@pytest.mark.parametrize("point", ROUND_FAST + [pytest.param(p, marks=pytest.mark.slow) for p in ROUND_SLOW])
+def test_sigterm_at_a_step_of_a_round_says_how_to_finish_it_and_the_rerun_does(after_init, tmp_path, point):
+    work = _copy(after_init, tmp_path)
+    db = f"sqlite:///{work}/a.sqlite"
+    stopped = _alwork(work, "round", "e", "--db", db, env=_stop_at(point))
+    assert stopped.returncode == 143, stopped.stderr
+    one_line(stopped.stderr, "interrupted by SIGTERM: every finished step of the round is kept in the "
+             "database; run alwork round e to finish it")
+    assert temp_files(work / "runs") == []
+    again = _alwork(work, "round", "e", "--db", db)
+    assert again.returncode == 0, again.stderr
+    assert "e round 1 [mi] done" in again.stdout
+    _check_finished(work, 2)
+
+
+@pytest.mark.slow
+def test_ctrl_c_in_a_round_says_so_and_exits_130(after_init, tmp_path):
+    work = _copy(after_init, tmp_path)
+    stopped = _alwork(work, "round", "e", "--db", f"sqlite:///{work}/a.sqlite", env=_stop_at("score:chunk", "INT"))
+    assert stopped.returncode == 130, stopped.stderr
+    one_line(stopped.stderr, "interrupted by SIGINT: every finished step of the round is kept")
+
+
+@pytest.mark.slow
+def test_sigterm_from_outside_while_simulating_leaves_no_temporary_folder(tmp_path):
+    """A real `kill -TERM PID` at an unplanned moment: the first temporary folder seen."""
+    tiny_config(tmp_path)
+    proc = _alwork(tmp_path, "init", "e", "--config", str(tmp_path / "tiny.toml"),
+                   "--db", f"sqlite:///{tmp_path}/a.sqlite", wait=False)
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and not temp_files(tmp_path / "data") and proc.poll() is None:
+        time.sleep(0.01)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 143, err
+    one_line(err, "interrupted by SIGTERM")
+    assert temp_files(tmp_path / "data", tmp_path / "runs") == []
+    assert _init(tmp_path).returncode == 0
+    _check_finished(tmp_path, 1)
