@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from alwork.errors import DataError
-from alwork.fileio import atomic_write
+from alwork.fileio import atomic_write, read_text_file
 from alwork.geometry import box_corners
 
 PathLike = str | os.PathLike
@@ -151,7 +151,20 @@ def read_calib(path: PathLike) -> Calib:
     missing = [k for k in _CALIB_REQUIRED if k not in values]
     if missing:
         raise DataError(f"{path}: calibration lacks {', '.join(missing)}")
-    return Calib(**values)
+    calib = Calib(**values)
+    check_invertible(calib, path)
+    return calib
+
+
+def check_invertible(calib: Calib, path: PathLike) -> None:
+    """Refuse a calibration whose LiDAR-to-camera rotation ``R0_rect @ Tr_velo_to_cam[:, :3]``
+    cannot be inverted (boxes are converted both ways through it): a one-line
+    :class:`DataError` naming the file and the matrix's condition number."""
+    m = calib.lidar_to_rect_matrix
+    cond = float(np.linalg.cond(m))
+    if not np.isfinite(cond) or cond > 1e8:
+        raise DataError(f"{path}: R0_rect @ Tr_velo_to_cam cannot be inverted "
+                        f"(condition number {cond:.3g}); a damaged calibration?")
 
 
 def write_calib(path: PathLike, calib: Calib) -> None:
@@ -254,9 +267,4 @@ def fmt_float(value: float) -> str:
 
 def read_text(path: Path) -> str:
     """A text file's contents; a missing or binary file is a one-line :class:`DataError`."""
-    try:
-        return path.read_text()
-    except FileNotFoundError:
-        raise DataError(f"{path}: file not found") from None
-    except UnicodeDecodeError:
-        raise DataError(f"{path}: not a text file") from None
+    return read_text_file(path, "a calibration file")

@@ -72,6 +72,8 @@ def save_checkpoint(path: str | Path, payload: dict[str, Any]) -> None:
 def load_checkpoint(path: str | Path) -> dict[str, Any]:
     """Read and verify a checkpoint; any problem is one clear :class:`AlworkError`."""
     path = Path(path)
+    if path.is_dir():
+        raise AlworkError(f"{path}: a folder where a checkpoint should be")
     if not path.is_file():
         raise AlworkError(f"{path}: checkpoint not found")
     try:

@@ -29,6 +29,8 @@ T = TypeVar("T")
 def load_toml(path: str | Path) -> dict[str, Any]:
     """Read a TOML file; a syntax error becomes a :class:`ConfigError` naming the file."""
     path = Path(path)
+    if path.is_dir():
+        raise ConfigError(f"{path}: a folder where a config file should be")
     if not path.is_file():
         raise ConfigError(f"{path}: config file not found")
     try:
@@ -36,6 +38,10 @@ def load_toml(path: str | Path) -> dict[str, Any]:
             return tomllib.load(fh)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: {exc}") from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{path}: not a UTF-8 text file (byte {exc.start})") from None
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read the config ({exc.strerror or exc})") from None
 
 
 def _key(where: str, key: str) -> str:
@@ -47,6 +53,15 @@ def _source(where: str) -> str:
     """The ``"file: "`` part of ``where`` (empty when it names no file)."""
     head, sep, _ = where.rpartition(": ")
     return head + sep
+
+
+INT64_MIN, INT64_MAX = -(2**63), 2**63 - 1  # what SQLite and PostgreSQL store as an integer
+
+
+def check_int64(key: str, value: Any) -> None:
+    """Refuse an integer the database cannot store (beyond 64 bits), naming ``key``."""
+    if isinstance(value, int) and not isinstance(value, bool) and not INT64_MIN <= value <= INT64_MAX:
+        raise ConfigError(f"{key}: {value} is beyond what the database stores (a 64-bit integer)")
 
 
 def check_range(
@@ -66,6 +81,7 @@ def check_range(
     ``train.steps: must be >= 1, got -5``. NaN and infinities never pass.
     """
     value = getattr(obj, name)
+    check_int64(f"{section}.{name}" if section else name, value)
     ok = (
         math.isfinite(value)
         and (lo is None or (value > lo if lo_open else value >= lo))

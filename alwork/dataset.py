@@ -16,6 +16,7 @@ import numpy as np
 
 from alwork import kitti
 from alwork.errors import DataError
+from alwork.fileio import read_text_file
 
 
 class KittiDataset:
@@ -112,7 +113,7 @@ class KittiDataset:
         if not path.is_file():
             return None
         try:
-            data = json.loads(path.read_text())
+            data = json.loads(read_text_file(path, "a sim_gt file"))
         except json.JSONDecodeError as exc:
             raise DataError(f"{path}:{exc.lineno}: not valid JSON ({exc.msg})") from None
         if not isinstance(data, list) or not all(isinstance(d, dict) for d in data):

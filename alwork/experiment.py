@@ -25,8 +25,8 @@ from sqlalchemy import Engine
 
 from alwork.config import to_dict
 from alwork.dataset import KittiDataset
-from alwork.errors import AlworkError, ConfigError
-from alwork.fileio import remove_stale_temps
+from alwork.errors import AlworkError, ConfigError, DataError
+from alwork.fileio import read_json, remove_stale_temps
 from alwork.names import check_name, path_under
 from alwork.pool import (
     add_frames,
@@ -135,8 +135,10 @@ def _simulate(settings: Settings, name: str, progress=None) -> list[tuple[SplitS
         folder = root / spec.name
         seed = _split_seed(settings, spec)
         manifest = folder / "manifest.json"
-        reuse = manifest.exists() and _matches(json.loads(manifest.read_text()), spec, seed, drive_dict,
-                                               settings.sim.lidar, settings.sim.domain(spec.domain))
+        # A damaged manifest (a crash of an older version, a hand edit) is simulated anew.
+        stored = _readable_manifest(manifest)
+        reuse = stored is not None and _matches(stored, spec, seed, drive_dict,
+                                                settings.sim.lidar, settings.sim.domain(spec.domain))
         if not reuse:
             adv = progress(f"sim {spec.name}", spec.frames) if progress else None
             tick = (lambda _n, adv=adv: adv()) if adv else None
@@ -149,6 +151,17 @@ def _simulate(settings: Settings, name: str, progress=None) -> list[tuple[SplitS
                               settings.sim.lidar, progress=tick, overwrite=True)
         out.append((spec, folder))
     return out
+
+
+def _readable_manifest(path: Path) -> dict[str, Any] | None:
+    """The manifest at ``path``, or None where there is none or it cannot be read."""
+    if not path.is_file():
+        return None
+    try:
+        m = read_json(path, "a data set's manifest")
+    except DataError:
+        return None
+    return m if isinstance(m, dict) else None
 
 
 def _kitti_splits(settings: Settings) -> list[tuple[SplitSpec, Path]]:
@@ -165,7 +178,9 @@ def frame_tags(folder: Path) -> dict[str, tuple[str | None, str | None]]:
     manifest = folder / "manifest.json"
     if not manifest.is_file():
         return {}
-    m = json.loads(manifest.read_text())
+    m = read_json(manifest, "a data set's manifest")
+    if not isinstance(m, dict):
+        raise DataError(f"{manifest}: a data set's manifest must be a JSON object")
     drives = "drives" in m
     return {e["frame_id"]: (str(e["drive_id"]) if drives else None, e.get("scenario"))
             for e in m.get("frame_info", [])}
@@ -198,6 +213,8 @@ def apply_drive_ids(rows: list[dict[str, Any]], path: str | Path) -> int:
             header = set(table[0]) if table else set()
     except OSError as exc:
         raise ConfigError(f"{where}: cannot read it ({exc.strerror})") from None
+    except (UnicodeDecodeError, csv.Error) as exc:
+        raise ConfigError(f"{where}: not a UTF-8 CSV file ({exc})") from None
     by = "frame_key" if "frame_key" in header else "frame_id"
     if by not in header or "drive_id" not in header:
         raise ConfigError(f"{where}: needs the columns frame_key (or frame_id) and drive_id")

@@ -24,7 +24,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
-from alwork.errors import AlworkError, NoSpaceError
+from alwork.errors import AlworkError, DataError, NoSpaceError
 
 NO_SPACE = (errno.ENOSPC, errno.EDQUOT)
 # ".<name>.<pid>.<hex>.tmp" (atomic_path) and "<name>.tmp-<pid>-<random>" (folders).
@@ -63,6 +63,38 @@ def writing(what: str, path: str | Path) -> Iterator[None]:
                            "half-written was kept, free some space and run the command again") from None
     except OSError as exc:
         raise write_error(exc, what, path) from None
+
+
+def read_error(exc: OSError | UnicodeDecodeError, what: str, path: str | Path) -> DataError:
+    """The one-line error of a failed read of ``what`` at ``path``."""
+    if isinstance(exc, UnicodeDecodeError):
+        return DataError(f"{path}: {what} is not UTF-8 text (byte {exc.start}); damaged or not {what}?")
+    if isinstance(exc, FileNotFoundError):
+        return DataError(f"{path}: file not found ({what})")
+    if isinstance(exc, IsADirectoryError):
+        return DataError(f"{path}: a folder where {what} should be")
+    if isinstance(exc, NotADirectoryError):
+        return DataError(f"{path}: a file where a folder on the way to {what} should be")
+    return DataError(f"{path}: cannot read {what} ({exc.strerror or exc})")
+
+
+def read_text_file(path: str | Path, what: str = "the file") -> str:
+    """A UTF-8 text file's contents; any failure is a one-line :class:`DataError` naming
+    ``path`` (missing, a folder, unreadable, not text)."""
+    try:
+        return Path(path).read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise read_error(exc, what, path) from None
+
+
+def read_json(path: str | Path, what: str = "the JSON file") -> object:
+    """A JSON file's value; a damaged one is a one-line :class:`DataError` naming its line."""
+    import json
+
+    try:
+        return json.loads(read_text_file(path, what))
+    except json.JSONDecodeError as exc:
+        raise DataError(f"{path}:{exc.lineno}: {what} is damaged (not valid JSON: {exc.msg})") from None
 
 
 def temp_dir_prefix(name: str) -> str:

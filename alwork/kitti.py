@@ -49,7 +49,7 @@ from alwork.calib import (
 )
 from alwork.errors import DataError
 from alwork.kitti_text import DONTCARE, check_box_size, parse_label_text
-from alwork.fileio import atomic_write
+from alwork.fileio import atomic_write, read_error
 from alwork.geometry import wrap_angle
 
 __all__ = [
@@ -78,12 +78,20 @@ def read_points(path: PathLike) -> np.ndarray:
         size = path.stat().st_size
     except FileNotFoundError:
         raise DataError(f"{path}: point cloud file not found") from None
+    except OSError as exc:
+        raise read_error(exc, "a point cloud file", path) from None
+    if path.is_dir():
+        raise read_error(IsADirectoryError(), "a point cloud file", path)
     if size % 16:
         raise DataError(
             f"{path}: {size} bytes is not a whole number of 16-byte points "
             "(float32 x, y, z, reflectance)"
         )
-    points = np.fromfile(path, dtype="<f4").astype(np.float32, copy=False).reshape(-1, 4)
+    try:
+        raw = np.fromfile(path, dtype="<f4")
+    except OSError as exc:
+        raise read_error(exc, "a point cloud file", path) from None
+    points = raw.astype(np.float32, copy=False).reshape(-1, 4)
     bad = ~np.isfinite(points).all(axis=1)
     if bad.any():
         raise DataError(

@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from alwork.errors import DataError
+from alwork.fileio import read_text_file
 
 PathLike = str | os.PathLike
 
@@ -47,12 +48,7 @@ def parse_label_text(path: PathLike) -> tuple[list[str], np.ndarray]:
             is not positive; or a missing or binary file.
     """
     path = Path(path)
-    try:
-        text = path.read_text()
-    except FileNotFoundError:
-        raise DataError(f"{path}: file not found") from None
-    except UnicodeDecodeError:
-        raise DataError(f"{path}: not a text file") from None
+    text = read_text_file(path, "a label file")
     names: list[str] = []
     rows: list[list[float]] = []
     first_lineno: dict[bool, int] = {}  # has_score -> first line of that kind

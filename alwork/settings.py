@@ -30,7 +30,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 from alwork.bev import BevGrid
-from alwork.config import check_range, from_dict, load_toml
+from alwork.config import check_int64, check_range, from_dict, load_toml
 from alwork.errors import AlworkError, ConfigError
 from alwork.model import ModelConfig, check_grid
 from alwork.samples import LabelRules
@@ -282,6 +282,7 @@ class Settings:
     def __post_init__(self) -> None:
         # Sections that must agree: a grid the backbone cannot tile would otherwise only
         # fail when the first detector is built, after the data are simulated.
+        check_int64("seed", self.seed)
         check_grid(self.model, self.grid)
         fpd = self.sim.drives.frames_per_drive
         if self.data.pool_drives and fpd not in (DriveConfig().frames_per_drive, self.data.frames_per_drive):

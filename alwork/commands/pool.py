@@ -47,8 +47,12 @@ def _plan(strategy: str | None, batch: int | None, boxes: int | None,
     options (``[al] strategy_options``), so it is stored with the round like them."""
     from alwork.pool import Budget, RoundPlan
 
+    from alwork.config import check_int64
+
     if batch is not None and boxes is not None:
         raise AlworkError("give either --batch (frames) or --boxes, not both")
+    for flag, value in (("--batch", batch), ("--boxes", boxes), ("--max-per-drive", max_per_drive)):
+        check_int64(flag, value)
     budget = Budget("boxes", boxes) if boxes is not None else Budget("frames", batch) if batch is not None else None
     options = None
     if max_per_drive is not None:

@@ -9,6 +9,7 @@ import typer
 
 from alwork.commands.pool import DbOption
 from alwork.commands.train import DeviceOption, resolve_runtime
+from alwork.fileio import read_text_file
 from alwork.stopping import say_kept
 
 
@@ -36,7 +37,7 @@ def study(
     write_mi_before(study_cfg, plan_runs(study_cfg, base), db, out, device=dev.type)
     for line in lines:
         typer.echo(line)
-    report = write_report(open_db(db), study_cfg.name, out, config_text=Path(config).read_text())
+    report = write_report(open_db(db), study_cfg.name, out, config_text=read_text_file(config, "the study config"))
     _echo_verdicts(out)
     typer.echo(f"report: {report}")
     typer.echo(f"figures and tables: {out}/")

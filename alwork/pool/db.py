@@ -446,3 +446,5 @@ def transaction(engine: Engine, *, read_only: bool = False) -> Iterator[Session]
         if mapped is None:
             raise
         raise mapped from None
+    except OverflowError as exc:  # the driver's: an integer beyond 64 bits, nothing stored
+        raise AlworkError(f"a value is beyond what the database stores ({exc}); nothing was written") from None

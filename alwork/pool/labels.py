@@ -18,6 +18,7 @@ import pandas as pd
 from sqlalchemy import Engine, exists, select, update
 
 from alwork.errors import AlworkError
+from alwork.fileio import atomic_write, writing
 from alwork.kitti_text import DONTCARE, parse_label_text
 from alwork.pool.db import transaction
 from alwork.pool.lock import DEFAULT_STALE_AFTER_S, acquire_lock
@@ -82,8 +83,9 @@ def export_queries(
     df["labeled"] = df["labeled"].astype(bool)
     if out is not None:
         out = Path(out)
-        out.parent.mkdir(parents=True, exist_ok=True)
-        df.to_csv(out, index=False)
+        with writing(f"the queries {out}", out):
+            out.parent.mkdir(parents=True, exist_ok=True)
+            atomic_write(out, df.to_csv(index=False))
     return df
 
 

@@ -14,7 +14,7 @@ from sqlalchemy.orm import Session
 
 from alwork.errors import AlworkError
 from alwork.names import check_name
-from alwork.fileio import sha256_file
+from alwork.fileio import read_error, sha256_file
 from alwork.pool.db import transaction
 from alwork.pool.schema import TRAIN_SPLITS, Experiment, Frame, Round, is_test_split, utcnow
 
@@ -219,7 +219,10 @@ def verify_checkpoint(rnd: Round) -> Path:
     path = Path(rnd.checkpoint_path)
     if not path.is_file():
         raise AlworkError(f"checkpoint {path} of round {rnd.round_index} is missing")
-    digest = sha256_file(path)
+    try:
+        digest = sha256_file(path)
+    except OSError as exc:
+        raise read_error(exc, f"the checkpoint of round {rnd.round_index}", path) from None
     if digest != rnd.checkpoint_sha256:
         raise AlworkError(
             f"checkpoint {path} of round {rnd.round_index} has changed since it was stored "

@@ -12,13 +12,13 @@
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
 import numpy as np
 
+from alwork.fileio import read_json
 from alwork.sim.classes import VEHICLE_CLASSES
 
 
@@ -104,10 +104,10 @@ def drive_stats(frame_info: Sequence[Mapping[str, Any]],
 def dataset_drive_stats(root: str | Path, **kwargs: Any) -> DriveStats:
     """:func:`drive_stats` of the data set written at ``root`` (manifest and sim_gt)."""
     root = Path(root)
-    manifest = json.loads((root / "manifest.json").read_text())
+    manifest = read_json(root / "manifest.json", "a data set's manifest")
     info = manifest["frame_info"]
     gt_dir = root / manifest.get("split", "training") / "sim_gt"
-    gt = [json.loads((gt_dir / f"{e['frame_id']}.json").read_text()) for e in info]
+    gt = [read_json(gt_dir / f"{e['frame_id']}.json", "a sim_gt file") for e in info]
     return drive_stats(info, gt, **kwargs)
 
 
