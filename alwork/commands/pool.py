@@ -91,10 +91,12 @@ def _backend(engine, name: str, progress, device: str | None, note: bool = True)
     from alwork.backend import DetectorBackend
     from alwork.experiment import experiment_settings, runs_dir
     from alwork.fileio import remove_stale_temps
+    from alwork.footprint import check_fits
 
     settings = experiment_settings(engine, name)
     remove_stale_temps(runs_dir(name))  # what a killed checkpoint writer left
     dev, _ = resolve_runtime(settings.runtime, device, f"experiment {name}: runtime.device", note)
+    check_fits(settings, dev.type, f"experiment {name}")
     return settings, DetectorBackend(settings, runs_dir(name), progress=progress, device=dev.type)
 
 
@@ -108,6 +110,7 @@ def init(
     """Create an experiment: its data (simulated or KITTI), labeled set, pool and test
     splits; then train and evaluate round 0 on the initial (highway) labeled set."""
     from alwork.experiment import init_experiment
+    from alwork.footprint import check_fits
     from alwork.names import check_name
     from alwork.pool import run_round
     from alwork.progress import StageProgress
@@ -122,6 +125,7 @@ def init(
     # Checked before the experiment is created; the stored config keeps the file's
     # [runtime], --device is this command's alone.
     dev, _ = resolve_runtime(settings.runtime, device, f"{config}: runtime.device")
+    check_fits(settings, dev.type, str(config))  # before the database and the data
     engine = _engine(db, create=True)
     with StageProgress() as progress:
         counts = init_experiment(engine, name, settings, progress)

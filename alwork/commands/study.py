@@ -24,6 +24,7 @@ def study(
     """Run every (strategy, seed) of the study and a full-pool reference, each its own
     experiment in the database; resumable. Writes the report and prints where it is.
     With --executor ray every experiment is a Ray task (the database is all they share)."""
+    from alwork.footprint import check_fits
     from alwork.study.report import write_report
     from alwork.study.run import load_study, plan_runs, run_study, write_mi_before
     from alwork.pool import open_db
@@ -31,6 +32,7 @@ def study(
     _, base = load_study(config)
     # Resolved once, before any run starts; every worker then runs on that device.
     dev, _ = resolve_runtime(base.runtime, device, f"{config}: runtime.device")
+    check_fits(base, dev.type, str(config))
     say_kept("every finished round step is kept in the database; run the same command to resume")
     study_cfg, lines = run_study(config, db, workers, device=dev.type, executor=executor, address=address)
     out = Path(study_cfg.out) / study_cfg.name

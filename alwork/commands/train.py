@@ -63,11 +63,13 @@ def train(
     Running it again with the same OUT resumes; a checkpoint trained with another config
     is refused. A non-finite loss stops training and keeps the last good checkpoint.
     """
+    from alwork.footprint import check_fits
     from alwork.settings import load_settings
     from alwork.train import train as run_train
 
     s = load_settings(config)
     dev, autocast = resolve_runtime(s.runtime, device, f"{config}: runtime.device" if config else "runtime.device")
+    check_fits(s, dev.type, str(config) if config else "config")
     samples = _samples(data, s.grid, s.labels, frames, "train frames")
     with progress_bar(s.train.steps, f"train {s.model.variant}") as advance:
         payload = run_train(
