@@ -17,7 +17,7 @@ from typing import Any
 import torch
 
 from alwork.errors import AlworkError
-from alwork.fileio import atomic_path
+from alwork.fileio import atomic_path, writing
 
 FORMAT = "alwork-checkpoint/1"
 
@@ -56,7 +56,8 @@ def first_difference(a: Any, b: Any, prefix: str = "") -> str | None:
 def save_checkpoint(path: str | Path, payload: dict[str, Any]) -> None:
     """Write atomically; ``payload`` must hold ``config`` and ``model_state``."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
+    with writing(f"the checkpoint {path}", path):
+        path.parent.mkdir(parents=True, exist_ok=True)
     payload = dict(payload)
     payload["format"] = FORMAT
     payload["config_hash"] = config_hash(payload["config"])

@@ -94,22 +94,30 @@ def test_an_init_begun_with_another_config_is_refused_naming_the_difference(tmp_
     assert table_rows(tmp_path / "a.sqlite") == before and not (tmp_path / "runs").exists()
 
 
-def test_sigterm_in_process_rolls_back_and_says_what_was_kept(tmp_path, capsys, monkeypatch):
-    """The handler itself: SIGTERM delivered while a command runs becomes the one line
-    and status 143, and the previous handler is back afterwards."""
+@pytest.mark.parametrize("sig, status", [(signal.SIGTERM, 143), (signal.SIGINT, 130)])
+def test_a_signal_in_process_is_one_line_and_its_status(capsys, monkeypatch, sig, status):
+    """The handler itself: SIGTERM (or SIGINT) delivered while a command runs becomes the
+    one line and 128 + the signal, and the previous handlers are back afterwards."""
     import alwork.commands.pool as pool_cmd
 
-    def stopped_by_a_service_manager(**kwargs):
-        os.kill(os.getpid(), signal.SIGTERM)
+    def stopped(*args, **kwargs):
+        os.kill(os.getpid(), sig)
         time.sleep(5)  # the handler raises before this ends
-        raise AssertionError("SIGTERM was not handled")
+        raise AssertionError(f"{sig.name} was not handled")
 
-    monkeypatch.setattr(pool_cmd, "_engine", lambda db, create=False: stopped_by_a_service_manager())
-    previous = signal.getsignal(signal.SIGTERM)
-    code, _, err = cli(capsys, "status", "e")
-    assert code == 143
-    one_line(err, "interrupted by SIGTERM: every step finished so far is kept; run the same command again to resume")
-    assert signal.getsignal(signal.SIGTERM) is previous
+    # As a terminal's Ctrl-C meets Python (a shell's background job starts with SIGINT ignored).
+    previous_int = signal.signal(signal.SIGINT, signal.default_int_handler)
+    previous_term = signal.getsignal(signal.SIGTERM)
+    try:
+        monkeypatch.setattr(pool_cmd, "_engine", stopped)
+        code, _, err = cli(capsys, "status", "e")
+        assert code == status
+        one_line(err, f"interrupted by {sig.name}: every step finished so far is kept; "
+                 "run the same command again to resume")
+        assert signal.getsignal(signal.SIGTERM) is previous_term
+        assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    finally:
+        signal.signal(signal.SIGINT, previous_int)
 
 
 ROUND_FAST = ["score:chunk"]
