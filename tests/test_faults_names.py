@@ -91,3 +91,11 @@ def test_a_study_name_is_a_plain_name_of_at_most_64_characters(name):
 
     with pytest.raises(ConfigError, match="study.name: "):
         StudyConfig(name=name)
+
+
+def test_a_path_too_long_for_the_file_system_is_one_line(tmp_path, capsys):
+    out = tmp_path / ("x" * 300) / "data"
+    code, _, err = cli(capsys, "sim", "--frames", "1", "--out", out)
+    assert code == 1
+    one_line(err, f"{out}", "File name too long")
+    assert list(tmp_path.iterdir()) == []
