@@ -27,7 +27,6 @@ ENV_VAR = "ALWORK_CRASH_AT"
 SIGNAL_VAR = "ALWORK_CRASH_SIGNAL"
 
 CRASH_POINTS = (
-    "sim:frame", "init:created",
     "lock:after",
     "score:before", "score:inside", "score:chunk",
     "select:before", "select:inside", "select:after",
@@ -36,13 +35,16 @@ CRASH_POINTS = (
     "evaluate:before", "evaluate:inside", "evaluate:split", "evaluate:after",
     "done:before", "done:inside", "done:after",
 )  # fmt: skip
+# Points of `alwork init` before its round 0 (the round's points above follow them).
+INIT_POINTS = ("sim:frame", "init:created")
 
 
 def check_crash_env() -> None:
     """Refuse a misspelt ``ALWORK_CRASH_AT`` up front (a test would otherwise pass vacuously)."""
     target = os.environ.get(ENV_VAR)
-    if target and target not in CRASH_POINTS:
-        raise ConfigError(f"{ENV_VAR}={target!r} is not a crash point (known: {', '.join(CRASH_POINTS)})")
+    if target and target not in INIT_POINTS + CRASH_POINTS:
+        raise ConfigError(f"{ENV_VAR}={target!r} is not a crash point "
+                          f"(known: {', '.join(INIT_POINTS + CRASH_POINTS)})")
     sig = os.environ.get(SIGNAL_VAR)
     if sig and sig not in ("KILL", "TERM", "INT"):
         raise ConfigError(f"{SIGNAL_VAR}={sig!r}: must be KILL, TERM or INT")
@@ -50,7 +52,7 @@ def check_crash_env() -> None:
 
 def crash_point(point: str) -> None:
     """Die with SIGKILL (or ``ALWORK_CRASH_SIGNAL``) if ``ALWORK_CRASH_AT`` names ``point``."""
-    if point not in CRASH_POINTS:
+    if point not in CRASH_POINTS and point not in INIT_POINTS:
         raise ValueError(f"unknown crash point {point!r}")
     if os.environ.get(ENV_VAR) == point:
         os.kill(os.getpid(), getattr(signal, f"SIG{os.environ.get(SIGNAL_VAR) or 'KILL'}"))
