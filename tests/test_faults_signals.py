@@ -184,3 +184,19 @@ def test_sigterm_from_outside_while_simulating_leaves_no_temporary_folder(tmp_pa
     assert temp_files(tmp_path / "data", tmp_path / "runs") == []
     assert _init(tmp_path).returncode == 0
     _check_finished(tmp_path, 1)
+
+
+def test_only_the_temporary_files_of_writers_no_longer_running_are_removed(tmp_path):
+    from alwork.fileio import remove_stale_temps
+
+    gone = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    dead, alive = int(gone.stdout), os.getpid()
+    names = [f".round_001.pt.{dead}.0123abcd.tmp", f".round_001.pt.{alive}.0123abcd.tmp",
+             f"pool_urban.tmp-{dead}-x1y2", f"pool_urban.tmp-{alive}-x1y2", "round_001.pt", "notes.tmp"]
+    for n in names:
+        (tmp_path / n).mkdir() if ".tmp-" in n else (tmp_path / n).write_text("x")
+    (tmp_path / f"pool_urban.tmp-{dead}-x1y2" / "frame.bin").write_text("x")
+    removed = remove_stale_temps(tmp_path)
+    assert sorted(p.name for p in removed) == sorted([names[0], names[2]])
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted([names[1], names[3], names[4], names[5]])
+    assert remove_stale_temps(tmp_path, "other") == []

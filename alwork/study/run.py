@@ -26,7 +26,7 @@ from typing import TYPE_CHECKING
 
 from alwork.config import check_range, from_dict, load_toml
 from alwork.errors import AlworkError, ConfigError
-from alwork.fileio import atomic_path, atomic_write
+from alwork.fileio import atomic_path, atomic_write, remove_stale_temps
 from alwork.names import STUDY_MAX, check_name
 from alwork.settings import Settings, settings_from_dict
 
@@ -249,6 +249,8 @@ def _run_one(run: Run, engine, only_round0: bool, device: str | None = None) -> 
     from alwork.progress import StageProgress
 
     root = runs_root()
+    remove_stale_temps(root, "_round0")  # a killed worker's half-copied shared round 0
+    remove_stale_temps(runs_dir(run.name))
     t0 = time.perf_counter()
     with StageProgress() as progress:
         if _done_rounds(engine, run.name) is None:
