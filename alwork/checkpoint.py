@@ -9,6 +9,7 @@ written atomically: a crash mid-write leaves the previous checkpoint intact.
 from __future__ import annotations
 
 import hashlib
+import io
 import json
 from pathlib import Path
 from typing import Any
@@ -16,7 +17,7 @@ from typing import Any
 import torch
 
 from alwork.errors import AlworkError
-from alwork.fileio import atomic_path
+from alwork.fileio import atomic_path, writing
 
 FORMAT = "alwork-checkpoint/1"
 
@@ -55,18 +56,25 @@ def first_difference(a: Any, b: Any, prefix: str = "") -> str | None:
 def save_checkpoint(path: str | Path, payload: dict[str, Any]) -> None:
     """Write atomically; ``payload`` must hold ``config`` and ``model_state``."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
+    with writing(f"the checkpoint {path}", path):
+        path.parent.mkdir(parents=True, exist_ok=True)
     payload = dict(payload)
     payload["format"] = FORMAT
     payload["config_hash"] = config_hash(payload["config"])
     payload["weights_hash"] = weights_hash(payload["model_state"])
+    # Serialised in memory, then written by Python: torch's own file writer reports a full
+    # disk as a RuntimeError without errno, which atomic_path could not tell from a bug.
+    buffer = io.BytesIO()
+    torch.save(payload, buffer)
     with atomic_path(path) as tmp:
-        torch.save(payload, tmp)
+        tmp.write_bytes(buffer.getbuffer())
 
 
 def load_checkpoint(path: str | Path) -> dict[str, Any]:
     """Read and verify a checkpoint; any problem is one clear :class:`AlworkError`."""
     path = Path(path)
+    if path.is_dir():
+        raise AlworkError(f"{path}: a folder where a checkpoint should be")
     if not path.is_file():
         raise AlworkError(f"{path}: checkpoint not found")
     try:

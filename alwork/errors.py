@@ -19,3 +19,7 @@ class DataError(AlworkError):
 
 class PluginError(AlworkError):
     """A plug-in (backend or strategy) that cannot be found, built or used as one."""
+
+
+class NoSpaceError(AlworkError):
+    """The disk (or a quota) filled while writing: nothing half-written was kept."""

@@ -25,7 +25,9 @@ from sqlalchemy import Engine
 
 from alwork.config import to_dict
 from alwork.dataset import KittiDataset
-from alwork.errors import AlworkError, ConfigError
+from alwork.errors import AlworkError, ConfigError, DataError
+from alwork.fileio import read_json, remove_stale_temps
+from alwork.names import check_name, path_under
 from alwork.pool import (
     add_frames,
     count_kitti_boxes,
@@ -34,6 +36,7 @@ from alwork.pool import (
     split_counts,
     transaction,
 )
+from alwork.pool.crash import crash_point
 from alwork.pool.store import json_value
 from alwork.seeding import derive_seed
 from alwork.settings import Settings, stored_settings
@@ -113,23 +116,29 @@ def runs_root() -> Path:
 
 
 def runs_dir(name: str) -> Path:
-    """One experiment's checkpoint folder."""
-    return runs_root() / name
+    """One experiment's checkpoint folder (``name`` checked to be a plain name, the
+    folder to lie inside :func:`runs_root`)."""
+    root = runs_root()
+    return path_under(root, root / check_name(name), "runs folder")
 
 
 def _simulate(settings: Settings, name: str, progress=None) -> list[tuple[SplitSpec, Path]]:
     from alwork.sim import write_dataset, write_drives
 
-    root = Path(settings.data.root).resolve() / name
+    base = Path(settings.data.root)
+    root = path_under(base, base / check_name(name), "data.root")
     drive_cfg = settings.drive_config()
     drive_dict = _as_stored(drive_cfg)
+    remove_stale_temps(root)  # what a killed init left
     out = []
     for spec in sim_splits(settings):
         folder = root / spec.name
         seed = _split_seed(settings, spec)
         manifest = folder / "manifest.json"
-        reuse = manifest.exists() and _matches(json.loads(manifest.read_text()), spec, seed, drive_dict,
-                                               settings.sim.lidar, settings.sim.domain(spec.domain))
+        # A damaged manifest (a crash of an older version, a hand edit) is simulated anew.
+        stored = _readable_manifest(manifest)
+        reuse = stored is not None and _matches(stored, spec, seed, drive_dict,
+                                                settings.sim.lidar, settings.sim.domain(spec.domain))
         if not reuse:
             adv = progress(f"sim {spec.name}", spec.frames) if progress else None
             tick = (lambda _n, adv=adv: adv()) if adv else None
@@ -142,6 +151,17 @@ def _simulate(settings: Settings, name: str, progress=None) -> list[tuple[SplitS
                               settings.sim.lidar, progress=tick, overwrite=True)
         out.append((spec, folder))
     return out
+
+
+def _readable_manifest(path: Path) -> dict[str, Any] | None:
+    """The manifest at ``path``, or None where there is none or it cannot be read."""
+    if not path.is_file():
+        return None
+    try:
+        m = read_json(path, "a data set's manifest")
+    except DataError:
+        return None
+    return m if isinstance(m, dict) else None
 
 
 def _kitti_splits(settings: Settings) -> list[tuple[SplitSpec, Path]]:
@@ -158,7 +178,9 @@ def frame_tags(folder: Path) -> dict[str, tuple[str | None, str | None]]:
     manifest = folder / "manifest.json"
     if not manifest.is_file():
         return {}
-    m = json.loads(manifest.read_text())
+    m = read_json(manifest, "a data set's manifest")
+    if not isinstance(m, dict):
+        raise DataError(f"{manifest}: a data set's manifest must be a JSON object")
     drives = "drives" in m
     return {e["frame_id"]: (str(e["drive_id"]) if drives else None, e.get("scenario"))
             for e in m.get("frame_info", [])}
@@ -191,6 +213,8 @@ def apply_drive_ids(rows: list[dict[str, Any]], path: str | Path) -> int:
             header = set(table[0]) if table else set()
     except OSError as exc:
         raise ConfigError(f"{where}: cannot read it ({exc.strerror})") from None
+    except (UnicodeDecodeError, csv.Error) as exc:
+        raise ConfigError(f"{where}: not a UTF-8 CSV file ({exc})") from None
     by = "frame_key" if "frame_key" in header else "frame_id"
     if by not in header or "drive_id" not in header:
         raise ConfigError(f"{where}: needs the columns frame_key (or frame_id) and drive_id")
@@ -225,18 +249,15 @@ def apply_drive_ids(rows: list[dict[str, Any]], path: str | Path) -> int:
 def init_experiment(engine: Engine, name: str, settings: Settings, progress=None) -> dict[str, int]:
     """Create experiment ``name``: its data, frames and splits. Returns frames per split.
 
-    An experiment whose creation was interrupted before its frames were added (they go
-    in one transaction, all or none) is completed rather than refused.
+    Resumable: an experiment whose creation was interrupted (before its frames were
+    added: they go in one transaction, all or none; or before its round 0 was done) is
+    continued when the config is the same, and refused naming the first difference
+    when it is not. One whose round 0 is done is refused as existing.
     """
-    exists = False
-    with transaction(engine, read_only=True) as s:
-        try:
-            get_experiment(s, name)
-            exists = True
-        except AlworkError:
-            pass
-    if exists and split_counts(engine, name)["frames"].sum() > 0:
-        raise AlworkError(f"experiment {name!r} already exists (alwork status {name})")
+    check_name(name)
+    state = _init_state(engine, name, settings)
+    if state == "frames":
+        return {r.split: int(r.frames) for r in split_counts(engine, name).itertuples()}
     if settings.data.source == "sim":
         splits, source = _simulate(settings, name, progress), "sim"
     else:
@@ -244,13 +265,49 @@ def init_experiment(engine: Engine, name: str, settings: Settings, progress=None
     rows = [r for spec, folder in splits for r in frame_rows(spec, folder, source)]
     if settings.data.kitti_drive_ids:
         apply_drive_ids(rows, settings.data.kitti_drive_ids)  # refused here: nothing written
-    if not exists:
+    if state == "new":
         create_experiment(engine, name, settings.seed, to_dict(settings))
+        crash_point("init:created")
     add_frames(engine, name, rows)
     counts: dict[str, int] = {}
     for r in rows:
         counts[r["split"]] = counts.get(r["split"], 0) + 1
     return counts
+
+
+def _init_state(engine: Engine, name: str, settings: Settings) -> str:
+    """How far ``init`` got: ``new``, ``created`` (no frames yet) or ``frames`` (round 0
+    not done); a different config or a done round 0 is refused."""
+    from sqlalchemy import select
+
+    from alwork.checkpoint import first_difference
+    from alwork.pool.schema import Round
+
+    with transaction(engine, read_only=True) as s:
+        try:
+            exp = get_experiment(s, name)
+        except AlworkError:
+            return "new"
+        stored = json_value(exp.config)
+        round0 = s.execute(select(Round.status).where(Round.experiment_id == exp.id,
+                                                      Round.round_index == 0)).scalar_one_or_none()
+    if round0 == "done":
+        raise AlworkError(f"experiment {name!r} already exists (alwork status {name})")
+    given = _as_stored(settings)
+    diff = first_difference(stored, given)
+    if diff is not None:
+        raise AlworkError(
+            f"experiment {name!r} was begun with another config ({diff}: "
+            f"{_at(stored, diff)!r} there, {_at(given, diff)!r} now); rerun init with that "
+            "config to finish it, or choose another name")
+    return "frames" if split_counts(engine, name)["frames"].sum() > 0 else "created"
+
+
+def _at(config: Any, dotted: str) -> Any:
+    """The value at ``a.b.c`` of a nested dict (None where a key is missing)."""
+    for key in dotted.split("."):
+        config = config.get(key) if isinstance(config, dict) else None
+    return config
 
 
 def experiment_settings(engine: Engine, name: str) -> Settings:

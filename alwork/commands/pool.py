@@ -16,6 +16,7 @@ import typer
 
 from alwork.commands.train import DeviceOption, resolve_runtime
 from alwork.errors import AlworkError
+from alwork.stopping import say_kept
 from alwork.strategies import strategy_names
 
 
@@ -58,10 +59,14 @@ def _plan(strategy: str | None, batch: int | None, boxes: int | None,
     ``--hours`` is priced by the experiment's ``[cost]`` (``settings``)."""
     from alwork.pool import Budget, RoundPlan
 
+    from alwork.config import check_int64
+
     if batch is not None and boxes is not None:
         raise AlworkError("give either --batch (frames) or --boxes, not both")
     if hours is not None and (batch is not None or boxes is not None):
         raise AlworkError(f"give either --hours or {'--batch' if batch is not None else '--boxes'}, not both")
+    for flag, value in (("--batch", batch), ("--boxes", boxes), ("--max-per-drive", max_per_drive)):
+        check_int64(flag, value)
     budget = Budget("boxes", boxes) if boxes is not None else Budget("frames", batch) if batch is not None else None
     if hours is not None:
         budget = settings.cost.budget(hours)
@@ -108,10 +113,14 @@ def _backend(engine, name: str, progress, device: str | None, note: bool = True,
     backend on ``device`` (``--device``; None: the stored ``[runtime] device``), resolved
     here, before a round starts."""
     from alwork.experiment import experiment_settings, runs_dir
+    from alwork.fileio import remove_stale_temps
+    from alwork.footprint import check_fits
     from alwork.plugins import make_backend, with_backend
 
     settings = with_backend(experiment_settings(engine, name), spec)
+    remove_stale_temps(runs_dir(name))  # what a killed checkpoint writer left
     dev, _ = resolve_runtime(settings.runtime, device, f"experiment {name}: runtime.device", note)
+    check_fits(settings, dev.type, f"experiment {name}")
     return settings, make_backend(settings, runs_dir(name), progress=progress, device=dev.type), dev.type
 
 
@@ -128,15 +137,21 @@ def init(
     ``--backend`` is stored with the experiment, as its backend.factory."""
     from alwork.experiment import init_experiment, runs_dir
     from alwork.plugins import make_backend, with_backend
+    from alwork.footprint import check_fits
+    from alwork.names import check_name
     from alwork.pool import run_round
     from alwork.progress import StageProgress
 
+    check_name(name)  # before the database file is created
+    say_kept(f"the data written so far and every finished step are kept; run the same "
+             f"alwork init {name} to continue")
     settings = with_backend(experiment_config(config), backend)
     if seed is not None:
         settings = replace(settings, seed=seed)
     # Checked before the experiment is created; the stored config keeps the file's
     # [runtime], --device is this command's alone.
     dev, _ = resolve_runtime(settings.runtime, device, f"{config}: runtime.device")
+    check_fits(settings, dev.type, str(config))  # before the database and the data
     engine = _engine(db, create=True)
     with StageProgress() as progress:
         # Built first: a backend that cannot be loaded or built refuses before any data.
@@ -200,6 +215,7 @@ def round_(
     elif address is not None:
         raise AlworkError("--address names a Ray cluster for the scoring shards: use it with --score-workers 2 or more")
     engine = _engine(db)
+    say_kept(f"every finished step of the round is kept in the database; run alwork round {name} to finish it")
     with StageProgress() as progress:
         settings, backend, dev = _backend(engine, name, progress, device, spec=backend_spec)
         if scores is not None:

@@ -9,6 +9,8 @@ import typer
 
 from alwork.commands.pool import BackendOption, DbOption
 from alwork.commands.train import DeviceOption, resolve_runtime
+from alwork.fileio import read_text_file
+from alwork.stopping import say_kept
 
 
 def study(
@@ -24,6 +26,7 @@ def study(
     experiment in the database; resumable. Writes the report and prints where it is.
     With --executor ray every experiment is a Ray task (the database is all they share)."""
     from alwork.plugins import with_backend
+    from alwork.footprint import check_fits
     from alwork.study.report import write_report
     from alwork.errors import AlworkError
     from alwork.study.run import load_study, plan_runs, run_study, write_mi_before
@@ -34,14 +37,12 @@ def study(
     tracking = load_tracking(config)  # a bad [tracking] section fails before any run
     # Resolved once, before any run starts; every worker then runs on that device.
     dev, _ = resolve_runtime(base.runtime, device, f"{config}: runtime.device")
+    check_fits(base, dev.type, str(config))
+    say_kept("every finished round step is kept in the database; run the same command to resume")
     try:
         # Each run's summary line is printed (stderr) as the run finishes, so not again.
         study_cfg, _ = run_study(config, db, workers, device=dev.type, executor=executor, address=address,
                                  backend=backend)
-    except KeyboardInterrupt:
-        typer.echo("interrupted: every finished round step is kept in the database; "
-                   "run the same command to resume", err=True)
-        raise typer.Exit(130) from None
     except AlworkError:
         # A run failed: its siblings' finished rounds still go to the tracker (the rerun
         # that resumes the study adds the rest, once).
@@ -50,7 +51,7 @@ def study(
         raise
     out = Path(study_cfg.out) / study_cfg.name
     write_mi_before(study_cfg, plan_runs(study_cfg, with_backend(base, backend)), db, out, device=dev.type)
-    report = write_report(open_db(db), study_cfg.name, out, config_text=Path(config).read_text(),
+    report = write_report(open_db(db), study_cfg.name, out, config_text=read_text_file(config, "the study config"),
                           primary=study_cfg.primary, html=True)
     if tracking.backend != "none" and sync_study(open_db(db), study_cfg.name, tracking, out):
         typer.echo(f"tracked: {tracking.backend} at {tracking.tracking_uri} (experiment {tracking.experiment})")

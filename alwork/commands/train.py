@@ -64,10 +64,12 @@ def train(
     is refused. A non-finite loss stops training and keeps the last good checkpoint.
     """
     from alwork.commands.pool import experiment_config
+    from alwork.footprint import check_fits
     from alwork.train import train as run_train
 
     s = experiment_config(config)
     dev, autocast = resolve_runtime(s.runtime, device, f"{config}: runtime.device" if config else "runtime.device")
+    check_fits(s, dev.type, str(config) if config else "config")
     samples = _samples(data, s.grid, s.labels, frames, "train frames")
     with progress_bar(s.train.steps, f"train {s.model.variant}") as advance:
         payload = run_train(

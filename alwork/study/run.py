@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import re
 import shutil
 import sys
 import time
@@ -27,7 +26,8 @@ from typing import TYPE_CHECKING
 
 from alwork.config import check_range, from_dict, load_toml
 from alwork.errors import AlworkError, ConfigError
-from alwork.fileio import atomic_path, atomic_write
+from alwork.fileio import atomic_path, atomic_write, remove_stale_temps
+from alwork.names import STUDY_MAX, check_name
 from alwork.settings import Settings, settings_from_dict
 from alwork.study.roles import FULL, check_design, seeds_of
 
@@ -69,10 +69,7 @@ class StudyConfig:
 
     def __post_init__(self) -> None:
         # The name becomes experiment names and folder names: keep it to one path part.
-        if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_.-]*", self.name):
-            raise ConfigError(
-                f"study.name: must be letters, digits, '_', '.' or '-' (not first), got {self.name!r}"
-            )
+        check_name(self.name, "study.name", STUDY_MAX)
         for key, one in (("strategies", "strategy"), ("seeds", "seed")):
             values = getattr(self, key)
             if not values:
@@ -267,6 +264,8 @@ def _run_one(run: Run, engine, only_round0: bool, device: str | None = None) -> 
     from alwork.progress import StageProgress
 
     root = runs_root()
+    remove_stale_temps(root, "_round0")  # a killed worker's half-copied shared round 0
+    remove_stale_temps(runs_dir(run.name))
     t0 = time.perf_counter()
     with StageProgress() as progress:
         if _done_rounds(engine, run.name) is None:
