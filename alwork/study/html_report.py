@@ -41,7 +41,7 @@ from alwork.fileio import atomic_write
 from alwork.pool.db import transaction
 from alwork.study import html_data as hd
 from alwork.study.budget import MIN_SEEDS, goal_verdict
-from alwork.study.paired import verdict_lines
+from alwork.study.verdicts import verdict_lines
 from alwork.study.picks import sim_objects
 from alwork.study.tables import (
     BudgetAxis,
