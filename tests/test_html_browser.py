@@ -134,7 +134,7 @@ def _page_table(browser, name: str) -> pd.DataFrame:
     columns = json.loads(table.get_attribute("data-columns"))
     rows = [json.loads(tr.get_attribute("data-row"))
             for tr in table.find_elements("css selector", "tr[data-row]")]
-    return pd.DataFrame(rows, columns=columns)
+    return pd.DataFrame(rows, columns=columns, dtype=object)  # None stays None, not NaN
 
 
 @pytest.mark.parametrize("name", ["paired", "labels_saved"])
