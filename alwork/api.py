@@ -12,29 +12,21 @@ names are promised to stay (``docs/backends.md`` walks through a complete backen
 - ``evaluate`` returns ``{metric: value}`` or an :class:`Evaluation`;
 - a strategy is a :class:`Strategy` (or a bare function) with the built-in rules'
   signature ``select(candidates, budget, context) -> Selection``; see
-  :mod:`alwork.strategies` for the rules a selection obeys.
+  :mod:`alwork.acquire.strategies` for the rules a selection obeys.
 
 :data:`DETERMINISM` states the contract the round engine's crash recovery depends on.
 """
 
 from __future__ import annotations
 
-from alwork.plugins import BACKEND_GROUP, STRATEGY_GROUP, BackendContext
+from alwork.acquire.plugins import STRATEGY_GROUP
+from alwork.backends.plugins import BACKEND_GROUP, BackendContext
 from alwork.pool.backend import Backend, Evaluation
 from alwork.pool.schema import SCORE_COLUMNS
 from alwork.pool.store import FrameRef
 from alwork.seeding import derive_seed, numpy_rng
-from alwork.strategies import (
-    Budget,
-    Candidates,
-    SelectContext,
-    Selection,
-    Strategy,
-    drive_cap,
-    fill_in_order,
-    rank_order,
-    select_by_score,
-)
+from alwork.acquire.strategies import Candidates, SelectContext, Selection, Strategy, drive_cap, fill_in_order, rank_order, select_by_score
+from alwork.acquire.budget import Budget
 
 SCORE_UNITS: dict[str, str] = {
     "se": "nats",  # Shannon entropy of the MC-mean class probabilities

@@ -16,15 +16,14 @@ from __future__ import annotations
 
 import csv
 import json
-import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from sqlalchemy import Engine
 
-from alwork.config import to_dict
-from alwork.dataset import KittiDataset
+from alwork.config.load import to_dict
+from alwork.data.dataset import KittiDataset
 from alwork.errors import AlworkError, ConfigError, DataError
 from alwork.fileio import read_json, remove_stale_temps
 from alwork.names import check_name, path_under
@@ -36,10 +35,10 @@ from alwork.pool import (
     split_counts,
     transaction,
 )
-from alwork.pool.crash import crash_point
+from alwork.crash import crash_point
 from alwork.pool.store import json_value
 from alwork.seeding import derive_seed
-from alwork.settings import Settings, stored_settings
+from alwork.config.settings import Settings, stored_settings
 
 
 @dataclass(frozen=True)
@@ -108,18 +107,6 @@ def _matches(m: dict[str, Any], spec: SplitSpec, seed: int, drive_cfg: dict[str,
         return "drives" not in m
     return (m.get("drives"), m.get("first_drive"), m.get("drive_config")) == (
         spec.drives, spec.first_drive, drive_cfg)
-
-
-def runs_root() -> Path:
-    """Where checkpoints go: ``$ALWORK_RUNS`` or ``runs/`` under the working directory."""
-    return Path(os.environ.get("ALWORK_RUNS", "runs")).resolve()
-
-
-def runs_dir(name: str) -> Path:
-    """One experiment's checkpoint folder (``name`` checked to be a plain name, the
-    folder to lie inside :func:`runs_root`)."""
-    root = runs_root()
-    return path_under(root, root / check_name(name), "runs folder")
 
 
 def _simulate(settings: Settings, name: str, progress=None) -> list[tuple[SplitSpec, Path]]:
@@ -280,7 +267,7 @@ def _init_state(engine: Engine, name: str, settings: Settings) -> str:
     not done); a different config or a done round 0 is refused."""
     from sqlalchemy import select
 
-    from alwork.checkpoint import first_difference
+    from alwork.model.checkpoint import first_difference
     from alwork.pool.schema import Round
 
     with transaction(engine, read_only=True) as s:

@@ -14,6 +14,7 @@ symbolic links resolved.
 
 from __future__ import annotations
 
+import os
 import re
 from pathlib import Path
 
@@ -43,3 +44,15 @@ def path_under(root: str | Path, path: str | Path, what: str) -> Path:
     if target != base and base not in target.parents:
         raise ConfigError(f"{what}: {target} is not inside {base}; refusing to write there")
     return target
+
+
+def runs_root() -> Path:
+    """Where checkpoints go: ``$ALWORK_RUNS`` or ``runs/`` under the working directory."""
+    return Path(os.environ.get("ALWORK_RUNS", "runs")).resolve()
+
+
+def runs_dir(name: str) -> Path:
+    """One experiment's checkpoint folder (``name`` checked to be a plain name, the
+    folder to lie inside :func:`runs_root`)."""
+    root = runs_root()
+    return path_under(root, root / check_name(name), "runs folder")

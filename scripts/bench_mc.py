@@ -23,11 +23,11 @@ import time
 import numpy as np
 import torch
 
-from alwork.bev import BevGrid, encode_bev
-from alwork.mc import mc_predict
+from alwork.data.bev import BevGrid, encode_bev
+from alwork.uncertainty.mc import mc_predict
 from alwork.model import ModelConfig
 from alwork.sim import LidarConfig, domain_config, simulate_frame
-from alwork.train import build_detector, load_detector
+from alwork.model.train import build_detector, load_detector
 
 
 def _sync(device: torch.device) -> None:

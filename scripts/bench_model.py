@@ -42,10 +42,10 @@ import torch
 
 import alwork.model.detector as detector_module
 import alwork.model.rpn as rpn_module
-from alwork.bev import BevGrid
+from alwork.data.bev import BevGrid
 from alwork.geometry_torch import _aligned_iou, nms_aligned, nms_bev
 from alwork.model import Detector, ModelConfig
-from alwork.train import TrainConfig, make_optimizer
+from alwork.model.train import TrainConfig, make_optimizer
 
 ORIGINAL_MODEL = {"roi_align": "grid_sample", "channels_last": False, "head_batch_size": 128}
 ORIGINAL_TRAIN = {"fused_adam": False}

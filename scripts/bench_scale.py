@@ -65,7 +65,7 @@ def _chunks(frames: list, size: int = 256) -> list[list]:
 def bench_scoring(pool: int, mc_samples: int) -> None:
     import torch
 
-    from alwork.backend import DetectorBackend
+    from alwork.backends.detector import DetectorBackend
     from alwork.experiment import init_experiment
     from alwork.pool import get_experiment, transaction
     from alwork.pool.shards import ShardedScorer, shard_groups

@@ -19,7 +19,7 @@ import time
 
 import numpy as np
 
-from alwork.bev import BevGrid, encode_bev
+from alwork.data.bev import BevGrid, encode_bev
 from alwork.geometry import iou_bev
 from alwork.sim import (
     SCENARIOS,

@@ -35,8 +35,8 @@ import numpy as np
 import pandas as pd
 import torch
 
-from alwork.analysis import AXES, markdown_table, spearman
-from alwork.localisation import (
+from alwork.eval.analysis import AXES, markdown_table, spearman
+from alwork.eval.localisation import (
     DISTANCE_BINS,
     binned_means,
     corner_error_columns,
@@ -45,14 +45,14 @@ from alwork.localisation import (
     loglog_slope,
     pearson_with_reason,
 )
-from alwork.config import from_dict
-from alwork.dataset import KittiDataset
+from alwork.config.load import from_dict
+from alwork.data.dataset import KittiDataset
 from alwork.eval.records import label_detections
-from alwork.mc import mc_predict
+from alwork.uncertainty.mc import mc_predict
 from alwork.model.targets import proposal_diagonal
-from alwork.samples import LabelRules, Sample, inside_grid, load_sample
-from alwork.train import load_detector
-from alwork.uncertainty import aleatoric_variance
+from alwork.data.samples import LabelRules, Sample, inside_grid, load_sample
+from alwork.model.train import load_detector
+from alwork.uncertainty.scores import aleatoric_variance
 
 
 @dataclass

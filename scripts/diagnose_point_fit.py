@@ -5,7 +5,7 @@
 Issue 16 finds the detector's corner error flat in range (Pearson r 0.03) while the points
 on a vehicle fall as range^-2.5. This script asks the data, not the detector: for every
 labeled vehicle with at least ``--min-points`` returns inside the grid's 60 m, it fits a box
-to the vehicle's own points with the true heading given (:func:`alwork.localisation.
+to the vehicle's own points with the true heading given (:func:`alwork.eval.localisation.
 fit_known_heading`), once tight around the points and once anchored on the near faces with
 the sample's mean length and width as a size prior, and prints the mean corner error of
 each (m, per axis) against range: Pearson r and the means per 15 m bin. An error that grows
@@ -21,7 +21,7 @@ import numpy as np
 import pandas as pd
 
 from alwork.geometry import box_corners
-from alwork.localisation import DISTANCE_BINS, binned_means, corner_error_columns, fit_known_heading, pearson_with_reason
+from alwork.eval.localisation import DISTANCE_BINS, binned_means, corner_error_columns, fit_known_heading, pearson_with_reason
 from alwork.sim import LidarConfig, domain_config, simulate_frame
 
 

@@ -21,7 +21,7 @@ from pathlib import Path
 import pandas as pd
 import torch
 
-from alwork.analysis import markdown_table
+from alwork.eval.analysis import markdown_table
 from alwork.pool import open_db
 from alwork.study.diagnose import redundancy_table, signal_table
 from alwork.study.tables import study_experiments

@@ -6,7 +6,7 @@
 For every frame of the data set, the frame's average-pooled backbone features (the
 features ``coreset`` and ``mi_diverse`` select on, ``McFrame.pooled``) under the
 checkpoint's weights; then the mean pairwise Euclidean distance of frames of the same
-drive and of frames of different drives (``alwork.kcenter.within_across_distance``), and
+drive and of frames of different drives (``alwork.acquire.kcenter.within_across_distance``), and
 their ratio. ``--iid`` adds the mean pairwise distance over an i.i.d. data set as the
 reference a pool without redundancy gives.
 """
@@ -20,10 +20,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from alwork.dataset import KittiDataset
-from alwork.kcenter import within_across_distance
-from alwork.samples import LabelRules, load_sample
-from alwork.train import load_detector
+from alwork.data.dataset import KittiDataset
+from alwork.acquire.kcenter import within_across_distance
+from alwork.data.samples import LabelRules, load_sample
+from alwork.model.train import load_detector
 
 
 @torch.no_grad()

@@ -3,8 +3,8 @@
 Run from the repository root:
 
     python scripts/mutation.py                      # all modules in MODULE_TESTS
-    python scripts/mutation.py alwork/uncertainty.py alwork/eval/metrics.py
-    python scripts/mutation.py --survivors alwork/mc.py   # also print each survivor's diff
+    python scripts/mutation.py alwork/uncertainty/scores.py alwork/eval/metrics.py
+    python scripts/mutation.py --survivors alwork/uncertainty/mc.py   # also print each survivor's diff
     python scripts/mutation.py --jobs 2 --equivalent scripts/mutation_equivalent.txt
 
 For each module the working tree (tracked plus untracked-but-not-ignored files) is copied to a
@@ -33,16 +33,16 @@ DEFAULT_EQUIVALENT = ROOT / "scripts" / "mutation_equivalent.txt"
 
 # Module -> fast test files that exercise it. Only these run against each mutant.
 MODULE_TESTS: dict[str, list[str]] = {
-    "alwork/mc.py": ["tests/test_mc.py", "tests/test_model.py"],
-    "alwork/scoring.py": ["tests/test_scoring.py"],
-    "alwork/uncertainty.py": ["tests/test_uncertainty.py"],
-    "alwork/strategies.py": ["tests/test_strategies.py"],
-    "alwork/candidates.py": ["tests/test_strategies.py", "tests/test_candidates.py"],
-    "alwork/baselines.py": ["tests/test_baselines.py"],
-    "alwork/model/losses.py": ["tests/test_losses.py", "tests/test_model.py"],
-    "alwork/eval/metrics.py": ["tests/test_metrics.py", "tests/test_eval_labels.py"],
-    "alwork/backend.py": ["tests/test_backend.py"],
-    "alwork/eval/run.py": ["tests/test_eval_labels.py", "tests/test_metrics.py", "tests/test_backend.py"],
+    "alwork/uncertainty/mc.py": ["tests/uncertainty/test_mc.py", "tests/model/test_model.py"],
+    "alwork/uncertainty/frame_scores.py": ["tests/uncertainty/test_scoring.py"],
+    "alwork/uncertainty/scores.py": ["tests/uncertainty/test_uncertainty.py"],
+    "alwork/acquire/strategies.py": ["tests/acquire/test_strategies.py"],
+    "alwork/acquire/candidates.py": ["tests/acquire/test_strategies.py", "tests/acquire/test_candidates.py"],
+    "alwork/acquire/baselines.py": ["tests/acquire/test_baselines.py"],
+    "alwork/model/losses.py": ["tests/model/test_losses.py", "tests/model/test_model.py"],
+    "alwork/eval/metrics.py": ["tests/eval/test_metrics.py", "tests/data/test_eval_labels.py"],
+    "alwork/backends/detector.py": ["tests/pool/test_backend.py"],
+    "alwork/eval/run.py": ["tests/data/test_eval_labels.py", "tests/eval/test_metrics.py", "tests/pool/test_backend.py"],
 }
 
 

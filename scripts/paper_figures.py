@@ -12,7 +12,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 
-from alwork.analysis import AXES, pearson  # noqa: E402
+from alwork.eval.analysis import AXES, pearson  # noqa: E402
 
 
 def grouped_bars(ax, table: pd.DataFrame, columns: list[str], labels: list[str]) -> None:

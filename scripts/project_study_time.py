@@ -34,7 +34,7 @@ from collections import defaultdict
 from pathlib import Path
 
 from alwork.study.run import FULL, expected_steps, load_study, plan_runs
-from alwork.strategies import get_strategy
+from alwork.acquire.strategies import get_strategy
 
 
 def run_units(run, pool: int) -> dict[str, float]:

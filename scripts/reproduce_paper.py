@@ -27,7 +27,7 @@ Which model feeds what:
   Table II rows.
 
 IoU is each detection's best 3D IoU (``--iou bev`` for BEV) with any vehicle box of its
-frame, ignored ones included (see ``alwork.analysis``). Table II and Fig. 9 are reported
+frame, ignored ones included (see ``alwork.eval.analysis``). Table II and Fig. 9 are reported
 for all detections (the headline, used for the goals) and for detections of a vehicle
 (IoU >= ``--matched-iou``).
 
@@ -57,7 +57,7 @@ import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 import torch  # noqa: E402
 
-from alwork.analysis import (  # noqa: E402
+from alwork.eval.analysis import (  # noqa: E402
     by_iou_interval,
     corner_variance_means,
     detection_records,
@@ -70,12 +70,12 @@ from alwork.analysis import (  # noqa: E402
     split_by_iou,
     trend,
 )
-from alwork.config import from_dict  # noqa: E402
-from alwork.dataset import KittiDataset  # noqa: E402
-from alwork.mc import mc_predict  # noqa: E402
+from alwork.config.load import from_dict  # noqa: E402
+from alwork.data.dataset import KittiDataset  # noqa: E402
+from alwork.uncertainty.mc import mc_predict  # noqa: E402
 from alwork.progress import progress_bar  # noqa: E402
-from alwork.samples import LabelRules, load_sample  # noqa: E402
-from alwork.train import load_detector  # noqa: E402
+from alwork.data.samples import LabelRules, load_sample  # noqa: E402
+from alwork.model.train import load_detector  # noqa: E402
 from paper_figures import fig4, fig5, fig7, fig9, fig_distance  # noqa: E402  (this folder)
 
 KEYS = ("epistemic", "aleatoric", "epistemic_aleatoric", "baseline")

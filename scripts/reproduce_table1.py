@@ -31,14 +31,14 @@ from pathlib import Path
 import pandas as pd
 import torch
 
-from alwork.dataset import KittiDataset
+from alwork.data.dataset import KittiDataset
 from alwork.eval.run import evaluate_detections, predict
-from alwork.mc import as_detections, mc_over_samples
-from alwork.samples import load_samples
+from alwork.uncertainty.mc import as_detections, mc_over_samples
+from alwork.data.samples import load_samples
 from alwork.seeding import derive_seed
-from alwork.settings import load_settings
+from alwork.config.settings import load_settings
 from alwork.sim import write_dataset
-from alwork.train import load_detector
+from alwork.model.train import load_detector
 
 VARIANTS = ("baseline", "epistemic", "aleatoric", "epistemic_aleatoric")
 

@@ -17,7 +17,7 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
-from alwork.backend import DetectorBackend
+from alwork.backends.detector import DetectorBackend
 from alwork.experiment import _simulate, frame_rows
 from alwork.pool.store import FrameRef
 from alwork.study.run import load_study

@@ -39,7 +39,7 @@ def kitti_dir() -> Path:
 
 @pytest.fixture(scope="session")
 def finished_tiny_study(tmp_path_factory):
-    """The tiny study of ``tests/test_study.py`` run once per session with one worker: the
+    """The tiny study of ``tests/study/test_study.py`` run once per session with one worker: the
     reference that the resumed, the parallel and the rerun studies are compared with."""
     from test_study import run_tiny_study
 

@@ -1,5 +1,5 @@
 """A small study written straight into a database, with KITTI files behind its pool: the
-input of the report page's tests (tests/test_html_report.py, tests/test_html_browser.py).
+input of the report page's tests (tests/study/test_html_report.py, tests/study/test_html_browser.py).
 
 Pool frame i of every seed has a scan of points on a ring of radius 5 + (i % 30) metres
 (``POINTS`` of them, plus ``clutter`` uniform ones if asked), one Car at
@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 from sqlalchemy import select
 
-from alwork import kitti
+from alwork.data import kitti
 from alwork.pool import add_frames, create_experiment, open_db, transaction
 from alwork.pool.schema import Acquisition, Frame, FrameResult, FrameScore, Metric, Query, Round, pack_frame_scores, utcnow
 

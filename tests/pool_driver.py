@@ -10,7 +10,7 @@ Run as a script (the crash tests do)::
     python tests/pool_driver.py DB_URL NAME WORKDIR --strategy random --boxes 30
 
 :func:`at_crash_point` runs an action at one of the engine's step boundaries
-(``alwork.pool.crash``) instead of killing the process there; ``POOL_DRIVER_PAUSE_AT``
+(``alwork.crash``) instead of killing the process there; ``POOL_DRIVER_PAUSE_AT``
 makes the script pause at one, so a test can restart the database server mid-round.
 """
 
@@ -45,7 +45,8 @@ def at_crash_point(point: str, action: Callable[[], None]) -> Callable[[], None]
     The engine's modules call ``crash_point`` through their own globals, so replacing it
     there is enough; the original still runs after the action (``ALWORK_CRASH_AT``).
     """
-    from alwork.pool import crash, rounds, steps
+    from alwork import crash
+    from alwork.pool import rounds, steps
 
     if point not in crash.CRASH_POINTS:
         raise ValueError(f"unknown crash point {point!r}")

@@ -54,9 +54,9 @@ def test_console_script_exit_code_and_help():
 def test_pool_commands_refuse_bad_input_with_one_line(tmp_path, capsys):
     from alwork.pool import open_db
 
-    from alwork.config import to_dict
+    from alwork.config.load import to_dict
     from alwork.pool import create_experiment
-    from alwork.settings import Settings
+    from alwork.config.settings import Settings
 
     db = f"sqlite:///{tmp_path}/a.sqlite"
     create_experiment(open_db(db, create=True), "e", 0, to_dict(Settings()))

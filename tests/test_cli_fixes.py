@@ -13,8 +13,8 @@ from alwork import __version__
 from alwork.cli import main
 from alwork.errors import AlworkError
 from alwork.pool import Budget, RoundPlan, open_db, run_round
-from alwork.settings import Settings
-from alwork.strategies import STRATEGIES
+from alwork.config.settings import Settings
+from alwork.acquire.strategies import STRATEGIES
 
 from pool_driver import DeterministicBackend, make_experiment
 

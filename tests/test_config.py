@@ -4,8 +4,8 @@ from dataclasses import dataclass, field
 
 import pytest
 
-from alwork.bev import BevGrid
-from alwork.config import from_dict, load_toml
+from alwork.data.bev import BevGrid
+from alwork.config.load import from_dict, load_toml
 from alwork.errors import ConfigError
 
 
@@ -60,7 +60,7 @@ def test_toml_syntax_error_names_the_file(tmp_path):
 def test_every_shipped_config_loads_and_is_complete():
     from pathlib import Path
 
-    from alwork.settings import load_settings
+    from alwork.config.settings import load_settings
     from alwork.study.run import load_study, plan_runs, strategies_of
 
     configs = sorted((Path(__file__).resolve().parents[1] / "configs").glob("*.toml"))

@@ -13,8 +13,8 @@ import pytest
 
 from alwork.cli import main
 from alwork.errors import ConfigError, DataError
-from alwork.settings import ALSettings, DataSettings, Settings, load_settings, settings_from_dict
-from alwork.train import TrainConfig
+from alwork.config.settings import ALSettings, DataSettings, Settings, load_settings, settings_from_dict
+from alwork.model.train import TrainConfig
 
 # The smallest config that runs: a few frames on a 16 m x 16 m grid.
 TINY = """
@@ -219,7 +219,7 @@ DONTCARE = "DontCare -1 -1 -10 503.89 169.71 590.61 190.13 -1 -1 -1 -1000 -1000 
 
 def test_kitti_label_with_a_negative_box_size_is_refused_naming_file_and_line(tmp_path):
     """Before: a negative length was read as a box. DontCare's -1 sentinels stay valid."""
-    from alwork.kitti import default_calib, read_labels
+    from alwork.data.kitti import default_calib, read_labels
     from alwork.pool import count_kitti_boxes
 
     good = tmp_path / "good.txt"
@@ -241,8 +241,8 @@ def test_kitti_label_with_a_negative_box_size_is_refused_naming_file_and_line(tm
 
 def test_a_label_without_its_point_cloud_is_an_error_naming_the_frame(tmp_path, capsys):
     """Before: the frame was silently left out of training and evaluation."""
-    from alwork.dataset import KittiDataset
-    from alwork.kitti import default_calib, write_calib, write_points
+    from alwork.data.dataset import KittiDataset
+    from alwork.data.kitti import default_calib, write_calib, write_points
     import numpy as np
 
     split = tmp_path / "set" / "training"

@@ -135,7 +135,7 @@ def test_an_atomic_write_that_meets_a_full_disk_leaves_the_old_file_whole(tmp_pa
 def test_a_checkpoint_that_meets_a_full_disk_is_not_kept(tmp_path, monkeypatch):
     import torch
 
-    from alwork.checkpoint import load_checkpoint, save_checkpoint
+    from alwork.model.checkpoint import load_checkpoint, save_checkpoint
 
     path = tmp_path / "round_000.pt"
     payload = {"config": {"a": 1}, "model_state": {"w": torch.ones(1000)}}

@@ -36,9 +36,9 @@ def test_init_refuses_a_config_that_cannot_fit_before_writing_anything(tmp_path,
 
 
 def test_a_round_of_a_stored_config_that_cannot_fit_here_changes_nothing(tmp_path, capsys):
-    from alwork.config import to_dict
+    from alwork.config.load import to_dict
     from alwork.pool import create_experiment, open_db
-    from alwork.settings import Settings
+    from alwork.config.settings import Settings
 
     s = Settings()
     s = replace(s, scoring=replace(s.scoring, mc_samples=10**8))
@@ -57,8 +57,8 @@ def test_the_estimate_by_hand_for_a_small_grid():
     cumulative strides 2, 4, 8, 8, four tensors each: 6 * 4096 + 4 * (16 * 1024 + 32 * 256
     + 64 * 64 + 128 * 64) = 172,032 floats a frame, 688,128 bytes; training doubles it
     (gradients) for each of 2 frames."""
-    from alwork.bev import BevGrid
-    from alwork.settings import Settings
+    from alwork.data.bev import BevGrid
+    from alwork.config.settings import Settings
 
     s = replace(Settings(), grid=BevGrid(x_range=(0.0, 16.0), y_range=(-8.0, 8.0)))
     assert training_footprint(s).bytes == 2 * 2 * 688_128

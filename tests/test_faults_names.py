@@ -46,9 +46,10 @@ def test_every_command_taking_an_experiment_refuses_a_hostile_name(tmp_path, cap
 def test_the_library_refuses_it_too(tmp_path):
     from dataclasses import replace
 
-    from alwork.experiment import init_experiment, runs_dir
+    from alwork.experiment import init_experiment
+    from alwork.names import runs_dir
     from alwork.pool import create_experiment, open_db
-    from alwork.settings import Settings
+    from alwork.config.settings import Settings
 
     engine = open_db(f"sqlite:///{tmp_path}/a.sqlite", create=True)
     s = Settings(seed=1)
@@ -61,7 +62,7 @@ def test_the_library_refuses_it_too(tmp_path):
 
 
 def test_a_folder_that_links_out_of_its_root_is_refused(tmp_path, monkeypatch):
-    from alwork.experiment import runs_dir
+    from alwork.names import runs_dir
 
     outside = tmp_path / "elsewhere"
     outside.mkdir()

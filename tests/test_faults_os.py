@@ -42,9 +42,9 @@ def test_a_folder_where_a_file_should_be_and_the_reverse(tmp_path, capsys, argv,
 
 
 def test_export_to_a_folder_is_one_line_and_writes_nothing(tmp_path, capsys):
-    from alwork.config import to_dict
+    from alwork.config.load import to_dict
     from alwork.pool import add_frames, create_experiment, open_db
-    from alwork.settings import Settings
+    from alwork.config.settings import Settings
 
     engine = open_db(_db(tmp_path), create=True)
     create_experiment(engine, "e", 0, to_dict(Settings()))
@@ -93,8 +93,8 @@ def test_a_config_in_another_encoding_names_the_file(tmp_path, capsys):
 
 
 def test_a_label_or_calibration_file_in_another_encoding_or_a_folder(tmp_path):
-    from alwork.calib import read_calib
-    from alwork.kitti_text import parse_label_text
+    from alwork.data.calib import read_calib
+    from alwork.data.kitti_text import parse_label_text
 
     latin = tmp_path / "l.txt"
     latin.write_bytes("Car\xe9 0 0 0".encode("latin-1"))
@@ -105,7 +105,7 @@ def test_a_label_or_calibration_file_in_another_encoding_or_a_folder(tmp_path):
 
 
 def test_a_calibration_that_cannot_be_inverted_is_refused_naming_the_file(tmp_path):
-    from alwork.calib import default_calib, read_calib, write_calib
+    from alwork.data.calib import default_calib, read_calib, write_calib
 
     calib = default_calib()
     calib.R0_rect = np.array([[1.0, 0, 0], [0, 1.0, 0], [0, 0, 0.0]])  # flattens z: singular
@@ -122,7 +122,7 @@ def test_the_workbenchs_own_damaged_manifest_is_simulated_anew(tmp_path):
 
     from alwork.experiment import frame_tags, init_experiment
     from alwork.pool import open_db
-    from alwork.settings import Settings
+    from alwork.config.settings import Settings
 
     s = Settings(seed=4)
     s = replace(s, data=replace(s.data, root=str(tmp_path / "data"), labeled_highway=1,
@@ -158,9 +158,9 @@ def test_a_damaged_memo_entry_is_computed_again(tmp_path):
     (["run", "e", "--boxes", str(10**30)], f"--boxes: {10**30} is beyond what the database stores"),
 ])
 def test_an_integer_beyond_64_bits_is_one_line_and_writes_nothing(tmp_path, capsys, argv, message):
-    from alwork.config import to_dict
+    from alwork.config.load import to_dict
     from alwork.pool import create_experiment, open_db
-    from alwork.settings import Settings
+    from alwork.config.settings import Settings
 
     cfg = tiny_config(tmp_path)
     engine = open_db(_db(tmp_path), create=True)
@@ -176,7 +176,7 @@ def test_an_integer_beyond_64_bits_is_one_line_and_writes_nothing(tmp_path, caps
 
 def test_a_config_integer_beyond_64_bits_names_its_key(tmp_path):
     from alwork.errors import ConfigError
-    from alwork.settings import load_settings
+    from alwork.config.settings import load_settings
 
     cfg = tiny_config(tmp_path, f"[train]\nsteps = {2**70}\n".replace("[train]\n", ""))
     cfg.write_text(cfg.read_text().replace("steps = 1\n", f"steps = {2**70}\n"))

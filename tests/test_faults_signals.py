@@ -80,7 +80,7 @@ def test_the_temporary_folder_of_a_killed_init_is_removed_by_the_next(tmp_path):
 def test_an_init_begun_with_another_config_is_refused_naming_the_difference(tmp_path, capsys, monkeypatch):
     from alwork.experiment import init_experiment
     from alwork.pool import open_db
-    from alwork.settings import load_settings
+    from alwork.config.settings import load_settings
 
     cfg = tiny_config(tmp_path)
     engine = open_db(f"sqlite:///{tmp_path}/a.sqlite", create=True)

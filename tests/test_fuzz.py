@@ -22,12 +22,12 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from alwork.calib import read_calib
+from alwork.data.calib import read_calib
 from alwork.errors import AlworkError
-from alwork.kitti import read_labels
-from alwork.kitti_text import parse_label_text
-from alwork.settings import Settings, load_settings
-from alwork.strategies import STRATEGIES
+from alwork.data.kitti import read_labels
+from alwork.data.kitti_text import parse_label_text
+from alwork.config.settings import Settings, load_settings
+from alwork.acquire.strategies import STRATEGIES
 from alwork.study.run import StudyConfig, load_study, plan_runs
 
 FAST, MANY = 25, 1500

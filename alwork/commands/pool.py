@@ -1,8 +1,8 @@
 """``alwork init / round / run / status / export / import-labels``: acquisition rounds.
 
 The round is the one place where database, model and disk meet: this module builds the
-experiment's backend (``[backend] factory``, :func:`alwork.plugins.make_backend`; alwork's
-:class:`alwork.backend.DetectorBackend` by default) from its stored config and hands it
+experiment's backend (``[backend] factory``, :func:`alwork.backends.plugins.make_backend`; alwork's
+:class:`alwork.backends.detector.DetectorBackend` by default) from its stored config and hands it
 to the round engine of :mod:`alwork.pool`.
 """
 
@@ -17,7 +17,7 @@ import typer
 from alwork.commands.train import DeviceOption, resolve_runtime
 from alwork.errors import AlworkError
 from alwork.stopping import say_kept
-from alwork.strategies import strategy_names
+from alwork.acquire.strategies import strategy_names
 
 
 
@@ -59,7 +59,7 @@ def _plan(strategy: str | None, batch: int | None, boxes: int | None,
     ``--hours`` is priced by the experiment's ``[cost]`` (``settings``)."""
     from alwork.pool import Budget, RoundPlan
 
-    from alwork.config import check_int64
+    from alwork.config.load import check_int64
 
     if batch is not None and boxes is not None:
         raise AlworkError("give either --batch (frames) or --boxes, not both")
@@ -112,10 +112,11 @@ def _backend(engine, name: str, progress, device: str | None, note: bool = True,
     """The experiment's stored settings (``spec``: ``--backend``, for this call) and its
     backend on ``device`` (``--device``; None: the stored ``[runtime] device``), resolved
     here, before a round starts."""
-    from alwork.experiment import experiment_settings, runs_dir
+    from alwork.experiment import experiment_settings
+    from alwork.names import runs_dir
     from alwork.fileio import remove_stale_temps
     from alwork.footprint import check_fits
-    from alwork.plugins import make_backend, with_backend
+    from alwork.backends.plugins import make_backend, with_backend
 
     settings = with_backend(experiment_settings(engine, name), spec)
     remove_stale_temps(runs_dir(name))  # what a killed checkpoint writer left
@@ -135,8 +136,9 @@ def init(
     """Create an experiment: its data (simulated or KITTI), labeled set, pool and test
     splits; then train and evaluate round 0 on the initial (highway) labeled set.
     ``--backend`` is stored with the experiment, as its backend.factory."""
-    from alwork.experiment import init_experiment, runs_dir
-    from alwork.plugins import make_backend, with_backend
+    from alwork.experiment import init_experiment
+    from alwork.names import runs_dir
+    from alwork.backends.plugins import make_backend, with_backend
     from alwork.footprint import check_fits
     from alwork.names import check_name
     from alwork.pool import run_round
@@ -166,12 +168,12 @@ def init(
 def experiment_config(config: Path | None):
     """The settings of ``config`` (None: the defaults); of a study config, its experiment
     part (every table but ``[study]``, which is still checked), with a note on stderr."""
-    from alwork.config import load_toml
-    from alwork.settings import load_settings
+    from alwork.config.load import load_toml
+    from alwork.config.settings import load_settings
 
     if config is None or "study" not in load_toml(config):
         return load_settings(config)
-    from alwork.settings import check_strategy
+    from alwork.config.settings import check_strategy
     from alwork.study.run import load_study
 
     _, settings = load_study(config)
@@ -201,9 +203,9 @@ def round_(
     budget, label, retrain, evaluate every test split. An interrupted round is finished."""
     from functools import partial
 
-    from alwork.experiment import runs_dir
-    from alwork.external import FileScores, check_next_round
-    from alwork.plugins import make_backend
+    from alwork.names import runs_dir
+    from alwork.backends.external import FileScores, check_next_round
+    from alwork.backends.plugins import make_backend
     from alwork.pool import run_round
     from alwork.pool.shards import require_ray, sharded_scoring
     from alwork.progress import StageProgress
@@ -245,7 +247,7 @@ def run(
     backend_spec: BackendOption = None,
 ) -> None:
     """Run several rounds in a row (stops early at a round waiting for human labels)."""
-    from alwork.external import check_next_round
+    from alwork.backends.external import check_next_round
     from alwork.pool import run_rounds
     from alwork.progress import StageProgress
 
@@ -379,7 +381,8 @@ def _export_bundle(name: str, round_index: int | None, bundle: Path, db: str | N
 
 
 def _import_bundle(name: str, bundle: Path, supervisely: Path | None, db: str | None) -> None:
-    from alwork.experiment import experiment_settings, runs_dir
+    from alwork.experiment import experiment_settings
+    from alwork.names import runs_dir
     from alwork.pool.bundle import import_bundle
 
     engine = _engine(db)

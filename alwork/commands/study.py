@@ -25,13 +25,13 @@ def study(
     """Run every (strategy, seed) of the study and a full-pool reference, each its own
     experiment in the database; resumable. Writes the report and prints where it is.
     With --executor ray every experiment is a Ray task (the database is all they share)."""
-    from alwork.plugins import with_backend
+    from alwork.backends.plugins import with_backend
     from alwork.footprint import check_fits
     from alwork.study.report import write_report
     from alwork.errors import AlworkError
     from alwork.study.run import load_study, plan_runs, run_study, write_mi_before
     from alwork.pool import open_db
-    from alwork.tracking import load_tracking, sync_study
+    from alwork.study.tracking import load_tracking, sync_study
 
     study_cfg, base = load_study(config)
     tracking = load_tracking(config)  # a bad [tracking] section fails before any run

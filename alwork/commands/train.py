@@ -39,8 +39,8 @@ def resolve_runtime(runtime, device: str | None, where: str = "runtime.device", 
 
 
 def _samples(data: Path, grid, rules, limit: int | None, what: str):
-    from alwork.dataset import KittiDataset
-    from alwork.samples import load_samples
+    from alwork.data.dataset import KittiDataset
+    from alwork.data.samples import load_samples
 
     dataset = KittiDataset(data, require_labels=True)
     ids = dataset.frame_ids[:limit] if limit else dataset.frame_ids
@@ -65,7 +65,7 @@ def train(
     """
     from alwork.commands.pool import experiment_config
     from alwork.footprint import check_fits
-    from alwork.train import train as run_train
+    from alwork.model.train import train as run_train
 
     s = experiment_config(config)
     dev, autocast = resolve_runtime(s.runtime, device, f"{config}: runtime.device" if config else "runtime.device")
@@ -118,11 +118,11 @@ def evaluate(
     """
     from dataclasses import replace
 
-    from alwork.config import from_dict
+    from alwork.config.load import from_dict
     from alwork.eval.run import evaluate_detections, predict
-    from alwork.samples import LabelRules
-    from alwork.settings import RuntimeSettings
-    from alwork.train import load_detector
+    from alwork.data.samples import LabelRules
+    from alwork.config.settings import RuntimeSettings
+    from alwork.model.train import load_detector
 
     dev, _ = resolve_runtime(RuntimeSettings(), device)
     model, payload = load_detector(checkpoint, dev)

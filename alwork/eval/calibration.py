@@ -1,7 +1,7 @@
 """Calibration of the detection probability: ECE, reliability-diagram data, temperature scaling.
 
 Pure numpy. A detection's *confidence* is its vehicle probability in [0, 1] (one
-deterministic softmax pass, or the MC-dropout mean of :mod:`alwork.mc`); it is *correct*
+deterministic softmax pass, or the MC-dropout mean of :mod:`alwork.uncertainty.mc`); it is *correct*
 when greedy matching pairs it with a ground-truth vehicle at 3D IoU >= 0.5
 (:mod:`alwork.eval.records` makes these labels). Every input is a flat ``[N]`` array.
 

@@ -28,7 +28,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from alwork.strategies import average_ranks as strategy_ranks
+from alwork.ranks import average_ranks as strategy_ranks
 
 __all__ = [
     "STEPS",

@@ -5,7 +5,7 @@ Two sets of detections per frame, each labeled against the ground truth on its o
 - ``deterministic``: one pass without dropout (what :func:`alwork.eval.run.predict`
   returns), with the exact logit ``z_vehicle - z_background`` of the head's 2-way softmax,
   its softmax entropy as ``se`` and, with a log-variance head, the pass's aleatoric variance;
-- ``mc``: the MC-dropout fused detections of :func:`alwork.mc.mc_predict` (mean
+- ``mc``: the MC-dropout fused detections of :func:`alwork.uncertainty.mc.mc_predict` (mean
   probability, mean corners, NMS), with SE, MI, TV and the aleatoric variance averaged over
   the passes. Their logit is that of the mean probability, clipped to
   ``[1e-7, 1 - 1e-7]`` (:func:`alwork.eval.calibration.logit`): MC-dropout has no single
@@ -30,10 +30,10 @@ from alwork.eval.calibration import logit as prob_logit
 from alwork.eval.metrics import match_from_iou, pairwise_iou
 from alwork.eval.run import dontcare_drops
 from alwork.geometry import box_corners
-from alwork.mc import mc_predict
+from alwork.uncertainty.mc import mc_predict
 from alwork.model import Detector
-from alwork.samples import Sample
-from alwork.uncertainty import aleatoric_total, aleatoric_variance, binary_entropy
+from alwork.data.samples import Sample
+from alwork.uncertainty.scores import aleatoric_total, aleatoric_variance, binary_entropy
 
 __all__ = [
     "SOURCES",

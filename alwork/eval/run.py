@@ -8,7 +8,6 @@ paper's rule for a detection).
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from typing import NamedTuple
 
 import numpy as np
 import pandas as pd
@@ -16,15 +15,8 @@ import torch
 
 from alwork.eval.metrics import FrameResult, match_from_iou, pairwise_iou, table_i
 from alwork.model import Detector
-from alwork.samples import Sample
-
-
-class ScoredBoxes(NamedTuple):
-    """One frame's detections as evaluation reads them: ``boxes [D, 7]`` (LiDAR frame,
-    metres) and ``scores [D]`` vehicle probability, numpy."""
-
-    boxes: np.ndarray
-    scores: np.ndarray
+from alwork.model.detector import ScoredBoxes
+from alwork.data.samples import Sample
 
 
 @torch.no_grad()
@@ -58,7 +50,7 @@ def in_dontcare(sample: Sample, boxes: np.ndarray, min_share: float = 0.5) -> np
     DontCare rectangle of the frame (KITTI's rule for unlabeled regions)."""
     if sample.dontcare_bbox is None or len(sample.dontcare_bbox) == 0 or len(boxes) == 0:
         return np.zeros(len(boxes), dtype=bool)
-    from alwork.kitti import project_to_image
+    from alwork.data.kitti import project_to_image
 
     det = project_to_image(boxes, sample.calib)  # [D, 4] left, top, right, bottom
     dc = sample.dontcare_bbox  # [Q, 4]

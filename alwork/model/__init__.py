@@ -7,7 +7,7 @@ MC-dropout. See ``docs/model.md`` for the design choices.
 
 import torch
 
-from alwork.model.config import ModelConfig, Variant
+from alwork.model.architecture import ModelConfig, Variant
 from alwork.model.detector import Detections, Detector, DetectorFeatures, check_grid
 from alwork.model.head import Head
 

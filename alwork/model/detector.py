@@ -25,16 +25,17 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import NamedTuple
 
+import numpy as np
 import torch
 from torch import Tensor, nn
 
-from alwork.bev import BevGrid
+from alwork.data.bev import BevGrid
 from alwork.errors import ConfigError
 from alwork.geometry_torch import boxes_from_corners, iou_aligned, nms_bev
 from alwork.model import losses
 from alwork.model.anchors import anchor_shapes, bev_envelope, grid_anchor_iou, grid_anchors
 from alwork.model.backbone import Backbone
-from alwork.model.config import ModelConfig
+from alwork.model.architecture import ModelConfig
 from alwork.model.head import Head
 from alwork.model.roi_align import roi_align
 from alwork.model.rpn import RpnHead, propose
@@ -48,6 +49,14 @@ from alwork.model.targets import (
     sample_balanced,
 )
 
+
+
+class ScoredBoxes(NamedTuple):
+    """One frame's detections as evaluation reads them: ``boxes [D, 7]`` (LiDAR frame,
+    metres) and ``scores [D]`` vehicle probability, numpy."""
+
+    boxes: np.ndarray
+    scores: np.ndarray
 
 
 class Detections(NamedTuple):

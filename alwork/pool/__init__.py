@@ -4,7 +4,7 @@
 - ``schema``: the tables.
 - ``store``: experiments and frames (``create_experiment``, ``add_frames``, ``FrameRef``).
 - ``lock``: the experiment lock with its stale-lock rule.
-- (the selection maths, ``Budget`` and the strategy registry are ``alwork.strategies``,
+- (the selection maths, ``Budget`` and the strategy registry are ``alwork.acquire.strategies``,
   which imports no database code.)
 - ``selection``: the SQL side of selection (indexed top-k, loading candidates).
 - ``backend``: the ``Backend`` protocol the detector implements, and its output checks.
@@ -12,7 +12,6 @@
 - ``plan``: what the next round does (``RoundPlan``), checked before any step writes.
 - ``steps``: the steps of one round (score, select, label, train, evaluate, finish).
 - ``rounds``: the round state machine (``run_round``, ``run_rounds``).
-- ``crash``: ``ALWORK_CRASH_AT`` kill points for crash tests.
 - ``labels``: export queries / import KITTI labels from people.
 - ``report``: the ``alwork status`` table.
 
@@ -29,7 +28,8 @@ from alwork.pool.rounds import RoundResult, run_round, run_rounds
 from alwork.pool.store import verify_checkpoint
 from alwork.pool.schema import ROUND_STATUSES, SCHEMA_VERSION, SCORE_COLUMNS
 from alwork.pool.store import FrameRef, add_frames, create_experiment, get_experiment, split_counts
-from alwork.strategies import STRATEGIES, Budget, Candidates, Selection, get_strategy, select
+from alwork.acquire.strategies import STRATEGIES, Candidates, Selection, get_strategy, select
+from alwork.acquire.budget import Budget
 
 __all__ = [
     "Backend",

@@ -32,7 +32,7 @@ import numpy as np
 import pandas as pd
 from sqlalchemy import Engine, select
 
-from alwork.cost import CostSettings
+from alwork.acquire.cost import CostSettings
 from alwork.errors import AlworkError, DataError
 from alwork.fileio import atomic_write
 from alwork.pool.db import transaction
@@ -90,7 +90,7 @@ def export_bundle(engine: Engine, experiment: str, out: Path, detect: Detect | N
     verified against its stored hash). Everything is read and detected before the first
     file is written; an existing ``labels/`` folder is left as it is.
     """
-    from alwork.kitti import LabelExtras, derive_extras, read_calib, read_points, write_labels
+    from alwork.data.kitti import LabelExtras, derive_extras, read_calib, read_points, write_labels
 
     out = Path(out)
     queries = export_queries(engine, experiment, round_index)
@@ -156,7 +156,7 @@ def labels_from_supervisely(bundle: Path, project: Path, frames: Sequence[dict])
     exports it) for each manifest frame whose annotation it holds and that has no label
     file yet (one imported or written by hand is left as it is); returns those keys.
     Every annotation is read before a label file is written."""
-    from alwork.kitti import read_calib, write_labels
+    from alwork.data.kitti import read_calib, write_labels
 
     project = Path(project)
     ann_dir = project / "ds0" / "ann"
@@ -177,7 +177,7 @@ def labels_from_supervisely(bundle: Path, project: Path, frames: Sequence[dict])
 
 def _boxes(path: Path, calib: Path) -> np.ndarray:
     """Boxes of a KITTI label file, ``DontCare`` left out: ``[K, 7]`` LiDAR frame."""
-    from alwork.kitti import DONTCARE, read_labels
+    from alwork.data.kitti import DONTCARE, read_labels
 
     boxes, names, _ = read_labels(path, calib)
     return boxes[np.array([n != DONTCARE for n in names], dtype=bool)]

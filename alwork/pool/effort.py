@@ -25,7 +25,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 import pandas as pd
 
-from alwork.cost import CostSettings
+from alwork.acquire.cost import CostSettings
 
 # Centre and size in metres, heading in radians.
 KEPT_TOLERANCE = (0.01, 0.01, 0.01)
@@ -99,7 +99,7 @@ EFFORT_COLUMNS = ("key", "rank", "prelabels", "labels", "kept", "moved", "delete
 def effort_table(rows: Sequence[Mapping[str, object]], cost: CostSettings | None = None) -> pd.DataFrame:
     """Per-frame rows (``key``, ``rank`` and an :class:`Effort`'s counts under ``effort``)
     as a table in rank order, with a last ``total`` row (``rank`` empty); with ``cost``, a
-    column ``hours_saved`` (:meth:`alwork.cost.CostSettings.seconds_saved` / 3600)."""
+    column ``hours_saved`` (:meth:`alwork.acquire.cost.CostSettings.seconds_saved` / 3600)."""
     records = []
     total = Effort()
     for row in sorted(rows, key=lambda r: int(r["rank"])):  # type: ignore[call-overload]

@@ -26,8 +26,8 @@ DIGEST_CHARS = 16  # of the sha256 in a copy's name: enough to keep versions apa
 
 
 def default_store(experiment: str) -> Path:
-    """``runs/<experiment>/labels`` (``$ALWORK_RUNS`` as :func:`alwork.experiment.runs_dir`)."""
-    from alwork.experiment import runs_dir
+    """``runs/<experiment>/labels`` (``$ALWORK_RUNS`` as :func:`alwork.names.runs_dir`)."""
+    from alwork.names import runs_dir
 
     return runs_dir(experiment) / "labels"
 

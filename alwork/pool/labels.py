@@ -28,10 +28,10 @@ from sqlalchemy.orm import Session
 
 from alwork.errors import AlworkError
 from alwork.fileio import atomic_write, sha256_file, writing
-from alwork.kitti_text import DONTCARE, parse_label_text
+from alwork.data.kitti_text import DONTCARE, parse_label_text
 from alwork.pool.db import transaction
 from alwork.pool.lock import DEFAULT_STALE_AFTER_S, acquire_lock
-from alwork.pool.acquire import IN_CHUNK, chunks, pending_queries, record_labeling, update_label_counts
+from alwork.pool.labelings import IN_CHUNK, chunks, pending_queries, record_labeling, update_label_counts
 from alwork.pool.label_store import default_store, store_copy
 from alwork.pool.schema import Acquisition, Frame, LabelFile, Query, Round, utcnow
 from alwork.pool.store import get_experiment, get_round, latest_round
@@ -40,7 +40,7 @@ def count_kitti_boxes(path: Path) -> int:
     """Boxes a labeler drew in a KITTI label file: every object except ``DontCare``.
 
     Raises:
-        DataError: a malformed file, as :func:`alwork.kitti_text.parse_label_text` says,
+        DataError: a malformed file, as :func:`alwork.data.kitti_text.parse_label_text` says,
             naming ``file:line``.
     """
     names, _ = parse_label_text(path)

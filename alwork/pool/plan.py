@@ -16,14 +16,15 @@ from typing import Any, Literal
 from sqlalchemy import Engine, delete, func, insert, select
 from sqlalchemy.orm import Session
 
-from alwork.cost import round_budget
+from alwork.acquire.cost import round_budget
 from alwork.errors import AlworkError, ConfigError
-from alwork.pool.acquire import update_label_counts
+from alwork.pool.labelings import update_label_counts
 from alwork.pool.db import transaction
 from alwork.pool.lock import DEFAULT_STALE_AFTER_S, ExperimentLock
 from alwork.pool.schema import INIT_POLICIES, Acquisition, Experiment, Frame, FrameScore, Round, utcnow
 from alwork.pool.store import get_experiment, latest_round, verify_checkpoint
-from alwork.strategies import Budget, check_options, get_strategy
+from alwork.acquire.strategies import check_options, get_strategy
+from alwork.acquire.budget import Budget
 
 LabelSource = Literal["oracle", "people"]
 INITIAL_STRATEGY = "initial"
@@ -34,7 +35,7 @@ class RoundPlan:
     """How to run the next round. None fields take the stored value when resuming.
 
     Attributes:
-        strategy: a name from ``alwork.strategies.STRATEGIES``.
+        strategy: a name from ``alwork.acquire.strategies.STRATEGIES``.
         budget: frames or boxes to label this round.
         label_source: 'oracle' (the data set's labels) or 'people' (export / import).
         init: where training starts: 'round0' (round 0's weights), 'previous' (the

@@ -17,7 +17,7 @@ Round 0 trains on the initial labeled set: it is created directly in ``labeled``
 acquisitions recording that set. Round r >= 1 scores the pool with round r-1's model.
 
 All of it runs under the experiment lock (``alwork.pool.lock``); ``ALWORK_CRASH_AT``
-(``alwork.pool.crash``) kills the process at the step boundaries for tests. The plan is
+(``alwork.crash``) kills the process at the step boundaries for tests. The plan is
 decided in :mod:`alwork.pool.plan`, the steps run in :mod:`alwork.pool.steps`.
 """
 from __future__ import annotations
@@ -28,17 +28,18 @@ from pathlib import Path
 
 from sqlalchemy import Engine, func, select
 
-from alwork.cost import round_budget
-from alwork.pool.acquire import pending_queries
+from alwork.acquire.cost import round_budget
+from alwork.pool.labelings import pending_queries
 from alwork.pool.backend import Backend
-from alwork.pool.crash import check_crash_env, crash_point
+from alwork.crash import check_crash_env, crash_point
 from alwork.pool.db import transaction
 from alwork.pool.lock import acquire_lock
 from alwork.pool.plan import RoundPlan, open_round, with_defaults
 from alwork.pool.schema import Experiment, Metric, Round, Score
 from alwork.pool.steps import Progress, RoundSteps
 from alwork.pool.store import get_experiment, verify_checkpoint
-from alwork.strategies import Budget, check_options, get_strategy
+from alwork.acquire.strategies import check_options, get_strategy
+from alwork.acquire.budget import Budget
 
 __all__ = ["RoundPlan", "RoundResult", "round_result", "run_round", "run_rounds", "verify_checkpoint"]
 

@@ -12,7 +12,8 @@ from sqlalchemy.orm import Session
 
 from alwork.errors import AlworkError
 from alwork.pool.schema import SCORE_COLUMNS, Feature, Frame, Round, Score
-from alwork.strategies import Budget, Candidates, Strategy, fill_budget
+from alwork.acquire.strategies import Candidates, Strategy, fill_budget
+from alwork.acquire.budget import Budget
 
 
 def pool_mi_mean(session: Session, round_id: int) -> float | None:

@@ -16,13 +16,13 @@ import numpy as np
 from sqlalchemy import Engine, delete, exists, func, insert, select
 from sqlalchemy.orm import Session
 
-from alwork.cost import round_budget
+from alwork.acquire.cost import round_budget
 from alwork.errors import AlworkError
 from alwork.fileio import sha256_file
-from alwork.candidates import candidate_count, draw_candidates
-from alwork.pool.acquire import IN_CHUNK, chunks, pending_queries, record_labeling, update_label_counts
+from alwork.acquire.candidates import candidate_count, draw_candidates
+from alwork.pool.labelings import IN_CHUNK, chunks, pending_queries, record_labeling, update_label_counts
 from alwork.pool.backend import Backend, Evaluation, score_rows
-from alwork.pool.crash import crash_point
+from alwork.crash import crash_point
 from alwork.pool.db import transaction
 from alwork.pool.label_store import verify_label_files
 from alwork.pool.lock import ExperimentLock
@@ -42,7 +42,7 @@ from alwork.pool.schema import (
 )
 from alwork.pool.selection import load_candidates, pool_mi_mean, select_by_column_sql
 from alwork.pool.store import FRAME_REF_COLUMNS, FrameRef, eval_splits, frame_refs, get_round, verify_checkpoint
-from alwork.strategies import SelectContext, Strategy, drive_cap, get_strategy
+from alwork.acquire.strategies import SelectContext, Strategy, drive_cap, get_strategy
 
 # progress(stage, total) -> advance(n=1, info=""), as for the backend; None draws nothing.
 Progress = Callable[[str, int], Callable[..., None]]
@@ -151,7 +151,7 @@ class RoundSteps:
 
     def _candidates(self, rnd: Round) -> np.ndarray | None:
         """The pool frames this round scores (ascending ids), None for all of them
-        (:mod:`alwork.candidates`). The pool does not change while a round scores, so a
+        (:mod:`alwork.acquire.candidates`). The pool does not change while a round scores, so a
         resumed round draws the same subset."""
         n = candidate_count(rnd.strategy_options or {})
         if n == 0:

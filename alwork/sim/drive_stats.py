@@ -4,7 +4,7 @@
   ids (``sim_gt`` objects) also present in that next frame; the mean over such frames.
   An i.i.d. set has none (each frame is its own drive).
 - Long tail: per frame, the number of vehicles (Car, Van, Truck) whose box centre lies in
-  the BEV grid (default: ``alwork.bev.BevGrid``'s x 0..60 m, y -24..24 m) and the share of
+  the BEV grid (default: ``alwork.data.bev.BevGrid``'s x 0..60 m, y -24..24 m) and the share of
   them not aligned with the road (heading more than ``align_deg`` off the x axis either
   way); their mean and coefficient of variation (population std / mean) per scenario
   type and over all frames. Frames without vehicles in the grid have no non-aligned share.

@@ -22,7 +22,7 @@ from typing import Any, Union
 
 import numpy as np
 
-from alwork.config import check_range, from_dict
+from alwork.config.load import check_range, from_dict
 from alwork.errors import ConfigError
 from alwork.seeding import numpy_rng
 from alwork.sim.classes import VEHICLE_CLASSES

@@ -11,7 +11,7 @@ from typing import Any, Union
 
 import numpy as np
 
-from alwork.config import from_dict
+from alwork.config.load import from_dict
 from alwork.errors import ConfigError
 from alwork.sim.highway import HighwayConfig, sample_highway
 from alwork.sim.objects import Scene

@@ -28,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from alwork import kitti
+from alwork.data import kitti
 from alwork.seeding import numpy_rng
 from alwork.sim.objects import Scene
 from alwork.sim.scene import DomainConfig, sample_scene

@@ -39,8 +39,8 @@ from typing import Any, Callable, Iterable, Iterator
 import numpy as np
 
 import alwork
-from alwork import kitti
-from alwork.config import to_dict
+from alwork.data import kitti
+from alwork.config.load import to_dict
 from alwork.errors import AlworkError, ConfigError
 from alwork.fileio import remove_stale_temps, temp_dir_prefix, writing
 from alwork.sim.classes import VEHICLE_CLASSES
@@ -143,7 +143,7 @@ def _write_into(tmp: Path, out: Path, overwrite: bool, head: dict[str, Any],
             write_frame(split_dir, frame_id, frame, calib, thresholds)
             frame_info.append({"frame_id": frame_id, **info})
             if i == 0:
-                from alwork.pool.crash import crash_point  # tests only: not loaded up front
+                from alwork.crash import crash_point  # tests only: not loaded up front
 
                 crash_point("sim:frame")
             per_class.update(frame.names)

@@ -22,7 +22,7 @@ import pandas as pd
 from sqlalchemy import select
 from sqlalchemy.engine import Engine
 
-from alwork.analysis import spearman
+from alwork.eval.analysis import spearman
 from alwork.eval.metrics import FrameResult
 from alwork.eval.run import frame_counts
 from alwork.pool import transaction
@@ -134,10 +134,11 @@ def round1_scores(engine: Engine, study: str, seed: int) -> tuple[pd.DataFrame, 
 def signal_table(engine: Engine, study: str, seed: int) -> pd.DataFrame:
     """Spearman of every heuristic's round-1 frame score with the round-0 model's frame
     errors, 1 - F1 and vehicle counts on the pool (one deterministic pass per frame)."""
-    from alwork.backend import DetectorBackend
+    from alwork.backends.detector import DetectorBackend
     from alwork.eval.run import frame_results, predict
-    from alwork.experiment import experiment_settings, runs_dir
-    from alwork.train import load_detector
+    from alwork.experiment import experiment_settings
+    from alwork.names import runs_dir
+    from alwork.model.train import load_detector
 
     scores, refs, experiment = round1_scores(engine, study, seed)
     settings = experiment_settings(engine, experiment)

@@ -108,7 +108,7 @@ class RayExecutor:
 
     def run_batch(self, batch: list[Run], db: str | None, n: int, only_round0: bool,
                   device: str | None) -> list[str]:
-        from alwork.experiment import runs_root
+        from alwork.names import runs_root
         from alwork.pool import resolve_url
         from alwork.study.run import _batch_failed, run_one
 

@@ -44,7 +44,7 @@ def _colors(strategies: Sequence[str]) -> dict[str, Any]:
     every study whichever strategies a figure shows."""
     from matplotlib import colormaps
 
-    from alwork.strategies import STRATEGIES
+    from alwork.acquire.strategies import STRATEGIES
 
     known = list(STRATEGIES)
     unknown = sorted(s for s in strategies if s not in known and s != FULL)

@@ -8,7 +8,7 @@ their mutual information. Each panel's caption gives the frame, the score the se
 stored for it, its rank, scenario and drive.
 
 The detections are recomputed, not stored: the same MC-dropout call as the round's
-scoring (:meth:`alwork.backend.DetectorBackend.score`: ``scoring.mc_samples`` passes,
+scoring (:meth:`alwork.backends.detector.DetectorBackend.score`: ``scoring.mc_samples`` passes,
 masks seeded by ``(experiment seed, "mc", frame id)``, detections down to
 ``scoring.prob_floor``), so a panel shows exactly the detections the frame score was
 aggregated from.
@@ -38,7 +38,7 @@ from matplotlib.patches import Polygon
 from sqlalchemy import Engine, select
 from sqlalchemy.orm import Session
 
-from alwork.bev import BevGrid
+from alwork.data.bev import BevGrid
 from alwork.errors import AlworkError
 from alwork.fileio import atomic_path
 from alwork.geometry import box_corners
@@ -257,10 +257,10 @@ def load_panels(engine: Engine, picks: pd.DataFrame) -> dict[str, list[Panel]]:
         AlworkError: a checkpoint not stored, missing or changed since it was written; a
             frame's data missing or malformed (:class:`alwork.errors.DataError`).
     """
-    from alwork.dataset import KittiDataset
+    from alwork.data.dataset import KittiDataset
     from alwork.experiment import experiment_settings
-    from alwork.samples import load_sample, make_sample
-    from alwork.train import load_detector
+    from alwork.data.samples import load_sample, make_sample
+    from alwork.model.train import load_detector
 
     datasets: dict[Path, KittiDataset] = {}
     models: dict[str, Any] = {}  # by checkpoint sha256: one seed's runs share round 0's weights
@@ -308,7 +308,7 @@ def _mc_detections(model: Any, sample: Any, settings: Any) -> tuple[np.ndarray, 
     a batch of one gives what the scoring batch gave)."""
     import torch
 
-    from alwork.mc import mc_predict
+    from alwork.uncertainty.mc import mc_predict
 
     sc = settings.scoring
     (frame,) = mc_predict(model, torch.from_numpy(sample.bev[None]), sc.mc_samples, settings.seed,

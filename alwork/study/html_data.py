@@ -359,6 +359,6 @@ def _read_frame(path: str, frame_key: str) -> tuple[np.ndarray, np.ndarray]:
 @functools.lru_cache(maxsize=64)
 def _datasets(root: Path) -> Any:
     """The KITTI split at ``root``, listed once per page however many frames it holds."""
-    from alwork.dataset import KittiDataset
+    from alwork.data.dataset import KittiDataset
 
     return KittiDataset(root, require_labels=False)

@@ -72,7 +72,7 @@ __all__ = [
 
 COLUMNS = ("strategy", "seed", "round", "budget", "frame_key", "tp", "fp", "fn")
 RUN = ["strategy", "seed"]
-AA_CONTROL = "random_aa"  # the A/A control's strategy name (alwork.strategies)
+AA_CONTROL = "random_aa"  # the A/A control's strategy name (alwork.acquire.strategies)
 PAIRED_COLUMNS = ["strategy", "n_seeds", "aubc", "aubc_diff", "ci_low", "ci_high", "p_holm", "role", "baseline",
                   "t_low", "t_high", "p_t", "p_signflip", "sd_diff", "mde"]
 

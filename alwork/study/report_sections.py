@@ -41,7 +41,7 @@ def saved_markdown(saved: pd.DataFrame) -> pd.DataFrame:
         "frames vs random": [share(v, b) for v, b in zip(saved["frames_vs_random"], saved["frames_vs_random_below"])],
         "boxes vs random": [share(v, b) for v, b in zip(saved["boxes_vs_random"], saved["boxes_vs_random_below"])],
         "seeds reached": [f"{r}/{n}" for r, n in zip(saved["seeds_reached"], saved["seeds"])],
-        # Priced by the study's [cost] (alwork.cost): labeling from nothing, per frame and box.
+        # Priced by the study's [cost] (alwork.acquire.cost): labeling from nothing, per frame and box.
         "hours": [f"{v:.2f}" if math.isfinite(v) else "not reached" for v in saved["hours"]],
         "hours saved vs random": [f"{v:.2f}" if math.isfinite(v) else "n/a" for v in saved["hours_saved"]],
     })

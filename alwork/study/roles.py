@@ -53,7 +53,7 @@ def check_design(study: StudyConfig) -> None:
     """Refuse (ConfigError) a ``primary`` list that is not 1 to 3 distinct known rules of
     ``study.strategies`` (random and its A/A control are the baseline, never primary), and
     seed lists that repeat a seed or name one outside ``study.seeds``."""
-    from alwork.strategies import get_strategy
+    from alwork.acquire.strategies import get_strategy
 
     if len(study.primary) > MAX_PRIMARY:
         raise ConfigError(f"study.primary: at most {MAX_PRIMARY} pre-registered rules, got {len(study.primary)}")

@@ -24,11 +24,11 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from alwork.config import check_range, from_dict, load_toml
+from alwork.config.load import check_range, from_dict, load_toml
 from alwork.errors import AlworkError, ConfigError
 from alwork.fileio import atomic_path, atomic_write, remove_stale_temps
 from alwork.names import STUDY_MAX, check_name
-from alwork.settings import Settings, settings_from_dict
+from alwork.config.settings import Settings, settings_from_dict
 from alwork.study.roles import FULL, check_design, seeds_of
 
 if TYPE_CHECKING:  # pandas loads in the functions that need it, not with the CLI
@@ -121,13 +121,13 @@ def rounds_of(study: StudyConfig, strategy: str) -> int:
 def load_study(path: str | Path) -> tuple[StudyConfig, Settings]:
     data = load_toml(path)
     study = from_dict(StudyConfig, data.pop("study", {}), f"{path}: study")
-    data.pop("tracking", None)  # where runs are mirrored (alwork.tracking), not what they compute
+    data.pop("tracking", None)  # where runs are mirrored (alwork.study.tracking), not what they compute
     return study, settings_from_dict(data, str(path))
 
 
 def plan_runs(study: StudyConfig, base: Settings) -> list[Run]:
     """The study's experiments; data of one seed shared under ``data.root/<study>-s<seed>``."""
-    from alwork.strategies import get_strategy
+    from alwork.acquire.strategies import get_strategy
 
     for s in strategies_of(study):
         get_strategy(s)  # an unknown strategy fails before anything runs
@@ -257,8 +257,9 @@ def run_one(run: Run, db: str | None, threads: int | None = None, only_round0: b
 
 
 def _run_one(run: Run, engine, only_round0: bool, device: str | None = None) -> str:
-    from alwork.experiment import experiment_settings, init_experiment, runs_dir, runs_root
-    from alwork.plugins import make_backend
+    from alwork.experiment import experiment_settings, init_experiment
+    from alwork.names import runs_dir, runs_root
+    from alwork.backends.plugins import make_backend
     from alwork.pool import Budget, RoundPlan, run_round, status_table
     from alwork.pool.store import pool_size_at
     from alwork.progress import StageProgress
@@ -317,7 +318,7 @@ def run_study(path: str | Path, db: str | None = None, workers: int | None = Non
     ``device`` (``--device``) overrides the config's ``[runtime] device`` for every run;
     ``backend`` (``--backend``) its ``[backend] factory``, stored with each experiment;
     ``executor`` and ``address`` as for :func:`run_study_config`."""
-    from alwork.plugins import with_backend
+    from alwork.backends.plugins import with_backend
 
     study, base = load_study(path)
     base = with_backend(base, backend)
@@ -433,8 +434,8 @@ def mi_before_adaptation(run: Run, db: str | None, device: str | None = None) ->
     import pandas as pd
     from sqlalchemy import select
 
-    from alwork.experiment import runs_dir
-    from alwork.plugins import make_backend
+    from alwork.names import runs_dir
+    from alwork.backends.plugins import make_backend
     from alwork.pool import get_experiment, open_db, transaction
     from alwork.pool.schema import Frame
     from alwork.pool.store import FrameRef, get_round, in_pool_at

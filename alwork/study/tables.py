@@ -21,7 +21,7 @@ Counting conventions (the same in every table and figure):
   protocol), ``acquired_hours`` for one budgeted in hours of annotation: a strategy is
   judged on the unit its rounds were charged in.
 - **Hours** are what labeling the acquired frames from nothing costs by each
-  experiment's stored ``[cost]`` (:class:`alwork.cost.CostSettings`):
+  experiment's stored ``[cost]`` (:class:`alwork.acquire.cost.CostSettings`):
   ``(acquired_frames * seconds_per_frame + acquired_boxes * seconds_per_box) / 3600``.
 """
 
@@ -34,7 +34,7 @@ import numpy as np
 import pandas as pd
 from sqlalchemy import Engine, func, select
 
-from alwork.cost import stored_cost
+from alwork.acquire.cost import stored_cost
 from alwork.errors import AlworkError
 from alwork.pool.db import transaction
 from alwork.pool.schema import Acquisition, Experiment, Frame, Metric, Round

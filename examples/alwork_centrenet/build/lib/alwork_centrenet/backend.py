@@ -32,7 +32,7 @@ import torch
 import torch.nn.functional as F
 
 from alwork.api import BackendContext, FrameRef, derive_seed, numpy_rng
-from alwork.dataset import KittiDataset
+from alwork.data.dataset import KittiDataset
 from alwork_centrenet.bev import Grid, encode, heatmap
 from alwork_centrenet.model import CentreNet
 

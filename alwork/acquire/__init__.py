@@ -1,0 +1,1 @@
+"""Acquisition: the label budget, the rules that choose frames, k-center."""

@@ -1,0 +1,1 @@
+"""Configuration: reading and checking TOML, and the tree of settings sections."""

@@ -1,0 +1,1 @@
+"""Uncertainty: the pure scores, MC sampling and the frame scores a round stores."""

@@ -1,0 +1,85 @@
+"""From MC-dropout results to one score per frame and heuristic (what a round stores).
+
+Every heuristic is computed for every frame, so a round stores them all, whichever one
+chooses: ``se``, ``mi``, ``tv`` (epistemic, from the MC passes), ``aleatoric`` (the
+log-variance head's total spatial variance; NaN without that head), ``softmax_entropy``
+(one deterministic pass: the non-Bayesian baseline), and the detection count. Detection
+scores are aggregated by :func:`alwork.uncertainty.scores.frame_score`; a frame without any
+detection above the floor is scored from its most probable proposals instead of zero.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal, TypedDict
+
+import numpy as np
+import torch
+
+from alwork.config.load import check_range
+from alwork.uncertainty.mc import McFrame
+from alwork.uncertainty.scores import FrameScore, frame_score
+
+@dataclass(frozen=True)
+class ScoringConfig:
+    """MC sampling and frame aggregation (the ``[scoring]`` section)."""
+
+    mc_samples: int = 20
+    aggregate: Literal["mean", "max", "sum", "topk_mean"] = "mean"
+    topk: int = 3
+    prob_floor: float = 0.5
+    batch_size: int = 4
+
+    def __post_init__(self) -> None:
+        for name in ("mc_samples", "topk", "batch_size"):
+            check_range("scoring", self, name, 1)
+        check_range("scoring", self, "prob_floor", 0, 1)
+
+
+class FrameScores(TypedDict):
+    """One frame's score per heuristic (what a round stores for it): ``se``, ``mi`` (nats),
+    ``tv``, ``aleatoric`` (m^2; NaN without a log-variance head), ``softmax_entropy``
+    (nats, one deterministic pass) and ``n_detections`` (fused MC detections at or above
+    the probability floor). A TypedDict, so that it is the row the pool's table is built
+    from."""
+
+    se: float
+    mi: float
+    tv: float
+    aleatoric: float
+    softmax_entropy: float
+    n_detections: int
+
+
+def _numpy(t: torch.Tensor) -> np.ndarray:
+    # The frame may come straight from mc_predict on a GPU: numpy needs the CPU.
+    return t.detach().cpu().numpy()
+
+
+def frame_scores(frame: McFrame, cfg: ScoringConfig) -> FrameScores:
+    """Every heuristic's score of one frame (see :class:`FrameScores`), on any device."""
+    idx = _numpy(frame.index)
+    p = _numpy(frame.p)
+
+    def at_detections(values: np.ndarray) -> FrameScore:
+        return frame_score(values[idx], p[idx], cfg.aggregate, cfg.topk, cfg.prob_floor,
+                           fallback_scores=values, fallback_prob=p)
+
+    # The deterministic baseline sees only its own pass: its detections are the proposals
+    # it scores above the floor.
+    det_se, det_p = _numpy(frame.det_se), _numpy(frame.det_p)
+    det = frame_score(det_se, det_p, cfg.aggregate, cfg.topk, cfg.prob_floor,
+                      fallback_scores=det_se, fallback_prob=det_p)
+    se = at_detections(_numpy(frame.se))
+    out: FrameScores = {
+        "se": float(se.score),
+        "mi": float(at_detections(_numpy(frame.mi)).score),
+        "tv": float(at_detections(_numpy(frame.tv)).score),
+        # No log-variance head: a score this model cannot give (stored as missing). Told
+        # by the head, not by all-NaN values: a frame without any proposal has empty
+        # arrays and scores 0.0, like any frame where nothing is found.
+        "aleatoric": float("nan") if frame.sigma2 is None else float(at_detections(_numpy(frame.ale)).score),
+        "softmax_entropy": float(det.score),
+        "n_detections": int(se.n_detections),
+    }
+    return out
