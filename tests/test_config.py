@@ -61,6 +61,7 @@ def test_every_shipped_config_loads_and_is_complete():
     from pathlib import Path
 
     from alwork.config.settings import load_settings
+    from alwork.study.roles import FULL, seeds_of
     from alwork.study.run import load_study, plan_runs, strategies_of
 
     configs = sorted((Path(__file__).resolve().parents[1] / "configs").glob("*.toml"))
@@ -71,8 +72,11 @@ def test_every_shipped_config_loads_and_is_complete():
             continue
         study, base = load_study(path)
         runs = plan_runs(study, base)
-        # The A/A control (aa_control) adds random_aa to the listed strategies.
-        assert len(runs) == len(study.seeds) * (len(strategies_of(study)) + int(study.full_reference))
+        # The A/A control (aa_control) adds random_aa to the listed strategies; exploratory
+        # rules and the full-pool reference may run on fewer seeds than the primaries.
+        full = len(seeds_of(study, FULL)) if study.full_reference else 0
+        assert len(runs) == sum(len(seeds_of(study, s)) for s in strategies_of(study)) + full
+        assert sum(r.strategy == FULL for r in runs) == full
         assert len(strategies_of(study)) == len(study.strategies) + int(study.aa_control)
     _, paper = load_study(configs[[p.name for p in configs].index("paper.toml")])
     assert paper.grid.shape == (6, 1000, 600) and paper.model.widths == (64, 128, 256, 512)

@@ -9,7 +9,7 @@ import pytest
 from plugin_helpers import cli, register, tiny_config
 
 from alwork.errors import AlworkError, PluginError
-from alwork.acquire.strategies import Candidates, get_strategy, select, strategy_names
+from alwork.acquire.strategies import STRATEGIES, Candidates, get_strategy, select, strategy_names
 from alwork.acquire.budget import Budget
 
 RULES = '''
@@ -79,7 +79,8 @@ def test_broken_or_unknown_rules_are_one_line(rules):
         get_strategy("not_a_rule")
     with pytest.raises(PluginError, match="module 'myrules' has no attribute 'nothing'"):
         get_strategy("gone")
-    with pytest.raises(AlworkError, match=r"unknown strategy 'fewest'.*mi_diverse, bad_column, fewest_boxes"):
+    last_builtin = list(STRATEGIES)[-1]  # the plug-ins follow every built-in rule
+    with pytest.raises(AlworkError, match=rf"unknown strategy 'fewest'.*{last_builtin}, bad_column, fewest_boxes"):
         get_strategy("fewest")
     assert strategy_names()[-5:] == ["bad_column", "fewest_boxes", "gone", "mi_plus", "not_a_rule"]
     assert get_strategy("mi").column == "mi"  # a built-in is never shadowed
@@ -89,7 +90,7 @@ def test_round_help_lists_the_plugin_rules(rules, capsys, monkeypatch):
     monkeypatch.setenv("COLUMNS", "400")
     assert cli("round", "--help") == 0
     out = " ".join(capsys.readouterr().out.split())
-    assert "mi_diverse, bad_column, fewest_boxes, gone, mi_plus, not_a_rule" in out
+    assert f"{list(STRATEGIES)[-1]}, bad_column, fewest_boxes, gone, mi_plus, not_a_rule" in out
 
 
 def test_a_study_runs_a_plugin_rule_by_name(rules, tmp_path, monkeypatch):

@@ -369,7 +369,7 @@ def _backend(run_dir, samples, device=None):
     refs = [FrameRef(10 + i, f"pool/{s.frame_id}", "mem", "sim", "urban", "pool", 2, None, 0)
             for i, s in enumerate(samples)]
     for ref, sample in zip(refs, samples):
-        backend._samples[(ref.path, sample.frame_id)] = sample
+        backend._samples[(ref.path, sample.frame_id, ref.label_path)] = sample
     return backend, refs
 
 

@@ -132,11 +132,11 @@ def test_a_retry_waits_for_a_lock_held_on_another_node_until_it_is_stale(tmp_pat
     assert wait_for_foreign_lock(db, "nobody", 0.5, 0.05) < 0.5  # no such experiment
     lock = acquire_lock(engine, "exp", heartbeat=False)
     assert wait_for_foreign_lock(db, "exp", 0.5, 0.05) < 0.5  # this host's: the lock's own rule
+    beat = time.monotonic()  # the heartbeat is stale 0.5 s after this, however late the wait starts
     with engine.begin() as c:
         c.execute(update(Lock).values(host="node-b", heartbeat=utcnow()))
-    t0 = time.monotonic()
     waited = wait_for_foreign_lock(db, "exp", 0.5, 0.05)
-    assert 0.5 <= waited < 1.5 and time.monotonic() - t0 >= 0.5
+    assert waited < 1.5 and time.monotonic() - beat >= 0.5
     lock.release()
     engine.dispose()
 

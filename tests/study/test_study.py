@@ -140,22 +140,18 @@ def test_every_run_finishes_and_the_report_holds_its_rows(finished):
     assert (mi["split"] == "test_highway").sum() == 2 * 2
 
 
-def test_the_report_plans_the_runs_with_three_rounds_and_counts_the_others_short(finished):
+def test_a_full_pool_that_finds_nothing_gives_no_plan_and_the_report_says_why(finished):
+    """The tiny study's 3-step detectors find no vehicle, so every seed's full-pool F1 is 0:
+    there is no reference to plan against (``alwork plan`` refuses it too), the report says
+    so and writes no plan.csv instead of plans "reached with 0 frames"."""
     tmp, _, _, _ = finished
     report = tmp / "a" / "reports" / "tiny"
-    plan = pd.read_csv(report / "plan.csv")
-    assert sorted(plan["target"].unique()) == [0.9, 0.95]
-    at95 = plan[plan["target"] == 0.95].set_index("strategy")
-    assert list(at95.index) == ["random", "mi", "random_aa"]  # display order
-    assert (at95.loc["random", "seeds"], at95.loc["random", "seeds_short"]) == (2, 0)  # 3 rounds
-    for short in ("mi", "random_aa"):  # 2 rounds each: left out, counted
-        assert (at95.loc[short, "seeds"], at95.loc[short, "seeds_short"]) == (0, 2)
-        assert at95.loc[short, "status"] == "too few rounds"
+    rounds = pd.read_csv(report / "rounds.csv")
+    assert (rounds.loc[rounds["strategy"] == "full", "test_urban f1@0.5"] == 0).all()
+    assert not (report / "plan.csv").exists()
     text = (report / "report.md").read_text()
-    assert "## Label budget plan" in text
-    # Validation fits 3 rounds and predicts a fourth: random's 3 rounds leave none.
-    assert "planner not validated: validation needs a seed of 'random' with at least 4" in text
-    assert not (report / "plan_validation.csv").exists()
+    assert "## Label budget plan" not in text
+    assert "no label budget plan:" in text
 
 
 def test_the_paired_table_and_the_per_frame_results_of_the_finished_study(finished):
