@@ -26,11 +26,13 @@ import torch
 from alwork.dataset import KittiDataset
 from alwork.eval.metrics import table_i
 from alwork.eval.run import frame_counts, frame_results, headline, predict
-from alwork.mc import as_detections, mc_over_samples
+from alwork.estimators import UncertaintyConfig, model_config
+from alwork.mc import LOW_FLOOR, as_detections, mc_over_samples
 from alwork.memo import Memo
 from alwork.pool.backend import Evaluation
 from alwork.pool.store import FrameRef
 from alwork.samples import Sample, load_sample
+from alwork.sampling import clusters_over_samples
 from alwork.scoring import frame_scores
 from alwork.seeding import derive_seed
 from alwork.settings import Settings
@@ -110,7 +112,7 @@ class DetectorBackend:
                 mix = Mix(len(initial), s.al.target_per_batch(cfg.batch_size, len(initial)))
         samples = self.samples(ordered)
         seed = derive_seed(s.seed, "round", round_index)
-        train(samples, s.grid, s.model, cfg, s.labels, seed, ckpt, init_from=init_checkpoint,
+        train(samples, s.grid, model_config(s.model, s.uncertainty), cfg, s.labels, seed, ckpt, init_from=init_checkpoint,
               progress=self._advance("train", cfg.steps), mix=mix, device=self.device,
               autocast=self.runtime.autocast_dtype(self.device))
         return ckpt
@@ -128,6 +130,8 @@ class DetectorBackend:
         s = self.settings
         params = {"seed": s.seed, "grid": asdict(s.grid), "labels": asdict(s.labels),
                   "scoring": asdict(s.scoring)}
+        if s.uncertainty != UncertaintyConfig():  # the default keeps the entries stored before it
+            params["uncertainty"] = asdict(s.uncertainty)
         runtime = {"device": self.device.type, "autocast": str(self.runtime.autocast_dtype(self.device))}
         return self.memo.key(kind, checkpoint, [(f.path, frame_id_of(f)) for f in frames], params, runtime)
 
@@ -144,11 +148,19 @@ class DetectorBackend:
         # Detections down to the scoring floor, so that ``prob_floor`` decides which count
         # even below the model's own detection threshold (NMS keeps the same boxes above
         # a floor whatever lower ones join, since a box is only suppressed by higher ones).
-        mc = mc_over_samples(model, samples, s.mc_samples, self.settings.seed, s.batch_size,
-                             score_threshold=s.prob_floor, progress=self._advance("score", len(samples)))
+        u, seed = self.settings.uncertainty, self.settings.seed
+        passes = u.n_passes(s.mc_samples)
+        mc = mc_over_samples(model, samples, passes, seed, s.batch_size, score_threshold=s.prob_floor,
+                             progress=self._advance("score", len(samples)), design=u)
+        members = clusters = [None] * len(mc)
+        if len(model.extra_heads):
+            members = mc_over_samples(model, samples, passes, seed, s.batch_size,
+                                      score_threshold=s.prob_floor, members=True)
+        if u.fusion == "cluster":
+            clusters = clusters_over_samples(model, samples, passes, seed, u, LOW_FLOOR, s.batch_size)
         rows = []
-        for f in mc:
-            row = frame_scores(f, s)
+        for f, m, c in zip(mc, members, clusters):
+            row = frame_scores(f, s, m, c)
             row["feature"] = f.pooled.cpu().numpy().astype(np.float32)
             rows.append(row)
         return pd.DataFrame(rows)

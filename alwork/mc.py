@@ -18,6 +18,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from alwork.estimators import UncertaintyConfig
 from alwork.eval.run import ScoredBoxes
 from alwork.model import Detector
 from alwork.model.targets import proposal_diagonal
@@ -44,6 +45,11 @@ class McFrame:
     Detections (mean probability, mean corners, rotated NMS): ``boxes [D, 7]``,
     ``scores [D]``, ``det_corners [D, 8, 3]``, ``index [D]`` (rows of the proposal arrays).
     ``pooled [Cf]``: the frame's average-pooled backbone features (for core-set selection).
+    ``low_index [L]``: rows of the same NMS run down to :data:`LOW_FLOOR` (the likely
+    misses below the detection floor are among them; :func:`alwork.scoring.miss_mass`).
+
+    An ensemble's frame (:func:`ensemble_predict`) has the same fields with its members
+    in place of the passes.
     """
 
     proposals: Tensor
@@ -63,6 +69,7 @@ class McFrame:
     det_corners: Tensor
     index: Tensor
     pooled: Tensor
+    low_index: Tensor | None = None
 
     def detection(self, name: str) -> Tensor:
         """A per-proposal quantity (``se``, ``mi``, ``tv``, ...) at the detections, ``[D, ...]``."""
@@ -82,8 +89,24 @@ class McFrame:
         }
 
 
+# The lowest vehicle probability a fused box may have to count as a possible miss.
+LOW_FLOOR = 0.05
+
+
 def _frame_generators(seed: int, keys: Sequence[str | int]) -> list[torch.Generator]:
     return [torch_generator(seed, "mc", k) for k in keys]
+
+
+def _masks(head, design: UncertaintyConfig, n: int, rows: int, g: torch.Generator,
+           device: torch.device) -> tuple[tuple[Tensor, Tensor, Tensor], float | None]:
+    """One frame's three keep-masks (``[N, 1, F]`` per frame, ``[N, R, F]`` per proposal)
+    and the rate they were drawn at (None: the head's, the default path); a layer the
+    design does not sample keeps every unit."""
+    p = design.dropout or None
+    shape = (n, 1 if design.masks == "frame" else rows, head.width)
+    masks = head.draw_masks(shape, g, device, p)
+    masks = tuple(m if on else torch.ones_like(m) for m, on in zip(masks, design.head_layers))
+    return masks, p  # type: ignore[return-value]
 
 
 @torch.no_grad()
@@ -94,8 +117,13 @@ def mc_predict(
     seed: int,
     frame_keys: Sequence[str | int] | None = None,
     score_threshold: float | None = None,
+    design: UncertaintyConfig | None = None,
 ) -> list[McFrame]:
     """MC-dropout predictions for ``bev [B, C, H, W]``, one :class:`McFrame` per frame.
+
+    ``design`` (``[uncertainty]``; None: the default, the paper's) sets the test-time
+    rate, the head layers sampled and masks per frame or per proposal; its ``rpn`` layer
+    and ``cluster`` fusion are :func:`alwork.sampling.pass_detections`' instead.
 
     Frame ``b``'s masks come from ``(seed, "mc", frame_keys[b])``, so a frame's result does
     not depend on which frames share its batch. ``score_threshold`` overrides the model's
@@ -111,19 +139,19 @@ def mc_predict(
         f = model.features(bev)
         counts = f.counts
         head = model.head
-        width = f.h1.shape[1]
         # Pass n samples one network: one mask per layer, shared by all of the frame's
         # proposals (dropout as a distribution over weights). Each proposal's N samples
         # are distributed exactly as with independent per-row masks, and [N, 1, F]
         # masks instead of [N, R, F] remove the largest costs of the MC head (drawing
         # and applying the masks).
-        frame_masks = [head.draw_masks((n_samples, 1, width), g, f.h1.device)
-                       for g in _frame_generators(seed, keys)]
+        design = UncertaintyConfig() if design is None else design
+        frame_masks = [_masks(head, design, n_samples, r, g, f.h1.device)
+                       for g, r in zip(_frame_generators(seed, keys), counts)]
         det_p = torch.softmax(head(f.h1)[0], dim=-1)[:, 1].split(counts)  # eval: no dropout
         pooled = f.feature_map.mean(dim=(2, 3))
         out = []
-        for b, (props, h1, m) in enumerate(zip(f.proposals, f.h1.split(counts), frame_masks)):
-            cls, offsets, log_var = head.sample(h1, masks=m)  # [N, R, 2], [N, R, 24], ...
+        for b, (props, h1, (m, p)) in enumerate(zip(f.proposals, f.h1.split(counts), frame_masks)):
+            cls, offsets, log_var = head.sample(h1, masks=m, p=p)  # [N, R, 2], [N, R, 24], ...
             probs = torch.softmax(cls, dim=-1)[..., 1].transpose(0, 1)  # [R, N]
             out.append(_fuse(model, props, probs, offsets, log_var, det_p[b], pooled[b], score_threshold))
         return out
@@ -155,14 +183,44 @@ def _fuse(
         ale = aleatoric_total(sigma2)
     else:
         sigma2, ale = None, torch.full((r,), float("nan"), dtype=probs.dtype, device=probs.device)
-    det = model.postprocess(proposals, p, offsets.mean(dim=0), score_threshold=score_threshold)
+    mean_offsets = offsets.mean(dim=0)
+    det = model.postprocess(proposals, p, mean_offsets, score_threshold=score_threshold)
     index = det.proposal_index
+    low = model.postprocess(proposals, p, mean_offsets, score_threshold=LOW_FLOOR).proposal_index
     return McFrame(
         proposals=proposals, probs=probs, corners=corners, p=p, se=se, mi=mi, tv=tv,
         tv_axis=tv_axis, ale=ale, sigma2=sigma2, det_p=det_p, det_se=binary_entropy(det_p),
         boxes=det.boxes, scores=det.scores, det_corners=det.corners, index=index,
-        pooled=pooled,
+        pooled=pooled, low_index=low,
     )
+
+
+@torch.no_grad()
+def ensemble_predict(model: Detector, bev: Tensor, score_threshold: float | None = None) -> list[McFrame]:
+    """A multi-head detector's members for ``bev [B, C, H, W]``, one :class:`McFrame` per
+    frame with its K heads in place of MC passes (``probs [R, K]``; ``mi`` the members'
+    disagreement, ``p`` their mean): each head one deterministic pass on the shared
+    proposals. Detections from the members' mean probability and corners."""
+    was_training = model.training
+    model.eval()
+    try:
+        f = model.features(bev)
+        counts = f.counts
+        outs = [head(head.embed(f.rois)) for head in model.members]  # K x (cls, offsets, log_var)
+        cls = torch.stack([o[0] for o in outs])  # [K, R, 2]
+        offsets = torch.stack([o[1] for o in outs])
+        log_var = None if outs[0][2] is None else torch.stack([o[2] for o in outs])
+        probs = torch.softmax(cls, dim=-1)[..., 1]  # [K, R]
+        pooled = f.feature_map.mean(dim=(2, 3))
+        out = []
+        for b, props in enumerate(f.proposals):
+            lo, hi = sum(counts[:b]), sum(counts[: b + 1])
+            lv = None if log_var is None else log_var[:, lo:hi]
+            out.append(_fuse(model, props, probs[:, lo:hi].transpose(0, 1), offsets[:, lo:hi], lv,
+                             probs[0, lo:hi], pooled[b], score_threshold))
+        return out
+    finally:
+        model.train(was_training)
 
 
 def mc_over_samples(
@@ -173,8 +231,11 @@ def mc_over_samples(
     batch_size: int = 4,
     score_threshold: float | None = None,
     progress=None,
+    design: UncertaintyConfig | None = None,
+    members: bool = False,
 ) -> list[McFrame]:
-    """:func:`mc_predict` over many :class:`alwork.samples.Sample` in fixed-size batches.
+    """:func:`mc_predict` over many :class:`alwork.samples.Sample` in fixed-size batches
+    (``members``: :func:`ensemble_predict` instead, the multi-head ensemble's frames).
 
     Each frame's masks derive from ``(seed, "mc", frame_id)``. Frames run on the model's
     device and come back on the CPU: a pool's results would otherwise hold GPU memory
@@ -184,7 +245,11 @@ def mc_over_samples(
     for start in range(0, len(samples), batch_size):
         chunk = samples[start : start + batch_size]
         bev = torch.from_numpy(np.stack([s.bev for s in chunk])).to(model.device)
-        frames = mc_predict(model, bev, n_samples, seed, [s.frame_id for s in chunk], score_threshold)
+        if members:
+            frames = ensemble_predict(model, bev, score_threshold)
+        else:
+            frames = mc_predict(model, bev, n_samples, seed, [s.frame_id for s in chunk], score_threshold,
+                                design)
         out += [f.to("cpu") for f in frames]
         if progress is not None:
             progress(len(chunk))

@@ -17,6 +17,7 @@ import numpy as np
 import torch
 
 from alwork.config import check_range
+from alwork.ensemble import Clusters
 from alwork.mc import McFrame
 from alwork.uncertainty import FrameScore, frame_score
 
@@ -39,15 +40,22 @@ class ScoringConfig:
 class FrameScores(TypedDict):
     """One frame's score per heuristic (what a round stores for it): ``se``, ``mi`` (nats),
     ``tv``, ``aleatoric`` (m^2; NaN without a log-variance head), ``softmax_entropy``
-    (nats, one deterministic pass) and ``n_detections`` (fused MC detections at or above
-    the probability floor). A TypedDict, so that it is the row the pool's table is built
-    from."""
+    (nats, one deterministic pass), ``miss_mass`` (:func:`miss_mass`), ``ens_mi`` /
+    ``ens_entropy`` (nats, a multi-head ensemble's disagreement and entropy at its fused
+    detections; NaN for a single head), ``mi_fused`` (nats, MI of the cluster-fused passes,
+    :func:`alwork.ensemble.cluster_detections`; NaN unless ``[uncertainty] fusion =
+    "cluster"``) and ``n_detections`` (fused MC detections at or above the probability
+    floor). A TypedDict, so that it is the row the pool's table is built from."""
 
     se: float
     mi: float
     tv: float
     aleatoric: float
     softmax_entropy: float
+    miss_mass: float
+    ens_mi: float
+    ens_entropy: float
+    mi_fused: float
     n_detections: int
 
 
@@ -56,14 +64,39 @@ def _numpy(t: torch.Tensor) -> np.ndarray:
     return t.detach().cpu().numpy()
 
 
-def frame_scores(frame: McFrame, cfg: ScoringConfig) -> FrameScores:
-    """Every heuristic's score of one frame (see :class:`FrameScores`), on any device."""
+def miss_mass(frame: McFrame, prob_floor: float) -> float:
+    """The expected number of vehicles the frame's detections miss, as the model sees
+    it: the sum of the fused vehicle probabilities ``p`` of the boxes that survive NMS
+    down to :data:`alwork.mc.LOW_FLOOR` but stay below ``prob_floor``. Entropy and MI
+    only score boxes that are detected; a vehicle the model half-sees stays below the
+    floor and adds here instead. 0.0 for a frame without such boxes."""
+    if frame.low_index is None:
+        return float("nan")
+    p = _numpy(frame.p)[_numpy(frame.low_index)]
+    return float(p[p < prob_floor].sum())
+
+
+def _at_detections(frame: McFrame, cfg: ScoringConfig, values: np.ndarray) -> FrameScore:
     idx = _numpy(frame.index)
     p = _numpy(frame.p)
+    return frame_score(values[idx], p[idx], cfg.aggregate, cfg.topk, cfg.prob_floor,
+                       fallback_scores=values, fallback_prob=p)
 
+
+def cluster_score(clusters: Clusters, cfg: ScoringConfig, values: np.ndarray) -> float:
+    """A per-cluster score ``[C]`` aggregated over the clusters whose mean probability
+    reaches the floor (the most probable ones when none does), as detections are."""
+    return float(frame_score(values, clusters.p, cfg.aggregate, cfg.topk, cfg.prob_floor,
+                             fallback_scores=values, fallback_prob=clusters.p).score)
+
+
+def frame_scores(frame: McFrame, cfg: ScoringConfig, members: McFrame | None = None,
+                 clusters: Clusters | None = None) -> FrameScores:
+    """Every heuristic's score of one frame (see :class:`FrameScores`), on any device;
+    ``members``: the frame's multi-head ensemble (:func:`alwork.mc.ensemble_predict`),
+    ``clusters``: its cluster-fused passes."""
     def at_detections(values: np.ndarray) -> FrameScore:
-        return frame_score(values[idx], p[idx], cfg.aggregate, cfg.topk, cfg.prob_floor,
-                           fallback_scores=values, fallback_prob=p)
+        return _at_detections(frame, cfg, values)
 
     # The deterministic baseline sees only its own pass: its detections are the proposals
     # it scores above the floor.
@@ -71,6 +104,7 @@ def frame_scores(frame: McFrame, cfg: ScoringConfig) -> FrameScores:
     det = frame_score(det_se, det_p, cfg.aggregate, cfg.topk, cfg.prob_floor,
                       fallback_scores=det_se, fallback_prob=det_p)
     se = at_detections(_numpy(frame.se))
+    nan = float("nan")
     out: FrameScores = {
         "se": float(se.score),
         "mi": float(at_detections(_numpy(frame.mi)).score),
@@ -80,6 +114,10 @@ def frame_scores(frame: McFrame, cfg: ScoringConfig) -> FrameScores:
         # arrays and scores 0.0, like any frame where nothing is found.
         "aleatoric": float("nan") if frame.sigma2 is None else float(at_detections(_numpy(frame.ale)).score),
         "softmax_entropy": float(det.score),
+        "miss_mass": miss_mass(frame, cfg.prob_floor),
+        "ens_mi": nan if members is None else float(_at_detections(members, cfg, _numpy(members.mi)).score),
+        "ens_entropy": nan if members is None else float(_at_detections(members, cfg, _numpy(members.se)).score),
+        "mi_fused": nan if clusters is None else cluster_score(clusters, cfg, clusters.mi),
         "n_detections": int(se.n_detections),
     }
     return out

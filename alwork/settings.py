@@ -12,6 +12,7 @@ Sections and the dataclass that owns each::
     [model]                  # alwork.model.ModelConfig
     [train]                  # alwork.train.TrainConfig
     [scoring]                # alwork.scoring.ScoringConfig (MC samples, frame aggregation)
+    [uncertainty]            # alwork.estimators.UncertaintyConfig (estimator, MC design, fusion)
     [data]                   # DataSettings: which frames form the labeled set, pool, tests
     [al]                     # ALSettings: strategy, budget per round, training per round
     [runtime]                # RuntimeSettings: device and autocast (where it runs, not what)
@@ -32,6 +33,7 @@ from typing import Any, Literal
 from alwork.bev import BevGrid
 from alwork.config import check_range, from_dict, load_toml
 from alwork.errors import AlworkError, ConfigError
+from alwork.estimators import UncertaintyConfig
 from alwork.model import ModelConfig, check_grid
 from alwork.samples import LabelRules
 from alwork.scoring import ScoringConfig
@@ -275,6 +277,7 @@ class Settings:
     model: ModelConfig = field(default_factory=ModelConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
     scoring: ScoringConfig = field(default_factory=ScoringConfig)
+    uncertainty: UncertaintyConfig = field(default_factory=UncertaintyConfig)
     data: DataSettings = field(default_factory=DataSettings)
     al: ALSettings = field(default_factory=ALSettings)
     runtime: RuntimeSettings = field(default_factory=RuntimeSettings)

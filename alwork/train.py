@@ -84,6 +84,15 @@ def make_optimizer(model: torch.nn.Module, cfg: TrainConfig) -> torch.optim.Adam
     return torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay, **extra)
 
 
+def model_dict(model: ModelConfig) -> dict[str, Any]:
+    """``asdict(model)`` without ``heads`` when it is 1: a single head is every detector
+    trained before ensembles existed, whose config hashes and keys must not move."""
+    out = asdict(model)
+    if out["heads"] == 1:
+        del out["heads"]
+    return out
+
+
 def resolved_config(
     grid: BevGrid, model: ModelConfig, train: TrainConfig, labels: LabelRules, seed: int
 ) -> dict[str, Any]:
@@ -95,7 +104,7 @@ def resolved_config(
     return {
         "seed": seed,
         "grid": asdict(grid),
-        "model": asdict(model),
+        "model": model_dict(model),
         "train": asdict(train),
         "labels": asdict(labels),
     }

@@ -42,17 +42,19 @@ from alwork.pool.schema import SCHEMA_VERSION, Base
 import plain_sql
 from pool_driver import DeterministicBackend, frame_rows
 
-REVISIONS = ("0001_base", "0002_frame_results", "0003_frame_drives", "0004_frame_scores")  # schema 1..4
+REVISIONS = ("0001_base", "0002_frame_results", "0003_frame_drives", "0004_frame_scores",
+             "0005_ensemble_scores")  # schema 1..5
 HEAD = REVISIONS[-1]
 VERSION_TABLE = "alembic_version"
 NEW_ROUND_COLUMNS = ("init", "train_steps")  # schema 2
 NEW_FRAME_COLUMNS = ("drive_id", "scenario")  # schema 3
-HEAD_IS = f"this alwork writes revision {HEAD} = schema 4"
-AT_HEAD = f"revision {HEAD} = schema 4 (current; {HEAD_IS})\n"
-NOTHING_TO_DO = f"already at revision {HEAD} = schema 4; nothing to do\n"
+HEAD_IS = f"this alwork writes revision {HEAD} = schema 5"
+AT_HEAD = f"revision {HEAD} = schema 5 (current; {HEAD_IS})\n"
+NOTHING_TO_DO = f"already at revision {HEAD} = schema 5; nothing to do\n"
 UP_2 = "upgraded: schema 1 -> 2 (revision 0002_frame_results)"
 UP_3 = "upgraded: schema 2 -> 3 (revision 0003_frame_drives)"
 UP_4 = "upgraded: schema 3 -> 4 (revision 0004_frame_scores)"
+UP_5 = "upgraded: schema 4 -> 5 (revision 0005_ensemble_scores)"
 
 
 def stamped(schema: int) -> str:
@@ -79,12 +81,19 @@ def columns(db: Path, table: str) -> list[str]:
     return [r[1] for r in q(db, f"PRAGMA table_info({table})")]
 
 
+# Schema 5's additions, taken away (plain SQL on both backends): the new heuristics'
+# indexes and columns of scores.
+SCHEMA_5_COLUMNS = ("miss_mass", "ens_mi", "ens_entropy", "mi_fused")
+TO_SCHEMA_4 = (*(f"DROP INDEX ix_scores_round_{c}" for c in SCHEMA_5_COLUMNS),
+               *(f"ALTER TABLE scores DROP COLUMN {c}" for c in SCHEMA_5_COLUMNS))
+
+
 def dump(db: Path, skip_round_columns: tuple[str, ...] = (),
          skip_frame_columns: tuple[str, ...] = ()) -> dict[str, list[dict]]:
     """Every row of every table (alwork_schema and Alembic's table aside) as column ->
     value, in rowid order; the rounds table without ``skip_round_columns``, frames without
-    ``skip_frame_columns``."""
-    skip = {"rounds": skip_round_columns, "frames": skip_frame_columns}
+    ``skip_frame_columns``, scores without schema 5's columns (NULL in every upgraded row)."""
+    skip = {"rounds": skip_round_columns, "frames": skip_frame_columns, "scores": SCHEMA_5_COLUMNS}
     with closing(sqlite3.connect(db)) as con:
         con.row_factory = sqlite3.Row
         tables = [r[0] for r in con.execute(
@@ -141,7 +150,7 @@ def to_schema_3(target: plain_sql.Target) -> list[str]:
     it: the heuristic's value in a heuristic round, the select step's frame score (NULL
     where NaN) in an array-path round; the column appended last, where schemas 1-3 had
     it. The blobs are read now (with numpy) and their values written out as literals."""
-    statements = ["ALTER TABLE scores ADD COLUMN score DOUBLE PRECISION"]
+    statements = [*TO_SCHEMA_4, "ALTER TABLE scores ADD COLUMN score DOUBLE PRECISION"]
     statements += [f"UPDATE scores SET score = {column} WHERE round_id IN "
                    f"(SELECT id FROM rounds WHERE strategy = '{strategy}')"
                    for strategy, column in SCHEMA_3_SCORE_COLUMN.items()]
@@ -283,9 +292,9 @@ def cli(capsys, *argv) -> tuple[int, str, str]:
 def test_the_history_is_one_revision_per_schema_version():
     hist = history()
     assert hist.revisions == REVISIONS and hist.head == HEAD
-    assert [hist.schema_of(r) for r in REVISIONS] == [1, 2, 3, 4] and hist.schema_of("0099_x") is None
-    assert [hist.revision_of(v) for v in (1, 2, 3, 4)] == list(REVISIONS)
-    assert SCHEMA_VERSION == 4
+    assert [hist.schema_of(r) for r in REVISIONS] == [1, 2, 3, 4, 5] and hist.schema_of("0099_x") is None
+    assert [hist.revision_of(v) for v in (1, 2, 3, 4, 5)] == list(REVISIONS)
+    assert SCHEMA_VERSION == 5
     with pytest.raises(AlworkError, match="schema 0, which no alwork ever wrote"):
         hist.revision_of(0)
 
@@ -318,7 +327,7 @@ def test_open_db_refuses_schema_1_with_one_line_and_changes_nothing(v1, capsys):
             open_db(url, create=create)
         message = str(info.value)
         assert "\n" not in message
-        assert f"{db} has schema 1, older than this alwork's 4" in message
+        assert f"{db} has schema 1, older than this alwork's 5" in message
         assert "run `alwork db upgrade`" in message
     # A command that opens the database says the same in one line, exit status 1.
     code, out, err = cli(capsys, "status", "e", "--db", url)
@@ -349,7 +358,7 @@ def test_db_upgrade_migrates_schema_1_in_place_keeping_every_row(v1, fresh, caps
     assert before["scores"] and before["acquisitions"] and before["metrics"] and before["queries"]
 
     code, out, err = cli(capsys, "db", "upgrade", "--db", url)
-    assert (code, out, err) == (0, "\n".join([stamped(1), UP_2, UP_3, UP_4]) + "\n", "")
+    assert (code, out, err) == (0, "\n".join([stamped(1), UP_2, UP_3, UP_4, UP_5]) + "\n", "")
 
     # Every table of schema 1 holds the same rows, column for column (new ones aside;
     # scores.score is read back from frame_scores, where it moved).
@@ -364,7 +373,7 @@ def test_db_upgrade_migrates_schema_1_in_place_keeping_every_row(v1, fresh, caps
     assert differences_from_models(url) == []
     assert q(db, f"SELECT version_num FROM {VERSION_TABLE}") == [(HEAD,)]
     assert q(db, "SELECT id, version, alwork_version, created FROM alwork_schema") == [
-        (1, 4, __version__, created)]
+        (1, 5, __version__, created)]
     # Old frames have no drive and no scenario on record: each is its own drive.
     assert q(db, "SELECT COUNT(*) FROM frames WHERE drive_id IS NOT NULL OR scenario IS NOT NULL") == [(0,)]
 
@@ -401,7 +410,7 @@ def test_db_upgrade_migrates_schema_1_in_place_keeping_every_row(v1, fresh, caps
 
 def test_rounds_continue_on_the_upgraded_database(v1, tmp_path):
     url, db, work = v1
-    assert upgrade_db(url) == [stamped(1), UP_2, UP_3, UP_4]
+    assert upgrade_db(url) == [stamped(1), UP_2, UP_3, UP_4, UP_5]
     engine = open_db(url)
     backend = DeterministicBackend(work / "e")
     try:
@@ -463,22 +472,22 @@ def test_an_upgrade_that_fails_half_way_leaves_the_old_schema(old, version, fail
     assert schema_objects(db) == schema and dump(db) == before
     assert VERSION_TABLE not in plain_sql.tables(db)
     monkeypatch.undo()
-    assert upgrade_db(url) == [stamped(version)] + [UP_2, UP_3, UP_4][version - 1:]
+    assert upgrade_db(url) == [stamped(version)] + [UP_2, UP_3, UP_4, UP_5][version - 1:]
 
 
 def test_db_upgrade_migrates_schema_2_keeping_every_row_and_frames_take_drives(v2, fresh, capsys):
     url, db, work = v2
     before = dump(db)
     assert len(before["frames"]) == (8 + 60 + 5 + 5) + (2 + 4 + 1 + 1)
-    with pytest.raises(AlworkError, match=f"{db} has schema 2, older than this alwork's 4"):
+    with pytest.raises(AlworkError, match=f"{db} has schema 2, older than this alwork's 5"):
         open_db(url)
 
-    assert cli(capsys, "db", "upgrade", "--db", url) == (0, f"{stamped(2)}\n{UP_3}\n{UP_4}\n", "")
+    assert cli(capsys, "db", "upgrade", "--db", url) == (0, f"{stamped(2)}\n{UP_3}\n{UP_4}\n{UP_5}\n", "")
     assert scores_as_schema_3(dump(db, skip_frame_columns=NEW_FRAME_COLUMNS)) == before
     assert schema_objects(db) == schema_objects(fresh)
     assert sorted(columns(db, "frames")) == sorted(columns(fresh, "frames"))
     assert q(db, "SELECT DISTINCT drive_id, scenario FROM frames") == [(None, None)]
-    assert q(db, "SELECT version FROM alwork_schema") == [(4,)]
+    assert q(db, "SELECT version FROM alwork_schema") == [(5,)]
 
     # New frames carry their drive; rounds go on.
     engine = open_db(url)
@@ -517,10 +526,10 @@ def test_db_upgrade_migrates_schema_3_moving_frame_scores(v3, fresh, capsys):
     for strategy, round_id in rounds_of_e.items():
         (n_scored,) = q(db, "SELECT COUNT(*) FROM scores WHERE round_id = ?", round_id)[0]
         assert len(moved[round_id]) == n_scored - (strategy == "mi") > 1
-    with pytest.raises(AlworkError, match=f"{db} has schema 3, older than this alwork's 4"):
+    with pytest.raises(AlworkError, match=f"{db} has schema 3, older than this alwork's 5"):
         open_db(url)
 
-    assert cli(capsys, "db", "upgrade", "--db", url) == (0, f"{stamped(3)}\n{UP_4}\n", "")
+    assert cli(capsys, "db", "upgrade", "--db", url) == (0, f"{stamped(3)}\n{UP_4}\n{UP_5}\n", "")
     assert q(db, "SELECT COUNT(*) FROM frame_scores") == [(len(moved),)]
     assert plain_sql.frame_scores(db) == moved
     after = dump(db)
@@ -535,7 +544,7 @@ def test_db_upgrade_migrates_schema_3_moving_frame_scores(v3, fresh, capsys):
     for table in ("scores", "frame_scores"):
         assert q(db, index_sql, table) == q(fresh, index_sql, table)
     assert differences_from_models(url) == []
-    assert q(db, "SELECT version FROM alwork_schema") == [(4,)]
+    assert q(db, "SELECT version FROM alwork_schema") == [(5,)]
     assert q(db, f"SELECT version_num FROM {VERSION_TABLE}") == [(HEAD,)]
 
     # Rounds go on: a random round of 'f' stores its score of each of its 4 candidates.
@@ -570,11 +579,11 @@ def test_a_current_database_from_before_alembic_opens_as_it_is_and_upgrade_only_
     open_db(url, create=True).dispose()
     assert cli(capsys, "status", "e", "--db", url)[0] == 0
     assert cli(capsys, "db", "current", "--db", url) == (
-        0, f"no revision yet (from before Alembic), schema 4 (current; `alwork db upgrade` stamps its "
+        0, f"no revision yet (from before Alembic), schema 5 (current; `alwork db upgrade` stamps its "
            f"revision; {HEAD_IS})\n", "")
     assert fresh.read_bytes() == raw
 
-    assert cli(capsys, "db", "upgrade", "--db", url) == (0, f"{stamped(4)}\n", "")
+    assert cli(capsys, "db", "upgrade", "--db", url) == (0, f"{stamped(5)}\n", "")
     assert q(fresh, f"SELECT version_num FROM {VERSION_TABLE}") == [(HEAD,)]
     assert dump(fresh) == before
     assert schema_objects(fresh) - schema == {("table", VERSION_TABLE, VERSION_TABLE),
@@ -591,7 +600,7 @@ def test_a_newer_schema_is_refused_by_open_db_and_by_upgrade(fresh, capsys):
         con.executescript("UPDATE alwork_schema SET version = 99;")
     before, raw = dump(fresh), fresh.read_bytes()
 
-    newer = r"written by a newer alwork \(schema 99 > 4\); upgrade alwork"
+    newer = r"written by a newer alwork \(schema 99 > 5\); upgrade alwork"
     with pytest.raises(AlworkError, match=newer):
         open_db(url)
     with pytest.raises(AlworkError, match=newer):
@@ -607,9 +616,9 @@ def test_a_newer_schema_is_refused_by_open_db_and_by_upgrade(fresh, capsys):
 
     code, out, err = cli(capsys, "db", "upgrade", "--db", url)
     assert (code, out) == (1, "")
-    assert err.count("\n") == 1 and "schema 99 > 4" in err and "Traceback" not in err
+    assert err.count("\n") == 1 and "schema 99 > 5" in err and "Traceback" not in err
     assert cli(capsys, "db", "current", "--db", url) == (
-        0, f"revision {HEAD} = schema 4, but alwork_schema says schema 99 (newer than this alwork; {HEAD_IS})\n", "")
+        0, f"revision {HEAD} = schema 5, but alwork_schema says schema 99 (newer than this alwork; {HEAD_IS})\n", "")
     assert dump(fresh) == before and fresh.read_bytes() == raw
     assert q(fresh, "SELECT version FROM alwork_schema") == [(99,)]
 
@@ -622,7 +631,7 @@ def test_an_unknown_revision_is_refused_unchanged_on_either_backend(db_url, caps
     before = plain_sql.dump(db_url)
 
     newer = (r"written by a newer alwork \(revision 0099_from_the_future is not in this alwork's history, "
-             rf"whose newest is {HEAD} = schema 4\); upgrade alwork to open it")
+             rf"whose newest is {HEAD} = schema 5\); upgrade alwork to open it")
     with pytest.raises(AlworkError, match=newer):
         open_db(db_url)
     with pytest.raises(AlworkError, match=newer):
@@ -687,7 +696,7 @@ def v1_anywhere(db_url, tmp_path):
 
 def _old_rows(url: str, upgraded: bool) -> dict[str, list[tuple]]:
     """Every table's rows as schema 1 had them (alwork_schema and Alembic's table aside).
-    After the upgrade the columns schemas 2 and 3 added are cut off: ADD COLUMN appends
+    After the upgrade the columns schemas 2, 3 and 5 added are cut off: ADD COLUMN appends
     them, on both backends, so they are the last ones; and scores.score, the last column of
     scores until schema 4 moved it, is appended again from the frame_scores blobs (None
     where they have no value)."""
@@ -696,7 +705,8 @@ def _old_rows(url: str, upgraded: bool) -> dict[str, list[tuple]]:
     rows.pop(VERSION_TABLE, None)
     if upgraded:
         assert rows.pop("frame_results") == []
-        for table, new in (("rounds", NEW_ROUND_COLUMNS), ("frames", NEW_FRAME_COLUMNS)):
+        for table, new in (("rounds", NEW_ROUND_COLUMNS), ("frames", NEW_FRAME_COLUMNS),
+                           ("scores", SCHEMA_5_COLUMNS)):
             assert tuple(plain_sql.columns(url, table)[-len(new):]) == new
             rows[table] = [r[:-len(new)] for r in rows[table]]
         assert plain_sql.columns(url, "frame_scores") == ["round_id", "frame_ids", "scores"]
@@ -718,12 +728,12 @@ def test_db_upgrade_from_schema_1_on_either_backend(v1_anywhere, new_database, c
     before = _old_rows(url, upgraded=False)
     assert len(before["rounds"]) == 6 and before["scores"] and before["acquisitions"]
     assert {t: len(r) for t, r in before.items()}["frames"] == (8 + 60 + 5 + 5) + (2 + 4 + 1 + 1)
-    with pytest.raises(AlworkError, match=r"has schema 1, older than this alwork's 4; run `alwork db upgrade`"):
+    with pytest.raises(AlworkError, match=r"has schema 1, older than this alwork's 5; run `alwork db upgrade`"):
         open_db(url)
     assert cli(capsys, "db", "current", "--db", url) == (
         0, f"no revision yet (from before Alembic), schema 1 (older: run `alwork db upgrade`; {HEAD_IS})\n", "")
 
-    assert cli(capsys, "db", "upgrade", "--db", url) == (0, "\n".join([stamped(1), UP_2, UP_3, UP_4]) + "\n", "")
+    assert cli(capsys, "db", "upgrade", "--db", url) == (0, "\n".join([stamped(1), UP_2, UP_3, UP_4, UP_5]) + "\n", "")
     # Every row, value for value (and so every count), is still there.
     assert _old_rows(url, upgraded=True) == before
     # The schema a new database of the same kind gets: tables, columns, indexes; and
@@ -733,7 +743,7 @@ def test_db_upgrade_from_schema_1_on_either_backend(v1_anywhere, new_database, c
     _same_schema(url, fresh)
     assert differences_from_models(url) == []
     assert plain_sql.q(url, f"SELECT version_num FROM {VERSION_TABLE}") == [(HEAD,)]
-    assert plain_sql.q(url, "SELECT version, alwork_version FROM alwork_schema") == [(4, __version__)]
+    assert plain_sql.q(url, "SELECT version, alwork_version FROM alwork_schema") == [(5, __version__)]
     assert plain_sql.q(url, "SELECT r.round_index, r.init FROM rounds r JOIN experiments e "
                             "ON e.id = r.experiment_id WHERE e.name = 'e' ORDER BY r.round_index") == [
         (0, "scratch"), (1, "previous"), (2, "scratch"), (3, "previous"), (4, "scratch")]
@@ -792,7 +802,7 @@ def test_the_history_replayed_on_an_empty_database_builds_the_models_schema_on_e
     open_db(fresh, create=True).dispose()
     _same_schema(db_url, fresh)
     assert differences_from_models(db_url) == []
-    assert plain_sql.q(db_url, "SELECT id, version FROM alwork_schema") == [(1, 4)]
+    assert plain_sql.q(db_url, "SELECT id, version FROM alwork_schema") == [(1, 5)]
     assert plain_sql.q(db_url, f"SELECT version_num FROM {VERSION_TABLE}") == [(HEAD,)]
     engine = open_db(db_url)
     try:
@@ -809,12 +819,13 @@ def test_downgrade_and_upgrade_again_keep_every_row_on_either_backend(v1_anywher
     schema_1 = _old_rows(url, upgraded=False)
     columns_1 = {t: plain_sql.columns(url, t) for t in ("rounds", "frames", "scores")}
     indexes_1 = plain_sql.indexes(url)
-    assert upgrade_db(url) == [stamped(1), UP_2, UP_3, UP_4]
+    assert upgrade_db(url) == [stamped(1), UP_2, UP_3, UP_4, UP_5]
     upgraded = _old_rows(url, upgraded=True)
 
     engine = make_engine(url)
     try:
         assert downgrade(engine, "0001_base") == [
+            "downgraded: schema 5 -> 4 (to revision 0004_frame_scores)",
             "downgraded: schema 4 -> 3 (to revision 0003_frame_drives)",
             "downgraded: schema 3 -> 2 (to revision 0002_frame_results)",
             "downgraded: schema 2 -> 1 (to revision 0001_base)"]
@@ -824,7 +835,7 @@ def test_downgrade_and_upgrade_again_keep_every_row_on_either_backend(v1_anywher
         assert "frame_scores" not in plain_sql.tables(url)
         assert plain_sql.q(url, "SELECT version FROM alwork_schema") == [(1,)]
         assert plain_sql.q(url, f"SELECT version_num FROM {VERSION_TABLE}") == [("0001_base",)]
-        assert upgrade(engine) == [UP_2, UP_3, UP_4]
+        assert upgrade(engine) == [UP_2, UP_3, UP_4, UP_5]
     finally:
         engine.dispose()
     assert _old_rows(url, upgraded=True) == upgraded
@@ -855,5 +866,5 @@ def test_a_lost_connection_during_the_upgrade_is_one_line_and_a_rerun_finishes(p
     assert plain_sql.dump(pg_url) == before and VERSION_TABLE not in plain_sql.tables(pg_url)
 
     monkeypatch.undo()
-    assert cli(capsys, "db", "upgrade", "--db", pg_url) == (0, "\n".join([stamped(1), UP_2, UP_3, UP_4]) + "\n", "")
+    assert cli(capsys, "db", "upgrade", "--db", pg_url) == (0, "\n".join([stamped(1), UP_2, UP_3, UP_4, UP_5]) + "\n", "")
     assert _old_rows(pg_url, upgraded=True) == old

@@ -78,6 +78,9 @@ class ModelConfig:
     channels_last: bool = True
     fc_width: int = 512
     dropout: float = 0.5
+    # ROI heads on the shared backbone and RPN (a multi-head ensemble when > 1; each
+    # trains on its own ROI sample; alwork.estimators).
+    heads: int = 1
     head_fg_iou: float = 0.5
     head_bg_iou: float = 0.5
     # ROIs sampled per frame for the head's loss, a quarter of them positive (at most 16):
@@ -126,7 +129,7 @@ class ModelConfig:
         for name in (
             "rpn_batch_size", "rpn_pre_nms_top_n_train", "rpn_post_nms_top_n_train",
             "rpn_pre_nms_top_n_test", "rpn_post_nms_top_n_test", "roi_size",
-            "roi_sampling_ratio", "fc_width", "head_batch_size", "max_detections",
+            "roi_sampling_ratio", "fc_width", "head_batch_size", "max_detections", "heads",
         ):
             if getattr(self, name) < 1:
                 fail(name, "must be at least 1")

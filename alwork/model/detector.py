@@ -75,13 +75,15 @@ class DetectorFeatures:
 
     feature_map: ``[B, Cf, Hf, Wf]``; proposals / proposal_scores: B tensors ``[R_b, 4]``
     (xyxy, metres) / ``[R_b]`` (RPN logits); h1: ``[R, F]``, ReLU(fc1) of the frames'
-    ROIs concatenated in frame order, before any dropout.
+    ROIs concatenated in frame order, before any dropout; rois: the pooled ROI features
+    ``[R, Cf, S, S]`` (what every head of an ensemble embeds).
     """
 
     feature_map: Tensor
     proposals: list[Tensor]
     proposal_scores: list[Tensor]
     h1: Tensor
+    rois: Tensor | None = None  # [R, Cf, S, S] the pooled ROI features h1 is made from
 
     @property
     def counts(self) -> list[int]:
@@ -122,6 +124,13 @@ class Detector(nn.Module):
         # Not saved in checkpoints: derived from config + grid, and moves with .to(device).
         self.register_buffer("anchors", anchors, persistent=False)
         self.register_buffer("anchor_extents", shapes, persistent=False)
+        # Ensemble members beyond the first head, built last so that the rest of the
+        # detector draws the same initial weights whatever the number of heads.
+        self.extra_heads = nn.ModuleList(
+            Head(self.head.fc1.in_features, config.fc_width, config.dropout, config.aleatoric,
+                 config.log_var_clamp)
+            for _ in range(config.heads - 1)
+        )
         if config.channels_last:
             # Only 4-D weights change layout; a convolution follows its weight's layout,
             # and .to(device), load_state_dict and Adam's state all preserve it.
@@ -171,8 +180,17 @@ class Detector(nn.Module):
         feature_map = self.backbone(bev)
         objectness, deltas = self.rpn(feature_map)
         proposals, scores = self._propose(objectness, deltas)
-        h1 = self.head.embed(self._pool(feature_map, proposals))
-        return DetectorFeatures(feature_map, proposals, scores, h1)
+        rois = self._pool(feature_map, proposals)
+        return DetectorFeatures(feature_map, proposals, scores, self.head.embed(rois), rois)
+
+    def features_rpn_dropout(self, feature_map: Tensor, mask: Tensor) -> DetectorFeatures:
+        """:meth:`features` from a computed ``feature_map [B, Cf, Hf, Wf]`` with the RPN
+        head's conv output multiplied by ``mask [B, Cf, 1, 1]`` (an inverted-dropout keep
+        mask, already scaled): one MC pass whose proposals vary with the mask."""
+        objectness, deltas = self.rpn(feature_map, mask)
+        proposals, scores = self._propose(objectness, deltas)
+        rois = self._pool(feature_map, proposals)
+        return DetectorFeatures(feature_map, proposals, scores, self.head.embed(rois), rois)
 
     def decode_corners(self, offsets: Tensor, proposals: Tensor) -> Tensor:
         """Corners ``[..., R, 8, 3]`` (metres) from offsets ``[..., R, 24]``, proposals ``[R, 4]``."""
@@ -250,6 +268,26 @@ class Detector(nn.Module):
             targets.append(encode_corners(boxes[matched[pos]], cand[pos], c.anchor_z_range))
         return rois, torch.cat(labels), torch.cat(targets)
 
+    def _head_losses(self, head: Head, feature_map: Tensor, proposals: list[Tensor], gt: list[Tensor],
+                     generator: torch.Generator) -> tuple[Tensor, Tensor]:
+        """One head's classification and corner losses on ROIs it samples from ``proposals``."""
+        c = self.config
+        rois, labels, corner_targets = self._sample_rois(proposals, gt, generator)
+        h1 = head.embed(self._pool(feature_map, rois))
+        cls, offsets, log_var = head(h1, generator=generator)
+        pos = labels == FOREGROUND  # positives lead each frame's block; a mask keeps it general
+        head_cls = losses.class_loss(cls, labels)
+        head_reg = losses.corner_loss(
+            offsets[pos], corner_targets, None if log_var is None else log_var[pos],
+            c.head_smooth_l1_beta, c.log_var_clamp,
+        )
+        return head_cls, head_reg
+
+    @property
+    def members(self) -> list[Head]:
+        """Every ROI head: ``head`` first, then the ensemble's further heads."""
+        return [self.head, *self.extra_heads]
+
     def losses(self, bev: Tensor, targets: list[Tensor], generator: torch.Generator) -> dict[str, Tensor]:
         """Loss dict for ``bev [B, C, H, W]`` and B ground-truth sets ``[G_b, 7]`` (vehicles)."""
         self._check_input(bev)
@@ -263,15 +301,18 @@ class Detector(nn.Module):
         rpn_cls, rpn_reg = self._rpn_losses(objectness, deltas, gt, generator)
 
         proposals, _ = self._propose(objectness, deltas)
-        rois, labels, corner_targets = self._sample_rois(proposals, gt, generator)
-        h1 = self.head.embed(self._pool(feature_map, rois))
-        cls, offsets, log_var = self.head(h1, generator=generator)
-        pos = labels == FOREGROUND  # positives lead each frame's block; a mask keeps it general
-        head_cls = losses.class_loss(cls, labels)
-        head_reg = losses.corner_loss(
-            offsets[pos], corner_targets, None if log_var is None else log_var[pos],
-            c.head_smooth_l1_beta, c.log_var_clamp,
-        )
+        head_cls, head_reg = self._head_losses(self.head, feature_map, proposals, gt, generator)
+        if len(self.extra_heads):
+            # Each further head samples its own ROIs (its own batch of the proposals) and
+            # dropout masks, from a generator seeded by the step's stream.
+            cls_terms, reg_terms = [head_cls], [head_reg]
+            for head in self.extra_heads:
+                seed = int(torch.randint(0, 2**62, (1,), generator=generator))
+                g = torch.Generator(device=generator.device).manual_seed(seed)
+                k_cls, k_reg = self._head_losses(head, feature_map, proposals, gt, g)
+                cls_terms.append(k_cls)
+                reg_terms.append(k_reg)
+            head_cls, head_reg = torch.stack(cls_terms).mean(), torch.stack(reg_terms).mean()
         g1, g2, g3, g4 = c.loss_weights
         total = g1 * rpn_cls + g2 * rpn_reg + g3 * head_cls + g4 * head_reg
         return {"rpn_cls": rpn_cls, "rpn_reg": rpn_reg, "head_cls": head_cls, "head_reg": head_reg, "total": total}

@@ -53,21 +53,26 @@ class Head(nn.Module):
         return F.relu(self.fc1(roi_features.flatten(1)))
 
     def draw_masks(
-        self, shape: tuple[int, ...], generator: torch.Generator, device: torch.device
+        self, shape: tuple[int, ...], generator: torch.Generator, device: torch.device,
+        p: float | None = None,
     ) -> tuple[Tensor, Tensor, Tensor]:
-        """Three keep-masks of ``shape`` (last dim F), 1 with probability ``1 - p``.
+        """Three keep-masks of ``shape`` (last dim F), 1 with probability ``1 - p``
+        (``p`` None: the head's rate).
 
         Drawn on the generator's device and then moved, so a CPU generator serves any device.
         """
+        rate = self.p if p is None else p
         masks = []
         for _ in range(3):
             u = torch.rand(shape, generator=generator, device=generator.device)
-            masks.append((u >= self.p).to(device=device, dtype=torch.float32))
+            masks.append((u >= rate).to(device=device, dtype=torch.float32))
         return masks[0], masks[1], masks[2]
 
-    def _tail(self, h1: Tensor, masks: tuple[Tensor, Tensor, Tensor] | None) -> HeadOutput:
-        """The layers after ``h1``; ``masks`` broadcast against ``h1`` (None: no dropout)."""
-        scale = 1.0 / (1.0 - self.p)
+    def _tail(self, h1: Tensor, masks: tuple[Tensor, Tensor, Tensor] | None,
+              p: float | None = None) -> HeadOutput:
+        """The layers after ``h1``; ``masks`` broadcast against ``h1`` (None: no dropout),
+        kept units scaled by ``1 / (1 - p)`` (``p`` None: the head's rate)."""
+        scale = 1.0 / (1.0 - (self.p if p is None else p))
 
         def drop(x: Tensor, i: int) -> Tensor:
             return x if masks is None else x * (masks[i].to(x.dtype) * scale)
@@ -97,7 +102,8 @@ class Head(nn.Module):
             masks = self.draw_masks(tuple(h1.shape), generator, h1.device)
         return self._tail(h1, masks)
 
-    def _tail_pruned(self, h1: Tensor, masks: tuple[Tensor, Tensor, Tensor]) -> HeadOutput:
+    def _tail_pruned(self, h1: Tensor, masks: tuple[Tensor, Tensor, Tensor],
+                     p: float | None = None) -> HeadOutput:
         """:meth:`_tail` for masks ``[N, 1, F]`` shared by every row, pass by pass on the
         kept units only: a dropped input unit adds nothing to the next layer, and a unit
         dropped after a layer need not be computed, so fc2 and fc3 shrink to the
@@ -110,7 +116,7 @@ class Head(nn.Module):
         (``W (s x) = (s W) x``, and ReLU commutes with ``s > 0``), the kept units of all
         passes come from one ``nonzero`` per layer, and the three output layers are one
         matrix."""
-        scale = 1.0 / (1.0 - self.p)
+        scale = 1.0 / (1.0 - (self.p if p is None else p))
         kept = []
         for m in masks:
             m = m[:, 0]  # [N, F]
@@ -138,6 +144,7 @@ class Head(nn.Module):
         generator: torch.Generator | None = None,
         masks: tuple[Tensor, Tensor, Tensor] | None = None,
         pruned: bool | None = None,
+        p: float | None = None,
     ) -> HeadOutput:
         """N MC-dropout passes on one ``h1 [R, F]``, batched, whatever the module's mode.
 
@@ -147,12 +154,13 @@ class Head(nn.Module):
 
         ``pruned`` (shared masks only): compute each pass on its kept units
         (:meth:`_tail_pruned`); None takes it except on a CUDA device, where one batched
-        matmul beats 3N small ones (on the CPU it is ~1.4x cheaper).
+        matmul beats 3N small ones (on the CPU it is ~1.4x cheaper). ``p``: the dropout
+        rate the masks were drawn at (None: the head's own), which sets their scale.
         """
         if masks is None:
             if n is None or generator is None:
                 raise ValueError("Head.sample: give masks, or n and a generator")
-            masks = self.draw_masks((n, *h1.shape), generator, h1.device)
+            masks = self.draw_masks((n, *h1.shape), generator, h1.device, p)
         else:
             if len(masks) != 3 or any(
                 m.dim() != 3 or m.shape[2] != h1.shape[1] or m.shape[1] not in (1, h1.shape[0]) for m in masks
@@ -166,5 +174,5 @@ class Head(nn.Module):
         if pruned:
             if not shared:
                 raise ValueError("Head.sample: pruned passes need masks shared by every row ([N, 1, F])")
-            return self._tail_pruned(h1, masks)
-        return self._tail(h1, masks)
+            return self._tail_pruned(h1, masks, p)
+        return self._tail(h1, masks, p)

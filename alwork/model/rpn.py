@@ -27,12 +27,16 @@ class RpnHead(nn.Module):
         self.deltas = nn.Conv2d(channels, 4 * num_anchors, 1)
         self.num_anchors = num_anchors
 
-    def forward(self, features: Tensor) -> tuple[Tensor, Tensor]:
+    def forward(self, features: Tensor, mask: Tensor | None = None) -> tuple[Tensor, Tensor]:
         """``[B, C, Hf, Wf]`` -> objectness ``[B, Hf*Wf*A]``, deltas ``[B, Hf*Wf*A, 4]``.
 
         Flattened in ``(i, j, a)`` order, matching :func:`alwork.model.anchors.grid_anchors`.
+        ``mask`` (``[B, C, 1, 1]``, MC-dropout at test time only): multiplies the conv's
+        output channels before the two 1x1 convs.
         """
         x = F.relu(self.conv(features))
+        if mask is not None:
+            x = x * mask.to(x.dtype)
         b, _, hf, wf = x.shape
         a = self.num_anchors
         logits = self.objectness(x).permute(0, 2, 3, 1).reshape(b, hf * wf * a)

@@ -40,8 +40,9 @@ from sqlalchemy import (
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
 
 # 2: rounds.init, rounds.train_steps, frame_results; 3: frames.drive_id, frames.scenario;
-# 4: frame_scores, one row of blobs per round (scores.score moved out)
-SCHEMA_VERSION = 4
+# 4: frame_scores, one row of blobs per round (scores.score moved out);
+# 5: scores.miss_mass, ens_mi, ens_entropy, mi_fused
+SCHEMA_VERSION = 5
 
 # Round statuses in the order a round passes through them. A round whose labels come
 # from people stops in 'awaiting_labels' between 'selected' and 'labeled'; round 0 (the
@@ -57,7 +58,8 @@ ROUND_STATUSES = (
 )
 
 # Per-frame uncertainty columns every round stores for every pool frame.
-SCORE_COLUMNS = ("se", "mi", "tv", "aleatoric", "softmax_entropy")
+SCORE_COLUMNS = ("se", "mi", "tv", "aleatoric", "softmax_entropy", "miss_mass", "ens_mi", "ens_entropy",
+                 "mi_fused")
 
 # Where a round's training starts: round 0's (highway) weights, the previous round's, or
 # the seeded initialisation.
@@ -214,6 +216,11 @@ class Score(Base):
     aleatoric: Mapped[float | None]
     softmax_entropy: Mapped[float | None]
     n_detections: Mapped[int]
+    # Schema 5, after n_detections where its migration appends them.
+    miss_mass: Mapped[float | None]
+    ens_mi: Mapped[float | None]  # NULL: the model has a single head
+    ens_entropy: Mapped[float | None]
+    mi_fused: Mapped[float | None]  # NULL: scored with proposal-aligned fusion
 
 
 # Top-k by any heuristic is one index range scan: ORDER BY <col> DESC, frame_id LIMIT k.

@@ -27,8 +27,10 @@ from typing import TYPE_CHECKING
 
 from alwork.config import check_range, from_dict, load_toml
 from alwork.errors import AlworkError, ConfigError
+from alwork.estimators import model_config
 from alwork.fileio import atomic_path, atomic_write
 from alwork.settings import Settings, settings_from_dict
+from alwork.train import model_dict
 
 if TYPE_CHECKING:  # pandas loads in the functions that need it, not with the CLI
     import pandas as pd
@@ -199,7 +201,8 @@ def _round0_paths(run: Run, runs_dir: Path) -> tuple[Path, Path]:
     d = s.data
     data = {"source": d.source, "labeled_highway": d.labeled_highway, "kitti_labeled": d.kitti_labeled}
     sim = {k: v for k, v in asdict(s.sim).items() if k != "drives"}  # drives: pool and tests only
-    key = {"seed": run.seed, "data": data, "sim": sim, "grid": asdict(s.grid), "model": asdict(s.model),
+    key = {"seed": run.seed, "data": data, "sim": sim, "grid": asdict(s.grid),
+           "model": model_dict(model_config(s.model, s.uncertainty)),
            "train": asdict(s.train), "labels": asdict(s.labels)}
     digest = hashlib.sha256(json.dumps(key, sort_keys=True, default=str).encode()).hexdigest()[:16]
     return runs_dir / run.name / "round_000.pt", runs_dir / f"_round0-s{run.seed}-{digest}.pt"
