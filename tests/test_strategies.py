@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from alwork.errors import AlworkError, ConfigError
+from alwork.pool.schema import SCORE_COLUMNS
 from alwork.strategies import (
     STRATEGIES,
     Budget,
@@ -118,7 +119,7 @@ def test_box_budget_never_exceeded_and_filled_greedily(name):
         cands = Candidates.build(
             rng.permutation(1000)[:n],
             rng.integers(0, 9, n),
-            {c: rng.random(n) for c in ("se", "mi", "tv", "aleatoric", "softmax_entropy")},
+            {c: rng.random(n) for c in SCORE_COLUMNS},
             features=rng.normal(size=(n, 3)),
             labeled_features=rng.normal(size=(4, 3)),
         )
@@ -139,7 +140,7 @@ def test_selection_ignores_input_row_order(name):
     rng = np.random.default_rng(5)
     n = 30
     ids = np.arange(100, 100 + n)
-    cols = {c: np.round(rng.random(n), 1) for c in ("se", "mi", "tv", "aleatoric", "softmax_entropy")}
+    cols = {c: np.round(rng.random(n), 1) for c in SCORE_COLUMNS}
     feats = np.round(rng.normal(size=(n, 2)))  # coarse values: ties in distance too
     lab = np.zeros((1, 2))
     a = Candidates.build(ids, ids % 4, cols, feats, lab)

@@ -123,7 +123,7 @@ def init(
 
 def round_(
     name: Annotated[str, typer.Argument(help="Experiment name.")],
-    strategy: Annotated[Optional[str], typer.Option(help="random, entropy, mi, tv, aleatoric, mi_tv, softmax_entropy, coreset, mi_diverse.")] = None,
+    strategy: Annotated[Optional[str], typer.Option(help="random, entropy, mi, tv, aleatoric, mi_tv, softmax_entropy, coreset, mi_diverse, ens_mi, ens_entropy, mc_mi_fused, miss_mass.")] = None,
     batch: Annotated[Optional[int], typer.Option(min=1, help="Frames to label this round.")] = None,
     boxes: Annotated[Optional[int], typer.Option(min=1, help="Boxes to label this round (instead of --batch).")] = None,
     max_per_drive: Annotated[Optional[int], typer.Option(min=1, help="At most this many frames per drive this round (default: the config's strategy_options, else no cap).")] = None,
