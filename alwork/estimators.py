@@ -90,11 +90,6 @@ class UncertaintyConfig:
     def samples_rpn(self) -> bool:
         return "rpn" in self.dropout_layers
 
-    @property
-    def is_default_mc(self) -> bool:
-        """The paper's scoring path (what every stored round used)."""
-        return replace(self, heads=5, members=3) == UncertaintyConfig()
-
 
 def model_config(model: ModelConfig, uncertainty: UncertaintyConfig) -> ModelConfig:
     """The detector config an estimator trains: ``uncertainty.heads`` heads for

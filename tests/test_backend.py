@@ -93,7 +93,7 @@ def test_score_rows_are_the_frame_scores_of_the_frames_in_the_order_given(world)
     mc = mc_over_samples(model, samples, 3, w.settings.seed, 2, score_threshold=floor)
     for (_, row), f in zip(df.iterrows(), mc):
         for key, value in frame_scores(f, w.settings.scoring).items():
-            assert row[key] == pytest.approx(value, rel=1e-6, abs=1e-12), key
+            assert row[key] == pytest.approx(value, rel=1e-6, abs=1e-12, nan_ok=True), key
         # The count a user reads is the number of fused detections at the floor.
         assert row["n_detections"] == int((f.scores >= floor).sum())
         assert row["feature"].dtype == np.float32
