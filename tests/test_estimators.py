@@ -45,6 +45,8 @@ def test_the_section_is_read_from_a_config_and_refuses_what_cannot_run():
         UncertaintyConfig(heads=1)
     with pytest.raises(ConfigError, match="estimator"):
         settings_from_dict({"uncertainty": {"estimator": "bagging"}})
+    with pytest.raises(ConfigError, match="not trained in rounds"):
+        settings_from_dict({"uncertainty": {"estimator": "deep_ensemble"}})
 
 
 def test_passes_and_rate_default_to_the_scoring_and_model_settings():
