@@ -60,13 +60,21 @@ def drive_bootstrap_auroc(dets: pd.DataFrame, n: int = BOOTSTRAP, seed: int = 0)
     if len(drives) < 2:
         return float("nan"), float("nan")
     rng = numpy_rng(seed, "bootstrap", "drives")
-    by_drive = {d: g for d, g in dets.groupby("drive")}
+    # Per seed and drive, the (score, is FP) arrays: a replicate only concatenates them.
+    parts = {s: {d: (g["score"].to_numpy(dtype=np.float64), ~g["tp"].to_numpy(dtype=bool))
+                 for d, g in by_seed.groupby("drive")} for s, by_seed in dets.groupby("seed")}
     stats = []
     for _ in range(n):
         pick = rng.choice(drives, size=len(drives), replace=True)
-        value = seed_mean_auroc(pd.concat([by_drive[d] for d in pick], ignore_index=True))
-        if np.isfinite(value):
-            stats.append(value)
+        values = []
+        for per_drive in parts.values():
+            chosen = [per_drive[d] for d in pick if d in per_drive]
+            if chosen:
+                v = auroc(np.concatenate([c[0] for c in chosen]), np.concatenate([c[1] for c in chosen]))
+                if np.isfinite(v):
+                    values.append(v)
+        if values:
+            stats.append(float(np.mean(values)))
     if not stats:
         return float("nan"), float("nan")
     lo, hi = np.percentile(stats, [2.5, 97.5])
