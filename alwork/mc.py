@@ -100,13 +100,24 @@ def _frame_generators(seed: int, keys: Sequence[str | int]) -> list[torch.Genera
 def _masks(head, design: UncertaintyConfig, n: int, rows: int, g: torch.Generator,
            device: torch.device) -> tuple[tuple[Tensor, Tensor, Tensor], float | None]:
     """One frame's three keep-masks (``[N, 1, F]`` per frame, ``[N, R, F]`` per proposal)
-    and the rate they were drawn at (None: the head's, the default path); a layer the
-    design does not sample keeps every unit."""
+    and the rate they were drawn at (None: the head's, the default path).
+
+    A layer the design does not sample gets the constant ``1 - p`` instead of a 0/1 mask,
+    so that times the dropout scale ``1 / (1 - p)`` it passes its input unchanged (the
+    deterministic layer); such masks need the dense path (:func:`head_sample`)."""
     p = design.dropout or None
     shape = (n, 1 if design.masks == "frame" else rows, head.width)
     masks = head.draw_masks(shape, g, device, p)
-    masks = tuple(m if on else torch.ones_like(m) for m, on in zip(masks, design.head_layers))
+    keep = 1.0 - (head.p if p is None else p)
+    masks = tuple(m if on else torch.full_like(m, keep) for m, on in zip(masks, design.head_layers))
     return masks, p  # type: ignore[return-value]
+
+
+def head_sample(head, h1: Tensor, masks: tuple[Tensor, Tensor, Tensor], p: float | None,
+                design: UncertaintyConfig):
+    """``head.sample`` with :func:`_masks`' masks: the pruned path only when every layer
+    is sampled (it reads masks as 0/1)."""
+    return head.sample(h1, masks=masks, p=p, pruned=None if all(design.head_layers) else False)
 
 
 @torch.no_grad()
@@ -151,7 +162,7 @@ def mc_predict(
         pooled = f.feature_map.mean(dim=(2, 3))
         out = []
         for b, (props, h1, (m, p)) in enumerate(zip(f.proposals, f.h1.split(counts), frame_masks)):
-            cls, offsets, log_var = head.sample(h1, masks=m, p=p)  # [N, R, 2], [N, R, 24], ...
+            cls, offsets, log_var = head_sample(head, h1, m, p, design)  # [N, R, 2], [N, R, 24], ...
             probs = torch.softmax(cls, dim=-1)[..., 1].transpose(0, 1)  # [R, N]
             out.append(_fuse(model, props, probs, offsets, log_var, det_p[b], pooled[b], score_threshold))
         return out

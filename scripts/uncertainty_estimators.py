@@ -61,6 +61,9 @@ MC_DESIGNS: dict[str, UncertaintyConfig] = {
 CLUSTER_DESIGNS: dict[str, UncertaintyConfig] = {
     "cluster fusion, fc1-fc3": UncertaintyConfig(fusion="cluster"),
     "cluster fusion, fc1-fc3 + rpn": UncertaintyConfig(fusion="cluster", dropout_layers=("fc1", "fc2", "fc3", "rpn")),
+    # The RPN trained without dropout: a gentler test-time rate for it and the head.
+    "cluster fusion, fc1-fc3 + rpn, p 0.1": UncertaintyConfig(
+        fusion="cluster", dropout=0.1, dropout_layers=("fc1", "fc2", "fc3", "rpn")),
 }
 
 
@@ -243,7 +246,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--config", default="docs/results/uncertainty/config.toml")
     ap.add_argument("--out", default="docs/results/uncertainty")
-    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    ap.add_argument("--seeds", type=int, nargs="*", default=[0, 1, 2])
     ap.add_argument("--multihead-seeds", type=int, nargs="*", default=[0])
     ap.add_argument("--heads", type=int, default=5)
     ap.add_argument("--train", action="store_true")

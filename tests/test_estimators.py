@@ -11,7 +11,7 @@ import torch
 from alwork.bev import BevGrid
 from alwork.errors import ConfigError
 from alwork.estimators import UncertaintyConfig, model_config
-from alwork.mc import _masks, mc_predict
+from alwork.mc import _masks, head_sample, mc_predict
 from alwork.model import ModelConfig
 from alwork.sampling import pass_detections
 from alwork.seeding import torch_generator
@@ -81,7 +81,15 @@ def test_a_dropout_layer_option_changes_only_which_masks_vary():
                          torch_generator(1, "mc", 0), torch.device("cpu"))
     assert p is None
     assert torch.equal(only_fc2[1], default[1])
-    assert torch.equal(only_fc2[0], torch.ones_like(default[0])) and torch.equal(only_fc2[2], torch.ones_like(default[2]))
+    # An unsampled layer's "mask" is 1 - p: times the dropout scale it is the identity.
+    half = torch.full_like(default[0], 0.5)
+    assert torch.equal(only_fc2[0], half) and torch.equal(only_fc2[2], half)
+    h1 = torch.randn(7, model.head.width)
+    design = UncertaintyConfig(dropout_layers=("fc2",))
+    cls, offsets, _ = head_sample(model.head.eval(), h1, (half, half, half), None, design)
+    det_cls, det_offsets, _ = model.head(h1)
+    torch.testing.assert_close(cls, det_cls.expand_as(cls), atol=1e-5, rtol=0)
+    torch.testing.assert_close(offsets, det_offsets.expand_as(offsets), atol=1e-5, rtol=0)
     bev = _bev(2, batch=1)
     (frame,) = mc_predict(model.eval(), bev, 6, seed=0, design=UncertaintyConfig(dropout_layers=("fc2",)))
     (base,) = mc_predict(model, bev, 6, seed=0)
