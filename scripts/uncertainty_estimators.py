@@ -9,7 +9,7 @@ for model seeds ``--seeds`` and multi-head ensembles (``--heads`` heads)
 test drives, for every (estimator, setting, score) it writes one row of
 ``estimators.csv`` (columns of :data:`COLUMNS`; measures of
 :func:`alwork.eval.estimator_table.estimator_row`) and ``auroc_cost.png``. The deep
-ensemble's members are the base detectors of three consecutive seeds. ``cost_ratio`` is
+ensemble's members are the base detectors of ``--deep`` (default: the first three seeds). ``cost_ratio`` is
 the estimator's scoring time per frame over one deterministic pass of the same seed's
 base detector, both measured in the same process, on this machine. Each part (a base
 seed's rows, a multi-head seed's, the deep ensemble's) is kept under
@@ -249,6 +249,8 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, nargs="*", default=[0, 1, 2])
     ap.add_argument("--multihead-seeds", type=int, nargs="*", default=[0])
     ap.add_argument("--heads", type=int, default=5)
+    ap.add_argument("--deep", type=int, nargs="*", default=None,
+                    help="the deep ensemble's member seeds (default: the first three --seeds)")
     ap.add_argument("--train", action="store_true")
     args = ap.parse_args()
     torch.set_grad_enabled(False)
@@ -281,10 +283,11 @@ def main() -> None:
     for m in args.multihead_seeds:
         col.part(f"multihead{args.heads}_s{m}", lambda m=m: _multihead_rows(
             col, m, RUNS / f"multihead{args.heads}_s{m}.pt", s, samples, det_time(m)))
-    if len(args.seeds) >= 3:
-        paths = [RUNS / f"base_s{m}.pt" for m in args.seeds[:3]]
-        name = "deep_" + "_".join(map(str, args.seeds[:3]))
-        col.part(name, lambda: _deep_rows(col, args.seeds[0], paths, s, samples, det_time(args.seeds[0])))
+    deep = args.seeds[:3] if args.deep is None else args.deep
+    if len(deep) >= 2:
+        paths = [RUNS / f"base_s{m}.pt" for m in deep]
+        name = "deep_" + "_".join(map(str, deep))
+        col.part(name, lambda: _deep_rows(col, deep[0], paths, s, samples, det_time(deep[0])))
     table = col.table()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
