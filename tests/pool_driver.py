@@ -115,6 +115,10 @@ class DeterministicBackend:
                 "tv": ((k * 13 + r) % 17) / 17,  # 17 values: many ties
                 "aleatoric": ((k * 5) % 11) / 11 if self.aleatoric else math.nan,
                 "softmax_entropy": ((k * 37 + r * 3) % 101) / 101 * math.log(2),
+                "miss_mass": ((k * 11 + r) % 23) / 23,
+                "ens_mi": ((k * 17 + r * 5) % 29) / 29 * 0.5,
+                "ens_entropy": ((k * 19 + r * 7) % 31) / 31 * math.log(2),
+                "mi_fused": ((k * 23 + r * 11) % 37) / 37 * 0.5,
                 "n_detections": k % 4,
             }
             if self.with_features:

@@ -8,7 +8,7 @@ from sqlalchemy import select
 
 from alwork.eval.metrics import FrameResult
 from alwork.pool import add_frames, create_experiment, open_db, transaction
-from alwork.pool.schema import Acquisition, Feature, Frame, Round, Score, utcnow
+from alwork.pool.schema import SCORE_COLUMNS, Acquisition, Feature, Frame, Round, Score, utcnow
 from alwork.study.diagnose import frame_errors, redundancy_table, round1_scores, score_correlations, spread_ratio
 
 CAR = [3.9, 1.6, 1.56, 0.0]  # l, w, h, yaw
@@ -186,7 +186,7 @@ def test_round1_scores_are_the_pool_of_round_one_of_the_seeds_first_experiment(s
     assert table["mi"].tolist() == [1.0, 2.0, 3.0, 4.0, 6.0]  # round 1's, not round 2's
     assert table["n_detections"].tolist() == [2] * 5 and table["softmax_entropy"].tolist() == [0.5] * 5
     assert table["aleatoric"].isna().all()
-    assert list(table.columns) == ["frame_key", "n_detections", "se", "mi", "tv", "aleatoric", "softmax_entropy"]
+    assert list(table.columns) == ["frame_key", "n_detections", *SCORE_COLUMNS]
     other, _, name = round1_scores(study_engine, "d", 1)
     assert name == "d-random-s1" and other["mi"].tolist() == [101.0, 102.0, 103.0, 104.0, 106.0]
     with pytest.raises(ValueError, match="study 'd' has no acquisition experiment for seed 5"):

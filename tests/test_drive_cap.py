@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from alwork.errors import AlworkError, ConfigError
+from alwork.pool.schema import SCORE_COLUMNS
 from alwork.kcenter import within_across_distance
 from alwork.strategies import (
     STRATEGIES,
@@ -111,7 +112,7 @@ def _pool(n: int = 48, n_drives: int = 6) -> Candidates:
     0..n-1, drive = id // 8) except every fifth frame, which has no drive."""
     rng = numpy_rng(11, "test", "drive_cap")
     ids = np.arange(n)
-    cols = {c: rng.random(n) for c in ("se", "mi", "tv", "aleatoric", "softmax_entropy")}
+    cols = {c: rng.random(n) for c in SCORE_COLUMNS}
     drive = [None if i % 5 == 4 else f"d{i * n_drives // n}" for i in ids]
     return Candidates.build(ids, 1 + ids % 4, cols, rng.normal(size=(n, 3)), rng.normal(size=(2, 3)),
                             drive=drive)
