@@ -97,7 +97,7 @@ def _frame_generators(seed: int, keys: Sequence[str | int]) -> list[torch.Genera
     return [torch_generator(seed, "mc", k) for k in keys]
 
 
-def _masks(head, design: UncertaintyConfig, n: int, rows: int, g: torch.Generator,
+def design_masks(head, design: UncertaintyConfig, n: int, rows: int, g: torch.Generator,
            device: torch.device) -> tuple[tuple[Tensor, Tensor, Tensor], float | None]:
     """One frame's three keep-masks (``[N, 1, F]`` per frame, ``[N, R, F]`` per proposal)
     and the rate they were drawn at (None: the head's, the default path).
@@ -115,7 +115,7 @@ def _masks(head, design: UncertaintyConfig, n: int, rows: int, g: torch.Generato
 
 def head_sample(head, h1: Tensor, masks: tuple[Tensor, Tensor, Tensor], p: float | None,
                 design: UncertaintyConfig):
-    """``head.sample`` with :func:`_masks`' masks: the pruned path only when every layer
+    """``head.sample`` with :func:`design_masks`' masks: the pruned path only when every layer
     is sampled (it reads masks as 0/1)."""
     return head.sample(h1, masks=masks, p=p, pruned=None if all(design.head_layers) else False)
 
@@ -156,7 +156,7 @@ def mc_predict(
         # masks instead of [N, R, F] remove the largest costs of the MC head (drawing
         # and applying the masks).
         design = UncertaintyConfig() if design is None else design
-        frame_masks = [_masks(head, design, n_samples, r, g, f.h1.device)
+        frame_masks = [design_masks(head, design, n_samples, r, g, f.h1.device)
                        for g, r in zip(_frame_generators(seed, keys), counts)]
         det_p = torch.softmax(head(f.h1)[0], dim=-1)[:, 1].split(counts)  # eval: no dropout
         pooled = f.feature_map.mean(dim=(2, 3))

@@ -20,7 +20,7 @@ from torch import Tensor
 
 from alwork.ensemble import Clusters, cluster_detections
 from alwork.estimators import UncertaintyConfig
-from alwork.mc import _masks, head_sample
+from alwork.mc import design_masks, head_sample
 from alwork.model import Detector
 from alwork.seeding import torch_generator
 
@@ -35,7 +35,7 @@ def _numpy(det) -> Boxes:
 
 def _head_passes(model: Detector, props: Tensor, h1: Tensor, design: UncertaintyConfig, n: int,
                  g: torch.Generator, floor: float) -> list[Boxes]:
-    masks, p = _masks(model.head, design, n, h1.shape[0], g, h1.device)
+    masks, p = design_masks(model.head, design, n, h1.shape[0], g, h1.device)
     cls, offsets, _ = head_sample(model.head, h1, masks, p, design)  # [N, R, 2], [N, R, 24]
     probs = torch.softmax(cls, dim=-1)[..., 1]
     return [_numpy(model.postprocess(props, probs[i], offsets[i], score_threshold=floor)) for i in range(n)]

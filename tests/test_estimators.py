@@ -11,7 +11,7 @@ import torch
 from alwork.bev import BevGrid
 from alwork.errors import ConfigError
 from alwork.estimators import UncertaintyConfig, model_config
-from alwork.mc import _masks, head_sample, mc_predict
+from alwork.mc import design_masks, head_sample, mc_predict
 from alwork.model import ModelConfig
 from alwork.sampling import pass_detections
 from alwork.seeding import torch_generator
@@ -76,8 +76,8 @@ def test_a_dropout_layer_option_changes_only_which_masks_vary():
     """dropout_layers = ["fc2"]: fc2's mask is the one the default draws; fc1's and fc3's
     keep every unit, so only what follows fc2 varies across passes."""
     model = build_detector(CFG, GRID, seed=0)
-    default, _ = _masks(model.head, UncertaintyConfig(), 5, 7, torch_generator(1, "mc", 0), torch.device("cpu"))
-    only_fc2, p = _masks(model.head, UncertaintyConfig(dropout_layers=("fc2",)), 5, 7,
+    default, _ = design_masks(model.head, UncertaintyConfig(), 5, 7, torch_generator(1, "mc", 0), torch.device("cpu"))
+    only_fc2, p = design_masks(model.head, UncertaintyConfig(dropout_layers=("fc2",)), 5, 7,
                          torch_generator(1, "mc", 0), torch.device("cpu"))
     assert p is None
     assert torch.equal(only_fc2[1], default[1])
@@ -100,7 +100,7 @@ def test_a_dropout_layer_option_changes_only_which_masks_vary():
 
 def test_masks_per_proposal_and_a_test_time_rate():
     model = build_detector(CFG, GRID, seed=0)
-    masks, p = _masks(model.head, UncertaintyConfig(masks="proposal", dropout=0.1), 50, 9,
+    masks, p = design_masks(model.head, UncertaintyConfig(masks="proposal", dropout=0.1), 50, 9,
                       torch_generator(1, "mc", 0), torch.device("cpu"))
     assert p == 0.1
     assert masks[0].shape == (50, 9, model.head.width)
