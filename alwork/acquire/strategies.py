@@ -317,6 +317,10 @@ STRATEGIES: dict[str, Strategy] = {
         _col("aleatoric", "aleatoric", "aleatoric spatial variance (lambda head)"),
         Strategy("mi_tv", select_mi_tv, "rank fusion of MI and TV", needs=("mi", "tv")),
         _col("softmax_entropy", "softmax_entropy", "entropy of one deterministic pass (non-Bayesian)"),
+        _col("ens_mi", "ens_mi", "disagreement (MI) of a multi-head ensemble ([uncertainty] multihead)"),
+        _col("ens_entropy", "ens_entropy", "entropy of a multi-head ensemble's mean"),
+        _col("mc_mi_fused", "mi_fused", "MI of cluster-fused MC passes ([uncertainty] fusion = cluster)"),
+        _col("miss_mass", "miss_mass", "probability mass of fused boxes below the floor (likely misses)"),
         Strategy("coreset", select_coreset, "k-center greedy on pooled backbone features",
                  needs_features=True),
         Strategy("mi_diverse", select_mi_diverse, "top candidates by MI, then k-center",
@@ -373,7 +377,7 @@ def get_strategy(name: str) -> Strategy:
     per drive per round (the ``max_per_drive`` option, built into the name).
 
     A name alwork does not ship is looked up among the plug-ins (the entry point group
-    ``alwork.strategies``, :mod:`alwork.acquire.plugins`); a built-in name always wins.
+    ``alwork.acquire.strategies``, :mod:`alwork.acquire.plugins`); a built-in name always wins.
     """
     from alwork.acquire.plugins import plugin_strategy, plugin_strategy_names
 

@@ -12,6 +12,7 @@ Sections and the dataclass that owns each::
     [model]                  # alwork.model.ModelConfig
     [train]                  # alwork.model.train.TrainConfig
     [scoring]                # alwork.uncertainty.frame_scores.ScoringConfig (MC samples, frame aggregation)
+    [uncertainty]            # alwork.uncertainty.estimators.UncertaintyConfig (estimator, MC design, fusion)
     [data]                   # DataSettings: which frames form the labeled set, pool, tests
     [al]                     # ALSettings: strategy, budget per round, training per round
     [runtime]                # RuntimeSettings: device and autocast (where it runs, not what)
@@ -35,6 +36,7 @@ from alwork.data.bev import BevGrid
 from alwork.config.load import check_int64, check_range, from_dict, load_toml
 from alwork.acquire.cost import CostSettings
 from alwork.errors import AlworkError, ConfigError
+from alwork.uncertainty.estimators import UncertaintyConfig
 from alwork.model import ModelConfig, check_grid
 from alwork.data.samples import LabelRules
 from alwork.uncertainty.frame_scores import ScoringConfig
@@ -322,6 +324,7 @@ class Settings:
     model: ModelConfig = field(default_factory=ModelConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
     scoring: ScoringConfig = field(default_factory=ScoringConfig)
+    uncertainty: UncertaintyConfig = field(default_factory=UncertaintyConfig)
     data: DataSettings = field(default_factory=DataSettings)
     al: ALSettings = field(default_factory=ALSettings)
     runtime: RuntimeSettings = field(default_factory=RuntimeSettings)
@@ -333,6 +336,10 @@ class Settings:
         # fail when the first detector is built, after the data are simulated.
         check_int64("seed", self.seed)
         check_grid(self.model, self.grid)
+        if self.uncertainty.estimator == "deep_ensemble":
+            # Refused rather than silently scored by MC-dropout: rounds train one detector.
+            raise ConfigError("uncertainty.estimator: 'deep_ensemble' (K detectors per round) is not trained "
+                              "in rounds; scripts/uncertainty_estimators.py measures it (docs/uncertainty.md)")
         fpd = self.sim.drives.frames_per_drive
         if self.data.pool_drives and fpd not in (DriveConfig().frames_per_drive, self.data.frames_per_drive):
             # Two places for one number: refuse the one experiments do not read rather

@@ -26,10 +26,12 @@ from typing import TYPE_CHECKING
 
 from alwork.config.load import check_range, from_dict, load_toml
 from alwork.errors import AlworkError, ConfigError
+from alwork.uncertainty.estimators import model_config
 from alwork.fileio import atomic_path, atomic_write, remove_stale_temps
 from alwork.names import STUDY_MAX, check_name
 from alwork.config.settings import Settings, settings_from_dict
 from alwork.study.roles import FULL, check_design, seeds_of
+from alwork.model.train import model_dict
 
 if TYPE_CHECKING:  # pandas loads in the functions that need it, not with the CLI
     import pandas as pd
@@ -209,7 +211,8 @@ def _round0_paths(run: Run, runs_dir: Path) -> tuple[Path, Path]:
     d = s.data
     data = {"source": d.source, "labeled_highway": d.labeled_highway, "kitti_labeled": d.kitti_labeled}
     sim = {k: v for k, v in asdict(s.sim).items() if k != "drives"}  # drives: pool and tests only
-    key = {"seed": run.seed, "data": data, "sim": sim, "grid": asdict(s.grid), "model": asdict(s.model),
+    key = {"seed": run.seed, "data": data, "sim": sim, "grid": asdict(s.grid),
+           "model": model_dict(model_config(s.model, s.uncertainty)),
            "train": asdict(s.train), "labels": asdict(s.labels)}
     if s.backend.factory != "detector":  # another model's round 0 is another file
         key["backend"] = asdict(s.backend)

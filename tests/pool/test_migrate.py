@@ -43,19 +43,20 @@ import plain_sql
 from pool_driver import DeterministicBackend, frame_rows
 
 REVISIONS = ("0001_base", "0002_frame_results", "0003_frame_drives", "0004_frame_scores",
-             "0005_label_files")  # schema 1..5
+             "0005_label_files", "0006_ensemble_scores")  # schema 1..6
 HEAD = REVISIONS[-1]
 VERSION_TABLE = "alembic_version"
 NEW_ROUND_COLUMNS = ("init", "train_steps")  # schema 2
 NEW_FRAME_COLUMNS = ("drive_id", "scenario")  # schema 3
 LABEL_COLUMNS = ("label_sha256",)  # schema 5, with the table label_files
-HEAD_IS = f"this alwork writes revision {HEAD} = schema 5"
-AT_HEAD = f"revision {HEAD} = schema 5 (current; {HEAD_IS})\n"
-NOTHING_TO_DO = f"already at revision {HEAD} = schema 5; nothing to do\n"
+HEAD_IS = f"this alwork writes revision {HEAD} = schema 6"
+AT_HEAD = f"revision {HEAD} = schema 6 (current; {HEAD_IS})\n"
+NOTHING_TO_DO = f"already at revision {HEAD} = schema 6; nothing to do\n"
 UP_2 = "upgraded: schema 1 -> 2 (revision 0002_frame_results)"
 UP_3 = "upgraded: schema 2 -> 3 (revision 0003_frame_drives)"
 UP_4 = "upgraded: schema 3 -> 4 (revision 0004_frame_scores)"
 UP_5 = "upgraded: schema 4 -> 5 (revision 0005_label_files)"
+UP_6 = "upgraded: schema 5 -> 6 (revision 0006_ensemble_scores)"
 
 
 def stamped(schema: int) -> str:
@@ -82,12 +83,16 @@ def columns(db: Path, table: str) -> list[str]:
     return [r[1] for r in q(db, f"PRAGMA table_info({table})")]
 
 
+# Schema 6's additions: the new heuristics' columns of scores (and their indexes).
+SCHEMA_6_COLUMNS = ("miss_mass", "ens_mi", "ens_entropy", "mi_fused")
+
+
 def dump(db: Path, skip_round_columns: tuple[str, ...] = (),
          skip_frame_columns: tuple[str, ...] = ()) -> dict[str, list[dict]]:
     """Every row of every table (alwork_schema and Alembic's table aside) as column ->
     value, in rowid order; the rounds table without ``skip_round_columns``, frames without
-    ``skip_frame_columns``."""
-    skip = {"rounds": skip_round_columns, "frames": skip_frame_columns}
+    ``skip_frame_columns``, scores without schema 6's columns (NULL in every upgraded row)."""
+    skip = {"rounds": skip_round_columns, "frames": skip_frame_columns, "scores": SCHEMA_6_COLUMNS}
     with closing(sqlite3.connect(db)) as con:
         con.row_factory = sqlite3.Row
         tables = [r[0] for r in con.execute(
@@ -143,7 +148,11 @@ SCHEMA_3_SCORE_COLUMN = {"mi": "mi", "tv": "tv", "entropy": "se"}
 
 
 # What schema 4 lacked, as plain SQL both backends accept.
-TO_SCHEMA_4 = ("DROP TABLE label_files", "ALTER TABLE frames DROP COLUMN label_sha256")
+# Schemas 5 and 6 taken away (plain SQL on both backends): schema 6's indexes and columns
+# of scores, then schema 5's label_files and frames.label_sha256.
+TO_SCHEMA_4 = (*(f"DROP INDEX ix_scores_round_{c}" for c in SCHEMA_6_COLUMNS),
+               *(f"ALTER TABLE scores DROP COLUMN {c}" for c in SCHEMA_6_COLUMNS),
+               "DROP TABLE label_files", "ALTER TABLE frames DROP COLUMN label_sha256")
 
 
 def to_schema_3(target: plain_sql.Target) -> list[str]:
@@ -360,7 +369,7 @@ def test_db_upgrade_migrates_schema_1_in_place_keeping_every_row(v1, fresh, caps
     assert before["scores"] and before["acquisitions"] and before["metrics"] and before["queries"]
 
     code, out, err = cli(capsys, "db", "upgrade", "--db", url)
-    assert (code, out, err) == (0, "\n".join([stamped(1), UP_2, UP_3, UP_4, UP_5]) + "\n", "")
+    assert (code, out, err) == (0, "\n".join([stamped(1), UP_2, UP_3, UP_4, UP_5, UP_6]) + "\n", "")
 
     # Every table of schema 1 holds the same rows, column for column (new ones aside;
     # scores.score is read back from frame_scores, where it moved).
@@ -412,7 +421,7 @@ def test_db_upgrade_migrates_schema_1_in_place_keeping_every_row(v1, fresh, caps
 
 def test_rounds_continue_on_the_upgraded_database(v1, tmp_path):
     url, db, work = v1
-    assert upgrade_db(url) == [stamped(1), UP_2, UP_3, UP_4, UP_5]
+    assert upgrade_db(url) == [stamped(1), UP_2, UP_3, UP_4, UP_5, UP_6]
     engine = open_db(url)
     backend = DeterministicBackend(work / "e")
     try:
@@ -475,7 +484,7 @@ def test_an_upgrade_that_fails_half_way_leaves_the_old_schema(old, version, fail
     assert schema_objects(db) == schema and dump(db) == before
     assert VERSION_TABLE not in plain_sql.tables(db)
     monkeypatch.undo()
-    assert upgrade_db(url) == [stamped(version)] + [UP_2, UP_3, UP_4, UP_5][version - 1:]
+    assert upgrade_db(url) == [stamped(version)] + [UP_2, UP_3, UP_4, UP_5, UP_6][version - 1:]
 
 
 def test_db_upgrade_migrates_schema_2_keeping_every_row_and_frames_take_drives(v2, fresh, capsys):
@@ -485,7 +494,7 @@ def test_db_upgrade_migrates_schema_2_keeping_every_row_and_frames_take_drives(v
     with pytest.raises(AlworkError, match=f"{db} has schema 2, older than this alwork's 5"):
         open_db(url)
 
-    assert cli(capsys, "db", "upgrade", "--db", url) == (0, f"{stamped(2)}\n{UP_3}\n{UP_4}\n{UP_5}\n", "")
+    assert cli(capsys, "db", "upgrade", "--db", url) == (0, f"{stamped(2)}\n{UP_3}\n{UP_4}\n{UP_5}\n{UP_6}\n", "")
     assert scores_as_schema_3(dump(db, skip_frame_columns=NEW_FRAME_COLUMNS)) == before
     assert schema_objects(db) == schema_objects(fresh)
     assert sorted(columns(db, "frames")) == sorted(columns(fresh, "frames"))
@@ -532,7 +541,7 @@ def test_db_upgrade_migrates_schema_3_moving_frame_scores(v3, fresh, capsys):
     with pytest.raises(AlworkError, match=f"{db} has schema 3, older than this alwork's 5"):
         open_db(url)
 
-    assert cli(capsys, "db", "upgrade", "--db", url) == (0, f"{stamped(3)}\n{UP_4}\n{UP_5}\n", "")
+    assert cli(capsys, "db", "upgrade", "--db", url) == (0, f"{stamped(3)}\n{UP_4}\n{UP_5}\n{UP_6}\n", "")
     assert q(db, "SELECT COUNT(*) FROM frame_scores") == [(len(moved),)]
     assert plain_sql.frame_scores(db) == moved
     after = dump(db)
@@ -582,7 +591,7 @@ def test_a_current_database_from_before_alembic_opens_as_it_is_and_upgrade_only_
     open_db(url, create=True).dispose()
     assert cli(capsys, "status", "e", "--db", url)[0] == 0
     assert cli(capsys, "db", "current", "--db", url) == (
-        0, f"no revision yet (from before Alembic), schema 5 (current; `alwork db upgrade` stamps its "
+        0, f"no revision yet (from before Alembic), schema 6 (current; `alwork db upgrade` stamps its "
            f"revision; {HEAD_IS})\n", "")
     assert fresh.read_bytes() == raw
 
@@ -621,7 +630,7 @@ def test_a_newer_schema_is_refused_by_open_db_and_by_upgrade(fresh, capsys):
     assert (code, out) == (1, "")
     assert err.count("\n") == 1 and "schema 99 > 5" in err and "Traceback" not in err
     assert cli(capsys, "db", "current", "--db", url) == (
-        0, f"revision {HEAD} = schema 5, but alwork_schema says schema 99 (newer than this alwork; {HEAD_IS})\n", "")
+        0, f"revision {HEAD} = schema 6, but alwork_schema says schema 99 (newer than this alwork; {HEAD_IS})\n", "")
     assert dump(fresh) == before and fresh.read_bytes() == raw
     assert q(fresh, "SELECT version FROM alwork_schema") == [(99,)]
 
@@ -634,7 +643,7 @@ def test_an_unknown_revision_is_refused_unchanged_on_either_backend(db_url, caps
     before = plain_sql.dump(db_url)
 
     newer = (r"written by a newer alwork \(revision 0099_from_the_future is not in this alwork's history, "
-             rf"whose newest is {HEAD} = schema 5\); upgrade alwork to open it")
+             rf"whose newest is {HEAD} = schema 6\); upgrade alwork to open it")
     with pytest.raises(AlworkError, match=newer):
         open_db(db_url)
     with pytest.raises(AlworkError, match=newer):
@@ -642,7 +651,7 @@ def test_an_unknown_revision_is_refused_unchanged_on_either_backend(db_url, caps
     code, out, err = cli(capsys, "db", "upgrade", "--db", db_url)
     assert (code, out) == (1, "") and err.count("\n") == 1 and "0099_from_the_future" in err
     assert cli(capsys, "db", "current", "--db", db_url) == (
-        0, "revision 0099_from_the_future, which this alwork does not know, schema 5 "
+        0, "revision 0099_from_the_future, which this alwork does not know, schema 6 "
            f"(newer than this alwork; {HEAD_IS})\n", "")
     # Even with the marker left at 4, the revision alone is enough to refuse it.
     plain_sql.execute(db_url, ["UPDATE alwork_schema SET version = 4"])
@@ -699,7 +708,7 @@ def v1_anywhere(db_url, tmp_path):
 
 def _old_rows(url: str, upgraded: bool) -> dict[str, list[tuple]]:
     """Every table's rows as schema 1 had them (alwork_schema and Alembic's table aside).
-    After the upgrade the columns schemas 2 and 3 added are cut off: ADD COLUMN appends
+    After the upgrade the columns schemas 2, 3 and 5 added are cut off: ADD COLUMN appends
     them, on both backends, so they are the last ones; and scores.score, the last column of
     scores until schema 4 moved it, is appended again from the frame_scores blobs (None
     where they have no value)."""
@@ -708,7 +717,8 @@ def _old_rows(url: str, upgraded: bool) -> dict[str, list[tuple]]:
     rows.pop(VERSION_TABLE, None)
     if upgraded:
         assert rows.pop("frame_results") == [] and rows.pop("label_files") == []
-        for table, new in (("rounds", NEW_ROUND_COLUMNS), ("frames", NEW_FRAME_COLUMNS + LABEL_COLUMNS)):
+        for table, new in (("rounds", NEW_ROUND_COLUMNS), ("frames", NEW_FRAME_COLUMNS + LABEL_COLUMNS),
+                           ("scores", SCHEMA_6_COLUMNS)):
             assert tuple(plain_sql.columns(url, table)[-len(new):]) == new
             rows[table] = [r[:-len(new)] for r in rows[table]]
         assert plain_sql.columns(url, "frame_scores") == ["round_id", "frame_ids", "scores"]
@@ -735,7 +745,7 @@ def test_db_upgrade_from_schema_1_on_either_backend(v1_anywhere, new_database, c
     assert cli(capsys, "db", "current", "--db", url) == (
         0, f"no revision yet (from before Alembic), schema 1 (older: run `alwork db upgrade`; {HEAD_IS})\n", "")
 
-    assert cli(capsys, "db", "upgrade", "--db", url) == (0, "\n".join([stamped(1), UP_2, UP_3, UP_4, UP_5]) + "\n", "")
+    assert cli(capsys, "db", "upgrade", "--db", url) == (0, "\n".join([stamped(1), UP_2, UP_3, UP_4, UP_5, UP_6]) + "\n", "")
     # Every row, value for value (and so every count), is still there.
     assert _old_rows(url, upgraded=True) == before
     # The schema a new database of the same kind gets: tables, columns, indexes; and
@@ -821,12 +831,13 @@ def test_downgrade_and_upgrade_again_keep_every_row_on_either_backend(v1_anywher
     schema_1 = _old_rows(url, upgraded=False)
     columns_1 = {t: plain_sql.columns(url, t) for t in ("rounds", "frames", "scores")}
     indexes_1 = plain_sql.indexes(url)
-    assert upgrade_db(url) == [stamped(1), UP_2, UP_3, UP_4, UP_5]
+    assert upgrade_db(url) == [stamped(1), UP_2, UP_3, UP_4, UP_5, UP_6]
     upgraded = _old_rows(url, upgraded=True)
 
     engine = make_engine(url)
     try:
         assert downgrade(engine, "0001_base") == [
+            "downgraded: schema 6 -> 5 (to revision 0005_label_files)",
             "downgraded: schema 5 -> 4 (to revision 0004_frame_scores)",
             "downgraded: schema 4 -> 3 (to revision 0003_frame_drives)",
             "downgraded: schema 3 -> 2 (to revision 0002_frame_results)",
@@ -837,7 +848,7 @@ def test_downgrade_and_upgrade_again_keep_every_row_on_either_backend(v1_anywher
         assert "frame_scores" not in plain_sql.tables(url)
         assert plain_sql.q(url, "SELECT version FROM alwork_schema") == [(1,)]
         assert plain_sql.q(url, f"SELECT version_num FROM {VERSION_TABLE}") == [("0001_base",)]
-        assert upgrade(engine) == [UP_2, UP_3, UP_4, UP_5]
+        assert upgrade(engine) == [UP_2, UP_3, UP_4, UP_5, UP_6]
     finally:
         engine.dispose()
     assert _old_rows(url, upgraded=True) == upgraded
@@ -868,5 +879,5 @@ def test_a_lost_connection_during_the_upgrade_is_one_line_and_a_rerun_finishes(p
     assert plain_sql.dump(pg_url) == before and VERSION_TABLE not in plain_sql.tables(pg_url)
 
     monkeypatch.undo()
-    assert cli(capsys, "db", "upgrade", "--db", pg_url) == (0, "\n".join([stamped(1), UP_2, UP_3, UP_4, UP_5]) + "\n", "")
+    assert cli(capsys, "db", "upgrade", "--db", pg_url) == (0, "\n".join([stamped(1), UP_2, UP_3, UP_4, UP_5, UP_6]) + "\n", "")
     assert _old_rows(pg_url, upgraded=True) == old
