@@ -37,7 +37,7 @@ from alwork.acquire.budget import Budget
 
 # The pool's score columns (alwork.pool.schema.SCORE_COLUMNS; a test keeps them equal):
 # what a hybrid's shortlist may rank by, loaded for it since the column is an option.
-HYBRID_SCORES = ("se", "mi", "tv", "aleatoric", "softmax_entropy")
+HYBRID_SCORES = ("se", "mi", "tv", "aleatoric", "softmax_entropy", "miss_mass", "ens_mi", "ens_entropy", "mi_fused")
 TYPICALITY_KNN = 20  # TypiClust's neighbours per frame
 KMEANS_ITERATIONS = 50
 
