@@ -41,7 +41,7 @@ def kitti_dir() -> Path:
 def finished_tiny_study(tmp_path_factory):
     """The tiny study of ``tests/study/test_study.py`` run once per session with one worker: the
     reference that the resumed, the parallel and the rerun studies are compared with."""
-    from test_study import run_tiny_study
+    from tiny import run_tiny_study
 
     return run_tiny_study(tmp_path_factory.mktemp("study"))
 

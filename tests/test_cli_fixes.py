@@ -33,7 +33,7 @@ def test_version_prints_the_version(capsys):
 
 @pytest.mark.parametrize("config", CONFIGS, ids=[c.name for c in CONFIGS])
 def test_init_reads_the_experiment_part_of_every_shipped_config(config):
-    from alwork.commands.pool import experiment_config
+    from alwork.commands.common import experiment_config
     from alwork.study.run import load_study
 
     settings = experiment_config(config)
@@ -43,7 +43,7 @@ def test_init_reads_the_experiment_part_of_every_shipped_config(config):
 
 
 def test_init_refuses_an_unknown_study_key_and_runs_a_study_config(tmp_path, capsys, monkeypatch):
-    from test_study import TINY
+    from tiny import TINY
 
     monkeypatch.setenv("ALWORK_RUNS", str(tmp_path / "runs"))
     url = f"sqlite:///{tmp_path}/alwork.sqlite"

@@ -14,7 +14,7 @@ from typing import Annotated, Optional
 
 import typer
 
-from alwork.commands.train import DeviceOption, resolve_runtime
+from alwork.commands.common import DeviceOption, experiment_config, resolve_runtime
 from alwork.errors import AlworkError
 from alwork.stopping import say_kept
 from alwork.acquire.strategies import strategy_names
@@ -163,26 +163,6 @@ def init(
         result = run_round(engine, name, made, _plan(None, None, None), defaults=_defaults(settings),
                            progress=progress)
     _summary(result)
-
-
-def experiment_config(config: Path | None):
-    """The settings of ``config`` (None: the defaults); of a study config, its experiment
-    part (every table but ``[study]``, which is still checked), with a note on stderr."""
-    from alwork.config.load import load_toml
-    from alwork.config.settings import load_settings
-
-    if config is None or "study" not in load_toml(config):
-        return load_settings(config)
-    from alwork.config.settings import check_strategy
-    from alwork.study.run import load_study
-
-    _, settings = load_study(config)
-    try:
-        check_strategy(settings.al)
-    except AlworkError as exc:
-        raise AlworkError(f"{config}: {exc}") from None
-    typer.echo(f"note: {config} is a study config; using its experiment part (all but [study])", err=True)
-    return settings
 
 
 def round_(

@@ -95,7 +95,7 @@ def sim(
         raise AlworkError("--frames and --drives: give one (i.i.d. frames or drives)")
     elif drives < 1:
         raise ConfigError(f"--drives: must be >= 1, got {drives}")
-    from alwork.commands.pool import experiment_config
+    from alwork.commands.common import experiment_config
 
     settings = experiment_config(config)
     domain_cfg = settings.sim.domain(domain)

@@ -8,7 +8,7 @@ from typing import Annotated, Optional
 import typer
 
 from alwork.commands.pool import BackendOption, DbOption
-from alwork.commands.train import DeviceOption, resolve_runtime
+from alwork.commands.common import DeviceOption, resolve_runtime
 from alwork.fileio import read_text_file
 from alwork.stopping import say_kept
 

@@ -7,35 +7,9 @@ from typing import Annotated, Optional
 
 import typer
 
+from alwork.commands.common import DeviceOption, experiment_config, resolve_runtime
 from alwork.progress import progress_bar
 
-DeviceOption = Annotated[
-    Optional[str],
-    typer.Option("--device", help="auto (a GPU when torch sees one, else the CPU), cpu or cuda "
-                                  "(default: the config's runtime.device, else auto)."),
-]
-DEVICES = ("auto", "cpu", "cuda")
-
-
-def resolve_runtime(runtime, device: str | None, where: str = "runtime.device", note: bool = True):
-    """``(torch.device, autocast dtype or None)`` a command runs with: ``--device`` over
-    ``runtime.device`` (``where`` names the latter in errors). Resolved before the command
-    does anything, so ``cuda`` without a GPU is one error line and nothing is written.
-    ``note``: say on stderr when ``runtime.autocast`` does not apply on this device."""
-    from dataclasses import replace
-
-    from alwork.errors import ConfigError
-
-    if device is not None:
-        if device not in DEVICES:
-            raise ConfigError(f"--device: {device!r} is not one of {', '.join(map(repr, DEVICES))}")
-        runtime, where = replace(runtime, device=device), "--device"
-    resolved = runtime.torch_device(where)
-    autocast = runtime.autocast_dtype(resolved)
-    if note and runtime.autocast != "none" and autocast is None:
-        typer.echo(f"note: runtime.autocast = {runtime.autocast!r} applies on CUDA only; "
-                   f"training on {resolved.type} in float32", err=True)
-    return resolved, autocast
 
 
 def _samples(data: Path, grid, rules, limit: int | None, what: str):
@@ -63,7 +37,6 @@ def train(
     Running it again with the same OUT resumes; a checkpoint trained with another config
     is refused. A non-finite loss stops training and keeps the last good checkpoint.
     """
-    from alwork.commands.pool import experiment_config
     from alwork.footprint import check_fits
     from alwork.model.train import train as run_train
 

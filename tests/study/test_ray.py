@@ -19,7 +19,7 @@ ray = pytest.importorskip("ray")
 
 from alwork.cli import main  # noqa: E402
 from alwork.pool.schema import SCORE_COLUMNS, unpack_frame_scores  # noqa: E402
-from test_study import TINY, _selections  # noqa: E402
+from tiny import TINY, _selections  # noqa: E402
 
 # The tiny study cut to two runs of one round each (random and mi of seed 0): phase 1
 # trains the seed's round 0, phase 2 runs both at once.

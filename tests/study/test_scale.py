@@ -16,7 +16,7 @@ from alwork.pool.schema import Lock, utcnow
 from alwork.pool.shards import _in_order, shard_groups, task_resources
 from alwork.pool.store import FrameRef
 from alwork.study.executor import wait_for_foreign_lock
-from test_study import TINY
+from tiny import TINY
 
 INSTALL = "pip install -e '.[ray]'"
 

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pandas as pd
 
-from test_study import _selections, _setup
+from tiny import _selections, _setup
 
 
 class _Watcher:
