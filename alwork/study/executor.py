@@ -21,6 +21,9 @@ from __future__ import annotations
 import os
 import sys
 import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures.process import BrokenProcessPool
+from multiprocessing import get_context
 from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Protocol
@@ -46,9 +49,10 @@ class Executor(Protocol):
     def __exit__(self, *exc: object) -> None: ...
 
     def run_batch(self, batch: list[Run], db: str | None, n: int, only_round0: bool,
-                  device: str | None) -> list[str]:
-        """Summaries of ``batch``, at most ``n`` runs at a time. A failing run does not stop
-        its siblings; the batch then ends with an :class:`AlworkError` saying how to resume."""
+                  device: str | None, task: RunTask) -> list[str]:
+        """Summaries of ``batch`` run by ``task`` (:func:`alwork.study.run.run_one`), at most
+        ``n`` at a time. A failing run does not stop its siblings; the batch then ends with
+        an :class:`AlworkError` saying how to resume."""
         ...
 
 
@@ -69,10 +73,8 @@ class LocalExecutor:
         return None
 
     def run_batch(self, batch: list[Run], db: str | None, n: int, only_round0: bool,
-                  device: str | None) -> list[str]:
-        from alwork.study.run import _run_batch
-
-        return _run_batch(batch, db, n, RUN_THREADS, only_round0, device)
+                  device: str | None, task: RunTask) -> list[str]:
+        return run_local(batch, db, n, RUN_THREADS, only_round0, device, task)
 
 
 class RayExecutor:
@@ -107,10 +109,9 @@ class RayExecutor:
             session.__exit__(*exc)
 
     def run_batch(self, batch: list[Run], db: str | None, n: int, only_round0: bool,
-                  device: str | None) -> list[str]:
+                  device: str | None, task: RunTask) -> list[str]:
         from alwork.names import runs_root
         from alwork.pool import resolve_url
-        from alwork.study.run import _batch_failed, run_one
 
         ray = self._ray
         n = max(1, n)
@@ -122,7 +123,7 @@ class RayExecutor:
         # Resolved here, so that every node uses the driver's database, runs folder and
         # working directory (not its own $ALWORK_DB, ./runs, cwd).
         shared = (resolve_url(db), str(runs_root()), os.getcwd())
-        task = self.task or run_one
+        task = self.task or task
         todo, running = list(batch), {}
         results: list[str] = []
         failed: list[str] = []
@@ -147,19 +148,86 @@ class RayExecutor:
                 ray.cancel(ref)
             raise
         if failed:
-            raise _batch_failed(failed, len(batch))
+            raise batch_failed(failed, len(batch))
         return results
 
     def _one_line(self, exc: BaseException) -> str:
-        from alwork.study.run import _one_line
-
         errors = self._ray.exceptions
         if isinstance(exc, errors.RayTaskError) and exc.cause is not None:
-            return _one_line(exc.cause)  # the run's own error, not Ray's wrapped traceback
+            return one_line(exc.cause)  # the run's own error, not Ray's wrapped traceback
         if isinstance(exc, (errors.WorkerCrashedError, errors.OutOfMemoryError, errors.NodeDiedError)):
             return (f"its Ray worker died {self.max_retries + 1} times (killed, or out of memory); "
                     "what it committed is kept")
-        return _one_line(exc)
+        return one_line(exc)
+
+
+def run_local(batch: list[Run], db: str | None, n: int, threads: int, only_round0: bool,
+              device: str | None, task: RunTask) -> list[str]:
+    """Summaries of ``batch`` run by ``n`` processes (in this one when ``n`` is 1).
+
+    A failing run does not stop its siblings: each failure is printed as one line and the
+    batch then ends with an :class:`AlworkError` that says how to resume. An interrupt
+    (Ctrl-C, SIGINT to this process) stops the workers at once and is raised again; what
+    they committed is kept and the same study command resumes. ``task`` runs one
+    experiment (:func:`alwork.study.run.run_one`).
+    """
+    if n <= 1:
+        return [task(r, db, threads, only_round0, device) for r in batch]
+    results, failed = [], []
+    # spawn, not fork: a forked child would inherit the parent's open files and threads
+    # (SQLite connections, torch's thread pools), which neither supports.
+    pool = ProcessPoolExecutor(n, mp_context=get_context("spawn"))
+    try:
+        futures = {pool.submit(task, r, db, threads, only_round0, device): r for r in batch}
+        for future in as_completed(futures):
+            try:
+                results.append(future.result())
+            except Exception as exc:  # noqa: BLE001 - reported per run, then raised below
+                line = one_line(exc)
+                failed.append(futures[future].name)
+                print(f"error: {futures[future].name} failed: {line}", file=sys.stderr, flush=True)
+    except BaseException:
+        stop_workers(pool)
+        raise
+    pool.shutdown(wait=True)
+    if failed:
+        raise batch_failed(failed, len(batch))
+    return results
+
+
+def stop_workers(pool: ProcessPoolExecutor, grace_s: float = 10.0) -> None:
+    """Drop ``pool``'s queued runs and end its workers now.
+
+    ``shutdown`` alone waits for every run already handed to a worker (hours, in a study),
+    and a SIGINT sent to this process only does not reach them. The rounds are crash-safe
+    (a killed round resumes from its last committed step), so terminating is safe; the
+    pool has no public way to reach its processes before Python 3.14.
+    """
+    processes = list((getattr(pool, "_processes", None) or {}).values())
+    pool.shutdown(wait=False, cancel_futures=True)
+    for proc in processes:
+        if proc.is_alive():
+            proc.terminate()
+    deadline = time.monotonic() + grace_s
+    for proc in processes:
+        proc.join(max(0.0, deadline - time.monotonic()))
+        if proc.is_alive():
+            proc.kill()
+
+
+def batch_failed(failed: list[str], total: int) -> AlworkError:
+    """The error a batch ends with when ``failed`` of its ``total`` runs failed."""
+    return AlworkError(
+        f"{len(failed)} of {total} runs failed ({', '.join(sorted(failed))}); "
+        "run the same study command again to resume them"
+    )
+
+
+def one_line(exc: BaseException) -> str:
+    if isinstance(exc, BrokenProcessPool):
+        return "its worker process died (killed, or out of memory); what it committed is kept"
+    text = str(exc).splitlines()[0] if str(exc) else ""
+    return text if isinstance(exc, AlworkError) else f"{type(exc).__name__}: {text}".rstrip(": ")
 
 
 def get_executor(executor: str | Executor = "local", address: str | None = None) -> Executor:

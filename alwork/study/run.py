@@ -17,9 +17,6 @@ import json
 import shutil
 import sys
 import time
-from concurrent.futures import ProcessPoolExecutor, as_completed
-from concurrent.futures.process import BrokenProcessPool
-from multiprocessing import get_context
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -353,82 +350,12 @@ def run_study_config(study: StudyConfig, base: Settings, db: str | None = None,
     leaders = [next(r for r in runs if r.seed == seed) for seed in dict.fromkeys(r.seed for r in runs)]
     with dispatch:
         for batch, only_round0 in ((leaders, True), (_longest_first(runs), False)):
-            results = dispatch.run_batch(batch, db, min(workers, len(batch)), only_round0, device)
+            results = dispatch.run_batch(batch, db, min(workers, len(batch)), only_round0, device, run_one)
             if not only_round0:
                 lines += results
                 for line in results:
                     print(line, file=sys.stderr, flush=True)
     return sorted(lines)
-
-
-def _run_batch(batch: list[Run], db: str | None, n: int, threads: int, only_round0: bool,
-               device: str | None = None, task=None) -> list[str]:
-    """Summaries of ``batch`` run by ``n`` processes (in this one when ``n`` is 1).
-
-    A failing run does not stop its siblings: each failure is printed as one line and the
-    batch then ends with an :class:`AlworkError` that says how to resume. An interrupt
-    (Ctrl-C, SIGINT to this process) stops the workers at once and is raised again; what
-    they committed is kept and the same study command resumes. ``task`` stands in for
-    :func:`run_one` (tests).
-    """
-    task = task or run_one
-    if n <= 1:
-        return [task(r, db, threads, only_round0, device) for r in batch]
-    results, failed = [], []
-    # spawn, not fork: a forked child would inherit the parent's open files and threads
-    # (SQLite connections, torch's thread pools), which neither supports.
-    pool = ProcessPoolExecutor(n, mp_context=get_context("spawn"))
-    try:
-        futures = {pool.submit(task, r, db, threads, only_round0, device): r for r in batch}
-        for future in as_completed(futures):
-            try:
-                results.append(future.result())
-            except Exception as exc:  # noqa: BLE001 - reported per run, then raised below
-                line = _one_line(exc)
-                failed.append(futures[future].name)
-                print(f"error: {futures[future].name} failed: {line}", file=sys.stderr, flush=True)
-    except BaseException:
-        _stop_workers(pool)
-        raise
-    pool.shutdown(wait=True)
-    if failed:
-        raise _batch_failed(failed, len(batch))
-    return results
-
-
-def _stop_workers(pool: ProcessPoolExecutor, grace_s: float = 10.0) -> None:
-    """Drop ``pool``'s queued runs and end its workers now.
-
-    ``shutdown`` alone waits for every run already handed to a worker (hours, in a study),
-    and a SIGINT sent to this process only does not reach them. The rounds are crash-safe
-    (a killed round resumes from its last committed step), so terminating is safe; the
-    pool has no public way to reach its processes before Python 3.14.
-    """
-    processes = list((getattr(pool, "_processes", None) or {}).values())
-    pool.shutdown(wait=False, cancel_futures=True)
-    for proc in processes:
-        if proc.is_alive():
-            proc.terminate()
-    deadline = time.monotonic() + grace_s
-    for proc in processes:
-        proc.join(max(0.0, deadline - time.monotonic()))
-        if proc.is_alive():
-            proc.kill()
-
-
-def _batch_failed(failed: list[str], total: int) -> AlworkError:
-    """The error a batch ends with when ``failed`` of its ``total`` runs failed."""
-    return AlworkError(
-        f"{len(failed)} of {total} runs failed ({', '.join(sorted(failed))}); "
-        "run the same study command again to resume them"
-    )
-
-
-def _one_line(exc: BaseException) -> str:
-    if isinstance(exc, BrokenProcessPool):
-        return "its worker process died (killed, or out of memory); what it committed is kept"
-    text = str(exc).splitlines()[0] if str(exc) else ""
-    return text if isinstance(exc, AlworkError) else f"{type(exc).__name__}: {text}".rstrip(": ")
 
 
 def mi_before_adaptation(run: Run, db: str | None, device: str | None = None) -> pd.DataFrame:

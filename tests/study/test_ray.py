@@ -73,12 +73,12 @@ def _rounds_csv(root: Path) -> pd.DataFrame:
 
 
 def test_a_study_as_ray_tasks_gives_the_local_executors_results(local_ray, local_study, tmp_path, monkeypatch):
-    import alwork.study.run as study_run
+    import alwork.study.executor as study_executor
 
     def no_local_pool(*args, **kwargs):
         raise AssertionError("--executor ray ran a batch on the local process pool")
 
-    monkeypatch.setattr(study_run, "_run_batch", no_local_pool)
+    monkeypatch.setattr(study_executor, "run_local", no_local_pool)
     ref_root, ref_db = local_study
     root = tmp_path / "s"
     db = _study(root, monkeypatch, "--executor", "ray", "--workers", "2")
@@ -157,15 +157,15 @@ def test_a_run_that_raises_is_one_line_and_the_batch_says_how_to_resume(local_ra
         return f"{run.name}: fine with {threads} thread(s)"
 
     with RayExecutor(task=fails) as executor, pytest.raises(AlworkError) as err:
-        executor.run_batch(runs, db, 2, False, "cpu")
+        executor.run_batch(runs, db, 2, False, "cpu", fails)
     assert str(err.value) == "1 of 2 runs failed (tiny-mi-s0); run the same study command again to resume them"
     assert capsys.readouterr().err.splitlines() == ["error: tiny-mi-s0 failed: no model for tiny-mi-s0"]
     random = [r for r in runs if r.strategy == "random"]
     with RayExecutor(task=fails) as executor:
         # One torch thread whatever the batch: a task alone reserves the local Ray's 2 CPUs
         # but computes as a run among two does, so the results do not depend on --workers.
-        assert executor.run_batch(random, db, 1, False, "cpu") == ["tiny-random-s0: fine with 1 thread(s)"]
-        assert executor.run_batch(random * 2, db, 2, False, "cpu") == ["tiny-random-s0: fine with 1 thread(s)"] * 2
+        assert executor.run_batch(random, db, 1, False, "cpu", fails) == ["tiny-random-s0: fine with 1 thread(s)"]
+        assert executor.run_batch(random * 2, db, 2, False, "cpu", fails) == ["tiny-random-s0: fine with 1 thread(s)"] * 2
 
 
 # -- scoring in shards ------------------------------------------------------------------

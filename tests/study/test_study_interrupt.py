@@ -12,7 +12,8 @@ from pathlib import Path
 import pytest
 
 from alwork.cli import main
-from alwork.study.run import Run, _run_batch
+from alwork.study.executor import run_local
+from alwork.study.run import Run
 
 SLEEP_S = 300.0
 
@@ -54,7 +55,7 @@ def test_sigint_to_the_study_process_ends_its_workers_and_starts_nothing_queued(
     threading.Thread(target=interrupt_when_both_started, daemon=True).start()
     t0 = time.monotonic()
     with pytest.raises(KeyboardInterrupt):
-        _run_batch(runs, str(tmp_path), 2, 1, False, task=_sleeping_run)
+        run_local(runs, str(tmp_path), 2, 1, False, None, _sleeping_run)
     elapsed = time.monotonic() - t0
     pids = sorted(int(p.read_text()) for p in tmp_path.glob("*.pid"))
     assert len(pids) == 2, "two workers, so exactly two runs started; the third stayed queued"
