@@ -290,7 +290,8 @@ class Strategy:
 
 # The baselines (alwork.acquire.baselines): name, summary, needs, needs_features, options. A
 # hybrid loads every score column: the one its shortlist ranks by is an option.
-_HYBRID = (("se", "mi", "tv", "aleatoric", "softmax_entropy"), ("candidate_factor", "score"))
+_HYBRID = (("se", "mi", "tv", "aleatoric", "softmax_entropy", "miss_mass", "ens_mi", "ens_entropy", "mi_fused"),
+           ("candidate_factor", "score"))
 _BASELINES = (
     ("random_drive", "random, one frame per drive until every drive has one", (), False, ()),
     ("count", "most detections above the scoring floor", ("n_detections",), False, ()),

@@ -303,9 +303,9 @@ def cli(capsys, *argv) -> tuple[int, str, str]:
 def test_the_history_is_one_revision_per_schema_version():
     hist = history()
     assert hist.revisions == REVISIONS and hist.head == HEAD
-    assert [hist.schema_of(r) for r in REVISIONS] == [1, 2, 3, 4, 5] and hist.schema_of("0099_x") is None
-    assert [hist.revision_of(v) for v in (1, 2, 3, 4, 5)] == list(REVISIONS)
-    assert SCHEMA_VERSION == 5
+    assert [hist.schema_of(r) for r in REVISIONS] == [1, 2, 3, 4, 5, 6] and hist.schema_of("0099_x") is None
+    assert [hist.revision_of(v) for v in (1, 2, 3, 4, 5, 6)] == list(REVISIONS)
+    assert SCHEMA_VERSION == 6
     with pytest.raises(AlworkError, match="schema 0, which no alwork ever wrote"):
         hist.revision_of(0)
 
@@ -338,7 +338,7 @@ def test_open_db_refuses_schema_1_with_one_line_and_changes_nothing(v1, capsys):
             open_db(url, create=create)
         message = str(info.value)
         assert "\n" not in message
-        assert f"{db} has schema 1, older than this alwork's 5" in message
+        assert f"{db} has schema 1, older than this alwork's 6" in message
         assert "run `alwork db upgrade`" in message
     # A command that opens the database says the same in one line, exit status 1.
     code, out, err = cli(capsys, "status", "e", "--db", url)
@@ -384,7 +384,7 @@ def test_db_upgrade_migrates_schema_1_in_place_keeping_every_row(v1, fresh, caps
     assert differences_from_models(url) == []
     assert q(db, f"SELECT version_num FROM {VERSION_TABLE}") == [(HEAD,)]
     assert q(db, "SELECT id, version, alwork_version, created FROM alwork_schema") == [
-        (1, 5, __version__, created)]
+        (1, 6, __version__, created)]
     # Old frames have no drive and no scenario on record: each is its own drive.
     assert q(db, "SELECT COUNT(*) FROM frames WHERE drive_id IS NOT NULL OR scenario IS NOT NULL") == [(0,)]
 
@@ -491,7 +491,7 @@ def test_db_upgrade_migrates_schema_2_keeping_every_row_and_frames_take_drives(v
     url, db, work = v2
     before = dump(db)
     assert len(before["frames"]) == (8 + 60 + 5 + 5) + (2 + 4 + 1 + 1)
-    with pytest.raises(AlworkError, match=f"{db} has schema 2, older than this alwork's 5"):
+    with pytest.raises(AlworkError, match=f"{db} has schema 2, older than this alwork's 6"):
         open_db(url)
 
     assert cli(capsys, "db", "upgrade", "--db", url) == (0, f"{stamped(2)}\n{UP_3}\n{UP_4}\n{UP_5}\n{UP_6}\n", "")
@@ -499,7 +499,7 @@ def test_db_upgrade_migrates_schema_2_keeping_every_row_and_frames_take_drives(v
     assert schema_objects(db) == schema_objects(fresh)
     assert sorted(columns(db, "frames")) == sorted(columns(fresh, "frames"))
     assert q(db, "SELECT DISTINCT drive_id, scenario FROM frames") == [(None, None)]
-    assert q(db, "SELECT version FROM alwork_schema") == [(5,)]
+    assert q(db, "SELECT version FROM alwork_schema") == [(6,)]
 
     # New frames carry their drive; rounds go on.
     engine = open_db(url)
@@ -538,7 +538,7 @@ def test_db_upgrade_migrates_schema_3_moving_frame_scores(v3, fresh, capsys):
     for strategy, round_id in rounds_of_e.items():
         (n_scored,) = q(db, "SELECT COUNT(*) FROM scores WHERE round_id = ?", round_id)[0]
         assert len(moved[round_id]) == n_scored - (strategy == "mi") > 1
-    with pytest.raises(AlworkError, match=f"{db} has schema 3, older than this alwork's 5"):
+    with pytest.raises(AlworkError, match=f"{db} has schema 3, older than this alwork's 6"):
         open_db(url)
 
     assert cli(capsys, "db", "upgrade", "--db", url) == (0, f"{stamped(3)}\n{UP_4}\n{UP_5}\n{UP_6}\n", "")
@@ -556,7 +556,7 @@ def test_db_upgrade_migrates_schema_3_moving_frame_scores(v3, fresh, capsys):
     for table in ("scores", "frame_scores"):
         assert q(db, index_sql, table) == q(fresh, index_sql, table)
     assert differences_from_models(url) == []
-    assert q(db, "SELECT version FROM alwork_schema") == [(5,)]
+    assert q(db, "SELECT version FROM alwork_schema") == [(6,)]
     assert q(db, f"SELECT version_num FROM {VERSION_TABLE}") == [(HEAD,)]
 
     # Rounds go on: a random round of 'f' stores its score of each of its 4 candidates.
@@ -595,7 +595,7 @@ def test_a_current_database_from_before_alembic_opens_as_it_is_and_upgrade_only_
            f"revision; {HEAD_IS})\n", "")
     assert fresh.read_bytes() == raw
 
-    assert cli(capsys, "db", "upgrade", "--db", url) == (0, f"{stamped(5)}\n", "")
+    assert cli(capsys, "db", "upgrade", "--db", url) == (0, f"{stamped(6)}\n", "")
     assert q(fresh, f"SELECT version_num FROM {VERSION_TABLE}") == [(HEAD,)]
     assert dump(fresh) == before
     assert schema_objects(fresh) - schema == {("table", VERSION_TABLE, VERSION_TABLE),
@@ -612,7 +612,7 @@ def test_a_newer_schema_is_refused_by_open_db_and_by_upgrade(fresh, capsys):
         con.executescript("UPDATE alwork_schema SET version = 99;")
     before, raw = dump(fresh), fresh.read_bytes()
 
-    newer = r"written by a newer alwork \(schema 99 > 5\); upgrade alwork"
+    newer = r"written by a newer alwork \(schema 99 > 6\); upgrade alwork"
     with pytest.raises(AlworkError, match=newer):
         open_db(url)
     with pytest.raises(AlworkError, match=newer):
@@ -628,7 +628,7 @@ def test_a_newer_schema_is_refused_by_open_db_and_by_upgrade(fresh, capsys):
 
     code, out, err = cli(capsys, "db", "upgrade", "--db", url)
     assert (code, out) == (1, "")
-    assert err.count("\n") == 1 and "schema 99 > 5" in err and "Traceback" not in err
+    assert err.count("\n") == 1 and "schema 99 > 6" in err and "Traceback" not in err
     assert cli(capsys, "db", "current", "--db", url) == (
         0, f"revision {HEAD} = schema 6, but alwork_schema says schema 99 (newer than this alwork; {HEAD_IS})\n", "")
     assert dump(fresh) == before and fresh.read_bytes() == raw
@@ -639,7 +639,7 @@ def test_an_unknown_revision_is_refused_unchanged_on_either_backend(db_url, caps
     """A newer alwork's database: its head revision is not in this alwork's history."""
     open_db(db_url, create=True).dispose()
     plain_sql.execute(db_url, [f"UPDATE {VERSION_TABLE} SET version_num = '0099_from_the_future'",
-                               "UPDATE alwork_schema SET version = 5"])
+                               "UPDATE alwork_schema SET version = 6"])
     before = plain_sql.dump(db_url)
 
     newer = (r"written by a newer alwork \(revision 0099_from_the_future is not in this alwork's history, "
@@ -657,7 +657,7 @@ def test_an_unknown_revision_is_refused_unchanged_on_either_backend(db_url, caps
     plain_sql.execute(db_url, ["UPDATE alwork_schema SET version = 4"])
     with pytest.raises(AlworkError, match=newer):
         open_db(db_url)
-    plain_sql.execute(db_url, ["UPDATE alwork_schema SET version = 5"])
+    plain_sql.execute(db_url, ["UPDATE alwork_schema SET version = 6"])
     assert plain_sql.dump(db_url) == before
 
 
@@ -740,7 +740,7 @@ def test_db_upgrade_from_schema_1_on_either_backend(v1_anywhere, new_database, c
     before = _old_rows(url, upgraded=False)
     assert len(before["rounds"]) == 6 and before["scores"] and before["acquisitions"]
     assert {t: len(r) for t, r in before.items()}["frames"] == (8 + 60 + 5 + 5) + (2 + 4 + 1 + 1)
-    with pytest.raises(AlworkError, match=r"has schema 1, older than this alwork's 5; run `alwork db upgrade`"):
+    with pytest.raises(AlworkError, match=r"has schema 1, older than this alwork's 6; run `alwork db upgrade`"):
         open_db(url)
     assert cli(capsys, "db", "current", "--db", url) == (
         0, f"no revision yet (from before Alembic), schema 1 (older: run `alwork db upgrade`; {HEAD_IS})\n", "")
@@ -755,7 +755,7 @@ def test_db_upgrade_from_schema_1_on_either_backend(v1_anywhere, new_database, c
     _same_schema(url, fresh)
     assert differences_from_models(url) == []
     assert plain_sql.q(url, f"SELECT version_num FROM {VERSION_TABLE}") == [(HEAD,)]
-    assert plain_sql.q(url, "SELECT version, alwork_version FROM alwork_schema") == [(5, __version__)]
+    assert plain_sql.q(url, "SELECT version, alwork_version FROM alwork_schema") == [(6, __version__)]
     assert plain_sql.q(url, "SELECT r.round_index, r.init FROM rounds r JOIN experiments e "
                             "ON e.id = r.experiment_id WHERE e.name = 'e' ORDER BY r.round_index") == [
         (0, "scratch"), (1, "previous"), (2, "scratch"), (3, "previous"), (4, "scratch")]
@@ -814,7 +814,7 @@ def test_the_history_replayed_on_an_empty_database_builds_the_models_schema_on_e
     open_db(fresh, create=True).dispose()
     _same_schema(db_url, fresh)
     assert differences_from_models(db_url) == []
-    assert plain_sql.q(db_url, "SELECT id, version FROM alwork_schema") == [(1, 5)]
+    assert plain_sql.q(db_url, "SELECT id, version FROM alwork_schema") == [(1, 6)]
     assert plain_sql.q(db_url, f"SELECT version_num FROM {VERSION_TABLE}") == [(HEAD,)]
     engine = open_db(db_url)
     try:
