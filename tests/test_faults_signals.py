@@ -46,10 +46,12 @@ def _check_finished(work: Path, rounds: int) -> None:
     assert temp_files(work / "data", work / "runs") == []
 
 
-# Each case runs alwork twice in a subprocess (about 25 s on a loaded 2-core machine):
-# one stage of init and one step of a round by default, every other under -m slow.
-INIT_FAST = ["train:inside"]
-INIT_SLOW = ["sim:frame", "init:created", "train:before", "train:after", "evaluate:split", "evaluate:after", "done:inside"]
+# Each case runs alwork twice in a subprocess (35 s or more on 2 cores), so all of them run
+# under -m slow; the default run keeps the in-process signal test below (one line, the
+# exit status) to stay within the suite's 10 minutes.
+INIT_FAST: list[str] = []
+INIT_SLOW = ["train:inside", "sim:frame", "init:created", "train:before", "train:after", "evaluate:split",
+             "evaluate:after", "done:inside"]
 
 
 @pytest.mark.parametrize("point", INIT_FAST + [pytest.param(p, marks=pytest.mark.slow) for p in INIT_SLOW])
@@ -120,8 +122,8 @@ def test_a_signal_in_process_is_one_line_and_its_status(capsys, monkeypatch, sig
         signal.signal(signal.SIGINT, previous_int)
 
 
-ROUND_FAST = ["score:chunk"]
-ROUND_SLOW = ["train:inside", "select:inside", "label:after", "evaluate:split", "done:before"]
+ROUND_FAST: list[str] = []
+ROUND_SLOW = ["score:chunk", "train:inside", "select:inside", "label:after", "evaluate:split", "done:before"]
 
 
 @pytest.fixture(scope="module")
