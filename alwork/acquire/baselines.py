@@ -32,12 +32,9 @@ import numpy as np
 from alwork.errors import ConfigError
 from alwork.acquire.kcenter import _sq_dist_to_rows, kcenter_greedy
 from alwork.seeding import numpy_rng
-from alwork.acquire.strategies import Candidates, SelectContext, Selection, _need_features, _selection, drive_cap, fill_in_order, rank_order, select_by_score
+from alwork.acquire.strategies import HYBRID_SCORES, Candidates, SelectContext, Selection, _need_features, _selection, drive_cap, fill_in_order, rank_order, select_by_score
 from alwork.acquire.budget import Budget
 
-# The pool's score columns (alwork.pool.schema.SCORE_COLUMNS; a test keeps them equal):
-# what a hybrid's shortlist may rank by, loaded for it since the column is an option.
-HYBRID_SCORES = ("se", "mi", "tv", "aleatoric", "softmax_entropy", "miss_mass", "ens_mi", "ens_entropy", "mi_fused")
 TYPICALITY_KNN = 20  # TypiClust's neighbours per frame
 KMEANS_ITERATIONS = 50
 

@@ -288,10 +288,12 @@ class Strategy:
     options: tuple[str, ...] = ()
 
 
-# The baselines (alwork.acquire.baselines): name, summary, needs, needs_features, options. A
-# hybrid loads every score column: the one its shortlist ranks by is an option.
-_HYBRID = (("se", "mi", "tv", "aleatoric", "softmax_entropy", "miss_mass", "ens_mi", "ens_entropy", "mi_fused"),
-           ("candidate_factor", "score"))
+# The pool's score columns (alwork.pool.schema.SCORE_COLUMNS; a test keeps them equal):
+# what a hybrid's shortlist may rank by. A hybrid loads every one of them, since the
+# column it ranks by is an option.
+HYBRID_SCORES = ("se", "mi", "tv", "aleatoric", "softmax_entropy", "miss_mass", "ens_mi", "ens_entropy", "mi_fused")
+# The baselines (alwork.acquire.baselines): name, summary, needs, needs_features, options.
+_HYBRID = (HYBRID_SCORES, ("candidate_factor", "score"))
 _BASELINES = (
     ("random_drive", "random, one frame per drive until every drive has one", (), False, ()),
     ("count", "most detections above the scoring floor", ("n_detections",), False, ()),
