@@ -48,7 +48,7 @@ from alwork.pool import Budget, RoundPlan, add_frames, create_experiment, open_d
 
 
 def _bench_settings(pool: int, mc_samples: int, root: Path):
-    from alwork.study.run import load_study
+    from alwork.study.design import load_study
 
     _, s = load_study(REPO / "configs" / "highway_to_urban_iid.toml")
     data = replace(s.data, root=str(root / "data"), labeled_highway=4, pool_urban=pool, pool_highway=0,

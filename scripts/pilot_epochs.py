@@ -26,7 +26,8 @@ import pandas as pd
 from alwork.markdown import markdown_table
 from alwork.pool import open_db
 from alwork.study.paired import aubc, curves
-from alwork.study.run import load_study, run_study_config
+from alwork.study.design import load_study
+from alwork.study.run import run_study_config
 from alwork.study.tables import budget_axis, frame_counts, rounds_table
 
 

@@ -2,7 +2,7 @@
 not a measurement).
 
 Counts what the study will compute, run by run, from ``plan_runs`` and the ``[al]`` rule
-(:func:`alwork.study.run.expected_steps`): optimiser steps, MC-scored frames (candidates
+(:func:`alwork.study.design.expected_steps`): optimiser steps, MC-scored frames (candidates
 or the unlabeled pool each round, the labeled set's features for rules that read
 features; round 1's scoring and round 0's evaluation computed once per seed, as the memo
 shares them), evaluated test frames (the urban test set every round, the highway one
@@ -33,7 +33,7 @@ import math
 from collections import defaultdict
 from pathlib import Path
 
-from alwork.study.run import FULL, expected_steps, load_study, plan_runs
+from alwork.study.design import expected_steps, load_study, plan_runs
 from alwork.acquire.strategies import get_strategy
 
 
@@ -45,7 +45,7 @@ def run_units(run, pool: int) -> dict[str, float]:
     n_test_urban = d.test_urban_drives() * d.frames_per_drive if d.pool_drives else d.test_urban
     batch = s.al.batch_frames
     cand = s.al.candidates
-    needs_features = run.strategy != FULL and get_strategy(run.strategy).needs_features
+    needs_features = not run.full_pool and get_strategy(run.strategy).needs_features
     scored = feats = 0
     for r in range(2, run.rounds + 1):
         left = pool - (r - 1) * batch
@@ -73,13 +73,13 @@ def main() -> None:
     n_test_urban = d.test_urban_drives() * d.frames_per_drive if d.pool_drives else d.test_urban
     seeds = sorted({r.seed for r in runs})
     per_seed_round1 = min(base.al.candidates, pool) if base.al.candidates else pool
-    feature_rules = {r.strategy for r in runs if r.strategy != FULL and get_strategy(r.strategy).needs_features}
+    feature_rules = {r.strategy for r in runs if not r.full_pool and get_strategy(r.strategy).needs_features}
     cost: dict[str, float] = defaultdict(float)
     by_rule: dict[str, float] = defaultdict(float)
     for r in runs:
         u = run_units(r, pool)
         c = u["steps"] * args.step_s + (u["scored"] + u["features"]) * args.score_s + u["evaluated"] * args.eval_s
-        if r.strategy == FULL:
+        if r.full_pool:
             c += pool * args.score_s  # its round scores the whole pool (no candidates)
             cost["score"] += pool * args.score_s
         by_rule[r.strategy] += c

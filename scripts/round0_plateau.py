@@ -20,7 +20,7 @@ from pathlib import Path
 from alwork.backends.detector import DetectorBackend
 from alwork.experiment import _simulate, frame_rows
 from alwork.pool.store import FrameRef
-from alwork.study.run import load_study
+from alwork.study.design import load_study
 
 
 def highway_frames(settings, root: Path) -> dict[str, list[FrameRef]]:

@@ -34,7 +34,7 @@ def test_version_prints_the_version(capsys):
 @pytest.mark.parametrize("config", CONFIGS, ids=[c.name for c in CONFIGS])
 def test_init_reads_the_experiment_part_of_every_shipped_config(config):
     from alwork.commands.common import experiment_config
-    from alwork.study.run import load_study
+    from alwork.study.design import load_study
 
     settings = experiment_config(config)
     assert isinstance(settings, Settings)

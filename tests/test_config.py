@@ -62,7 +62,7 @@ def test_every_shipped_config_loads_and_is_complete():
 
     from alwork.config.settings import load_settings
     from alwork.study.roles import FULL, seeds_of
-    from alwork.study.run import load_study, plan_runs, strategies_of
+    from alwork.study.design import load_study, plan_runs, strategies_of
 
     configs = sorted((Path(__file__).resolve().parents[1] / "configs").glob("*.toml"))
     assert {p.name for p in configs} >= {"demo.toml", "highway_to_urban.toml", "paper.toml", "table1.toml"}

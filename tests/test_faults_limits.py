@@ -72,7 +72,7 @@ def test_every_shipped_config_fits_a_small_laptop():
     """The configs in configs/ estimate well under 8 GiB (the paper's grid included)."""
     from pathlib import Path
 
-    from alwork.study.run import load_study
+    from alwork.study.design import load_study
 
     for path in sorted((Path(__file__).resolve().parents[1] / "configs").glob("*.toml")):
         _, s = load_study(path)

@@ -88,7 +88,7 @@ def test_path_under_and_check_name_by_hand(tmp_path):
 
 @pytest.mark.parametrize("name", ["../up", "a/b", "x" * 65, ".."])
 def test_a_study_name_is_a_plain_name_of_at_most_64_characters(name):
-    from alwork.study.run import StudyConfig
+    from alwork.study.design import StudyConfig
 
     with pytest.raises(ConfigError, match="study.name: "):
         StudyConfig(name=name)

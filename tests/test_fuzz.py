@@ -28,7 +28,7 @@ from alwork.data.kitti import read_labels
 from alwork.data.kitti_text import parse_label_text
 from alwork.config.settings import Settings, load_settings
 from alwork.acquire.strategies import STRATEGIES
-from alwork.study.run import StudyConfig, load_study, plan_runs
+from alwork.study.design import StudyConfig, load_study, plan_runs
 
 FAST, MANY = 25, 1500
 # allow_subnormal=False throughout: a library loaded here (torch) sets the CPU to flush

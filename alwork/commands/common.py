@@ -48,7 +48,7 @@ def experiment_config(config: Path | None):
     if config is None or "study" not in load_toml(config):
         return load_settings(config)
     from alwork.config.settings import check_strategy
-    from alwork.study.run import load_study
+    from alwork.study.design import load_study
 
     _, settings = load_study(config)
     try:

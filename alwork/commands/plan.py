@@ -13,8 +13,9 @@ import typer
 
 from alwork.commands.pool import DbOption
 
-# Importing alwork.study.* pulls in torch (through alwork.study.run), so those imports
-# wait inside the command: `alwork --help` stays fast.
+# alwork.study.* loads pandas, scipy and matplotlib (not torch: the reading side needs
+# only the design, alwork.study.design), so those imports wait inside the command:
+# `alwork --help` stays fast.
 
 
 def plan(

@@ -43,13 +43,7 @@ def _engine(db: str | None, create: bool = False):
 def _defaults(settings):
     """The config's round plan: fills what the command line leaves open, for new rounds
     only (an interrupted round is always finished as it was started)."""
-    from alwork.pool import RoundPlan
-
-    al = settings.al
-    return RoundPlan(
-        strategy=al.strategy, budget=al.budget(settings.cost), label_source=al.label_source,
-        init=al.round_init(), strategy_options=al.round_options(),
-    )
+    return settings.al.round_plan(settings.cost)
 
 
 def _plan(strategy: str | None, batch: int | None, boxes: int | None,

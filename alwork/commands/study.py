@@ -29,7 +29,8 @@ def study(
     from alwork.footprint import check_fits
     from alwork.study.report import write_report
     from alwork.errors import AlworkError
-    from alwork.study.run import load_study, plan_runs, run_study, write_mi_before
+    from alwork.study.design import load_study, plan_runs
+    from alwork.study.run import run_study, write_mi_before
     from alwork.pool import open_db
     from alwork.study.tracking import load_tracking, sync_study
 
@@ -103,7 +104,7 @@ def report(
     """Regenerate a study's CSV tables, figures and Markdown report from the database."""
     from alwork.pool import open_db
     from alwork.study.report import write_report
-    from alwork.study.run import load_study
+    from alwork.study.design import load_study
 
     primary: tuple[str, ...] = ()
     config_text = None

@@ -30,7 +30,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 from alwork.data.bev import BevGrid
 from alwork.config.load import check_int64, check_range, from_dict, load_toml
@@ -43,6 +43,9 @@ from alwork.uncertainty.frame_scores import ScoringConfig
 from alwork.sim import DriveConfig, HighwayConfig, LidarConfig, UrbanConfig
 from alwork.acquire.budget import Budget
 from alwork.model.train import TrainConfig, with_legacy_values
+
+if TYPE_CHECKING:
+    from alwork.pool.plan import RoundPlan
 
 
 @dataclass
@@ -218,6 +221,15 @@ class ALSettings:
         if self.candidates:
             options["candidates"] = self.candidates
         return options
+
+    def round_plan(self, cost: CostSettings | None = None) -> RoundPlan:
+        """The plan of this section's rounds: strategy (by name; checked when the config
+        was read, looked up by :func:`alwork.pool.plan.resolve_plan`), budget priced by
+        ``cost``, label source, init and options."""
+        from alwork.pool.plan import RoundPlan
+
+        return RoundPlan(strategy=self.strategy, budget=self.budget(cost), label_source=self.label_source,
+                         init=self.round_init(), strategy_options=self.round_options())
 
     def round_init(self) -> str:
         """Where a round's training starts (a value of ``pool.schema.INIT_POLICIES``)."""

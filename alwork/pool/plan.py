@@ -23,7 +23,7 @@ from alwork.pool.db import transaction
 from alwork.pool.lock import DEFAULT_STALE_AFTER_S, ExperimentLock
 from alwork.pool.schema import INIT_POLICIES, Acquisition, Experiment, Frame, FrameScore, Round, utcnow
 from alwork.pool.store import get_experiment, latest_round, verify_checkpoint
-from alwork.acquire.strategies import check_options, get_strategy
+from alwork.acquire.strategies import Strategy, check_options, get_strategy
 from alwork.acquire.budget import Budget
 
 LabelSource = Literal["oracle", "people"]
@@ -35,7 +35,8 @@ class RoundPlan:
     """How to run the next round. None fields take the stored value when resuming.
 
     Attributes:
-        strategy: a name from ``alwork.acquire.strategies.STRATEGIES``.
+        strategy: the selection rule, or its name (``alwork.acquire.strategies.STRATEGIES``,
+            a ``_cap<K>`` name or a plug-in's), which :func:`resolve_plan` looks up once.
         budget: frames or boxes to label this round.
         label_source: 'oracle' (the data set's labels) or 'people' (export / import).
         init: where training starts: 'round0' (round 0's weights), 'previous' (the
@@ -47,7 +48,7 @@ class RoundPlan:
         stale_after_s: heartbeat age after which the experiment lock may be taken over.
     """
 
-    strategy: str | None = None
+    strategy: Strategy | str | None = None
     budget: Budget | None = None
     label_source: LabelSource | None = None
     init: str | None = None
@@ -67,6 +68,23 @@ def with_defaults(plan: RoundPlan, defaults: RoundPlan | None) -> RoundPlan:
         if getattr(plan, f) is None
     }
     return replace(plan, **filled)
+
+
+def resolve_plan(plan: RoundPlan) -> RoundPlan:
+    """``plan`` with its strategy looked up by name (done once: the round's steps get the
+    object) and its options checked against it; AlworkError for an unknown name, an
+    option the rule does not take."""
+    if plan.strategy is None:
+        return plan
+    strategy = get_strategy(plan.strategy) if isinstance(plan.strategy, str) else plan.strategy
+    check_options(strategy, dict(plan.strategy_options or {}))
+    return replace(plan, strategy=strategy)
+
+
+def whole_pool_plan(pool: int, init: str) -> RoundPlan:
+    """One round that labels all ``pool`` unlabeled frames (the full-pool reference's).
+    Every frame is taken, so the rule only orders the acquisitions: random, stored as such."""
+    return RoundPlan(strategy=get_strategy("random"), budget=Budget("frames", pool), init=init)
 
 
 def _pool_stats(session: Session, experiment_id: int) -> tuple[int, int, int | None, int]:
@@ -166,13 +184,14 @@ class OpenedRound:
     resumed_from: str | None
     notes: list[str]
     verified: Mapping[int, Path] = field(default_factory=dict)
+    strategy: Strategy | None = None  # the round's rule when the plan gave it (None: by its stored name)
 
 
 def open_round(
     engine: Engine, experiment: str, lock: ExperimentLock, plan: RoundPlan, new_plan: RoundPlan
 ) -> OpenedRound:
     """The round to work on: an unfinished one, checked against the explicit ``plan``, or
-    a new one made from ``new_plan``."""
+    a new one made from ``new_plan``; both resolved (:func:`resolve_plan`)."""
     with transaction(engine) as s:
         exp = get_experiment(s, experiment)
         last = latest_round(s, exp.id)
@@ -180,17 +199,16 @@ def open_round(
             rnd = _create_initial_round(s, exp, lock)
             return OpenedRound(rnd.id, None, [])
         if last.status != "done":
-            notes = _reconcile_plan(s, experiment, last, plan)
+            notes, strategy = _reconcile_plan(s, experiment, last, plan)
             lock.set_round(s, last.round_index)
-            return OpenedRound(last.id, last.status, notes)
+            return OpenedRound(last.id, last.status, notes, strategy=strategy)
 
         if new_plan.strategy is None:
             raise ConfigError("no strategy given for the next round (--strategy)")
         if new_plan.budget is None:
             raise ConfigError("no budget given for the next round (--batch N or --boxes N)")
-        strategy = get_strategy(new_plan.strategy)
+        strategy = _resolved(new_plan)
         options = dict(new_plan.strategy_options or {})
-        check_options(strategy, options)
         label_source = new_plan.label_source or "oracle"
         if label_source not in ("oracle", "people"):
             raise ConfigError(f"label source must be 'oracle' or 'people', got {label_source!r}")
@@ -208,11 +226,18 @@ def open_round(
         s.add(rnd)
         lock.set_round(s, rnd.round_index)
         s.flush()
-        return OpenedRound(rnd.id, None, [], verified={last.id: previous})
+        return OpenedRound(rnd.id, None, [], verified={last.id: previous}, strategy=strategy)
 
 
-def _reconcile_plan(s: Session, experiment: str, rnd: Round, plan: RoundPlan) -> list[str]:
-    """Resuming ``rnd`` under ``plan``; returns notes on what changed.
+def _resolved(plan: RoundPlan) -> Strategy:
+    if not isinstance(plan.strategy, Strategy):
+        raise TypeError("open_round takes plans resolved by resolve_plan")
+    return plan.strategy
+
+
+def _reconcile_plan(s: Session, experiment: str, rnd: Round, plan: RoundPlan) -> tuple[list[str], Strategy | None]:
+    """Resuming ``rnd`` under ``plan``; returns notes on what changed and the round's rule
+    when ``plan`` gives it (None: it is looked up by the stored name when a step needs it).
 
     The strategy and budget must match the stored ones, except while scoring, when nothing
     depends on them yet and the round switches to the plan's (the way out of a round
@@ -222,11 +247,12 @@ def _reconcile_plan(s: Session, experiment: str, rnd: Round, plan: RoundPlan) ->
     oracle goes back to 'selected': the oracle labels the queries still pending.)
     """
     if rnd.round_index == 0:
-        return []  # round 0 has no strategy; the plan is for the round after it
+        return [], None  # round 0 has no strategy; the plan is for the round after it
     notes: list[str] = []
+    planned = None if plan.strategy is None else _resolved(plan)
     stored_budget = round_budget(rnd.budget_unit, int(rnd.budget or 0),  # type: ignore[arg-type]
                                  s.get_one(Experiment, rnd.experiment_id).config)
-    strategy_changes = plan.strategy is not None and plan.strategy != rnd.strategy
+    strategy_changes = planned is not None and planned.name != rnd.strategy
     options_change = plan.strategy_options is not None and dict(plan.strategy_options) != dict(
         rnd.strategy_options or {}
     )
@@ -238,7 +264,7 @@ def _reconcile_plan(s: Session, experiment: str, rnd: Round, plan: RoundPlan) ->
                 f"after selecting with strategy {rnd.strategy} and a budget of {stored_budget}; "
                 "run it again with those (or without --strategy / --batch / --boxes) to finish it"
             )
-        strategy = get_strategy(plan.strategy or rnd.strategy)
+        strategy = planned or get_strategy(rnd.strategy)
         options = dict(plan.strategy_options if plan.strategy_options is not None else rnd.strategy_options or {})
         check_options(strategy, options)
         budget = plan.budget or stored_budget
@@ -252,6 +278,7 @@ def _reconcile_plan(s: Session, experiment: str, rnd: Round, plan: RoundPlan) ->
         # Frame scores are the select step's, so a round still scoring has none, unless it
         # was migrated from schema 3: those are the old strategy's scores, not the new one's.
         s.execute(delete(FrameScore).where(FrameScore.round_id == rnd.id))
+        planned = strategy
     if plan.label_source is not None and plan.label_source != rnd.label_source:
         if rnd.status in ("scoring", "selected", "awaiting_labels"):
             rnd.label_source = plan.label_source
@@ -268,7 +295,7 @@ def _reconcile_plan(s: Session, experiment: str, rnd: Round, plan: RoundPlan) ->
             rnd.finetune = rnd.init != "scratch"
         else:
             notes.append(f"round {rnd.round_index} is already trained; it started from {rnd.init}")
-    return notes
+    return notes, planned
 
 
 def _check_init(init: str) -> str:

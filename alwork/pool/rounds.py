@@ -23,7 +23,7 @@ decided in :mod:`alwork.pool.plan`, the steps run in :mod:`alwork.pool.steps`.
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 from sqlalchemy import Engine, func, select
@@ -34,11 +34,10 @@ from alwork.pool.backend import Backend
 from alwork.crash import check_crash_env, crash_point
 from alwork.pool.db import transaction
 from alwork.pool.lock import acquire_lock
-from alwork.pool.plan import RoundPlan, open_round, with_defaults
+from alwork.pool.plan import RoundPlan, open_round, resolve_plan, with_defaults
 from alwork.pool.schema import Experiment, Metric, Round, Score
 from alwork.pool.steps import Progress, RoundSteps
 from alwork.pool.store import get_experiment, verify_checkpoint
-from alwork.acquire.strategies import check_options, get_strategy
 from alwork.acquire.budget import Budget
 
 __all__ = ["RoundPlan", "RoundResult", "round_result", "run_round", "run_rounds", "verify_checkpoint"]
@@ -134,7 +133,8 @@ def run_round(
 
     Args:
         plan: what the user asked for explicitly (None fields: not asked). An interrupted
-            round is finished with its stored settings, checked against these.
+            round is finished with its stored settings, checked against these. A strategy
+            given by name is looked up here, once; the steps get the rule itself.
         defaults: the config's settings, filling the None fields of ``plan`` for a new
             round only; so a rerun after a crash, with no flags, finishes the round as it
             was started even if the config's defaults differ.
@@ -147,9 +147,9 @@ def run_round(
             found before a step's transaction leave the database as it was.
     """
     check_crash_env()
-    new_plan = with_defaults(plan, defaults)
-    if new_plan.strategy is not None:
-        check_options(get_strategy(new_plan.strategy), dict(new_plan.strategy_options or {}))
+    new_plan = resolve_plan(with_defaults(plan, defaults))
+    if plan.strategy is not None:
+        plan = replace(plan, strategy=new_plan.strategy)  # the same name, not looked up twice
     with transaction(engine) as s:
         get_experiment(s, experiment)  # an unknown name fails before the lock is taken
     with acquire_lock(engine, experiment, stale_after_s=plan.stale_after_s) as lock:
@@ -158,7 +158,8 @@ def run_round(
         notes = list(opened.notes)
         if lock.taken_over:
             notes.insert(0, lock.taken_over)
-        runner = RoundSteps(engine, lock, backend, opened.round_id, plan, progress, opened.verified)
+        runner = RoundSteps(engine, lock, backend, opened.round_id, plan, progress, opened.verified,
+                            opened.strategy)
         steps = {
             "scoring": lambda: (runner.score(), runner.select()),
             "selected": runner.label,

@@ -71,6 +71,7 @@ class RoundSteps:
         plan: RoundPlan,
         progress: Progress | None = None,
         verified: Mapping[int, Path] | None = None,
+        strategy: Strategy | None = None,
     ) -> None:
         self.engine = engine
         self.lock = lock
@@ -81,13 +82,16 @@ class RoundSteps:
         # Checkpoints verified by this call, by round id: a file is hashed once per call
         # (the lock keeps anyone else from replacing it meanwhile).
         self._verified: dict[int, Path] = dict(verified or {})
-        self._strategy: Strategy | None = None
+        # The round's rule as the plan resolved it; None: looked up by the round's stored
+        # name (a round resumed without naming its strategy).
+        self._strategy = strategy
 
     def _advance(self, stage: str, total: int) -> Callable[..., None]:
         return self.progress(stage, total) if self.progress is not None else _no_progress
 
     def _strategy_of(self, rnd: Round) -> Strategy:
-        """The round's strategy, looked up once (the plan is settled before any step runs)."""
+        """The round's strategy, the plan's or looked up once by its stored name (the plan is
+        settled before any step runs)."""
         if self._strategy is None:
             self._strategy = get_strategy(rnd.strategy)
         return self._strategy

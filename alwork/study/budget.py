@@ -17,7 +17,7 @@ import pandas as pd
 
 from alwork.errors import AlworkError
 from alwork.study.paired import labels_needed
-from alwork.study.run import FULL
+from alwork.study.roles import FULL
 from alwork.study.tables import (
     BASELINE,
     HIGHWAY_SPLIT,

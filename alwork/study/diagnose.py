@@ -30,7 +30,7 @@ from alwork.pool.schema import SCORE_COLUMNS, Acquisition, Frame, Round, Score
 from alwork.pool.selection import feature_vectors
 from alwork.pool.store import FrameRef, in_pool_at
 from alwork.study.tables import study_experiments
-from alwork.study.run import FULL
+from alwork.study.roles import FULL
 
 
 def frame_errors(results: Sequence[FrameResult], iou_threshold: float = 0.5,

@@ -32,7 +32,7 @@ from alwork.errors import AlworkError, ConfigError
 from alwork.pool.shards import MAX_RETRIES, ray_session, require_ray, task_resources
 
 if TYPE_CHECKING:
-    from alwork.study.run import Run
+    from alwork.study.design import Run
 
 EXECUTORS = ("local", "ray")
 RUN_THREADS = 1  # torch threads of each local run (see LocalExecutor)

@@ -18,7 +18,7 @@ from matplotlib.ticker import MaxNLocator
 from alwork.errors import AlworkError
 from alwork.study.budget import CURVE_METRICS, require_metric, curve_summary, reference_values
 from alwork.study.picks import VEHICLE_CLASSES, class_order
-from alwork.study.run import FULL
+from alwork.study.roles import FULL
 from alwork.study.tables import HIGHWAY_SPLIT, URBAN_SPLIT, strategies_in
 
 METRIC_LABELS = {

@@ -41,12 +41,11 @@ from sqlalchemy.orm import Session
 from alwork.data.bev import BevGrid
 from alwork.errors import AlworkError
 from alwork.fileio import atomic_path
-from alwork.geometry import box_corners
 from alwork.markdown import markdown_table
 from alwork.pool.db import transaction
 from alwork.pool.schema import Frame, FrameScore, Query, Round, unpack_frame_scores
 from alwork.pool.store import verify_checkpoint
-from alwork.study.run import FULL
+from alwork.study.roles import FULL
 from alwork.study.tables import study_experiments
 
 DEFAULT_STRATEGIES = ("random", "mi", "mi_cap2")
@@ -323,6 +322,8 @@ def _mc_detections(model: Any, sample: Any, settings: Any) -> tuple[np.ndarray, 
 def bev_corners(boxes: np.ndarray) -> np.ndarray:
     """BEV corners ``[K, 4, 2]`` (x, y metres) of boxes ``[K, 7]``: front-left, rear-left,
     rear-right, front-right, the bottom face of :func:`alwork.geometry.box_corners`."""
+    from alwork.geometry import box_corners  # torch-backed: only a gallery that draws boxes loads it
+
     return box_corners(np.asarray(boxes, dtype=np.float64).reshape(-1, 7))[:, :4, :2]
 
 

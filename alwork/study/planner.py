@@ -55,7 +55,7 @@ import pandas as pd
 
 from alwork.errors import AlworkError
 from alwork.study.budget import reference_values, require_metric
-from alwork.study.run import FULL
+from alwork.study.roles import FULL
 from alwork.study.tables import (
     BASELINE,
     TARGET_METRIC,

@@ -64,7 +64,7 @@ from alwork.study.report_sections import (
     training_section,
 )
 from alwork.study.picks import picks_table, sim_objects
-from alwork.study.run import FULL
+from alwork.study.roles import FULL
 from alwork.study.tables import (
     BASE_COLUMNS,
     HIGHWAY_SPLIT,

@@ -16,7 +16,7 @@ from alwork.study.budget import MIN_SEEDS, curve_summary
 from alwork.study.paired import common_rounds
 from alwork.study.verdicts import summary_line, verdict_lines
 from alwork.study.picks import drives_per_round, scenario_shares
-from alwork.study.run import FULL
+from alwork.study.roles import FULL
 from alwork.study.tables import BudgetAxis, axis_unit, strategies_in
 
 

@@ -17,7 +17,7 @@ from typing import TYPE_CHECKING
 from alwork.errors import AlworkError, ConfigError
 
 if TYPE_CHECKING:
-    from alwork.study.run import StudyConfig
+    from alwork.study.design import StudyConfig
 
 FULL = "full"  # the strategy name of the full-pool reference run
 CONFIRMATORY_BASELINES = ("random", "random_aa", "count")
@@ -49,25 +49,33 @@ def _repeated(values: tuple) -> object | None:
     return twice[0] if twice else None
 
 
-def check_design(study: StudyConfig) -> None:
-    """Refuse (ConfigError) a ``primary`` list that is not 1 to 3 distinct known rules of
-    ``study.strategies`` (random and its A/A control are the baseline, never primary), and
-    seed lists that repeat a seed or name one outside ``study.seeds``."""
+def _known(key: str, name: str) -> None:
     from alwork.acquire.strategies import get_strategy
 
+    try:
+        get_strategy(name)
+    except AlworkError as exc:
+        raise ConfigError(f"study.{key}: {exc}") from None
+
+
+def check_design(study: StudyConfig) -> None:
+    """Refuse (ConfigError) a strategy neither alwork nor a plug-in knows, a ``primary``
+    list that is not 1 to 3 distinct rules of ``study.strategies`` (random and its A/A
+    control are the baseline, never primary), and seed lists that repeat a seed or name
+    one outside ``study.seeds``. Each name is looked up here once: a study that loaded
+    runs only rules that exist."""
+    for name in study.strategies:
+        _known("strategies", name)
     if len(study.primary) > MAX_PRIMARY:
         raise ConfigError(f"study.primary: at most {MAX_PRIMARY} pre-registered rules, got {len(study.primary)}")
     for key in ("primary", "exploratory_seeds", "full_pool_seeds"):
         if (twice := _repeated(getattr(study, key))) is not None:
             raise ConfigError(f"study.{key}: {twice!r} is listed twice")
     for name in study.primary:
-        try:
-            get_strategy(name)
-        except AlworkError as exc:
-            raise ConfigError(f"study.primary: {exc}") from None
         if name in ("random", "random_aa"):
             raise ConfigError(f"study.primary: {name!r} is the baseline every rule is compared with")
         if name not in study.strategies:
+            _known("primary", name)  # the strategies are known: only a name outside them can be unknown
             raise ConfigError(f"study.primary: {name!r} is not one of study.strategies "
                               f"({', '.join(study.strategies)})")
     for key in ("exploratory_seeds", "full_pool_seeds"):

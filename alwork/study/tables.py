@@ -39,7 +39,7 @@ from alwork.errors import AlworkError
 from alwork.pool.db import transaction
 from alwork.pool.schema import Acquisition, Experiment, Frame, Metric, Round
 from alwork.pool.store import json_value
-from alwork.study.run import FULL
+from alwork.study.roles import FULL
 
 BASELINE = "random"
 TARGET_METRIC = "test_urban f1@0.5"

@@ -94,7 +94,8 @@ def test_round_help_lists_the_plugin_rules(rules, capsys, monkeypatch):
 
 
 def test_a_study_runs_a_plugin_rule_by_name(rules, tmp_path, monkeypatch):
-    from alwork.study.run import load_study, run_study_config
+    from alwork.study.design import load_study
+    from alwork.study.run import run_study_config
 
     monkeypatch.setenv("ALWORK_RUNS", str(tmp_path / "runs"))
     (rules / "minimal_backend.py").write_text(_doc_backend())

@@ -425,7 +425,8 @@ def test_runtime_section_is_checked_and_defaults_to_auto_without_autocast():
 
 
 def test_the_runtime_is_no_part_of_what_a_checkpoint_or_round_zero_is_keyed_by(tmp_path):
-    from alwork.study.run import Run, _round0_paths
+    from alwork.study.design import Run
+    from alwork.study.run import _round0_paths
 
     s = Settings()
     config = resolved_config(s.grid, s.model, s.train, s.labels, s.seed)

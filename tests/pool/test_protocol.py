@@ -17,8 +17,9 @@ from alwork.seeding import numpy_rng
 from alwork.config.settings import ALSettings, settings_from_dict, stored_settings
 from alwork.acquire.strategies import Candidates, get_strategy, select
 from alwork.acquire.budget import Budget
-from alwork.study.run import (FULL, _eval_plan, _longest_first, expected_steps, load_study, plan_runs,
-                              rounds_of, strategies_of)
+from alwork.study.design import expected_steps, load_study, longest_first, plan_runs, rounds_of, strategies_of
+from alwork.study.roles import FULL
+from alwork.study.run import _eval_plan
 from alwork.model.train import Mix, batch_indices, mixed_batch_indices
 
 # -- [al]: where a round starts and how many steps it takes ------------------------------
@@ -280,7 +281,7 @@ def test_runs_go_longest_first_by_their_steps_by_hand(tmp_path):
                        "[al]\nbatch_frames = 20\nepochs = 8\ntarget_share = 0.5\n"
                        "[train]\nbatch_size = 2\n[data]\npool_urban = 100")
     assert {r.strategy: expected_steps(r) for r in runs} == {"random": 1600, "mi": 480, FULL: 800}
-    assert [r.name for r in _longest_first(runs)] == [
+    assert [r.name for r in longest_first(runs)] == [
         "t-random-s0", "t-random-s1", "t-full-s0", "t-full-s1", "t-mi-s0", "t-mi-s1"]
 
 

@@ -429,6 +429,27 @@ def test_unknown_experiment_and_strategy(exp):
     _refused(exp, RoundPlan("bald", Budget("frames", 3)), r"unknown strategy 'bald' \(known: random, ")
 
 
+def test_a_rule_given_as_an_object_selects_without_a_name_lookup(exp):
+    """The plan's strategy is resolved once, in run_round: the steps select with the
+    object itself, so a rule no registry knows (get_strategy refuses its name) runs."""
+    from alwork.acquire.strategies import Strategy, get_strategy, select_by_score
+
+    def least_mi(cands, budget, ctx):
+        return select_by_score(cands, -cands.column("mi"), budget, None)
+
+    rule = Strategy("least_mi", least_mi, "lowest MI first", needs=("mi",))
+    with pytest.raises(AlworkError, match="unknown strategy 'least_mi'"):
+        get_strategy(rule.name)
+    url, db, work = exp
+    engine = open_db(url)
+    result = run_round(engine, "e", DeterministicBackend(work), RoundPlan(rule, Budget("frames", 3)))
+    engine.dispose()
+    assert (result.status, result.strategy) == ("done", "least_mi")
+    lowest = q(db, "SELECT f.key FROM scores s JOIN frames f ON f.id = s.frame_id JOIN rounds r ON "
+                   "r.id = s.round_id WHERE r.round_index = 1 ORDER BY s.mi, f.id LIMIT 3")
+    assert [key for _, key, _ in selection(db, 1)] == [key for (key,) in lowest]
+
+
 def test_budget_the_pool_cannot_meet(exp):
     _refused(exp, RoundPlan("mi", Budget("frames", 61)), r"a batch of 61 frames is larger than the pool \(60 unlabeled frames\)")
     _refused(exp, RoundPlan("mi", Budget("boxes", 10_000)), r"a budget of 10000 boxes is larger than the pool")

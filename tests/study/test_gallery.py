@@ -84,7 +84,8 @@ min_steps = 1
 @pytest.fixture(scope="module")
 def study_db(tmp_path_factory) -> Path:
     """The tiny study run to its end; returns its SQLite file."""
-    from alwork.study.run import load_study, plan_runs, run_one
+    from alwork.study.design import load_study, plan_runs
+    from alwork.study.run import run_one
 
     root = tmp_path_factory.mktemp("gallery")
     cfg = root / "study.toml"

@@ -100,7 +100,8 @@ def test_a_task_killed_mid_round_is_rerun_by_ray_and_resumes(local_ray, local_st
     round engine's crash point) on its first try only; Ray re-runs the task in a new
     worker, which takes over the dead worker's lock and finishes the round."""
     from alwork.study.executor import RayExecutor
-    from alwork.study.run import load_study, run_study_config
+    from alwork.study.design import load_study
+    from alwork.study.run import run_study_config
 
     _, ref_db = local_study
     cfg, db = _study_dir(tmp_path / "k")
@@ -142,7 +143,7 @@ def test_a_task_killed_mid_round_is_rerun_by_ray_and_resumes(local_ray, local_st
 def test_a_run_that_raises_is_one_line_and_the_batch_says_how_to_resume(local_ray, tmp_path, monkeypatch, capsys):
     from alwork.errors import AlworkError
     from alwork.study.executor import RayExecutor
-    from alwork.study.run import load_study, plan_runs
+    from alwork.study.design import load_study, plan_runs
 
     from alwork.pool import open_db
 

@@ -7,7 +7,7 @@ import pytest
 
 from alwork.errors import ConfigError
 from alwork.study.roles import FULL, role_of, seeds_of
-from alwork.study.run import load_study, plan_runs
+from alwork.study.design import load_study, plan_runs
 
 
 def _load(tmp_path, study: str):
@@ -80,3 +80,36 @@ def test_the_v3_configs_hold_the_designs_sizes(name):
     assert all(len(v) >= 4 for k, v in seeds.items() if k != FULL)
     if name.endswith("fleet"):
         assert d.pool_highway > d.urban_pool_frames()  # the known domain is most of the pool
+
+
+# The modules that read a finished study back (report, tables, planner, HTML pages, the
+# `alwork plan` command) and the design they share with the runner.
+READING_SIDE = (
+    "alwork.study.design", "alwork.study.roles", "alwork.study.report", "alwork.study.tables",
+    "alwork.study.paired", "alwork.study.planner", "alwork.study.plan_report",
+    "alwork.study.html_report", "alwork.study.html_data", "alwork.study.budget",
+    "alwork.study.figures", "alwork.study.report_sections", "alwork.study.gallery",
+    "alwork.commands.plan",
+)
+
+
+def test_the_reading_side_and_the_design_import_without_torch():
+    """A report or a plan on a machine without torch (or without paying its import):
+    only the runner and the model need it."""
+    import subprocess
+    import sys
+
+    code = ("import importlib, sys\n"
+            f"for m in {READING_SIDE!r}:\n"
+            "    importlib.import_module(m)\n"
+            "    assert 'torch' not in sys.modules, m\n")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+
+
+def test_an_unknown_study_strategy_is_refused_when_the_config_is_read(tmp_path):
+    path = tmp_path / "study.toml"
+    path.write_text('[study]\nname = "t"\nstrategies = ["random", "bald"]\n')
+    with pytest.raises(ConfigError) as info:
+        load_study(path)
+    assert str(info.value).startswith(f"{path}: study.strategies: unknown strategy 'bald' (known: random, ")

@@ -13,7 +13,7 @@ import pytest
 
 from alwork.cli import main
 from alwork.study.executor import run_local
-from alwork.study.run import Run
+from alwork.study.design import Run
 
 SLEEP_S = 300.0
 

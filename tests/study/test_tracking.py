@@ -115,7 +115,7 @@ def test_tracking_off_does_nothing_and_the_section_is_checked(tmp_path):
 
 
 def test_a_study_config_may_carry_a_tracking_section(tmp_path):
-    from alwork.study.run import load_study
+    from alwork.study.design import load_study
 
     path = tmp_path / "s.toml"
     demo = (Path(__file__).resolve().parents[2] / "configs" / "demo.toml").read_text()
