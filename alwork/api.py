@@ -22,10 +22,12 @@ from __future__ import annotations
 from alwork.acquire.plugins import STRATEGY_GROUP
 from alwork.backends.plugins import BACKEND_GROUP, BackendContext
 from alwork.pool.backend import Backend, Evaluation
-from alwork.pool.schema import SCORE_COLUMNS
+from alwork.uncertainty.score_columns import SCORE_COLUMNS
 from alwork.pool.store import FrameRef
 from alwork.seeding import derive_seed, numpy_rng
-from alwork.acquire.strategies import Candidates, SelectContext, Selection, Strategy, drive_cap, fill_in_order, rank_order, select_by_score
+from alwork.acquire.candidates import Candidates
+from alwork.acquire.ranking import SelectContext, Selection, drive_cap, fill_in_order, rank_order, select_by_score
+from alwork.acquire.strategies import Strategy
 from alwork.acquire.budget import Budget
 
 SCORE_UNITS: dict[str, str] = {

@@ -37,6 +37,7 @@ MODULE_TESTS: dict[str, list[str]] = {
     "alwork/uncertainty/frame_scores.py": ["tests/uncertainty/test_scoring.py"],
     "alwork/uncertainty/scores.py": ["tests/uncertainty/test_uncertainty.py"],
     "alwork/acquire/strategies.py": ["tests/acquire/test_strategies.py"],
+    "alwork/acquire/ranking.py": ["tests/acquire/test_strategies.py", "tests/acquire/test_drive_cap.py"],
     "alwork/acquire/candidates.py": ["tests/acquire/test_strategies.py", "tests/acquire/test_candidates.py"],
     "alwork/acquire/baselines.py": ["tests/acquire/test_baselines.py"],
     "alwork/model/losses.py": ["tests/model/test_losses.py", "tests/model/test_model.py"],

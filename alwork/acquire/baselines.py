@@ -29,14 +29,26 @@ from __future__ import annotations
 
 import numpy as np
 
-from alwork.errors import ConfigError
-from alwork.acquire.kcenter import _sq_dist_to_rows, kcenter_greedy
-from alwork.seeding import numpy_rng
-from alwork.acquire.strategies import HYBRID_SCORES, Candidates, SelectContext, Selection, _need_features, _selection, drive_cap, fill_in_order, rank_order, select_by_score
 from alwork.acquire.budget import Budget
+from alwork.acquire.candidates import Candidates
+from alwork.acquire.kcenter import _sq_dist_to_rows, kcenter_greedy
+from alwork.acquire.ranking import (
+    SelectContext,
+    Selection,
+    drive_cap,
+    fill_in_order,
+    need_features,
+    rank_order,
+    select_by_score,
+    selection_of,
+)
+from alwork.errors import ConfigError
+from alwork.seeding import numpy_rng
+from alwork.uncertainty.score_columns import SCORE_COLUMNS
 
 TYPICALITY_KNN = 20  # TypiClust's neighbours per frame
 KMEANS_ITERATIONS = 50
+HYBRID_SCORES = SCORE_COLUMNS  # what a hybrid's shortlist may rank by: every stored score
 
 
 def _tie_keys(cands: Candidates, rule: str, ctx: SelectContext) -> np.ndarray:
@@ -85,7 +97,7 @@ def select_count(cands: Candidates, budget: Budget, ctx: SelectContext) -> Selec
     count = cands.column("n_detections")
     order = np.lexsort((_tie_keys(cands, "count", ctx), -count))
     chosen = fill_in_order(cands, order, budget, drive_cap(ctx.options))
-    return _selection(cands, chosen, count[chosen], count)
+    return selection_of(cands, chosen, count[chosen], count)
 
 
 def kmeans(x: np.ndarray, k: int, rng: np.random.Generator, iterations: int = KMEANS_ITERATIONS) -> np.ndarray:
@@ -140,7 +152,7 @@ def _batch_size(cands: Candidates, budget: Budget, ctx: SelectContext) -> int:
 def select_typicality(cands: Candidates, budget: Budget, ctx: SelectContext) -> Selection:
     """The densest candidate of each k-means cluster, uncovered clusters first (module
     docstring). Stored score: ``-(rank in cluster * K + cluster priority)``."""
-    feats, labeled = _need_features(cands, "typicality")
+    feats, labeled = need_features(cands, "typicality")
     n = len(cands)
     lab = np.zeros((0, feats.shape[1])) if labeled is None else labeled
     x = np.concatenate([feats, lab])
@@ -194,16 +206,16 @@ def select_hybrid(cands: Candidates, budget: Budget, ctx: SelectContext) -> Sele
     spread = _spread(sub, np.arange(top.size), cands.labeled_drive)
     picked = fill_in_order(sub, rank_order(spread, sub.frame_id), budget, drive_cap(ctx.options))
     chosen = top[picked]
-    return _selection(cands, chosen, values[chosen], values)
+    return selection_of(cands, chosen, values[chosen], values)
 
 
 def select_hybrid_kcenter(cands: Candidates, budget: Budget, ctx: SelectContext) -> Selection:
     """Uncertainty shortlist, then k-center greedy over its features (labeled frames as
     centres). Stored score: the uncertainty; pick score: the k-center distance."""
     values, top = _shortlist(cands, budget, ctx)
-    feats, centres = _need_features(cands, "hybrid_kcenter")
+    feats, centres = need_features(cands, "hybrid_kcenter")
     top = np.sort(top)
     drives = None if cands.drive is None else cands.drive[top]
     pos, dist, _ = kcenter_greedy(feats[top], centres, cands.n_boxes[top], budget, drives=drives,
                                   max_per_drive=drive_cap(ctx.options))
-    return _selection(cands, top[pos], dist, values)
+    return selection_of(cands, top[pos], dist, values)

@@ -71,7 +71,7 @@ class CostSettings:
 def frames_within(n_boxes: Iterable[int], hours: float, cost: CostSettings) -> list[int]:
     """Positions of the frames (taken in rank order, ``n_boxes`` each) that ``hours`` of
     labeling from nothing buys: greedy, a frame that costs more than what is left is
-    skipped, as a box budget skips one (``alwork.acquire.strategies.fill_budget``)."""
+    skipped, as a box budget skips one (``alwork.acquire.ranking.fill_budget``)."""
     if not hours > 0:
         raise ValueError(f"hours must be > 0, got {hours!r}")
     left = hours * 3600.0

@@ -33,142 +33,38 @@ so that a study can compare ``mi`` with ``mi_cap2``.
 from __future__ import annotations
 
 import re
-from collections.abc import Callable, Iterable, Mapping
-from dataclasses import dataclass, field, replace
+from collections.abc import Mapping
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
 
+from alwork.acquire import baselines
 from alwork.acquire.budget import Budget
-from alwork.ranks import average_ranks
 from alwork.acquire.candidates import CANDIDATES_OPTION, Candidates, candidate_count
+from alwork.acquire.kcenter import kcenter_greedy
+from alwork.acquire.ranking import (
+    SelectContext,
+    Selection,
+    StrategyFn,
+    drive_cap,
+    fill_in_order,
+    need_features,
+    rank_order,
+    select_by_score,
+    selection_of,
+)
 from alwork.errors import AlworkError, ConfigError, PluginError
-from alwork.acquire.kcenter import _sq_dist_to_rows, box_count_error, kcenter_greedy
+from alwork.ranks import average_ranks
 from alwork.seeding import numpy_rng
-
-__all__ = ["Candidates", "_sq_dist_to_rows", "kcenter_greedy"]  # re-exported: they lived here before
-
-@dataclass(frozen=True)
-class SelectContext:
-    """What a strategy may use besides the scores: the experiment seed and round index."""
-
-    seed: int
-    round_index: int
-    options: Mapping[str, Any] = field(default_factory=dict)
-
-
-@dataclass(frozen=True)
-class Selection:
-    """A chosen batch, rank order first.
-
-    Attributes:
-        positions: ``[K]`` indices into the candidates.
-        frame_id: ``[K]`` the chosen frames' ids.
-        score: ``[K]`` the score each was chosen with.
-        frame_score: ``[N]`` the strategy's score of every candidate (higher = earlier),
-            stored in the round's ``frame_scores`` row (the array path; the SQL top-k stores none).
-    """
-
-    positions: np.ndarray
-    frame_id: np.ndarray
-    score: np.ndarray
-    frame_score: np.ndarray
-
+from alwork.uncertainty.score_columns import SCORE_COLUMNS
 
 COMMON_OPTIONS = ("max_per_drive", CANDIDATES_OPTION)
 """Options every strategy accepts (on top of its own ``Strategy.options``); ``candidates``
 is read by the round engine (:mod:`alwork.acquire.candidates`), not by the strategies."""
 
 
-def drive_cap(options: Mapping[str, Any]) -> int | None:
-    """The ``max_per_drive`` option (frames per drive per round), None when absent;
-    anything but an integer >= 1 is a ConfigError."""
-    cap = options.get("max_per_drive")
-    if cap is None:
-        return None
-    if isinstance(cap, bool) or not isinstance(cap, (int, np.integer)) or cap < 1:
-        raise ConfigError(f"max_per_drive must be an integer >= 1, got {cap!r}")
-    return int(cap)
-
-
-# -- building blocks ---------------------------------------------------------------------
-
-
-def rank_order(values: np.ndarray, frame_id: np.ndarray) -> np.ndarray:
-    """Positions by ``values`` descending, ties by ascending frame id: ``[N]`` int64."""
-    return np.lexsort((frame_id, -np.asarray(values, dtype=np.float64)))
-
-
-def fill_budget(costs: Iterable[int], budget: Budget, *, min_cost: int = 0,
-                drives: Iterable[int] | None = None, max_per_drive: int | None = None) -> list[int]:
-    """Positions (into ``costs``, taken in rank order) that fill ``budget``.
-
-    Frames: the first ``amount``. Boxes: greedy, skipping a frame whose cost exceeds what
-    is left; stops when nothing is left or less is left than ``min_cost`` (the smallest
-    cost still to come, if the caller knows it). ``costs`` may be a lazy iterator: it is
-    read only as far as needed. With ``max_per_drive``, ``drives`` (drive codes aligned
-    with ``costs``, -1: no drive) caps the frames taken per drive: a frame of a full
-    drive is skipped as if it were not there.
-    """
-    chosen: list[int] = []
-    capped = max_per_drive is not None and drives is not None
-    if budget.unit == "frames" and not capped:
-        for pos, _ in zip(range(budget.amount), costs):
-            chosen.append(pos)
-        return chosen
-    taken: dict[int, int] = {}  # drive code -> frames chosen of it
-    drive_of = iter(drives) if capped else None
-    left = int(budget.amount)
-    for pos, cost in enumerate(costs):
-        d = int(next(drive_of)) if drive_of is not None else -1
-        if d >= 0 and taken.get(d, 0) >= max_per_drive:  # type: ignore[operator]
-            continue
-        if budget.unit == "frames":
-            chosen.append(pos)
-            taken[d] = taken.get(d, 0) + 1
-            if len(chosen) == budget.amount:
-                break
-            continue
-        cost = int(cost)
-        if cost < 0:
-            raise box_count_error()
-        if cost <= left:
-            chosen.append(pos)
-            taken[d] = taken.get(d, 0) + 1
-            left -= cost
-            if left == 0:
-                break
-        if left < min_cost:
-            break
-    return chosen
-
-
-def _selection(cands: Candidates, positions: Any, score: Any, frame_score: np.ndarray) -> Selection:
-    pos = np.asarray(positions, dtype=np.int64)
-    return Selection(pos, cands.frame_id[pos], np.asarray(score, dtype=np.float64), frame_score)
-
-
-def fill_in_order(cands: Candidates, order: np.ndarray, budget: Budget,
-                  max_per_drive: int | None = None) -> np.ndarray:
-    """Positions of ``order`` (candidate positions, rank order) that fill ``budget``,
-    at most ``max_per_drive`` per drive when given."""
-    drives = None if cands.drive is None or max_per_drive is None else cands.drive[order]
-    picked = fill_budget(iter(budget.costs(cands.n_boxes[order])), budget, drives=drives, max_per_drive=max_per_drive)
-    return order[np.asarray(picked, dtype=np.int64)]
-
-
-def select_by_score(cands: Candidates, frame_score: np.ndarray, budget: Budget,
-                    max_per_drive: int | None = None) -> Selection:
-    """The budget's worth of candidates by ``frame_score`` descending (ties: frame id),
-    at most ``max_per_drive`` per drive when given."""
-    order = rank_order(frame_score, cands.frame_id)
-    chosen = fill_in_order(cands, order, budget, max_per_drive)
-    return _selection(cands, chosen, frame_score[chosen], frame_score)
-
-
 # -- the strategies ----------------------------------------------------------------------
-
-StrategyFn = Callable[[Candidates, Budget, SelectContext], Selection]
 
 
 def _column_strategy(column: str) -> StrategyFn:
@@ -205,18 +101,7 @@ def select_mi_tv(cands: Candidates, budget: Budget, ctx: SelectContext) -> Selec
     frame_score = (n - fused) / (n - 1) if n > 1 else np.ones(n)
     order = np.lexsort((cands.frame_id, fused))
     chosen = fill_in_order(cands, order, budget, drive_cap(ctx.options))
-    return _selection(cands, chosen, frame_score[chosen], frame_score)
-
-
-def _need_features(cands: Candidates, name: str) -> tuple[np.ndarray, np.ndarray | None]:
-    if cands.features is None:
-        raise AlworkError(
-            f"strategy {name!r} needs pooled backbone features, and the model stored none "
-            "this round"
-        )
-    if np.any(~np.isfinite(cands.features)):
-        raise AlworkError(f"strategy {name!r}: some pool features are not finite")
-    return cands.features, cands.labeled_features
+    return selection_of(cands, chosen, frame_score[chosen], frame_score)
 
 
 def select_coreset(cands: Candidates, budget: Budget, ctx: SelectContext) -> Selection:
@@ -225,10 +110,10 @@ def select_coreset(cands: Candidates, budget: Budget, ctx: SelectContext) -> Sel
     Stored score: distance to the nearest labeled frame; pick score: distance to the
     nearest centre when picked. Cost O(K N D) for K picks over N candidates.
     """
-    feats, centres = _need_features(cands, "coreset")
+    feats, centres = need_features(cands, "coreset")
     pos, dist, initial = kcenter_greedy(feats, centres, budget.costs(cands.n_boxes), budget, drives=cands.drive,
                                         max_per_drive=drive_cap(ctx.options))
-    return _selection(cands, pos, dist, initial)
+    return selection_of(cands, pos, dist, initial)
 
 
 def select_mi_diverse(cands: Candidates, budget: Budget, ctx: SelectContext) -> Selection:
@@ -241,7 +126,7 @@ def select_mi_diverse(cands: Candidates, budget: Budget, ctx: SelectContext) -> 
     if isinstance(factor, bool) or not isinstance(factor, (int, float)) or factor < 1:
         raise ConfigError(f"mi_diverse candidate_factor must be a number >= 1, got {factor!r}")
     mi = cands.column("mi")
-    feats, centres = _need_features(cands, "mi_diverse")
+    feats, centres = need_features(cands, "mi_diverse")
     cap = drive_cap(ctx.options)
     order = rank_order(mi, cands.frame_id)
     batch = len(fill_in_order(cands, order, budget, cap))
@@ -249,19 +134,7 @@ def select_mi_diverse(cands: Candidates, budget: Budget, ctx: SelectContext) -> 
     drives = None if cands.drive is None else cands.drive[top]
     pos, dist, _ = kcenter_greedy(feats[top], centres, budget.costs(cands.n_boxes[top]), budget, drives=drives,
                                   max_per_drive=cap)
-    return _selection(cands, top[pos], dist, mi)
-
-
-def _baseline(name: str) -> StrategyFn:
-    """``alwork.acquire.baselines.<name>``, imported when first called (it builds on this module)."""
-
-    def select(cands: Candidates, budget: Budget, ctx: SelectContext) -> Selection:
-        from alwork.acquire import baselines
-
-        return getattr(baselines, name)(cands, budget, ctx)
-
-    select.__name__ = name
-    return select
+    return selection_of(cands, top[pos], dist, mi)
 
 
 @dataclass(frozen=True)
@@ -288,12 +161,9 @@ class Strategy:
     options: tuple[str, ...] = ()
 
 
-# The pool's score columns (alwork.pool.schema.SCORE_COLUMNS; a test keeps them equal):
-# what a hybrid's shortlist may rank by. A hybrid loads every one of them, since the
-# column it ranks by is an option.
-HYBRID_SCORES = ("se", "mi", "tv", "aleatoric", "softmax_entropy", "miss_mass", "ens_mi", "ens_entropy", "mi_fused")
 # The baselines (alwork.acquire.baselines): name, summary, needs, needs_features, options.
-_HYBRID = (HYBRID_SCORES, ("candidate_factor", "score"))
+# A hybrid loads every stored score, since the column it ranks by is an option.
+_HYBRID = (baselines.HYBRID_SCORES, ("candidate_factor", "score"))
 _BASELINES = (
     ("random_drive", "random, one frame per drive until every drive has one", (), False, ()),
     ("count", "most detections above the scoring floor", ("n_detections",), False, ()),
@@ -328,7 +198,7 @@ STRATEGIES: dict[str, Strategy] = {
                  needs_features=True),
         Strategy("mi_diverse", select_mi_diverse, "top candidates by MI, then k-center",
                  needs=("mi",), needs_features=True, options=("candidate_factor",)),
-        *(Strategy(name, _baseline(f"select_{name}"), summary, needs=needs, needs_features=feats, options=opts)
+        *(Strategy(name, getattr(baselines, f"select_{name}"), summary, needs=needs, needs_features=feats, options=opts)
           for name, summary, needs, feats, opts in _BASELINES),
     )
 }
@@ -360,8 +230,6 @@ def _capped(base: Strategy, name: str, cap: int) -> Strategy:
 def as_strategy(obj: Any, name: str) -> Strategy:
     """A :class:`Strategy` named ``name`` from what a plug-in's entry point holds: a
     ``Strategy`` (its ``column`` a stored score) or a selection function."""
-    from alwork.pool.schema import SCORE_COLUMNS  # a table's column names, no database
-
     if isinstance(obj, Strategy):
         if obj.column is not None and obj.column not in SCORE_COLUMNS:
             raise PluginError(f"strategy {name!r}: column {obj.column!r} is not a stored score "

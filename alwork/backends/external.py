@@ -17,7 +17,7 @@ spaces stays one argument; it runs without a shell, in the current folder.
 A score file (Parquet ``.parquet`` / ``.pq``, else CSV) names frames by ``frame_key`` (the
 pool key, ``pool_urban/000012``) or ``frame_id`` (the data set's id, ``000012``, when one
 frame of those scored has it) and holds any of the score columns of
-:data:`alwork.pool.schema.SCORE_COLUMNS`, plus optionally ``n_detections``; other columns
+:data:`alwork.uncertainty.score_columns.SCORE_COLUMNS`, plus optionally ``n_detections``; other columns
 and other frames are ignored. :func:`read_score_file` refuses a frame listed twice and a
 score that is NaN, infinite or not a number; :func:`scores_for` a frame it lacks.
 :class:`FileScores` is ``alwork round --scores FILE``: one file in place of a backend's
@@ -39,7 +39,7 @@ import numpy as np
 import pandas as pd
 
 from alwork.errors import AlworkError, ConfigError, DataError
-from alwork.pool.schema import SCORE_COLUMNS
+from alwork.uncertainty.score_columns import SCORE_COLUMNS
 from alwork.pool.store import FrameRef
 
 OPTIONS = ("scores", "train", "evaluate")

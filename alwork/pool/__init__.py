@@ -26,9 +26,12 @@ from alwork.pool.report import STATUS_METRICS, status_table
 from alwork.pool.plan import RoundPlan
 from alwork.pool.rounds import RoundResult, run_round, run_rounds
 from alwork.pool.store import verify_checkpoint
-from alwork.pool.schema import ROUND_STATUSES, SCHEMA_VERSION, SCORE_COLUMNS
+from alwork.pool.schema import ROUND_STATUSES, SCHEMA_VERSION
+from alwork.uncertainty.score_columns import SCORE_COLUMNS
 from alwork.pool.store import FrameRef, add_frames, create_experiment, get_experiment, split_counts
-from alwork.acquire.strategies import STRATEGIES, Candidates, Selection, get_strategy, select
+from alwork.acquire.candidates import Candidates
+from alwork.acquire.ranking import Selection
+from alwork.acquire.strategies import STRATEGIES, get_strategy, select
 from alwork.acquire.budget import Budget
 
 __all__ = [

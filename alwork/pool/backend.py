@@ -16,7 +16,7 @@ from typing import Any, NamedTuple, Protocol, runtime_checkable
 import numpy as np
 import pandas as pd
 
-from alwork.pool.schema import SCORE_COLUMNS
+from alwork.uncertainty.score_columns import SCORE_COLUMNS
 from alwork.pool.store import FrameRef
 
 

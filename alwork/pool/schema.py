@@ -39,6 +39,8 @@ from sqlalchemy import (
 )
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
 
+from alwork.uncertainty.score_columns import SCORE_COLUMNS
+
 # 2: rounds.init, rounds.train_steps, frame_results; 3: frames.drive_id, frames.scenario;
 # 4: frame_scores, one row of blobs per round (scores.score moved out);
 # 5: frames.label_sha256, label_files (people's label files, copied and hashed)
@@ -57,10 +59,6 @@ ROUND_STATUSES = (
     "evaluated",
     "done",
 )
-
-# Per-frame uncertainty columns every round stores for every pool frame.
-SCORE_COLUMNS = ("se", "mi", "tv", "aleatoric", "softmax_entropy", "miss_mass", "ens_mi", "ens_entropy",
-                 "mi_fused")
 
 # Where a round's training starts: round 0's (highway) weights, the previous round's, or
 # the seeded initialisation.

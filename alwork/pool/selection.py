@@ -11,8 +11,11 @@ from sqlalchemy import Select, exists, func, select
 from sqlalchemy.orm import Session
 
 from alwork.errors import AlworkError
-from alwork.pool.schema import SCORE_COLUMNS, Feature, Frame, Round, Score
-from alwork.acquire.strategies import Candidates, Strategy, fill_budget
+from alwork.pool.schema import Feature, Frame, Round, Score
+from alwork.acquire.candidates import Candidates
+from alwork.acquire.ranking import fill_budget
+from alwork.acquire.strategies import Strategy
+from alwork.uncertainty.score_columns import SCORE_COLUMNS
 from alwork.acquire.budget import Budget
 
 

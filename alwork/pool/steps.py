@@ -42,7 +42,8 @@ from alwork.pool.schema import (
 )
 from alwork.pool.selection import load_candidates, pool_mi_mean, select_by_column_sql
 from alwork.pool.store import FRAME_REF_COLUMNS, FrameRef, eval_splits, frame_refs, get_round, verify_checkpoint
-from alwork.acquire.strategies import SelectContext, Strategy, drive_cap, get_strategy
+from alwork.acquire.ranking import SelectContext, drive_cap
+from alwork.acquire.strategies import Strategy, get_strategy
 
 # progress(stage, total) -> advance(n=1, info=""), as for the backend; None draws nothing.
 Progress = Callable[[str, int], Callable[..., None]]

@@ -26,7 +26,8 @@ from alwork.eval.analysis import spearman
 from alwork.eval.metrics import FrameResult
 from alwork.eval.run import frame_counts
 from alwork.pool import transaction
-from alwork.pool.schema import SCORE_COLUMNS, Acquisition, Frame, Round, Score
+from alwork.pool.schema import Acquisition, Frame, Round, Score
+from alwork.uncertainty.score_columns import SCORE_COLUMNS
 from alwork.pool.selection import feature_vectors
 from alwork.pool.store import FrameRef, in_pool_at
 from alwork.study.tables import study_experiments

@@ -21,7 +21,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from alwork.eval.metrics import pairwise_iou
+from alwork.geometry import iou_bev
 from alwork.uncertainty.scores import classification_uncertainty
 
 __all__ = ["member_disagreement", "Clusters", "cluster_detections"]
@@ -78,7 +78,7 @@ def cluster_detections(boxes: Sequence, scores: Sequence, iou_threshold: float =
     if len(all_p) != len(all_boxes):
         raise ValueError("cluster_detections: a member has as many scores as boxes")
     order = np.lexsort((np.arange(len(all_p)), member, -all_p))
-    iou = pairwise_iou(all_boxes, all_boxes, "bev") if len(all_p) else np.zeros((0, 0))
+    iou = iou_bev(all_boxes, all_boxes) if len(all_p) else np.zeros((0, 0))  # [D, D] float64
     free = np.ones(len(all_p), dtype=bool)
     out_boxes, out_p, found = [], [], []
     for seed in order:

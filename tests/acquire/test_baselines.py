@@ -8,9 +8,10 @@ import pytest
 
 from alwork.acquire.baselines import HYBRID_SCORES, drive_tiers, kmeans, typicality
 from alwork.errors import AlworkError, ConfigError
-from alwork.pool.schema import SCORE_COLUMNS
+from alwork.uncertainty.score_columns import SCORE_COLUMNS
 from alwork.seeding import numpy_rng
-from alwork.acquire.strategies import STRATEGIES, Candidates, select
+from alwork.acquire.candidates import Candidates
+from alwork.acquire.strategies import STRATEGIES, select
 from alwork.acquire.budget import Budget
 
 

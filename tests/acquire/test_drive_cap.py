@@ -10,9 +10,12 @@ import numpy as np
 import pytest
 
 from alwork.errors import AlworkError, ConfigError
-from alwork.pool.schema import SCORE_COLUMNS
+from alwork.uncertainty.score_columns import SCORE_COLUMNS
 from alwork.acquire.kcenter import within_across_distance
-from alwork.acquire.strategies import STRATEGIES, Candidates, check_options, drive_cap, fill_budget, get_strategy, kcenter_greedy, select
+from alwork.acquire.candidates import Candidates
+from alwork.acquire.kcenter import kcenter_greedy
+from alwork.acquire.ranking import drive_cap, fill_budget
+from alwork.acquire.strategies import STRATEGIES, check_options, get_strategy, select
 from alwork.acquire.budget import Budget
 from alwork.seeding import numpy_rng
 

@@ -6,8 +6,11 @@ import numpy as np
 import pytest
 
 from alwork.errors import AlworkError, ConfigError
-from alwork.pool.schema import SCORE_COLUMNS
-from alwork.acquire.strategies import STRATEGIES, Candidates, Strategy, _sq_dist_to_rows, check_options, fill_budget, kcenter_greedy, rank_order, select
+from alwork.uncertainty.score_columns import SCORE_COLUMNS
+from alwork.acquire.candidates import Candidates
+from alwork.acquire.kcenter import _sq_dist_to_rows, kcenter_greedy
+from alwork.acquire.ranking import fill_budget, rank_order
+from alwork.acquire.strategies import STRATEGIES, Strategy, check_options, select
 from alwork.ranks import average_ranks
 from alwork.acquire.budget import Budget
 from alwork.seeding import numpy_rng

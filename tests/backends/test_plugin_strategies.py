@@ -9,12 +9,13 @@ import pytest
 from plugin_helpers import cli, register, tiny_config
 
 from alwork.errors import AlworkError, PluginError
-from alwork.acquire.strategies import STRATEGIES, Candidates, get_strategy, select, strategy_names
+from alwork.acquire.candidates import Candidates
+from alwork.acquire.strategies import STRATEGIES, get_strategy, select, strategy_names
 from alwork.acquire.budget import Budget
 
 RULES = '''
 from alwork.api import Strategy, select_by_score
-from alwork.acquire.strategies import drive_cap
+from alwork.acquire.ranking import drive_cap
 
 
 def fewest_boxes(cands, budget, ctx):

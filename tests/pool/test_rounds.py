@@ -36,7 +36,7 @@ from alwork.crash import CRASH_POINTS
 from alwork.pool.db import transaction
 from alwork.pool.selection import load_candidates, select_by_column_sql
 from alwork.pool.schema import Round, pack_frame_scores, unpack_frame_scores
-from alwork.acquire.strategies import SelectContext
+from alwork.acquire.ranking import SelectContext
 
 import plain_sql
 from plain_sql import dump, q

@@ -16,7 +16,7 @@ import torch
 
 from alwork.errors import ConfigError
 from alwork.uncertainty.mc import McFrame
-from alwork.pool.schema import SCORE_COLUMNS
+from alwork.uncertainty.score_columns import SCORE_COLUMNS
 from alwork.uncertainty.frame_scores import ScoringConfig, frame_scores
 
 P = [0.875, 0.75, 0.625, 0.375, 0.8125, 0.25]  # exact in binary: the floor compares exactly
