@@ -1,4 +1,4 @@
-"""Why does the aleatoric variance not grow with distance? Measurements for issue 16.
+"""Why does the aleatoric variance not grow with distance? The measurements behind alwork.eval.localisation.
 
     python scripts/diagnose_aleatoric.py CHECKPOINT DATA [--frames N] [--passes 0]
 

@@ -1,4 +1,4 @@
-"""The pilot that chooses ``[al] epochs`` before any strategy is compared (issue 13).
+"""The pilot that chooses ``[al] epochs`` before any strategy is compared.
 
 Runs the study config with ``random`` only (no A/A control, no full-pool reference,
 random for the study's ``rounds``), once per candidate ``epochs``, and applies the rule

@@ -125,7 +125,7 @@ class DetectorBackend:
         """Optimiser steps :meth:`train` takes for this labeled set and round."""
         s = self.settings
         if round_index == 0 or (s.al.epochs == 0 and not from_checkpoint):
-            return s.train.steps  # version 1 retrained from scratch for the full schedule
+            return s.train.steps  # the fixed-steps rule retrains from scratch for the full schedule
         n_initial = sum(1 for f in labeled if f.labeled_round == 0)
         return s.al.round_steps(len(labeled) - n_initial, n_initial, s.train.batch_size)
 

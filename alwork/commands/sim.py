@@ -83,8 +83,39 @@ def sim(
     world (a scenario type drawn by --shares); manifest.json's frame_info names each
     frame's drive, index, time and scenario, and sim_gt's track_id follows each object.
     """
-    from alwork.sim import write_dataset, write_drives
+    _check_drive_flags(frames, drives, frames_per_drive, frame_interval, shares, first_drive)
+    from alwork.commands.common import experiment_config
 
+    settings = experiment_config(config)
+    domain_cfg = settings.sim.domain(domain)
+    t0 = time.perf_counter()
+    if drives is None:
+        from alwork.sim import write_dataset
+
+        n = DEFAULT_FRAMES if frames is None else frames
+        with progress_bar(n, f"sim {domain}") as advance:
+            manifest = write_dataset(
+                out, domain, n, seed, domain_cfg, settings.sim.lidar,
+                progress=lambda _n: advance(), overwrite=overwrite,
+            )
+        what = f"{n} frames"
+    else:
+        from alwork.sim import write_drives
+
+        drive_cfg = _drive_config(domain, frames_per_drive, frame_interval, shares)
+        n = drives * drive_cfg.frames_per_drive
+        with progress_bar(n, f"sim {domain} drives") as advance:
+            manifest = write_drives(
+                out, domain, drives, seed, domain_cfg, drive_cfg, settings.sim.lidar,
+                progress=lambda _n: advance(), first_drive=first_drive, overwrite=overwrite,
+            )
+        what = f"{drives} drives x {drive_cfg.frames_per_drive} frames"
+    _echo_summary(domain, what, time.perf_counter() - t0, out, manifest, drives is not None)
+
+
+def _check_drive_flags(frames: int | None, drives: int | None, frames_per_drive: int | None,
+                       frame_interval: float | None, shares: str | None, first_drive: int) -> None:
+    """Refuse the drive flags without --drives, and --frames with it."""
     if drives is None:
         extra = [flag for flag, value in (("--frames-per-drive", frames_per_drive),
                                           ("--frame-interval", frame_interval),
@@ -95,32 +126,13 @@ def sim(
         raise AlworkError("--frames and --drives: give one (i.i.d. frames or drives)")
     elif drives < 1:
         raise ConfigError(f"--drives: must be >= 1, got {drives}")
-    from alwork.commands.common import experiment_config
 
-    settings = experiment_config(config)
-    domain_cfg = settings.sim.domain(domain)
-    t0 = time.perf_counter()
-    if drives is None:
-        n = DEFAULT_FRAMES if frames is None else frames
-        with progress_bar(n, f"sim {domain}") as advance:
-            manifest = write_dataset(
-                out, domain, n, seed, domain_cfg, settings.sim.lidar,
-                progress=lambda _n: advance(), overwrite=overwrite,
-            )
-        what = f"{n} frames"
-    else:
-        drive_cfg = _drive_config(domain, frames_per_drive, frame_interval, shares)
-        n = drives * drive_cfg.frames_per_drive
-        with progress_bar(n, f"sim {domain} drives") as advance:
-            manifest = write_drives(
-                out, domain, drives, seed, domain_cfg, drive_cfg, settings.sim.lidar,
-                progress=lambda _n: advance(), first_drive=first_drive, overwrite=overwrite,
-            )
-        what = f"{drives} drives x {drive_cfg.frames_per_drive} frames"
-    seconds = time.perf_counter() - t0
+
+def _echo_summary(domain: str, what: str, seconds: float, out: Path, manifest: dict, with_drives: bool) -> None:
+    """What was written: frames, time, drives per scenario, boxes per class, points."""
     counts = ", ".join(f"{k} {v}" for k, v in manifest["boxes_per_class"].items())
     typer.echo(f"{domain}: {what} in {seconds:.1f} s -> {out}")
-    if drives is not None:
+    if with_drives:
         kinds = ", ".join(f"{k} {v}" for k, v in manifest["scenario_drives"].items())
         typer.echo(f"  drives per scenario: {kinds}")
     typer.echo(f"  boxes: {counts or 'none'}")

@@ -147,9 +147,10 @@ class ALSettings:
     ``train.batch_size`` holds ``k = max(1, round(batch_size * target_share))`` of them
     (all of it when the initial labeled set is empty); the initial labeled set fills the
     rest. So every acquired frame is seen ``epochs`` times, however many there are, and
-    the highway frames cannot dilute them. ``epochs = 0`` is version 1's rule (kept for
-    the experiments it stored): ``finetune_steps`` steps drawn uniformly from the whole
-    labeled set, starting from the previous round (``finetune``) or from scratch.
+    the highway frames cannot dilute them. ``epochs = 0`` is the fixed-steps rule (the
+    one stored experiments without ``epochs`` trained by): ``finetune_steps`` steps drawn
+    uniformly from the whole labeled set, starting from the previous round (``finetune``)
+    or from scratch.
     """
 
     strategy: str = "mi"
@@ -197,7 +198,7 @@ class ALSettings:
             raise ConfigError("al.candidates: set it there or in al.strategy_options, not both")
         if self.epochs > 0 and not self.finetune:
             raise ConfigError(
-                "al.finetune: false is version 1's spelling of init = 'scratch' and only "
+                "al.finetune: false is the fixed-steps rule's spelling of init = 'scratch' and only "
                 "applies with epochs = 0; set al.init instead"
             )
 
@@ -376,9 +377,9 @@ def settings_from_dict(data: dict[str, Any], where: str = "config") -> Settings:
 
 
 def stored_settings(config: dict[str, Any], where: str) -> Settings:
-    """The settings an experiment stored in the database. A config written before
-    ``[al] epochs`` existed trained each round by version 1's rule, which ``epochs = 0``
-    keeps (see :class:`ALSettings`), and one written before the fast paths existed takes
+    """The settings an experiment stored in the database. A stored config without
+    ``[al] epochs`` trained each round by the fixed-steps rule, ``epochs = 0`` (see
+    :class:`ALSettings`), and one without the fast-path settings takes
     :data:`alwork.model.train.LEGACY_VALUES`, so its rounds resume as they were started."""
     config = with_legacy_values(config)
     al = config.get("al")

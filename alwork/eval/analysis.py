@@ -136,60 +136,84 @@ def detection_records(
         raise ValueError(f"{len(sim_gt)} sim_gt lists but {len(samples)} samples")
     parts = []
     for k, (frame, sample) in enumerate(zip(frames, samples)):
-        boxes = _np(frame.boxes).astype(np.float64).reshape(-1, 7)
-        d = len(boxes)
-        idx = _np(frame.index).astype(np.int64)
-        gt = np.asarray(sample.boxes, dtype=np.float64).reshape(-1, 7)
-        b3 = best_iou(boxes, gt, iou="3d")
-        bb = best_iou(boxes, gt, iou="bev")
-        gi = b3.gt_index
-        has = gi >= 0
-        safe = np.where(has, gi, 0)
-        ignored = np.asarray(sample.ignore, dtype=bool).reshape(-1)
-        npts = np.asarray(sample.num_points).reshape(-1) if sample.num_points is not None else None
-        occ_gt = (
-            _sim_gt_occlusion(gt, sim_gt[k], sim_gt_tolerance)
-            if sim_gt is not None and sim_gt[k] is not None
-            else np.full(len(gt), np.nan)
-        )
-        tv_axis = _np(frame.tv_axis)[idx].reshape(d, 3)
-        sigma2 = frame.sigma2
-        if sigma2 is None:
-            ale_axis = np.full((d, 3), np.nan)
-        else:
-            ale_axis = _np(sigma2)[idx].reshape(d, 8, 3).sum(axis=1)
-        cols: dict[str, Any] = {
-            "frame": [sample.frame_id] * d,
-            "det": np.arange(d),
-            "score": _np(frame.scores).astype(np.float64).reshape(-1),
-        }
-        for j, name in enumerate(("x", "y", "z", "l", "w", "h", "yaw")):
-            cols[name] = boxes[:, j]
-        cols["distance"] = np.hypot(boxes[:, 0], boxes[:, 1])
-        cols["iou_3d"] = b3.iou
-        cols["iou_bev"] = bb.iou
-        cols["gt_index"] = gi
-        # pandas' nullable types keep "no match" apart from False / 0.
-        cols["gt_ignored"] = pd.array(
-            [bool(ignored[g]) if h else None for g, h in zip(safe, has)], dtype="boolean"
-        )
-        cols["gt_num_points"] = pd.array(
-            [int(npts[g]) if h and npts is not None else None for g, h in zip(safe, has)], dtype="Int64"
-        )
-        cols["occlusion"] = np.where(has, occ_gt[safe] if len(gt) else np.nan, np.nan)
-        cols["se"] = _np(frame.se)[idx].astype(np.float64)
-        cols["mi"] = _np(frame.mi)[idx].astype(np.float64)
-        cols["det_se"] = _np(frame.det_se)[idx].astype(np.float64)
-        cols["tv"] = tv_axis.sum(axis=1)
-        for j, a in enumerate(AXES):
-            cols[f"tv_{a}"] = tv_axis[:, j]
-        cols["ale"] = ale_axis.sum(axis=1)
-        for j, a in enumerate(AXES):
-            cols[f"ale_{a}"] = ale_axis[:, j]
-        parts.append(pd.DataFrame(cols, columns=list(RECORD_COLUMNS)))
+        sim_k = sim_gt[k] if sim_gt is not None else None
+        parts.append(_frame_records(frame, sample, sim_k, sim_gt_tolerance))
     if not parts:
         return pd.DataFrame({c: [] for c in RECORD_COLUMNS})
     return pd.concat(parts, ignore_index=True)
+
+
+def _frame_records(frame: Any, sample: Any, sim_gt: Sequence[Mapping[str, Any]] | None,
+                   sim_gt_tolerance: float) -> pd.DataFrame:
+    """:func:`detection_records` of one frame: its ``D`` fused detections, rank order."""
+    boxes = _np(frame.boxes).astype(np.float64).reshape(-1, 7)
+    d = len(boxes)
+    cols: dict[str, Any] = {
+        "frame": [sample.frame_id] * d,
+        "det": np.arange(d),
+        "score": _np(frame.scores).astype(np.float64).reshape(-1),
+    }
+    for j, name in enumerate(("x", "y", "z", "l", "w", "h", "yaw")):
+        cols[name] = boxes[:, j]
+    cols["distance"] = np.hypot(boxes[:, 0], boxes[:, 1])
+    cols.update(_match_columns(boxes, sample, sim_gt, sim_gt_tolerance))
+    cols.update(_uncertainty_columns(frame, d))
+    return pd.DataFrame(cols, columns=list(RECORD_COLUMNS))
+
+
+def _match_columns(boxes: np.ndarray, sample: Any, sim_gt: Sequence[Mapping[str, Any]] | None,
+                   sim_gt_tolerance: float) -> dict[str, Any]:
+    """Per detection ``boxes [D, 7]``: the best-matching ground truth of ``sample`` by 3D
+    IoU and what is known of it (``iou_3d``, ``iou_bev``, ``gt_index``, ``gt_ignored``,
+    ``gt_num_points``, ``occlusion``)."""
+    gt = np.asarray(sample.boxes, dtype=np.float64).reshape(-1, 7)
+    b3 = best_iou(boxes, gt, iou="3d")
+    bb = best_iou(boxes, gt, iou="bev")
+    gi = b3.gt_index
+    has = gi >= 0
+    safe = np.where(has, gi, 0)
+    ignored = np.asarray(sample.ignore, dtype=bool).reshape(-1)
+    npts = np.asarray(sample.num_points).reshape(-1) if sample.num_points is not None else None
+    occ_gt = (
+        _sim_gt_occlusion(gt, sim_gt, sim_gt_tolerance)
+        if sim_gt is not None
+        else np.full(len(gt), np.nan)
+    )
+    return {
+        "iou_3d": b3.iou,
+        "iou_bev": bb.iou,
+        "gt_index": gi,
+        # pandas' nullable types keep "no match" apart from False / 0.
+        "gt_ignored": pd.array([bool(ignored[g]) if h else None for g, h in zip(safe, has)], dtype="boolean"),
+        "gt_num_points": pd.array(
+            [int(npts[g]) if h and npts is not None else None for g, h in zip(safe, has)], dtype="Int64"
+        ),
+        "occlusion": np.where(has, occ_gt[safe] if len(gt) else np.nan, np.nan),
+    }
+
+
+def _uncertainty_columns(frame: Any, d: int) -> dict[str, Any]:
+    """Per fused detection of ``frame`` (``D`` of them): ``se``, ``mi``, ``det_se`` (nats),
+    ``tv`` and ``ale`` with their per-axis parts (m^2; ``ale`` NaN without a log-variance head)."""
+    idx = _np(frame.index).astype(np.int64)
+    tv_axis = _np(frame.tv_axis)[idx].reshape(d, 3)
+    sigma2 = frame.sigma2
+    if sigma2 is None:
+        ale_axis = np.full((d, 3), np.nan)
+    else:
+        ale_axis = _np(sigma2)[idx].reshape(d, 8, 3).sum(axis=1)
+    cols: dict[str, Any] = {
+        "se": _np(frame.se)[idx].astype(np.float64),
+        "mi": _np(frame.mi)[idx].astype(np.float64),
+        "det_se": _np(frame.det_se)[idx].astype(np.float64),
+        "tv": tv_axis.sum(axis=1),
+    }
+    for j, a in enumerate(AXES):
+        cols[f"tv_{a}"] = tv_axis[:, j]
+    cols["ale"] = ale_axis.sum(axis=1)
+    for j, a in enumerate(AXES):
+        cols[f"ale_{a}"] = ale_axis[:, j]
+    return cols
 
 
 def detection_sigma2(frames: Sequence[Any]) -> np.ndarray:

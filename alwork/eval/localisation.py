@@ -1,4 +1,4 @@
-"""What makes a box hard to localise: the aleatoric diagnosis of issue 16 as pure functions.
+"""What makes a box hard to localise: the aleatoric diagnosis as pure functions.
 
 The true corner error of matched detections (:func:`corner_residuals`,
 :func:`corner_error_columns`), Pearson's r that says why it is undefined

@@ -84,7 +84,7 @@ class ModelConfig:
     head_fg_iou: float = 0.5
     head_bg_iou: float = 0.5
     # ROIs sampled per frame for the head's loss, a quarter of them positive (at most 16):
-    # 64 since issue 12 (128 before), chosen by Table I over 3 seeds (docs/model.md).
+    # 64, chosen by Table I over 3 seeds (docs/model.md).
     head_batch_size: int = 64
     head_positive_fraction: float = 0.25
     head_add_gt_proposals: bool = True

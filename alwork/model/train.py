@@ -110,9 +110,9 @@ def resolved_config(
     }
 
 
-# Settings added after configs were first stored, at the value that reproduces the code
-# from before them where that differs from today's default (the faster paths of issue 12
-# became the defaults later; a config that does not name them was trained without them).
+# Settings a stored config may lack, at the value that reproduces how such a config was
+# trained where that differs from the default (a config that does not name the faster
+# paths was trained without them).
 LEGACY_VALUES: dict[str, dict[str, Any]] = {
     "model": {"roi_align": "grid_sample", "channels_last": False},
     "train": {"fused_adam": False},
@@ -223,6 +223,95 @@ def learning_rate(cfg: TrainConfig, step: int) -> float:
     return cfg.lr * (cfg.lr_drop_factor if step >= cfg.lr_drop_at * cfg.steps else 1.0)
 
 
+def _start_from(checkpoint: Path, init_from: Path | None, config: dict[str, Any], model: Detector,
+                optim: torch.optim.Optimizer) -> tuple[int, list[dict[str, Any]]]:
+    """Load what training starts from into ``model`` and ``optim``: ``checkpoint`` when it
+    exists (refused when its config differs from ``config``), else ``init_from``'s weights
+    when given; returns ``(first step, loss history so far)``."""
+    if checkpoint.exists():
+        payload = load_checkpoint(checkpoint)
+        payload["config"] = _with_new_keys(payload["config"], config)
+        if payload["config"] != config:
+            where = first_difference(payload["config"], config)
+            raise AlworkError(
+                f"{checkpoint}: trained with a different config (first difference: {where}); "
+                "use another output path or the original config"
+            )
+        model.load_state_dict(payload["model_state"])
+        optim.load_state_dict(payload["optimizer_state"])
+        return payload["step"], payload["history"]
+    if init_from is not None:
+        model.load_state_dict(load_checkpoint(init_from)["model_state"])
+    return 0, []
+
+
+def _payload_writer(config: dict[str, Any], variant: str, model: Detector, optim: torch.optim.Optimizer,
+                    history: list[dict[str, Any]], n_frames: int, device: torch.device,
+                    autocast: torch.dtype | None) -> Callable[[int], dict[str, Any]]:
+    """``step -> checkpoint payload`` of the live ``model``, ``optim`` and ``history``."""
+    # Off the CPU, checkpoints hold CPU copies, so any machine loads them; on the CPU the
+    # live states are written, without a copy.
+    portable = (lambda state: state) if device.type == "cpu" else _on_cpu
+    autocast_name = "none" if autocast is None else str(autocast).removeprefix("torch.")
+
+    def payload_at(step: int) -> dict[str, Any]:
+        return {
+            "config": config,
+            "variant": variant,
+            "step": step,
+            "model_state": portable(model.state_dict()),
+            "optimizer_state": portable(optim.state_dict()),
+            "history": history,
+            "n_train_frames": n_frames,
+            # Where it trained: provenance only, not compared on resume (module docstring).
+            "runtime": {"device": device.type, "autocast": autocast_name},
+        }
+
+    return payload_at
+
+
+def _step_batch(samples: Sequence[Sample], grid: BevGrid, train_cfg: TrainConfig, mix: Mix | None, seed: int,
+                step: int, device: torch.device) -> tuple[torch.Tensor, list[torch.Tensor]]:
+    """Step ``step``'s batch on ``device``: BEV ``[B, C, H, W]`` and one target tensor per
+    frame, drawn by :func:`batch_indices` (or :func:`mixed_batch_indices` with ``mix``) and
+    flipped across y where the seeded coin says so and the grid is symmetric in y."""
+    if mix is None:
+        idx = batch_indices(len(samples), train_cfg.batch_size, step, seed)
+    else:
+        idx = mixed_batch_indices(len(samples), mix, train_cfg.batch_size, step, seed)
+    can_flip = train_cfg.flip_y and math.isclose(grid.y_range[0], -grid.y_range[1])
+    flips = numpy_rng(seed, "train", "flip", step).random(len(idx)) < 0.5
+    flips &= can_flip
+    bev, targets = make_batch(samples, idx, flips)
+    return bev.to(device), [t.to(device) for t in targets]
+
+
+def _optimise(model: Detector, optim: torch.optim.Optimizer, train_cfg: TrainConfig,
+              batch: tuple[torch.Tensor, list[torch.Tensor]], seed: int, step: int, device: torch.device,
+              autocast: torch.dtype | None, checkpoint: Path) -> dict[str, float]:
+    """One optimiser step on ``batch``; the step's loss terms by name. A non-finite total
+    raises :class:`TrainingDiverged` before the weights change."""
+    bev, targets = batch
+    for group in optim.param_groups:
+        group["lr"] = learning_rate(train_cfg, step)
+    with autocast_context(device, autocast):
+        losses = model(bev, targets, torch_generator(seed, "train", "step", step))
+    total = losses["total"]
+    # The step's loss values in one transfer (a GPU waits once per step, not per term).
+    values = dict(zip(losses, torch.stack([v.detach().float() for v in losses.values()]).tolist()))
+    if not math.isfinite(values["total"]):
+        raise TrainingDiverged(
+            f"non-finite loss at step {step} "
+            f"({', '.join(f'{k}={v:.4g}' for k, v in values.items())}); "
+            f"last good checkpoint kept at {checkpoint}"
+        )
+    optim.zero_grad(set_to_none=True)
+    total.backward()
+    torch.nn.utils.clip_grad_norm_(model.parameters(), train_cfg.grad_clip)
+    optim.step()
+    return values
+
+
 def train(
     samples: Sequence[Sample],
     grid: BevGrid,
@@ -254,73 +343,17 @@ def train(
     if mix is not None:
         config["mix"] = mix._asdict()
     device = torch.device("cpu" if device is None else device)
-    # Moved before the optimiser is built, so that its state lives where the weights do.
+    # On the device before the optimiser is built, so that its state lives where the weights do.
     model = build_detector(model_cfg, grid, seed).to(device)
     optim = make_optimizer(model, train_cfg)
-    start, history = 0, []
-    if checkpoint.exists():
-        payload = load_checkpoint(checkpoint)
-        payload["config"] = _with_new_keys(payload["config"], config)
-        if payload["config"] != config:
-            where = first_difference(payload["config"], config)
-            raise AlworkError(
-                f"{checkpoint}: trained with a different config (first difference: {where}); "
-                "use another output path or the original config"
-            )
-        model.load_state_dict(payload["model_state"])
-        optim.load_state_dict(payload["optimizer_state"])
-        start, history = payload["step"], payload["history"]
-    elif init_from is not None:
-        model.load_state_dict(load_checkpoint(init_from)["model_state"])
-
-    can_flip = train_cfg.flip_y and math.isclose(grid.y_range[0], -grid.y_range[1])
-
-    # Off the CPU, checkpoints hold CPU copies, so any machine loads them; on the CPU the
-    # states are written as they always were.
-    portable = (lambda state: state) if device.type == "cpu" else _on_cpu
-    autocast_name = "none" if autocast is None else str(autocast).removeprefix("torch.")
-
-    def payload_at(step: int) -> dict[str, Any]:
-        return {
-            "config": config,
-            "variant": model_cfg.variant,
-            "step": step,
-            "model_state": portable(model.state_dict()),
-            "optimizer_state": portable(optim.state_dict()),
-            "history": history,
-            "n_train_frames": len(samples),
-            # Where it trained: provenance only, not compared on resume (module docstring).
-            "runtime": {"device": device.type, "autocast": autocast_name},
-        }
+    start, history = _start_from(checkpoint, init_from, config, model, optim)
+    payload_at = _payload_writer(config, model_cfg.variant, model, optim, history, len(samples), device, autocast)
 
     model.train()
     t0 = time.perf_counter()
     for step in range(start, train_cfg.steps):
-        if mix is None:
-            idx = batch_indices(len(samples), train_cfg.batch_size, step, seed)
-        else:
-            idx = mixed_batch_indices(len(samples), mix, train_cfg.batch_size, step, seed)
-        flips = numpy_rng(seed, "train", "flip", step).random(len(idx)) < 0.5
-        flips &= can_flip
-        bev, targets = make_batch(samples, idx, flips)
-        bev, targets = bev.to(device), [t.to(device) for t in targets]
-        for group in optim.param_groups:
-            group["lr"] = learning_rate(train_cfg, step)
-        with autocast_context(device, autocast):
-            losses = model(bev, targets, torch_generator(seed, "train", "step", step))
-        total = losses["total"]
-        # The step's loss values in one transfer (a GPU waits once per step, not per term).
-        values = dict(zip(losses, torch.stack([v.detach().float() for v in losses.values()]).tolist()))
-        if not math.isfinite(values["total"]):
-            raise TrainingDiverged(
-                f"non-finite loss at step {step} "
-                f"({', '.join(f'{k}={v:.4g}' for k, v in values.items())}); "
-                f"last good checkpoint kept at {checkpoint}"
-            )
-        optim.zero_grad(set_to_none=True)
-        total.backward()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), train_cfg.grad_clip)
-        optim.step()
+        batch = _step_batch(samples, grid, train_cfg, mix, seed, step, device)
+        values = _optimise(model, optim, train_cfg, batch, seed, step, device, autocast, checkpoint)
         history.append({k: round(v, 6) for k, v in values.items()} | {"step": step})
         done = step + 1
         if done % train_cfg.checkpoint_every == 0 or done == train_cfg.steps:

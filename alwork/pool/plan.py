@@ -249,8 +249,8 @@ def _reconcile_plan(s: Session, experiment: str, rnd: Round, plan: RoundPlan) ->
         )
         rnd.strategy, rnd.strategy_options = strategy.name, options
         rnd.budget_unit, rnd.budget = budget.unit, int(budget.amount)
-        # Frame scores are the select step's, so a round still scoring has none, unless it
-        # was migrated from schema 3: those are the old strategy's scores, not the new one's.
+        # Frame scores are the select step's, so a round still scoring has none, unless its
+        # rows were migrated with scores: those are the old strategy's, not the new one's.
         s.execute(delete(FrameScore).where(FrameScore.round_id == rnd.id))
     if plan.label_source is not None and plan.label_source != rnd.label_source:
         if rnd.status in ("scoring", "selected", "awaiting_labels"):

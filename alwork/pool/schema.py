@@ -41,10 +41,7 @@ from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
 
 from alwork.uncertainty.score_columns import SCORE_COLUMNS
 
-# 2: rounds.init, rounds.train_steps, frame_results; 3: frames.drive_id, frames.scenario;
-# 4: frame_scores, one row of blobs per round (scores.score moved out);
-# 5: frames.label_sha256, label_files (people's label files, copied and hashed)
-# 6: scores.miss_mass, ens_mi, ens_entropy, mi_fused
+# The tables' version; alwork.pool.migrate lists what each revision up to it adds.
 SCHEMA_VERSION = 6
 
 # Round statuses in the order a round passes through them. A round whose labels come
@@ -144,7 +141,7 @@ class Frame(Base):
     n_boxes: Mapped[int | None]
     labeled_round: Mapped[int | None]  # round index that labeled it (0 = initial set)
     # The recording (drive / KITTI sequence) the frame belongs to; NULL for an i.i.d.
-    # frame, which is its own drive (schema 3).
+    # frame, which is its own drive.
     drive_id: Mapped[str | None] = mapped_column(String(64))
     # The simulated scenario type ('urban_street', 'parking_lot', ...); NULL if unknown.
     scenario: Mapped[str | None] = mapped_column(String(64))
@@ -198,9 +195,9 @@ class Round(Base):
 class Score(Base):
     """Every heuristic's score of one pool frame in one round (the model of round - 1).
 
-    The strategy's own frame score is not here but in :class:`FrameScore` (schema 4): it
-    is written once per selection, and an UPDATE of this wide, seven-index table rewrote
-    every row and every index entry of the pool.
+    The strategy's own frame score is not here but in :class:`FrameScore`: it is written
+    once per selection, and an UPDATE of this wide, seven-index table would rewrite every
+    row and every index entry of the pool.
     """
 
     __tablename__ = "scores"
@@ -237,7 +234,7 @@ for _col in SCORE_COLUMNS:
 
 class FrameScore(Base):
     """The value the round's strategy ranked each candidate by: one row per array-path
-    round (schema 4), the candidates' frame ids and scores as two blobs.
+    round, the candidates' frame ids and scores as two blobs.
 
     ``frame_ids``: int64 little endian, ``[F]``, the candidates' frame ids ascending;
     ``scores``: float64 little endian, ``[F]``, aligned with ``frame_ids``, NaN kept as NaN
@@ -249,10 +246,10 @@ class FrameScore(Base):
 
     Why blobs, as :class:`Feature` stores vectors: every frame score of an array-path
     selection is a function of what the database already stores (heuristic columns,
-    features, seed, round), and nobody reads it row by row. A row per candidate paid an
+    features, seed, round), and nobody reads it row by row. A row per candidate pays an
     index entry and two foreign-key checks per candidate: 1.5 s to insert 99,000 on
     PostgreSQL, two thirds of it those checks (0.5 s without them; a loaded 2-core
-    machine), in a select of 2.0-2.4 s against a goal of well under a second (issue 17).
+    machine), in a select of 2.0-2.4 s against a goal of well under a second.
     One row is one single-row INSERT on both backends.
     """
 
@@ -265,7 +262,7 @@ class FrameScore(Base):
     scores: Mapped[bytes] = mapped_column(LargeBinary)  # float64 LE [F], NaN as NaN
 
 
-# The byte layout of FrameScore's blobs (schema 4; a change needs a revision).
+# The byte layout of FrameScore's blobs (a change needs a migration revision).
 FRAME_ID_DTYPE = np.dtype("<i8")
 FRAME_SCORE_DTYPE = np.dtype("<f8")
 

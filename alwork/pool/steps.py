@@ -319,7 +319,7 @@ class RoundSteps:
 
     def _init_checkpoint(self, s: Session, rnd: Round) -> Path | None:
         """The checkpoint round ``rnd`` trains from (None: from scratch), by ``rnd.init``."""
-        init = rnd.init or ("previous" if rnd.finetune else "scratch")  # rows of schema 1
+        init = rnd.init or ("previous" if rnd.finetune else "scratch")  # a migrated row without init
         if rnd.round_index == 0 or init == "scratch":
             return None
         exp = s.get_one(Experiment, rnd.experiment_id)
@@ -424,7 +424,7 @@ def _store_frame_scores(s: Session, round_id: int, frame_ids: np.ndarray, values
     round) and nobody reads it row by row, while a row per candidate paid an index entry
     and two foreign-key checks per candidate: 1.5 s for 99,000 candidates on PostgreSQL,
     two thirds of it those checks (0.5 s without them; a loaded 2-core machine), in a
-    select of 2.0-2.4 s against a goal of well under a second (issue 17); this one row of
+    select of 2.0-2.4 s against a goal of well under a second; this one row of
     2 x 784 KB takes about 0.1 s there for 98,000 (most of it PostgreSQL trying to
     compress the blobs), the whole select 0.5 s. The select step calls this in the
     transaction that stores its queries, so a crashed select stored none and its rerun

@@ -46,7 +46,7 @@ from alwork.sim.traffic import (
     World,
     straight,
 )
-from alwork.sim.urban import UrbanConfig, urban_layout
+from alwork.sim.urban import UrbanConfig, UrbanLayout, urban_layout
 
 _VRU_HEADWAY = 0.3  # metres a pedestrian or cyclist keeps free in front
 _LANE_SPREAD = 1.5  # m/s: a vehicle's desired speed around its lane's
@@ -109,9 +109,11 @@ def _signal(scfg: Signalled, rng: np.random.Generator, red_left: float | None = 
     return Signal(phases, cycle - min(red_left, cycle - phases[0][1]))
 
 
-def _urban(scfg: Traffic, base: UrbanConfig, rng: np.random.Generator,
-           ground_z: float, x_range: tuple[float, float], density: float, route: float,
-           v_ego: float) -> _Plan:
+def _urban_config(scfg: Traffic, base: UrbanConfig, rng: np.random.Generator, x_range: tuple[float, float],
+                  density: float, route: float) -> tuple[UrbanConfig, tuple[int, int], int]:
+    """The urban sampler's config stretched over ``x_range`` (m) and scaled by ``density``,
+    the cross street's moving vehicles per lane and the lanes per direction (drawn from
+    ``rng`` first, the drive's only draw here)."""
     x_lo, x_hi = x_range
     over: dict = {}
     lanes = _draw_int(getattr(scfg, "lanes_per_direction", (base.lanes_per_direction,) * 2), rng)
@@ -139,15 +141,15 @@ def _urban(scfg: Traffic, base: UrbanConfig, rng: np.random.Generator,
         base, **over, building_x_range=x_range, parked_x_range=x_range, moving_x_range=x_range,
         vru_x_range=x_range, moving_per_lane=_scale(base.moving_per_lane, f * density),
         pedestrians=_scale(base.pedestrians, fv), cyclists=_scale(base.cyclists, fv))
-    layout = urban_layout(cfg, rng, ground_z, cross)
-    st = layout.street
-    if isinstance(scfg, QueueScenario):
-        _pack_queue(layout.placer, cfg, scfg, st.forward, x_range, ground_z, rng)
-    # The sampler puts kerb poles every few metres, across the cross street's mouth too;
-    # a snapshot's cross traffic is placed around them, but moving traffic would stop.
-    _drop(layout.placer, lambda name, box: name == "Pole"
-          and abs(box[0] - st.cross_x) < st.cross_half + 1.0)
+    return cfg, cross, lanes
 
+
+def _urban_lane_paths(layout: UrbanLayout, cfg: UrbanConfig, x_range: tuple[float, float]) -> list[Path]:
+    """One path per lane of ``layout``, in its lane order: the main street's lanes run
+    over ``x_range`` and stop before the junction, the cross street's run across it."""
+    x_lo, x_hi = x_range
+    st = layout.street
+    lw = cfg.lane_width
     y_end = max(cfg.cross_building_extent, *np.abs(cfg.cross_y_range)) + 10.0
     main_stop = (st.cross_x - st.cross_half - 3.0, st.cross_x + st.cross_half + 3.0)
     paths = []
@@ -164,6 +166,14 @@ def _urban(scfg: Traffic, base: UrbanConfig, rng: np.random.Generator,
         else:
             paths.append(straight(centre, y_end, -np.pi / 2, 2 * y_end,
                                   stop=y_end - st.curb[1] - 1.0, group="cross", width=lw))
+    return paths
+
+
+def _urban_vru_path(layout: UrbanLayout, x_range: tuple[float, float]) -> Callable[[float, float, float, str], Path]:
+    """``(x, y, yaw, kind) -> Path`` of a pedestrian or cyclist: across the street on a
+    crosswalk, else along the sidewalk to the end of ``x_range`` it faces."""
+    x_lo, x_hi = x_range
+    st = layout.street
 
     def vru_path(x: float, y: float, yaw: float, kind: str) -> Path:
         if kind == "pedestrian" and st.curb[0] < y < st.curb[1]:  # on a crosswalk
@@ -174,14 +184,38 @@ def _urban(scfg: Traffic, base: UrbanConfig, rng: np.random.Generator,
             return straight(x, y, 0.0, max(x_hi - x, 1.0))
         return straight(x, y, np.pi, max(x - x_lo, 1.0))
 
+    return vru_path
+
+
+def _urban_spawners(scfg: Traffic, base: UrbanConfig, cfg: UrbanConfig, layout: UrbanLayout,
+                    cross: tuple[int, int], density: float) -> list[Spawner]:
+    """One spawner per lane, its rate (vehicles per second) the base scene's density per
+    metre times the mean speed, so the flow stays what the layout started with."""
     speed = scfg.vehicle_speed
     k_main = np.mean(base.moving_per_lane) * density / _span(base.moving_x_range)
     k_cross = np.mean(cross) / _span(cfg.cross_y_range)
-    spawners = [Spawner(j, (k_main if axis == "x" else k_cross) * np.mean(speed),
-                        cfg.class_mix, speed, cfg.lane_offset_sigma,
-                        np.deg2rad(cfg.heading_jitter_deg))
-                for j, (_, _, axis) in enumerate(layout.lanes)]
-    plan = _Plan(layout.placer, paths, _nearest(st.forward), vru_path, spawners)
+    return [Spawner(j, (k_main if axis == "x" else k_cross) * np.mean(speed),
+                    cfg.class_mix, speed, cfg.lane_offset_sigma,
+                    np.deg2rad(cfg.heading_jitter_deg))
+            for j, (_, _, axis) in enumerate(layout.lanes)]
+
+
+def _urban(scfg: Traffic, base: UrbanConfig, rng: np.random.Generator,
+           ground_z: float, x_range: tuple[float, float], density: float, route: float,
+           v_ego: float) -> _Plan:
+    # The draws from ``rng`` come in a fixed order (lanes, layout, queue, signal, wave), so
+    # a drive's world is a function of its seed.
+    cfg, cross, lanes = _urban_config(scfg, base, rng, x_range, density, route)
+    layout = urban_layout(cfg, rng, ground_z, cross)
+    st = layout.street
+    if isinstance(scfg, QueueScenario):
+        _pack_queue(layout.placer, cfg, scfg, st.forward, x_range, ground_z, rng)
+    # The sampler puts kerb poles every few metres, across the cross street's mouth too;
+    # a snapshot's cross traffic is placed around them, but moving traffic would stop.
+    _drop(layout.placer, lambda name, box: name == "Pole"
+          and abs(box[0] - st.cross_x) < st.cross_half + 1.0)
+    plan = _Plan(layout.placer, _urban_lane_paths(layout, cfg, x_range), _nearest(st.forward),
+                 _urban_vru_path(layout, x_range), _urban_spawners(scfg, base, cfg, layout, cross, density))
     if isinstance(scfg, Signalled):
         plan.signal = _signal(scfg, rng, rng.uniform(*scfg.red_left)
                               if isinstance(scfg, IntersectionScenario) else None)

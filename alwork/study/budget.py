@@ -132,39 +132,53 @@ def labels_saved(
     for strategy in strategies_in(runs) if len(runs) else []:
         own = runs[runs["strategy"] == strategy]
         for fraction in fractions:
-            refs_used, frames, boxes, least_frames, least_boxes, hours = [], [], [], [], [], []
-            for (_, seed), curve in own.groupby(["experiment", "seed"], sort=True):
-                ref = float(refs.get(seed, fallback))
-                refs_used.append(ref)
-                curve = curve.sort_values("round")
-                hit = None if math.isnan(ref) else _crossing(curve, target_metric, fraction * ref)
-                if hit is not None:
-                    frames.append(hit[0])
-                    boxes.append(hit[1])
-                    hours.append(_hours_at(curve, hit[0]))
-                last = curve.iloc[-1]
-                f_least, b_least = hit if hit is not None else (last["acquired_frames"], last["acquired_boxes"])
-                least_frames.append(float(f_least))
-                least_boxes.append(float(b_least))
-            n = len(refs_used)
-            reached = len(frames) == n and n > 0
-            reference = float(np.mean(refs_used)) if n else math.nan
-            rows.append({
-                "strategy": strategy,
-                "fraction": float(fraction),
-                "metric": target_metric,
-                "reference": reference,
-                "threshold": fraction * reference,
-                "seeds": n,
-                "seeds_reached": len(frames),
-                "frames": float(np.mean(frames)) if reached else math.nan,
-                "boxes": float(np.mean(boxes)) if reached else math.nan,
-                # No reference, no threshold: nothing to bound.
-                "frames_at_least": float(np.mean(least_frames)) if n and not math.isnan(reference) else math.nan,
-                "boxes_at_least": float(np.mean(least_boxes)) if n and not math.isnan(reference) else math.nan,
-                "hours": float(np.mean(hours)) if reached else math.nan,
-            })
+            rows.append(_need_row(own, strategy, fraction, target_metric, refs, fallback))
     out = pd.DataFrame(rows, columns=[*LABELS_SAVED_COLUMNS[:11], "hours"])
+    return _against_baseline(out, baseline)[LABELS_SAVED_COLUMNS]
+
+
+def _need_row(own: pd.DataFrame, strategy: str, fraction: float, target_metric: str, refs: pd.Series,
+              fallback: float) -> dict[str, Any]:
+    """One row of :func:`labels_saved`, before the comparison with the baseline: the
+    runs ``own`` of ``strategy`` (one curve per experiment and seed) against ``fraction``
+    of each seed's reference in ``refs`` (``fallback`` for a seed without one)."""
+    refs_used, frames, boxes, least_frames, least_boxes, hours = [], [], [], [], [], []
+    for (_, seed), curve in own.groupby(["experiment", "seed"], sort=True):
+        ref = float(refs.get(seed, fallback))
+        refs_used.append(ref)
+        curve = curve.sort_values("round")
+        hit = None if math.isnan(ref) else _crossing(curve, target_metric, fraction * ref)
+        if hit is not None:
+            frames.append(hit[0])
+            boxes.append(hit[1])
+            hours.append(_hours_at(curve, hit[0]))
+        last = curve.iloc[-1]
+        f_least, b_least = hit if hit is not None else (last["acquired_frames"], last["acquired_boxes"])
+        least_frames.append(float(f_least))
+        least_boxes.append(float(b_least))
+    n = len(refs_used)
+    reached = len(frames) == n and n > 0
+    reference = float(np.mean(refs_used)) if n else math.nan
+    return {
+        "strategy": strategy,
+        "fraction": float(fraction),
+        "metric": target_metric,
+        "reference": reference,
+        "threshold": fraction * reference,
+        "seeds": n,
+        "seeds_reached": len(frames),
+        "frames": float(np.mean(frames)) if reached else math.nan,
+        "boxes": float(np.mean(boxes)) if reached else math.nan,
+        # No reference, no threshold: nothing to bound.
+        "frames_at_least": float(np.mean(least_frames)) if n and not math.isnan(reference) else math.nan,
+        "boxes_at_least": float(np.mean(least_boxes)) if n and not math.isnan(reference) else math.nan,
+        "hours": float(np.mean(hours)) if reached else math.nan,
+    }
+
+
+def _against_baseline(out: pd.DataFrame, baseline: str) -> pd.DataFrame:
+    """``out`` (rows of :func:`_need_row`) with the ``*_vs_random``, ``*_vs_random_below``
+    and ``hours_saved`` columns against ``baseline``'s rows at the same fraction."""
     base = out[out["strategy"] == baseline].set_index("fraction")
 
     def baseline_values(column: str) -> pd.Series:
@@ -181,7 +195,7 @@ def labels_saved(
         out[f"{col}_vs_random_below"] = (out[col] / baseline_values(f"{col}_at_least")).where(short)
     # Hours the baseline needs, less the strategy's: what the rule saves.
     out["hours_saved"] = out["fraction"].map(base["hours"]) - out["hours"] if len(base) else math.nan
-    return out[LABELS_SAVED_COLUMNS]
+    return out
 
 
 def goal_verdict(

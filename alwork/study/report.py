@@ -21,11 +21,11 @@ from __future__ import annotations
 
 import json
 import platform
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from importlib import metadata
 from pathlib import Path
-from typing import Any
 
 import pandas as pd
 from matplotlib.figure import Figure
@@ -138,6 +138,48 @@ def versions() -> dict[str, str]:
     return out
 
 
+@dataclass
+class _Figures:
+    """The figures a report draws into ``out``: file -> caption, and a note for each one
+    that could not be drawn."""
+
+    out: Path
+    notes: list[str]
+    drawn: dict[str, str] = field(default_factory=dict)
+
+    def draw(self, name: str, caption: str, make: Callable[[], Figure]) -> None:
+        try:
+            fig = make()
+        except AlworkError as exc:
+            self.notes.append(f"`{name}` not drawn: {exc}")
+            return
+        _save(fig, self.out / name)
+        self.drawn[name] = caption
+
+
+@dataclass
+class ReportData:
+    """Everything ``report.md`` is rendered from (:func:`write_report` gathers it)."""
+
+    study: str
+    exps: pd.DataFrame
+    table: pd.DataFrame
+    saved: pd.DataFrame
+    paired: pd.DataFrame
+    span: str
+    figures: Mapping[str, str]
+    picks: pd.DataFrame
+    drive_lines: list[str]
+    mi_summary: pd.DataFrame | None
+    notes: Sequence[str]
+    config_text: str | None
+    engine: Engine
+    times: pd.DataFrame
+    plan_lines: Sequence[str] = ()
+    gallery_lines: Sequence[str] = ()
+    axis: BudgetAxis = "acquired_frames"
+
+
 def write_report(
     engine: Engine,
     study: str,
@@ -185,7 +227,6 @@ def write_report(
     table = rounds_table(engine, study)
     # So does one mixing frame and box budgets: its AUBC and plan would have no one x-axis.
     axis = budget_axis(table)
-    unit = axis_unit(axis)
     out.mkdir(parents=True, exist_ok=True)
     _write_csv(out / "rounds.csv", table)
     times = time_summary(stage_seconds(engine, study))
@@ -193,91 +234,19 @@ def write_report(
     notes: list[str] = []
     if not len(table):
         notes.append("no experiment of the study has started a round yet")
-    figures: dict[str, str] = {}  # file -> caption
-
-    def figure(name: str, caption: str, make: Any) -> None:
-        try:
-            fig = make()
-        except AlworkError as exc:
-            notes.append(f"`{name}` not drawn: {exc}")
-            return
-        _save(fig, out / name)
-        figures[name] = caption
-
-    has_target = TARGET_METRIC in table.columns
-    if has_target:
-        saved = labels_saved(table)
-        if not len(reference_values(table, TARGET_METRIC)):
-            notes.append("no evaluated full-pool reference run with an urban F1@0.5 above 0: no ceiling, "
-                         "so no target to reach")
-    else:
-        saved = pd.DataFrame(columns=LABELS_SAVED_COLUMNS)
-        notes.append(f"no round has {TARGET_METRIC!r} yet: no labels-saved table, no urban curves")
+    figures = _Figures(out, notes)
+    saved = _labels_saved(table, notes)
     _write_csv(out / "labels_saved.csv", saved)
-    counts = {}
-    for metric, iou in PAIRED_METRICS.items():
-        c = frame_counts(engine, study, URBAN_SPLIT, iou, axis)
-        counts[metric] = c[c["strategy"] != FULL]
-    try:
-        paired = paired_table(counts, primary=primary, n_boot=BOOTSTRAP_REPLICATES, seed=0)
-        span = aubc_span(counts["f1@0.5"], unit)
-    except AlworkError as exc:
-        paired, span = paired_table({}), ""
-        notes.append(f"no paired comparison: {exc}")
-    if not len(paired) and len(table):
-        notes.append("no per-frame test results stored (rounds from before schema 2?): no paired table")
+    paired, span = _paired(engine, study, table, axis, primary, notes)
     _write_csv(out / "paired.csv", paired)
-    if has_target:
-        figure("curves_frames.png", "Urban test F1 @ 0.5, F1 @ 0.7 and AP against the pool frames labeled",
-               lambda: plot_learning_curves(table, "acquired_frames"))
-        figure("curves_boxes.png", "The same against the boxes labeled",
-               lambda: plot_learning_curves(table, "acquired_boxes"))
-        # The README's figure: on the study's budget axis, as its AUBC.
-        figure("urban_f1.png", f"Urban test F1 @ IoU 0.5 against the pool {unit} labeled",
-               lambda: plot_learning_curves(table, axis, [TARGET_METRIC]))
-    highway = f"{HIGHWAY_SPLIT} f1@0.5"
-    if highway in table.columns:
-        figure("forgetting.png", "Highway test F1 @ IoU 0.5 over rounds", lambda: plot_forgetting(table, highway))
-    else:
-        notes.append(f"no round has {highway!r}: no forgetting figure")
-
-    mi_path = Path(mi_before_csv) if mi_before_csv is not None else out / "mi_before.csv"
-    mi_summary = None
-    if mi_path.is_file():
-        mi = pd.read_csv(mi_path)
-        if {"split", "mi"} <= set(mi.columns):
-            figure("mi_before.png", "Frame MI under the round-0 model: highway test vs urban pool",
-                   lambda: plot_mi_before(mi))
-            stats = [c for c in ("mi", "tv") if c in mi.columns]
-            mi_summary = mi.groupby("split")[stats].agg(["count", "mean", "median"])
-            mi_summary.columns = [f"{a} {b}" for a, b in mi_summary.columns]
-            mi_summary = mi_summary.reset_index()
-        else:
-            notes.append(f"{mi_path} lacks the columns split and mi: no MI figure")
-    else:
-        notes.append(f"no {mi_path.name} beside the report (the study run writes it): "
-                     "no before-adaptation MI figure")
-
+    _draw_curves(figures, table, axis)
+    mi_summary = _mi_before(figures, Path(mi_before_csv) if mi_before_csv is not None else out / "mi_before.csv")
     picked = acquired_frames(engine, study)
-    objects = sim_objects(picked)
-    picks = picks_table(picked, objects)
-    if len(picks):
-        _write_csv(out / "picks.csv", picks)
-    if len(objects):
-        figure("picks.png", "Class mix, distance and occlusion of the objects in the acquired frames",
-               lambda: plot_picks(objects))
-    elif len(picked):
-        notes.append("the acquired frames have no sim_gt files (not simulated data): no picks figure")
-
-    plan_lines = plan_section(table, out, notes) if has_target else []
-    try:
-        gallery = write_gallery(engine, study, out)
-        gallery_lines = gallery.markdown_lines(relative_to=out)
-    except AlworkError as exc:
-        gallery_lines = []
-        notes.append(f"no gallery: {exc}")
-    report = _render(study, exps, table, saved, paired, span, figures, picks, drive_lines(picked),
-                     mi_summary, notes, config_text, engine, times, plan_lines, gallery_lines, axis)
+    picks = _picks(figures, picked)
+    plan_lines = plan_section(table, out, notes) if TARGET_METRIC in table.columns else []
+    gallery_lines = _gallery_lines(engine, study, out, notes)
+    report = _render(ReportData(study, exps, table, saved, paired, span, figures.drawn, picks, drive_lines(picked),
+                                mi_summary, notes, config_text, engine, times, plan_lines, gallery_lines, axis))
     path = out / "report.md"
     atomic_write(path, report)
     if html:
@@ -288,36 +257,118 @@ def write_report(
     return path
 
 
-def _render(
-    study: str,
-    exps: pd.DataFrame,
-    table: pd.DataFrame,
-    saved: pd.DataFrame,
-    paired: pd.DataFrame,
-    span: str,
-    figures: Mapping[str, str],
-    picks: pd.DataFrame,
-    drive_lines: list[str],
-    mi_summary: pd.DataFrame | None,
-    notes: Sequence[str],
-    config_text: str | None,
-    engine: Engine,
-    times: pd.DataFrame,
-    plan_lines: Sequence[str] = (),
-    gallery_lines: Sequence[str] = (),
-    axis: BudgetAxis = "acquired_frames",
-) -> str:
-    unit = axis_unit(axis)
-    seeds = sorted(exps["seed"].unique())
-    strategies = strategies_in(exps)
-    initial = table[table["round"] == 0]["labeled_frames"]
+def _labels_saved(table: pd.DataFrame, notes: list[str]) -> pd.DataFrame:
+    """:func:`labels_saved` of ``table``, empty (with a note) before any round has the target metric."""
+    if TARGET_METRIC not in table.columns:
+        notes.append(f"no round has {TARGET_METRIC!r} yet: no labels-saved table, no urban curves")
+        return pd.DataFrame(columns=LABELS_SAVED_COLUMNS)
+    saved = labels_saved(table)
+    if not len(reference_values(table, TARGET_METRIC)):
+        notes.append("no evaluated full-pool reference run with an urban F1@0.5 above 0: no ceiling, "
+                     "so no target to reach")
+    return saved
+
+
+def _paired(engine: Engine, study: str, table: pd.DataFrame, axis: BudgetAxis, primary: Sequence[str],
+            notes: list[str]) -> tuple[pd.DataFrame, str]:
+    """The paired AUBC table of :data:`PAIRED_METRICS` on the urban test split over
+    ``axis``, and the AUBC's label span; empty (with a note) when there is nothing to pair."""
+    counts = {}
+    for metric, iou in PAIRED_METRICS.items():
+        c = frame_counts(engine, study, URBAN_SPLIT, iou, axis)
+        counts[metric] = c[c["strategy"] != FULL]
+    try:
+        paired = paired_table(counts, primary=primary, n_boot=BOOTSTRAP_REPLICATES, seed=0)
+        span = aubc_span(counts["f1@0.5"], axis_unit(axis))
+    except AlworkError as exc:
+        paired, span = paired_table({}), ""
+        notes.append(f"no paired comparison: {exc}")
+    if not len(paired) and len(table):
+        notes.append("no per-frame test results stored (rounds migrated without them?): no paired table")
+    return paired, span
+
+
+def _draw_curves(figures: _Figures, table: pd.DataFrame, axis: BudgetAxis) -> None:
+    """The urban learning curves (when a round has the target metric) and the highway
+    forgetting figure (when a round has the highway F1, else a note)."""
+    if TARGET_METRIC in table.columns:
+        figures.draw("curves_frames.png", "Urban test F1 @ 0.5, F1 @ 0.7 and AP against the pool frames labeled",
+                     lambda: plot_learning_curves(table, "acquired_frames"))
+        figures.draw("curves_boxes.png", "The same against the boxes labeled",
+                     lambda: plot_learning_curves(table, "acquired_boxes"))
+        # The README's figure: on the study's budget axis, as its AUBC.
+        figures.draw("urban_f1.png", f"Urban test F1 @ IoU 0.5 against the pool {axis_unit(axis)} labeled",
+                     lambda: plot_learning_curves(table, axis, [TARGET_METRIC]))
+    highway = f"{HIGHWAY_SPLIT} f1@0.5"
+    if highway in table.columns:
+        figures.draw("forgetting.png", "Highway test F1 @ IoU 0.5 over rounds",
+                     lambda: plot_forgetting(table, highway))
+    else:
+        figures.notes.append(f"no round has {highway!r}: no forgetting figure")
+
+
+def _mi_before(figures: _Figures, mi_path: Path) -> pd.DataFrame | None:
+    """The before-adaptation MI figure from ``mi_path`` and its per-split summary (count,
+    mean, median of ``mi`` and ``tv``); None, with a note, when the file is absent or lacks
+    the columns."""
+    if not mi_path.is_file():
+        figures.notes.append(f"no {mi_path.name} beside the report (the study run writes it): "
+                             "no before-adaptation MI figure")
+        return None
+    mi = pd.read_csv(mi_path)
+    if not {"split", "mi"} <= set(mi.columns):
+        figures.notes.append(f"{mi_path} lacks the columns split and mi: no MI figure")
+        return None
+    figures.draw("mi_before.png", "Frame MI under the round-0 model: highway test vs urban pool",
+                 lambda: plot_mi_before(mi))
+    stats = [c for c in ("mi", "tv") if c in mi.columns]
+    mi_summary = mi.groupby("split")[stats].agg(["count", "mean", "median"])
+    mi_summary.columns = [f"{a} {b}" for a, b in mi_summary.columns]
+    return mi_summary.reset_index()
+
+
+def _picks(figures: _Figures, picked: pd.DataFrame) -> pd.DataFrame:
+    """What the strategies picked (``picks.csv`` and ``picks.png`` from the frames' sim_gt
+    files); the picks table, empty for data that is not simulated."""
+    objects = sim_objects(picked)
+    picks = picks_table(picked, objects)
+    if len(picks):
+        _write_csv(figures.out / "picks.csv", picks)
+    if len(objects):
+        figures.draw("picks.png", "Class mix, distance and occlusion of the objects in the acquired frames",
+                     lambda: plot_picks(objects))
+    elif len(picked):
+        figures.notes.append("the acquired frames have no sim_gt files (not simulated data): no picks figure")
+    return picks
+
+
+def _gallery_lines(engine: Engine, study: str, out: Path, notes: list[str]) -> list[str]:
+    """The gallery's markdown lines (:func:`~alwork.study.gallery.write_gallery`), none with a note when it fails."""
+    try:
+        gallery = write_gallery(engine, study, out)
+        return gallery.markdown_lines(relative_to=out)
+    except AlworkError as exc:
+        notes.append(f"no gallery: {exc}")
+        return []
+
+
+def _render(d: ReportData) -> str:
+    """``report.md`` of ``d``, top to bottom."""
+    return "\n".join([*_intro_lines(d), *_results_lines(d), *_figure_lines(d), *_closing_lines(d)])
+
+
+def _intro_lines(d: ReportData) -> list[str]:
+    unit = axis_unit(d.axis)
+    seeds = sorted(d.exps["seed"].unique())
+    strategies = strategies_in(d.exps)
+    initial = d.table[d.table["round"] == 0]["labeled_frames"]
     lines = [
-        f"# Study `{study}`",
+        f"# Study `{d.study}`",
         "",
         f"Generated {datetime.now(timezone.utc):%Y-%m-%d %H:%M} UTC from "
-        f"`{engine.url.render_as_string(hide_password=True)}` by alwork {alwork.__version__}.",
+        f"`{d.engine.url.render_as_string(hide_password=True)}` by alwork {alwork.__version__}.",
         "",
-        f"{len(exps)} experiment{'s' if len(exps) != 1 else ''}: strategies {', '.join(strategies)}; seeds "
+        f"{len(d.exps)} experiment{'s' if len(d.exps) != 1 else ''}: strategies {', '.join(strategies)}; seeds "
         f"{', '.join(str(s) for s in seeds)}."
         + (f" Initial labeled (highway) set: {initial.mean():.0f} frames." if len(initial) else ""),
         "",
@@ -330,15 +381,22 @@ def _render(
     if unit != "frames":
         lines += [f"The study budgets its rounds in **{unit}**: the paired AUBC, the label budget "
                   f"plan and the goal are taken over acquired {unit}.", ""]
-    if len(paired):
-        lines += paired_section(paired, span, unit)
-    lines += training_section(table)
-    if len(saved):
+    return lines
+
+
+def _results_lines(d: ReportData) -> list[str]:
+    """The paired comparison, training, labels saved, the plan, the last round and the
+    target metric by round."""
+    lines: list[str] = []
+    if len(d.paired):
+        lines += paired_section(d.paired, d.span, axis_unit(d.axis))
+    lines += training_section(d.table)
+    if len(d.saved):
         lines += [
             "## Labels saved",
             "",
-            f"Pool labels needed to reach {fractions(saved)} of the full-pool "
-            f"`{saved['metric'].iloc[0]}`. "
+            f"Pool labels needed to reach {fractions(d.saved)} of the full-pool "
+            f"`{d.saved['metric'].iloc[0]}`. "
             "Each run is held to its own seed's full-pool value; the frames where its curve, made "
             "monotone by a running maximum, first reaches the threshold are interpolated on log "
             "frames (boxes read off the run's frames-to-boxes line there). A "
@@ -346,21 +404,27 @@ def _render(
             "there within the rounds run; '(> n)' is then the lower bound (a seed short of it "
             "counts its last round's labels), and '< p%' the share of random's need it bounds.",
             "",
-            markdown_table(saved_markdown(saved)),
+            markdown_table(saved_markdown(d.saved)),
             "",
-            goal_verdict(saved, paired, unit=unit),
+            goal_verdict(d.saved, d.paired, unit=axis_unit(d.axis)),
             "",
         ]
-    lines += plan_lines
-    final = final_table(table)
+    lines += d.plan_lines
+    final = final_table(d.table)
     if len(final):
         lines += ["## Last round", "", "Mean ± std over seeds at the last round every seed of the "
                   "strategy has evaluated.", "", markdown_table(final_markdown(final)), ""]
-    if TARGET_METRIC in table.columns:
-        curve = curve_markdown(table, TARGET_METRIC, axis)
+    if TARGET_METRIC in d.table.columns:
+        curve = curve_markdown(d.table, TARGET_METRIC, d.axis)
         if len(curve):
             lines += [f"### `{TARGET_METRIC}` by round (mean over seeds)", "",
                       markdown_table(curve), ""]
+    return lines
+
+
+def _figure_lines(d: ReportData) -> list[str]:
+    """The figure sections, with the MI summary and the picks table beside their figures."""
+    lines: list[str] = []
     sections = [
         ("Learning curves", ("urban_f1.png", "curves_frames.png", "curves_boxes.png")),
         ("Highway forgetting", ("forgetting.png",)),
@@ -368,31 +432,37 @@ def _render(
         ("What each strategy picked", ("picks.png",)),
     ]
     for title, names in sections:
-        present = [n for n in names if n in figures]
-        if not present and not (title.startswith("Domain") and mi_summary is not None) and not (
-            title.startswith("What") and len(picks)
+        present = [n for n in names if n in d.figures]
+        if not present and not (title.startswith("Domain") and d.mi_summary is not None) and not (
+            title.startswith("What") and len(d.picks)
         ):
             continue
         lines += [f"## {title}", ""]
         for name in present:
-            lines += [f"![{figures[name]}]({name})", "", f"*{figures[name]}.*", ""]
-        if title.startswith("Domain") and mi_summary is not None:
-            lines += [markdown_table(mi_summary), ""]
-        if title.startswith("What") and len(picks):
+            lines += [f"![{d.figures[name]}]({name})", "", f"*{d.figures[name]}.*", ""]
+        if title.startswith("Domain") and d.mi_summary is not None:
+            lines += [markdown_table(d.mi_summary), ""]
+        if title.startswith("What") and len(d.picks):
             lines += ["Pooled over seeds; the `full` row is the whole pool. Shares of the "
                       "objects in the acquired frames; distance and occlusion over vehicles.", "",
-                      markdown_table(picks), ""]
-            lines += drive_lines
-    if gallery_lines:
-        lines += ["## Gallery: what the first round picked", "", *gallery_lines, ""]
-    if len(times) > 1:
+                      markdown_table(d.picks), ""]
+            lines += d.drive_lines
+    if d.gallery_lines:
+        lines += ["## Gallery: what the first round picked", "", *d.gallery_lines, ""]
+    return lines
+
+
+def _closing_lines(d: ReportData) -> list[str]:
+    """Where the time went, the notes, the files, the config and the versions."""
+    lines: list[str] = []
+    if len(d.times) > 1:
         lines += ["## Where the time went", "", "Minutes of each round stage (`rounds.timings`), "
                   "summed over each strategy's seeds and rounds; `share` is of the whole study. Each "
                   "seed's round-0 model is trained once, by its first run, and counted there; "
                   "simulating the data is not a round stage and is left out.", "",
-                  markdown_table(times, digits=2), ""]
-    if notes:
-        lines += ["## Notes", ""] + [f"- {n}" for n in notes] + [""]
+                  markdown_table(d.times, digits=2), ""]
+    if d.notes:
+        lines += ["## Notes", ""] + [f"- {n}" for n in d.notes] + [""]
     lines += [
         "## Files", "",
         "- `rounds.csv`: every round of every experiment (labels, every metric on every test split)",
@@ -402,15 +472,15 @@ def _render(
         "- `plan.csv`, `plan_validation.csv`: the label budget planner's fits and its hold-out check",
         "- `timings.csv`: minutes per round stage and strategy",
     ]
-    if len(picks):
+    if len(d.picks):
         lines.append("- `picks.csv`: what each strategy picked")
     lines += ["", "## Config", ""]
-    if config_text is not None:
-        lines += [fence(config_text, "toml"), ""]
+    if d.config_text is not None:
+        lines += [fence(d.config_text, "toml"), ""]
     else:
-        first = str(exps["experiment"].iloc[0])
+        first = str(d.exps["experiment"].iloc[0])
         lines += [f"The resolved config stored with `{first}` (strategy and seed differ per experiment):",
-                  "", fence(json.dumps(stored_config(engine, first), indent=2, sort_keys=True), "json"), ""]
+                  "", fence(json.dumps(stored_config(d.engine, first), indent=2, sort_keys=True), "json"), ""]
     lines += ["## Versions", "", markdown_table(pd.DataFrame(list(versions().items()),
                                                             columns=["package", "version"])), ""]
-    return "\n".join(lines)
+    return lines

@@ -147,7 +147,27 @@ def rounds_table(engine: Engine, study: str, exps: pd.DataFrame | None = None) -
     (random first, full last), seed and round.
     """
     exps = study_experiments(engine, study) if exps is None else exps
-    ids = [int(i) for i in exps["experiment_id"]]
+    rounds, acquired, costs, metrics = _round_rows(engine, [int(i) for i in exps["experiment_id"]])
+    table = pd.DataFrame(
+        rounds,
+        columns=["round_id", "experiment_id", "round", "round_strategy", "status",
+                 "budget_unit", "budget", "pool_mi_mean", "init", "train_steps"],
+    )
+    table = exps.merge(table, on="experiment_id", how="inner")
+    table["study"] = study
+    table = _with_labels(table, acquired, costs)
+    table, metric_cols = _with_metrics(table, metrics)
+    table["_order"] = table["strategy"].map(strategy_key)
+    table = table.sort_values(["_order", "seed", "experiment", "round"]).reset_index(drop=True)
+    table["budget"] = table["budget"].astype("Int64")
+    table["train_steps"] = table["train_steps"].astype("Int64")
+    return table[BASE_COLUMNS + metric_cols]
+
+
+def _round_rows(engine: Engine, ids: list[int]) -> tuple[list, list, dict[int, Any], list]:
+    """What :func:`rounds_table` reads of experiments ``ids``, in one read-only transaction:
+    their rounds, the frames (and boxes) each round acquired per domain, each experiment's
+    labelling cost and every stored metric."""
     with transaction(engine, read_only=True) as s:
         rounds = s.execute(
             select(
@@ -173,16 +193,13 @@ def rounds_table(engine: Engine, study: str, exps: pd.DataFrame | None = None) -
             .join(Round, Round.id == Metric.round_id)
             .where(Round.experiment_id.in_(ids))
         ).all()
+    return rounds, acquired, costs, metrics
 
-    table = pd.DataFrame(
-        rounds,
-        columns=["round_id", "experiment_id", "round", "round_strategy", "status",
-                 "budget_unit", "budget", "pool_mi_mean", "init", "train_steps"],
-    )
-    table = exps.merge(table, on="experiment_id", how="inner")
-    table["study"] = study
 
-    # Labels per round, then running sums over the experiment's rounds.
+def _with_labels(table: pd.DataFrame, acquired: list, costs: dict[int, Any]) -> pd.DataFrame:
+    """``table`` (one row per round) with the labels per round, then their running sums
+    over the experiment's rounds (``labeled_*``, ``acquired_*``, ``urban_frames_labeled``)
+    and the acquired labels priced in hours by each experiment's cost."""
     acq = pd.DataFrame(acquired, columns=["experiment_id", "round", "domain", "frames", "boxes"])
     acq["urban"] = np.where(acq["domain"] == "urban", acq["frames"], 0)
     per_round = acq.groupby(["experiment_id", "round"], as_index=False)[["frames", "boxes", "urban"]].sum()
@@ -202,21 +219,20 @@ def rounds_table(engine: Engine, study: str, exps: pd.DataFrame | None = None) -
     per_frame = table["experiment_id"].map(lambda i: costs[i].seconds_per_frame)
     per_box = table["experiment_id"].map(lambda i: costs[i].seconds_per_box)
     table["acquired_hours"] = (table["acquired_frames"] * per_frame + table["acquired_boxes"] * per_box) / 3600.0
+    return table
 
+
+def _with_metrics(table: pd.DataFrame, metrics: list) -> tuple[pd.DataFrame, list[str]]:
+    """``table`` with every stored metric as a ``'<split> <metric>'`` column (NaN where a
+    round has none), and those columns in :func:`_metric_key` order."""
     m = pd.DataFrame(metrics, columns=["round_id", "split", "name", "value"])
-    metric_cols: list[str] = []
-    if len(m):
-        m["column"] = m["split"] + " " + m["name"]
-        wide = m.pivot_table(index="round_id", columns="column", values="value", aggfunc="first")
-        wide = wide.reindex(columns=sorted(wide.columns, key=_metric_key))
-        table = table.merge(wide, left_on="round_id", right_index=True, how="left")
-        metric_cols = list(wide.columns)
-
-    table["_order"] = table["strategy"].map(strategy_key)
-    table = table.sort_values(["_order", "seed", "experiment", "round"]).reset_index(drop=True)
-    table["budget"] = table["budget"].astype("Int64")
-    table["train_steps"] = table["train_steps"].astype("Int64")
-    return table[BASE_COLUMNS + metric_cols]
+    if not len(m):
+        return table, []
+    m["column"] = m["split"] + " " + m["name"]
+    wide = m.pivot_table(index="round_id", columns="column", values="value", aggfunc="first")
+    wide = wide.reindex(columns=sorted(wide.columns, key=_metric_key))
+    table = table.merge(wide, left_on="round_id", right_index=True, how="left")
+    return table, list(wide.columns)
 
 
 def budget_axis(table: pd.DataFrame) -> BudgetAxis:
@@ -279,7 +295,7 @@ def frame_counts(
     """Per-frame test counts of every evaluated round (``frame_results``): columns
     ``strategy, seed, round, budget, frame_key, tp, fp, fn, drive`` at 3D IoU ``iou`` on
     ``split`` (``drive``: the test frame's drive id, None for a frame without one), the input of :mod:`alwork.study.paired` (empty where rounds stored none:
-    a database from before schema 2).
+    rounds migrated without per-frame results).
 
     ``budget`` is the round's acquired frames or acquired boxes, the column ``axis`` of
     the rounds table (default :func:`budget_axis` of the study, which refuses a study
@@ -312,7 +328,7 @@ def acquired_frames(
     """One row per frame a study's rounds acquired: ``experiment, strategy, seed, round,
     frame_key, path, domain, n_boxes, drive_id, scenario`` (round 0's initial set only
     with ``include_initial``). ``drive_id`` is None for a frame without a drive (i.i.d.:
-    its own), ``scenario`` None where unknown (KITTI, databases before schema 3).
+    its own), ``scenario`` None where unknown (KITTI, frames migrated without one).
     ``exps`` as in :func:`rounds_table`."""
     exps = study_experiments(engine, study) if exps is None else exps
     ids = [int(i) for i in exps["experiment_id"]]

@@ -15,7 +15,8 @@ from alwork.eval.run import frame_counts
 from alwork.pool import RoundPlan
 from alwork.seeding import numpy_rng
 from alwork.config.settings import ALSettings, settings_from_dict, stored_settings
-from alwork.acquire.strategies import Candidates, get_strategy, select
+from alwork.acquire.candidates import Candidates
+from alwork.acquire.strategies import get_strategy, select
 from alwork.acquire.budget import Budget
 from alwork.study.run import (FULL, _eval_plan, _longest_first, expected_steps, load_study, plan_runs,
                               rounds_of, strategies_of)
@@ -70,9 +71,9 @@ def test_epochs_0_is_version_1s_rule_of_fixed_steps_and_finetune():
         ({"min_steps": 0}, "config: al.min_steps: must be >= 1, got 0"),
         ({"epochs": -1}, "config: al.epochs: must be >= 0, got -1.0"),
         ({"init": "bogus"}, "config: al.init: 'bogus' is not one of 'round0', 'previous', 'scratch'"),
-        ({"finetune": False}, "config: al.finetune: false is version 1's spelling of init = 'scratch' "
+        ({"finetune": False}, "config: al.finetune: false is the fixed-steps rule's spelling of init = 'scratch' "
                               "and only applies with epochs = 0; set al.init instead"),
-        ({"finetune": False, "epochs": 2}, "al.finetune: false is version 1's spelling"),
+        ({"finetune": False, "epochs": 2}, "al.finetune: false is the fixed-steps rule's spelling"),
     ],
 )
 def test_bad_al_values_are_refused_by_name(al, message):
