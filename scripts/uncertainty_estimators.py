@@ -32,7 +32,7 @@ import torch
 
 from alwork.data.dataset import KittiDataset
 from alwork.uncertainty.ensemble import Clusters
-from alwork.uncertainty.estimators import UncertaintyConfig
+from alwork.uncertainty.designs import CLUSTER_DESIGNS, MC_DESIGNS
 from alwork.eval.estimator_table import estimator_row
 from alwork.eval.records import label_detections
 from alwork.eval.run import frame_counts, frame_results, predict
@@ -50,22 +50,7 @@ from alwork.uncertainty.scores import binary_entropy
 COLUMNS = ["estimator", "setting", "score", "auroc_fp_tp", "auroc_ci_low", "auroc_ci_high",
            "spearman_frame_errors", "spearman_error_rate", "ece", "nll", "cost_ratio", "seeds"]
 RUNS = Path("runs/uncertainty")
-MC_DESIGNS: dict[str, UncertaintyConfig] = {
-    "paper (p model 0.5, fc1-fc3, 20 passes, frame masks)": UncertaintyConfig(),
-    "p 0.1": UncertaintyConfig(dropout=0.1),
-    "p 0.3": UncertaintyConfig(dropout=0.3),
-    "10 passes": UncertaintyConfig(passes=10),
-    "40 passes": UncertaintyConfig(passes=40),
-    "masks per proposal": UncertaintyConfig(masks="proposal"),
-    "fc1 only": UncertaintyConfig(dropout_layers=("fc1",)),
-}
-CLUSTER_DESIGNS: dict[str, UncertaintyConfig] = {
-    "cluster fusion, fc1-fc3": UncertaintyConfig(fusion="cluster"),
-    "cluster fusion, fc1-fc3 + rpn": UncertaintyConfig(fusion="cluster", dropout_layers=("fc1", "fc2", "fc3", "rpn")),
-    # The RPN trained without dropout: a gentler test-time rate for it and the head.
-    "cluster fusion, fc1-fc3 + rpn, p 0.1": UncertaintyConfig(
-        fusion="cluster", dropout=0.1, dropout_layers=("fc1", "fc2", "fc3", "rpn")),
-}
+
 
 
 def _train_missing(s, seeds, mh_seeds, heads) -> None:

@@ -67,13 +67,16 @@ def _echo_verdicts(out: Path) -> None:
     import pandas as pd
 
     from alwork.study.budget import MIN_SEEDS
+    from alwork.study.gate import read_gates
+    from alwork.study.report_sections import gate_words
     from alwork.study.verdicts import verdict_lines
 
     path = out / "paired.csv"
     paired = pd.read_csv(path) if path.is_file() else pd.DataFrame()
     if len(paired):
         typer.echo("AUBC of urban F1@0.5 against random (paired by seed):")
-        for line in verdict_lines(paired, "f1@0.5", min_seeds=MIN_SEEDS):
+        gates = gate_words(read_gates(out / "gate.csv"))
+        for line in verdict_lines(paired, "f1@0.5", min_seeds=MIN_SEEDS, gates=gates):
             typer.echo(f"  {line}")
 
 

@@ -27,20 +27,21 @@ from __future__ import annotations
 
 import html
 import json
+from collections.abc import Sequence
 from datetime import datetime, timezone
 from importlib import resources
 from pathlib import Path
 from typing import Any
 
 import pandas as pd
-from sqlalchemy import Engine, select
+from sqlalchemy import Engine
 
 import alwork
 from alwork.errors import AlworkError
 from alwork.fileio import atomic_write
-from alwork.pool.db import transaction
 from alwork.study import html_data as hd
 from alwork.study.budget import MIN_SEEDS, goal_verdict
+from alwork.study.gate import Gate, gate_frame
 from alwork.study.verdicts import verdict_lines
 from alwork.study.picks import sim_objects
 from alwork.study.tables import (
@@ -112,19 +113,22 @@ def study_page(
     notes: list[str],
     detect_top: int = DETECT_TOP,
     exps: pd.DataFrame | None = None,
+    gates: Sequence[Gate] = (),
 ) -> dict[str, Any]:
     """The page's data for ``study``: ``table`` its :func:`rounds_table`, ``paired`` and
     ``saved`` the paired and labels-saved tables the Markdown report wrote; ``notes``
     gathers what could not be shown. ``exps`` restricts the page to those experiments
-    (one experiment's page)."""
-    from alwork.study.report_sections import paired_markdown, saved_markdown
+    (one experiment's page). ``gates``: the score-ranked rules' gates
+    (:func:`alwork.study.gate.study_gates`), beside their verdicts and as a table."""
+    from alwork.study.report_sections import gate_markdown, gate_words, paired_markdown, saved_markdown
     from alwork.study.tables import study_experiments
 
     exps = study_experiments(engine, study) if exps is None else exps
     axis: BudgetAxis = budget_axis(table)
     verdicts = []
     for metric in dict.fromkeys(paired["metric"]) if len(paired) else ():
-        verdicts += [f"{metric}: {line}" for line in verdict_lines(paired, metric, min_seeds=MIN_SEEDS)]
+        verdicts += [f"{metric}: {line}"
+                     for line in verdict_lines(paired, metric, min_seeds=MIN_SEEDS, gates=gate_words(gates))]
     if len(saved):
         verdicts.append(goal_verdict(saved, paired, unit=axis_unit(axis)))
     picked = acquired_frames(engine, study, exps=exps)
@@ -139,6 +143,7 @@ def study_page(
         "tables": {
             "paired": hd.table_payload(paired, paired_markdown(paired) if len(paired) else None),
             "labels_saved": hd.table_payload(saved, saved_markdown(saved) if len(saved) else None),
+            "gate": hd.table_payload(gate_frame(gates), gate_markdown(gates) if gates else None),
         },
         "curves": _curves(table),
         **_viewer(engine, exps, picked, detect_top, own_notes),
@@ -158,17 +163,9 @@ def experiment_page(engine: Engine, experiment: str, detect_top: int = DETECT_TO
     Raises:
         AlworkError: no experiment of that name.
     """
-    from alwork.pool.schema import Experiment
-    from alwork.study.tables import stored_config_of
+    from alwork.study.tables import experiment_row
 
-    with transaction(engine, read_only=True) as s:
-        exp = s.execute(select(Experiment).where(Experiment.name == experiment)).scalar_one_or_none()
-        if exp is None:
-            raise AlworkError(f"no experiment {experiment!r} in the database (alwork init creates one)")
-        config = stored_config_of(exp)
-        al = config.get("al") if isinstance(config.get("al"), dict) else {}
-        exps = pd.DataFrame([(exp.id, exp.name, str(al.get("strategy") or "?"), int(config.get("seed", exp.seed)))],
-                            columns=["experiment_id", "experiment", "strategy", "seed"])
+    exps = experiment_row(engine, experiment)
     table = rounds_table(engine, experiment, exps=exps)
     empty = pd.DataFrame(columns=["strategy", "metric"])
     notes: list[str] = [] if len(table) else ["no round has started yet"]

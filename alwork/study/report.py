@@ -50,6 +50,7 @@ from alwork.study.figures import (
     plot_mi_before,
     plot_picks,
 )
+from alwork.study.gate import Gate, gate_frame, study_gates
 from alwork.study.paired import paired_table
 from alwork.study.gallery import write_gallery
 from alwork.study.plan_report import plan_section
@@ -227,6 +228,8 @@ def write_report(
     if not len(paired) and len(table):
         notes.append("no per-frame test results stored (rounds from before schema 2?): no paired table")
     _write_csv(out / "paired.csv", paired)
+    gates = study_gates(engine, exps)
+    _write_csv(out / "gate.csv", gate_frame(gates))
     if has_target:
         figure("curves_frames.png", "Urban test F1 @ 0.5, F1 @ 0.7 and AP against the pool frames labeled",
                lambda: plot_learning_curves(table, "acquired_frames"))
@@ -277,14 +280,14 @@ def write_report(
         gallery_lines = []
         notes.append(f"no gallery: {exc}")
     report = _render(study, exps, table, saved, paired, span, figures, picks, drive_lines(picked),
-                     mi_summary, notes, config_text, engine, times, plan_lines, gallery_lines, axis)
+                     mi_summary, notes, config_text, engine, times, plan_lines, gallery_lines, axis, gates)
     path = out / "report.md"
     atomic_write(path, report)
     if html:
         from alwork.study.html_report import DETECT_TOP, study_page, write_html
 
         top = DETECT_TOP if detect_top is None else detect_top
-        write_html(study_page(engine, study, table, paired, saved, list(notes), top, exps=exps), out)
+        write_html(study_page(engine, study, table, paired, saved, list(notes), top, exps=exps, gates=gates), out)
     return path
 
 
@@ -306,6 +309,7 @@ def _render(
     plan_lines: Sequence[str] = (),
     gallery_lines: Sequence[str] = (),
     axis: BudgetAxis = "acquired_frames",
+    gates: Sequence[Gate] = (),
 ) -> str:
     unit = axis_unit(axis)
     seeds = sorted(exps["seed"].unique())
@@ -331,7 +335,7 @@ def _render(
         lines += [f"The study budgets its rounds in **{unit}**: the paired AUBC, the label budget "
                   f"plan and the goal are taken over acquired {unit}.", ""]
     if len(paired):
-        lines += paired_section(paired, span, unit)
+        lines += paired_section(paired, span, unit, gates)
     lines += training_section(table)
     if len(saved):
         lines += [
@@ -399,6 +403,7 @@ def _render(
         "- `paired.csv`: AUBC per strategy and metric, the paired difference to random, its drive-bootstrap "
         "and seed t intervals, t, sign-flip and Holm p-values, role and minimum detectable effect",
         "- `labels_saved.csv`: the labels-saved table, unrounded",
+        "- `gate.csv`: each score-ranked rule's Spearman with the round-0 model's errors, its source and gate",
         "- `plan.csv`, `plan_validation.csv`: the label budget planner's fits and its hold-out check",
         "- `timings.csv`: minutes per round stage and strategy",
     ]

@@ -8,11 +8,13 @@ arranges them into ``report.md``.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import pandas as pd
 
 from alwork.markdown import markdown_table
 from alwork.study.budget import MIN_SEEDS, curve_summary
+from alwork.study.gate import MIN_SPEARMAN, Gate, gate_frame
 from alwork.study.paired import common_rounds
 from alwork.study.verdicts import summary_line, verdict_lines
 from alwork.study.picks import drives_per_round, scenario_shares
@@ -130,7 +132,8 @@ def paired_markdown(paired: pd.DataFrame) -> pd.DataFrame:
     return shown
 
 
-def paired_section(paired: pd.DataFrame, span: str, unit: str = "frames") -> list[str]:
+def paired_section(paired: pd.DataFrame, span: str, unit: str = "frames", gates: Sequence[Gate] = ()) -> list[str]:
+    """The paired table, its verdicts (each with its rule's gate) and the gate table."""
     shown = paired_markdown(paired)
     baselines = ", ".join(f"`{b}`" for b in dict.fromkeys(paired.loc[paired["role"] != "baseline", "baseline"]))
     lines = [
@@ -154,9 +157,35 @@ def paired_section(paired: pd.DataFrame, span: str, unit: str = "frames") -> lis
     ]
     for metric in dict.fromkeys(paired["metric"]):
         lines += [f"Verdicts on urban `{metric}`:", ""]
-        lines += [f"- {line}" for line in verdict_lines(paired, metric, min_seeds=MIN_SEEDS)] + [""]
+        lines += [f"- {line}" for line in verdict_lines(paired, metric, min_seeds=MIN_SEEDS,
+                                                        gates=gate_words(gates))] + [""]
         lines += [summary_line(paired, metric, min_seeds=MIN_SEEDS), ""]
-    return lines
+    return lines + gate_section(gates)
+
+
+def gate_words(gates: Sequence[Gate]) -> dict[str, str]:
+    """strategy -> its gate in words, what the verdicts of both reports append."""
+    return {g.strategy: g.words() for g in gates}
+
+
+def gate_markdown(gates: Sequence[Gate]) -> pd.DataFrame:
+    """The gate table as both reports show it: the Spearman to 3 decimals, 'not measured'."""
+    shown = gate_frame(gates)
+    shown["spearman"] = shown["spearman"].map(lambda v: f"{v:.3f}" if math.isfinite(v) else "not measured")
+    return shown
+
+
+def gate_section(gates: Sequence[Gate]) -> list[str]:
+    """The gate's paragraph and table (nothing for a study without a gated rule)."""
+    if not gates:
+        return []
+    return ["### The gate: does the score rank the round-0 model's errors?", "",
+            f"A rule that ranks by an uncertainty score passes when the frame-level Spearman between "
+            f"that score and the round-0 model's errors (FP + FN at 3D IoU 0.5) on the urban test "
+            f"frames is at least {MIN_SPEARMAN}; below it, or not measured, its tie with random says "
+            "nothing about active learning. `source` says where each number comes from. Random, "
+            "its controls, the detection count and the mixed rules are not gated (docs/uncertainty.md).",
+            "", markdown_table(gate_markdown(gates)), ""]
 
 
 def training_section(table: pd.DataFrame) -> list[str]:

@@ -385,3 +385,21 @@ def time_summary(seconds: pd.DataFrame) -> pd.DataFrame:
     whole = float(out["total"].iloc[-1])
     out["share"] = out["total"] / whole if whole > 0 else float("nan")
     return out
+
+
+def experiment_row(engine: Engine, experiment: str) -> pd.DataFrame:
+    """One experiment as a one-row :func:`study_experiments` table (``experiment_id,
+    experiment, strategy, seed``), whatever its name: a lone experiment's page and
+    tracking read its rounds through :func:`rounds_table` with it.
+
+    Raises:
+        AlworkError: no experiment of that name.
+    """
+    with transaction(engine, read_only=True) as s:
+        exp = s.execute(select(Experiment).where(Experiment.name == experiment)).scalar_one_or_none()
+        if exp is None:
+            raise AlworkError(f"no experiment {experiment!r} in the database (alwork init creates one)")
+        config, row = stored_config_of(exp), (exp.id, exp.name, exp.seed)
+    al = config.get("al") if isinstance(config.get("al"), dict) else {}
+    return pd.DataFrame([(row[0], row[1], str(al.get("strategy") or "?"), int(config.get("seed", row[2])))],
+                        columns=["experiment_id", "experiment", "strategy", "seed"])

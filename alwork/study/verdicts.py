@@ -17,6 +17,7 @@ Every sentence is a function of one row (or one metric's rows) of
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 
 import pandas as pd
 
@@ -89,14 +90,20 @@ def verdict(row, min_seeds: int = 3, level: float = 0.95, m: int = 1) -> str:
 
 
 def verdict_lines(paired: pd.DataFrame, metric: str, baseline: str = "random", min_seeds: int = 3,
-                  level: float = 0.95) -> list[str]:
+                  level: float = 0.95, gates: Mapping[str, str] | None = None) -> list[str]:
     """One :func:`verdict` per strategy but the baseline on ``metric``: the A/A control
-    first, then the primaries, then the exploratory rules, each group by name."""
+    first, then the primaries, then the exploratory rules, each group by name.
+
+    ``gates``: strategy -> its gate in words (:meth:`alwork.study.gate.Gate.words`),
+    appended to that strategy's verdict, so that a tie of a score that ranks nothing is
+    not read as a verdict on active learning."""
     rows = paired[(paired["metric"] == metric) & (paired["strategy"] != baseline)]
     order = {"control": 0, "primary": 1, "exploratory": 2}
     rows = rows.assign(_o=rows["role"].map(order).fillna(3)).sort_values(["_o", "strategy"], kind="stable")
     m = max(1, int((rows["role"] == "primary").sum()))
-    return [verdict(r, min_seeds=min_seeds, level=level, m=m) for _, r in rows.iterrows()]
+    gates = gates or {}
+    return [verdict(r, min_seeds=min_seeds, level=level, m=m)
+            + (f"; {gates[r['strategy']]}" if r["strategy"] in gates else "") for _, r in rows.iterrows()]
 
 
 def summary_line(paired: pd.DataFrame, metric: str, baseline: str = "random", min_seeds: int = 3,

@@ -44,7 +44,7 @@ def page_study(tmp_path_factory):
 
 def test_embedded_tables_equal_the_csv_files(page_study):
     _, out, data = page_study
-    for name in ("paired", "labels_saved"):
+    for name in ("paired", "labels_saved", "gate"):
         csv = pd.read_csv(out / f"{name}.csv")
         assert len(csv), name
         _equal_table(data["tables"][name], csv)
@@ -59,7 +59,7 @@ def test_embedded_tables_equal_the_csv_files(page_study):
 def test_tables_show_the_markdown_reports_strings(page_study):
     _, out, data = page_study
     md = (out / "report.md").read_text()
-    for table in ("paired", "labels_saved"):
+    for table in ("paired", "labels_saved", "gate"):
         for row in data["tables"][table]["display"]:
             assert "| " + " | ".join(row) + " |" in md, (table, row)
 

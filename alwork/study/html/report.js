@@ -62,6 +62,7 @@
     s.appendChild(table);
   }
   dataTable("paired", "Which rule saves labels: AUBC paired with random", D.tables.paired);
+  dataTable("gate", "The gate: does each score rank the round-0 model's errors?", D.tables.gate);
   dataTable("labels_saved", "Labels saved", D.tables.labels_saved);
   dataTable("plan", "Label budget plan", D.tables.plan);
 
