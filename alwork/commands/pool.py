@@ -125,6 +125,24 @@ def _backend(engine, name: str, progress, device: str | None, note: bool = True,
     return settings, make_backend(settings, runs_dir(name), progress=progress, device=dev.type), dev.type
 
 
+def _tracking(name: str):
+    """The tracker the experiment's ``alwork init`` config named (off without one), read
+    before a round runs so that a bad one fails before the round, not after it."""
+    from alwork.names import runs_dir
+    from alwork.study.tracking import experiment_tracking
+
+    return experiment_tracking(runs_dir(name))
+
+
+def _track(engine, name: str, cfg, warn=None) -> None:
+    """Mirror the experiment to ``cfg``'s tracker (:func:`alwork.study.tracking.sync_experiment`)
+    once its round has committed: a tracker that fails is warned about, the round stays done."""
+    from alwork.study.tracking import sync_experiment, warn_once
+
+    if cfg.backend != "none":
+        sync_experiment(engine, name, cfg, warn=warn or warn_once())
+
+
 def init(
     name: Annotated[str, typer.Argument(help="Experiment name (unique in the database).")],
     config: Annotated[Path, typer.Option(help="Experiment TOML, e.g. configs/demo.toml; of a study config (one with a study table), its experiment part: every table but the study one.")],
@@ -143,11 +161,13 @@ def init(
     from alwork.names import check_name
     from alwork.pool import run_round
     from alwork.progress import StageProgress
+    from alwork.study.tracking import load_tracking, save_experiment_tracking
 
     check_name(name)  # before the database file is created
     say_kept(f"the data written so far and every finished step are kept; run the same "
              f"alwork init {name} to continue")
     settings = with_backend(experiment_config(config), backend)
+    tracking = load_tracking(config)  # a bad [tracking] section fails before anything is written
     if seed is not None:
         settings = replace(settings, seed=seed)
     # Checked before the experiment is created; the stored config keeps the file's
@@ -159,10 +179,13 @@ def init(
         # Built first: a backend that cannot be loaded or built refuses before any data.
         made = make_backend(settings, runs_dir(name), progress=progress, device=dev.type)
         counts = init_experiment(engine, name, settings, progress)
+        # Beside the checkpoints, where the rounds after this one (no config) find it.
+        save_experiment_tracking(tracking, runs_dir(name))
         typer.echo(f"{name}: " + ", ".join(f"{k} {v}" for k, v in sorted(counts.items())))
         result = run_round(engine, name, made, _plan(None, None, None), defaults=_defaults(settings),
                            progress=progress)
     _summary(result)
+    _track(engine, name, tracking)
 
 
 def round_(
@@ -196,6 +219,7 @@ def round_(
         require_ray(f"--score-workers {score_workers}")  # before the round opens anything
     elif address is not None:
         raise AlworkError("--address names a Ray cluster for the scoring shards: use it with --score-workers 2 or more")
+    tracking = _tracking(name)
     engine = _engine(db)
     say_kept(f"every finished step of the round is kept in the database; run alwork round {name} to finish it")
     with StageProgress() as progress:
@@ -212,6 +236,7 @@ def round_(
                                defaults=_defaults(settings),
                                progress=progress)
     _summary(result)
+    _track(engine, name, tracking)
 
 
 def run(
@@ -230,14 +255,22 @@ def run(
     from alwork.backends.external import check_next_round
     from alwork.pool import run_rounds
     from alwork.progress import StageProgress
+    from alwork.study.tracking import warn_once
 
+    tracking = _tracking(name)
     engine = _engine(db)
+    warn = warn_once()  # a tracker that is down is named once, not after every round
+
+    def done(result) -> None:
+        _summary(result)
+        _track(engine, name, tracking, warn)
+
     with StageProgress() as progress:
         settings, backend, _ = _backend(engine, name, progress, device, spec=backend_spec)
         check_next_round(engine, name, backend)
         run_rounds(engine, name, backend, rounds, _plan(strategy, batch, boxes, max_per_drive, settings, hours),
                    defaults=_defaults(settings),
-                   progress=progress, on_result=_summary)
+                   progress=progress, on_result=done)
 
 
 def status(

@@ -391,7 +391,9 @@ def load_settings(path: str | Path | None) -> Settings:
     """Read and check a config file (``None``: all defaults), strategy included."""
     if path is None:
         return Settings()
-    settings = settings_from_dict(load_toml(path), str(path))
+    data = load_toml(path)
+    data.pop("tracking", None)  # where rounds are mirrored (alwork.study.tracking), not what they compute
+    settings = settings_from_dict(data, str(path))
     try:
         check_strategy(settings.al)
     except ConfigError as exc:

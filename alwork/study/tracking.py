@@ -12,6 +12,14 @@ makes ``alwork study`` mirror the study into MLflow when it has written its repo
   round's selection table (``selections/round_<r>.csv``: rank, frame, score) as an
   artifact.
 
+A lone experiment (``alwork init --config`` with ``[tracking]``, then ``alwork round`` /
+``alwork run``) is mirrored the same way, one run per experiment without a parent, after
+every round the command finishes (:func:`sync_experiment`, called by
+:mod:`alwork.commands.pool` once the round has committed: the round itself knows nothing
+of tracking). ``alwork init`` keeps the section beside the experiment's checkpoints
+(``runs/<name>/tracking.json``, :func:`save_experiment_tracking`), so the later rounds,
+which read no config file, mirror to the same place.
+
 The database stays the source of truth: :func:`sync_study` finds the runs by their tags
 and logs only the rounds they lack, so a study resumed after a crash, or synced twice,
 has one run per experiment and one point per round. A tracker that cannot be reached (or
@@ -21,12 +29,13 @@ blocks a round.
 
 from __future__ import annotations
 
+import json
 import os
 import sys
 import tempfile
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any, Literal
 
@@ -35,11 +44,13 @@ from sqlalchemy import Engine, select
 
 from alwork.config.load import from_dict, load_toml
 from alwork.errors import AlworkError, ConfigError
+from alwork.fileio import atomic_write
 
 STUDY_TAG = "alwork.study"
 EXPERIMENT_TAG = "alwork.experiment"
 LAST_ROUND_TAG = "alwork.last_round"
 REPORT_FILES = ("report.md", "report.html", "paired.csv", "labels_saved.csv")
+TRACKING_FILE = "tracking.json"
 
 
 @dataclass(frozen=True)
@@ -119,17 +130,24 @@ def sync_study(engine: Engine, study: str, cfg: TrackingConfig, report_dir: str 
         study_experiments(engine, study)
     except AlworkError:
         return []  # nothing of the study in the database yet: nothing to mirror
+    try:
+        return _sync(_client(client_class, cfg), engine, study, cfg, report_dir)
+    except Exception as exc:  # noqa: BLE001 - any tracker failure: the study's data is safe in the database
+        warn(_failed(cfg, exc, "the study goes on, and its results are in the database"))
+        return []
+
+
+def _client(client_class: Any, cfg: TrackingConfig) -> Any:
     uri = _uri(cfg.tracking_uri)
     if uri.startswith("file:"):
         # MLflow 3 keeps its folder store behind this opt-out (its only switch is the
         # environment); the folder is what [tracking]'s default promises.
         os.environ.setdefault("MLFLOW_ALLOW_FILE_STORE", "true")
-    try:
-        return _sync(client_class(tracking_uri=uri), engine, study, cfg, report_dir)
-    except Exception as exc:  # noqa: BLE001 - any tracker failure: the study's data is safe in the database
-        warn(f"tracking: could not write to {cfg.tracking_uri} ({type(exc).__name__}: {exc}); "
-             "the study goes on, and its results are in the database")
-        return []
+    return client_class(tracking_uri=uri)
+
+
+def _failed(cfg: TrackingConfig, exc: Exception, goes_on: str) -> str:
+    return f"tracking: could not write to {cfg.tracking_uri} ({type(exc).__name__}: {exc}); {goes_on}"
 
 
 def _find_run(client: Any, exp_id: str, tag: str, value: str) -> Any | None:
@@ -138,44 +156,131 @@ def _find_run(client: Any, exp_id: str, tag: str, value: str) -> Any | None:
 
 
 def _sync(client: Any, engine: Engine, study: str, cfg: TrackingConfig, report_dir: str | Path | None) -> list[str]:
-    from mlflow.entities import Metric, RunTag
+    from alwork.study.tables import rounds_table, study_experiments
 
-    from alwork.study.tables import budget_axis, metric_columns, rounds_table, stored_config, study_experiments
-
-    exp = client.get_experiment_by_name(cfg.experiment)
-    exp_id = exp.experiment_id if exp is not None else client.create_experiment(cfg.experiment)
+    exp_id = _experiment_id(client, cfg)
     parent = _find_run(client, exp_id, STUDY_TAG, study) or client.create_run(
         exp_id, run_name=study, tags={STUDY_TAG: study})
     table = rounds_table(engine, study)
-    axis = budget_axis(table)
-    metrics = metric_columns(table)
-    ids = []
-    for row in study_experiments(engine, study).itertuples(index=False):
-        name = str(row.experiment)
-        run = _find_run(client, exp_id, EXPERIMENT_TAG, name)
-        if run is None:
-            run = client.create_run(exp_id, run_name=name, tags={
-                EXPERIMENT_TAG: name, "mlflow.parentRunId": parent.info.run_id, "alwork.strategy": str(row.strategy),
-                "alwork.seed": str(row.seed), LAST_ROUND_TAG: "-1"})
-            for key, value in flat_params(stored_config(engine, name)).items():
-                client.log_param(run.info.run_id, key, value)
-        run_id = run.info.run_id
-        last = int(client.get_run(run_id).data.tags.get(LAST_ROUND_TAG, "-1"))
-        own = table[(table["experiment"] == name) & (table["status"] == "done") & (table["round"] > last)]
-        for values in own.to_dict("records"):
-            step, now = int(values[axis]), int(time.time() * 1000)
-            points = [Metric(metric_key(c), float(values[c]), now, step) for c in metrics if pd.notna(values[c])]
-            points.append(Metric("labeled_frames", float(values["labeled_frames"]), now, step))
-            _log_selection(client, engine, run_id, int(row.experiment_id), int(values["round"]))
-            # The round's points and its "logged" mark in one batch: a sync cut short
-            # between them would log the round twice on the next one.
-            client.log_batch(run_id, metrics=points, tags=[RunTag(LAST_ROUND_TAG, str(int(values["round"])))])
-        ids.append(run_id)
+    ids = [_sync_run(client, exp_id, engine, row, table, {"mlflow.parentRunId": parent.info.run_id})
+           for row in study_experiments(engine, study).itertuples(index=False)]
     if report_dir is not None:
         for name in REPORT_FILES:
             if (Path(report_dir) / name).is_file():
                 client.log_artifact(parent.info.run_id, str(Path(report_dir) / name))
     return ids
+
+
+def _experiment_id(client: Any, cfg: TrackingConfig) -> str:
+    exp = client.get_experiment_by_name(cfg.experiment)
+    return exp.experiment_id if exp is not None else client.create_experiment(cfg.experiment)
+
+
+def _sync_run(client: Any, exp_id: str, engine: Engine, row: Any, table: pd.DataFrame,
+              tags: dict[str, str]) -> str:
+    """Mirror one experiment (``row``: a row of :func:`~alwork.study.tables.study_experiments`)
+    into its run, found by its tag or created with ``tags`` besides alwork's: the
+    config as parameters once, then the done rounds of ``table`` the run lacks. Returns
+    the run's id."""
+    from mlflow.entities import Metric, RunTag
+
+    from alwork.study.tables import budget_axis, metric_columns, stored_config
+
+    name = str(row.experiment)
+    run = _find_run(client, exp_id, EXPERIMENT_TAG, name)
+    if run is None:
+        run = client.create_run(exp_id, run_name=name, tags={
+            EXPERIMENT_TAG: name, "alwork.strategy": str(row.strategy), "alwork.seed": str(row.seed),
+            LAST_ROUND_TAG: "-1", **tags})
+    run_id = run.info.run_id
+    if not run.data.params:  # also a run created by a sync cut short before its parameters
+        for key, value in flat_params(stored_config(engine, name)).items():
+            client.log_param(run_id, key, value)
+    last = int(client.get_run(run_id).data.tags.get(LAST_ROUND_TAG, "-1"))
+    own = table[(table["experiment"] == name) & (table["status"] == "done") & (table["round"] > last)]
+    axis, metrics = budget_axis(table), metric_columns(table)
+    for values in own.to_dict("records"):
+        step, now = int(values[axis]), int(time.time() * 1000)
+        points = [Metric(metric_key(c), float(values[c]), now, step) for c in metrics if pd.notna(values[c])]
+        points.append(Metric("labeled_frames", float(values["labeled_frames"]), now, step))
+        _log_selection(client, engine, run_id, int(row.experiment_id), int(values["round"]))
+        # The round's points and its "logged" mark in one batch: a sync cut short
+        # between them would log the round twice on the next one.
+        client.log_batch(run_id, metrics=points, tags=[RunTag(LAST_ROUND_TAG, str(int(values["round"])))])
+    return run_id
+
+
+def sync_experiment(engine: Engine, experiment: str, cfg: TrackingConfig,
+                    warn: Callable[[str], None] = _warn) -> str | None:
+    """Mirror the lone experiment ``experiment`` into its own run of the tracker ``cfg``
+    names (no parent run); return the run's id, None when tracking is off or the
+    tracker failed (which ``warn`` is told).
+
+    Raises:
+        ConfigError: ``backend = "mlflow"`` without MLflow installed.
+    """
+    if cfg.backend == "none":
+        return None
+    client_class = _mlflow_client()
+    from alwork.study.tables import experiment_row, rounds_table
+
+    exps = experiment_row(engine, experiment)
+    table = rounds_table(engine, experiment, exps=exps)
+    try:
+        client = _client(client_class, cfg)
+        return _sync_run(client, _experiment_id(client, cfg), engine, next(exps.itertuples(index=False)), table, {})
+    except Exception as exc:  # noqa: BLE001 - any tracker failure: the round is committed in the database
+        warn(_failed(cfg, exc, "the round is done and kept in the database"))
+        return None
+
+
+def warn_once(warn: Callable[[str], None] = _warn) -> Callable[[str], None]:
+    """``warn`` that passes on only its first message: a command that runs several rounds
+    against a tracker that is down says so once."""
+    told: list[str] = []
+
+    def once(message: str) -> None:
+        if not told:
+            told.append(message)
+            warn(message)
+
+    return once
+
+
+def save_experiment_tracking(cfg: TrackingConfig, folder: Path) -> None:
+    """Keep ``cfg`` in ``folder/tracking.json`` (the experiment's runs folder), where the
+    experiment's later rounds find it (:func:`experiment_tracking`); ``backend = "none"``
+    removes it."""
+    path = folder / TRACKING_FILE
+    if cfg.backend == "none":
+        path.unlink(missing_ok=True)
+        return
+    # A folder store as its absolute URI: a round run from another working directory
+    # writes to the store init named, not to a new one there.
+    cfg = replace(cfg, tracking_uri=_uri(cfg.tracking_uri))
+    folder.mkdir(parents=True, exist_ok=True)
+    atomic_write(path, json.dumps(asdict(cfg), indent=2, sort_keys=True) + "\n")
+
+
+def experiment_tracking(folder: Path) -> TrackingConfig:
+    """The tracking :func:`save_experiment_tracking` kept in ``folder`` (none: off).
+
+    Raises:
+        ConfigError: the file is not a tracking section, or names MLflow and it is not installed.
+    """
+    path = folder / TRACKING_FILE
+    if not path.is_file():
+        return TrackingConfig()
+    try:
+        data = json.loads(path.read_text())
+    except ValueError as exc:
+        raise ConfigError(f"{path}: not JSON ({exc})") from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: must be a JSON object")
+    cfg = from_dict(TrackingConfig, data, f"{path}: tracking: ")
+    if cfg.backend == "mlflow":
+        _mlflow_client(f"{path}: ")
+    return cfg
 
 
 def _log_selection(client: Any, engine: Engine, run_id: str, experiment_id: int, round_index: int) -> None:
