@@ -50,6 +50,7 @@ from alwork.study.figures import (
     plot_mi_before,
     plot_picks,
 )
+from alwork.study.gate import Gate, gate_frame, study_gates
 from alwork.study.paired import paired_table
 from alwork.study.gallery import write_gallery
 from alwork.study.plan_report import plan_section
@@ -178,6 +179,7 @@ class ReportData:
     plan_lines: Sequence[str] = ()
     gallery_lines: Sequence[str] = ()
     axis: BudgetAxis = "acquired_frames"
+    gates: Sequence[Gate] = ()
 
 
 def write_report(
@@ -239,6 +241,8 @@ def write_report(
     _write_csv(out / "labels_saved.csv", saved)
     paired, span = _paired(engine, study, table, axis, primary, notes)
     _write_csv(out / "paired.csv", paired)
+    gates = study_gates(engine, exps)
+    _write_csv(out / "gate.csv", gate_frame(gates))
     _draw_curves(figures, table, axis)
     mi_summary = _mi_before(figures, Path(mi_before_csv) if mi_before_csv is not None else out / "mi_before.csv")
     picked = acquired_frames(engine, study)
@@ -246,14 +250,14 @@ def write_report(
     plan_lines = plan_section(table, out, notes) if TARGET_METRIC in table.columns else []
     gallery_lines = _gallery_lines(engine, study, out, notes)
     report = _render(ReportData(study, exps, table, saved, paired, span, figures.drawn, picks, drive_lines(picked),
-                                mi_summary, notes, config_text, engine, times, plan_lines, gallery_lines, axis))
+                                mi_summary, notes, config_text, engine, times, plan_lines, gallery_lines, axis, gates))
     path = out / "report.md"
     atomic_write(path, report)
     if html:
         from alwork.study.html_report import DETECT_TOP, study_page, write_html
 
         top = DETECT_TOP if detect_top is None else detect_top
-        write_html(study_page(engine, study, table, paired, saved, list(notes), top, exps=exps), out)
+        write_html(study_page(engine, study, table, paired, saved, list(notes), top, exps=exps, gates=gates), out)
     return path
 
 
@@ -389,7 +393,7 @@ def _results_lines(d: ReportData) -> list[str]:
     target metric by round."""
     lines: list[str] = []
     if len(d.paired):
-        lines += paired_section(d.paired, d.span, axis_unit(d.axis))
+        lines += paired_section(d.paired, d.span, axis_unit(d.axis), d.gates)
     lines += training_section(d.table)
     if len(d.saved):
         lines += [
@@ -469,6 +473,7 @@ def _closing_lines(d: ReportData) -> list[str]:
         "- `paired.csv`: AUBC per strategy and metric, the paired difference to random, its drive-bootstrap "
         "and seed t intervals, t, sign-flip and Holm p-values, role and minimum detectable effect",
         "- `labels_saved.csv`: the labels-saved table, unrounded",
+        "- `gate.csv`: each score-ranked rule's Spearman with the round-0 model's errors, its source and gate",
         "- `plan.csv`, `plan_validation.csv`: the label budget planner's fits and its hold-out check",
         "- `timings.csv`: minutes per round stage and strategy",
     ]
