@@ -4,12 +4,15 @@ Everything a package outside alwork needs is importable from here, and only this
 names are promised to stay (``docs/backends.md`` walks through a complete backend):
 
 - a backend factory receives a :class:`BackendContext` and returns an object with the
-  three methods of :class:`Backend` (``score``, ``train``, ``evaluate``);
+  four methods of :class:`Backend` (``score``, ``train``, ``planned_steps``, ``evaluate``);
 - ``score`` returns one row per :class:`FrameRef` it was given: ``frame_id``
   (:attr:`FrameRef.id`), ``n_detections`` (an integer >= 0), any of :data:`SCORE_COLUMNS`
   in the units of :data:`SCORE_UNITS` (a score the model cannot give: NaN or left out,
   stored as NULL), and optionally ``feature`` (a 1-D float vector per frame);
-- ``evaluate`` returns ``{metric: value}`` or an :class:`Evaluation`;
+- ``planned_steps`` returns the optimiser steps ``train`` will take, or None when the
+  backend cannot know (the round then stores no step count);
+- ``evaluate`` returns an :class:`Evaluation`: ``Evaluation({metric: value})``, or with a
+  per-frame counts table as its second field;
 - a strategy is a :class:`Strategy` (or a bare function) with the built-in rules'
   signature ``select(candidates, budget, context) -> Selection``; see
   :mod:`alwork.acquire.strategies` for the rules a selection obeys.

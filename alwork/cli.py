@@ -18,6 +18,7 @@ from alwork.commands import sim as sim_cmd
 from alwork.commands import study as study_cmd
 from alwork.commands import train as train_cmd
 from alwork.errors import AlworkError
+from alwork.process_setup import set_up_process
 from alwork.stopping import handling_signals, interrupted_line
 
 app = typer.Typer(
@@ -41,6 +42,10 @@ app.command("report")(study_cmd.report)
 app.command("plan")(plan_cmd.plan)
 app.add_typer(db_cmd.app, name="db")
 
+# Commands that never build a model skip torch's import (seconds); ``status`` builds one
+# for ``--html`` only (its picks' detections), and sets the process up itself then.
+TORCH_FREE_COMMANDS = frozenset({"status", "import-labels", "plan", "db"})
+
 
 def _print_version(value: bool) -> None:
     # Eager: handled while the options are parsed, before Click asks for a command.
@@ -51,10 +56,14 @@ def _print_version(value: bool) -> None:
 
 @app.callback()
 def _root(
+    ctx: typer.Context,
     version: bool = typer.Option(False, "--version", callback=_print_version, is_eager=True,
                                  help="Print the version and exit."),
 ) -> None:
     """Active-learning workbench for LiDAR 3D vehicle detection (MC-dropout uncertainty)."""
+    # The process edge: the torch settings every computing command runs under.
+    if ctx.invoked_subcommand not in TORCH_FREE_COMMANDS:
+        set_up_process()
 
 
 def main(argv: list[str] | None = None) -> int:

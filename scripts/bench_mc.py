@@ -23,6 +23,7 @@ import time
 import numpy as np
 import torch
 
+from alwork.process_setup import set_up_process
 from alwork.data.bev import BevGrid, encode_bev
 from alwork.uncertainty.mc import mc_predict
 from alwork.model import ModelConfig
@@ -126,6 +127,7 @@ def main() -> None:
     ap.add_argument("--skip-naive", action="store_true", help="no naive MC40 (40 whole passes: minutes on the paper grid)")
     ap.add_argument("--device", choices=["cpu", "cuda"], default="cpu", help="where the models run")
     args = ap.parse_args()
+    set_up_process()  # this script is a process edge: compute as the CLI does
     if args.device == "cuda" and not torch.cuda.is_available():
         ap.error(f"--device cuda: torch {torch.__version__} sees no usable GPU here")
     device = torch.device(args.device)

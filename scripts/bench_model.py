@@ -40,6 +40,7 @@ from unittest import mock
 
 import torch
 
+from alwork.process_setup import set_up_process
 import alwork.model.detector as detector_module
 import alwork.model.rpn as rpn_module
 from alwork.data.bev import BevGrid
@@ -169,6 +170,7 @@ def main() -> None:
     ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=INT",
                     help="an integer model setting for the current set-up, e.g. head_batch_size=64")
     args = ap.parse_args()
+    set_up_process()  # this script is a process edge: compute as the CLI does
     if args.device == "cuda" and not torch.cuda.is_available():
         ap.error(f"--device cuda: torch {torch.__version__} sees no usable GPU here")
     if args.threads:

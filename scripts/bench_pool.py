@@ -37,6 +37,7 @@ from alwork.pool.db import transaction
 from alwork.pool.report import status_table
 from alwork.pool.selection import ranked_pool_query, select_by_column_sql
 from alwork.pool.schema import Round
+from alwork.pool.backend import Evaluation
 from alwork.pool.store import FrameRef, split_counts
 
 
@@ -66,8 +67,11 @@ class InstantBackend:
         path.write_text(f"round {round_index} {len(labeled)}\n")
         return path
 
-    def evaluate(self, checkpoint: Path, split: str, frames: list[FrameRef]) -> dict[str, float]:
-        return {"f1@0.5": 0.5, "f1@0.7": 0.3, "ap": 0.4}
+    def planned_steps(self, labeled: list[FrameRef], round_index: int, from_checkpoint: bool) -> None:
+        return None
+
+    def evaluate(self, checkpoint: Path, split: str, frames: list[FrameRef]) -> Evaluation:
+        return Evaluation({"f1@0.5": 0.5, "f1@0.7": 0.3, "ap": 0.4})
 
 
 def _timed(fn: Callable[[], object], repeat: int = 1) -> tuple[float, object]:

@@ -41,6 +41,7 @@ sys.path.insert(0, str(REPO / "scripts"))  # bench_pool's instant backend
 
 from bench_pool import InstantBackend, _timed  # noqa: E402
 
+from alwork.process_setup import set_up_process
 from alwork.pool import Budget, RoundPlan, add_frames, create_experiment, open_db, run_round  # noqa: E402
 
 
@@ -294,6 +295,7 @@ def main() -> None:
     ap.add_argument("--skip-scoring", action="store_true", help="leave out (a)")
     ap.add_argument("--skip-pool", action="store_true", help="leave out (b)")
     args = ap.parse_args()
+    set_up_process()  # this script is a process edge: compute as the CLI does
     os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
     print(f"load average at the start: {' '.join(f'{v:.2f}' for v in os.getloadavg())} "
           f"({os.cpu_count()} cores)\n")

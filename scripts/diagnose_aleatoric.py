@@ -35,6 +35,7 @@ import numpy as np
 import pandas as pd
 import torch
 
+from alwork.process_setup import set_up_process
 from alwork.eval.analysis import AXES, markdown_table, spearman
 from alwork.eval.localisation import (
     DISTANCE_BINS,
@@ -290,6 +291,7 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=1, help="torch threads")
     ap.add_argument("--csv", type=Path, default=None, help="also write the matched detections here")
     args = ap.parse_args()
+    set_up_process()  # this script is a process edge: compute as the CLI does
     if args.passes < 0 or (args.frames is not None and args.frames < 1):
         sys.exit("--passes must be >= 0 and --frames >= 1")
     torch.set_num_threads(args.threads)

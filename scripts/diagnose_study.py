@@ -21,6 +21,7 @@ from pathlib import Path
 import pandas as pd
 import torch
 
+from alwork.process_setup import set_up_process
 from alwork.eval.analysis import markdown_table
 from alwork.pool import open_db
 from alwork.study.diagnose import redundancy_table, signal_table
@@ -34,6 +35,7 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=None, help="folder for the CSVs (default: reports/STUDY)")
     ap.add_argument("--threads", type=int, default=2)
     args = ap.parse_args()
+    set_up_process()  # this script is a process edge: compute as the CLI does
     torch.set_num_threads(args.threads)
     engine = open_db(args.db)
     out = args.out or Path("reports") / args.study

@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from alwork.process_setup import set_up_process
 from alwork.data.dataset import KittiDataset
 from alwork.acquire.kcenter import within_across_distance
 from alwork.data.samples import LabelRules, load_sample
@@ -53,6 +54,7 @@ def main() -> None:
     parser.add_argument("drives", type=Path, help="a data set of drives (alwork sim --drives)")
     parser.add_argument("--iid", type=Path, help="an i.i.d. data set of the same domain")
     args = parser.parse_args()
+    set_up_process()  # this script is a process edge: compute as the CLI does
     torch.set_num_threads(1)
     ids, feats = pooled_features(args.checkpoint, args.drives)
     drives = drive_of(args.drives, ids)

@@ -23,6 +23,7 @@ from pathlib import Path
 
 import pandas as pd
 
+from alwork.process_setup import set_up_process
 from alwork.markdown import markdown_table
 from alwork.pool import open_db
 from alwork.study.paired import aubc, curves
@@ -64,6 +65,7 @@ def main() -> None:
     p.add_argument("--db", default=None)
     p.add_argument("--out", type=Path, default=Path("docs/results"))
     args = p.parse_args()
+    set_up_process()  # this script is a process edge: compute as the CLI does
 
     candidates = sorted(args.epochs)
     runs: dict[float, pd.DataFrame] = {}

@@ -57,6 +57,7 @@ import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 import torch  # noqa: E402
 
+from alwork.process_setup import set_up_process
 from alwork.eval.analysis import (  # noqa: E402
     by_iou_interval,
     corner_variance_means,
@@ -199,6 +200,7 @@ def main() -> None:
                     help="training seeds: each checkpoint PATH holds '{seed}'; one report per "
                          "seed under OUT/seed<K>/ and Table II as mean and std in OUT/table2.csv")
     args = ap.parse_args()
+    set_up_process()  # this script is a process edge: compute as the CLI does
     if args.threads:
         torch.set_num_threads(args.threads)
     if args.samples < 1 or args.aleatoric_passes < 0:

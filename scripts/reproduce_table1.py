@@ -31,6 +31,7 @@ from pathlib import Path
 import pandas as pd
 import torch
 
+from alwork.process_setup import set_up_process
 from alwork.data.dataset import KittiDataset
 from alwork.eval.run import evaluate_detections, predict
 from alwork.uncertainty.mc import as_detections, mc_over_samples
@@ -143,6 +144,7 @@ def main() -> None:
     ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="TABLE.KEY=VALUE",
                     help="override a config entry, e.g. model.roi_align=grid_sample (repeatable)")
     args = ap.parse_args()
+    set_up_process()  # this script is a process edge: compute as the CLI does
     if args.seeds < 1:
         ap.error("--seeds must be at least 1")
     overrides = parse_set(args.overrides)

@@ -17,6 +17,7 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
+from alwork.process_setup import set_up_process
 from alwork.backends.detector import DetectorBackend
 from alwork.experiment import _simulate, frame_rows
 from alwork.pool.store import FrameRef
@@ -46,6 +47,7 @@ def main() -> None:
     ap.add_argument("--steps", type=int, nargs="+", required=True)
     ap.add_argument("--work", type=Path, default=Path("runs/round0_plateau"))
     args = ap.parse_args()
+    set_up_process()  # this script is a process edge: compute as the CLI does
     _, base = load_study(args.config)
     frames = highway_frames(base, args.work / "data")
     print(f"{len(frames['labeled'])} labeled highway frames, {len(frames['test_highway'])} test frames")

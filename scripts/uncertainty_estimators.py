@@ -30,6 +30,7 @@ import numpy as np
 import pandas as pd
 import torch
 
+from alwork.process_setup import set_up_process
 from alwork.data.dataset import KittiDataset
 from alwork.uncertainty.ensemble import Clusters
 from alwork.uncertainty.estimators import UncertaintyConfig
@@ -254,6 +255,7 @@ def main() -> None:
                     help="the deep ensemble's member seeds (default: the first three --seeds)")
     ap.add_argument("--train", action="store_true")
     args = ap.parse_args()
+    set_up_process()  # this script is a process edge: compute as the CLI does
     torch.set_grad_enabled(False)
     s = load_settings(args.config)
     _simulate(s, "estimators")

@@ -29,6 +29,7 @@ import pandas as pd
 
 from alwork.errors import AlworkError
 from alwork.pool import Budget, FrameRef, RoundPlan, add_frames, create_experiment, open_db, run_round
+from alwork.pool.backend import Evaluation
 
 # Set to a directory: train() writes <dir>/ready and waits for <dir>/go (concurrency tests).
 BLOCK_ENV = "POOL_DRIVER_BLOCK_DIR"
@@ -144,13 +145,17 @@ class DeterministicBackend:
         )
         return path
 
-    def evaluate(self, checkpoint: Path, split: str, frames: list[FrameRef]) -> dict[str, float]:
+    def planned_steps(self, labeled: list[FrameRef], round_index: int, from_checkpoint: bool) -> None:
+        return None  # no optimiser: the round stores no step count
+
+    def evaluate(self, checkpoint: Path, split: str, frames: list[FrameRef]) -> Evaluation:
         self.calls.append(("evaluate", len(frames)))
         _delay()
         n = int(checkpoint.read_text().split()[3])
         base = n / (n + 20)
         shift = 0.0 if split.endswith("highway") else 0.1
-        return {"f1@0.5": base - shift, "f1@0.7": base / 2 - shift, "ap": base * 0.8 - shift, "n_frames": len(frames)}
+        return Evaluation({"f1@0.5": base - shift, "f1@0.7": base / 2 - shift, "ap": base * 0.8 - shift,
+                           "n_frames": len(frames)})
 
 
 def frame_rows(n_labeled: int = 8, n_pool: int = 60, n_test: int = 5) -> list[dict]:

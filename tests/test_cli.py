@@ -80,3 +80,17 @@ def test_pool_commands_refuse_bad_input_with_one_line(tmp_path, capsys):
         assert message in err, (argv, err)
         assert err.count("\n") == 1 and "Traceback" not in err
     assert not_alwork.read_bytes() == before
+
+
+def test_computing_commands_set_the_process_up_and_torch_free_ones_do_not(monkeypatch, capsys):
+    import alwork.cli
+
+    calls = []
+    monkeypatch.setattr(alwork.cli, "set_up_process", lambda threads=None: calls.append(threads))
+    for command in ("plan", "status", "import-labels", "db"):
+        assert main([command, "--help"]) == 0
+    assert calls == []
+    for command in ("sim", "init", "round", "study", "train", "eval", "report"):
+        assert main([command, "--help"]) == 0
+    assert calls == [None] * 7  # once per command, torch's own thread count
+    capsys.readouterr()

@@ -39,6 +39,7 @@ import numpy as np
 import pandas as pd
 
 from alwork.errors import AlworkError, ConfigError, DataError
+from alwork.pool.backend import Evaluation, checked_evaluation
 from alwork.pool.schema import SCORE_COLUMNS
 from alwork.pool.store import FrameRef
 
@@ -137,8 +138,6 @@ class FileScores:
     def __init__(self, backend: Any, path: str | Path) -> None:
         self.backend = backend
         self.table = read_score_file(path)
-        if hasattr(backend, "planned_steps"):
-            self.planned_steps = backend.planned_steps
 
     def score(self, checkpoint: Path, frames: list[FrameRef]) -> pd.DataFrame:
         return scores_for(self.table, frames)
@@ -146,8 +145,11 @@ class FileScores:
     def train(self, labeled: list[FrameRef], init_checkpoint: Path | None, round_index: int) -> Path:
         return self.backend.train(labeled, init_checkpoint, round_index)
 
-    def evaluate(self, checkpoint: Path, split: str, frames: list[FrameRef]):
-        return self.backend.evaluate(checkpoint, split, frames)
+    def planned_steps(self, labeled: list[FrameRef], round_index: int, from_checkpoint: bool) -> int | None:
+        return self.backend.planned_steps(labeled, round_index, from_checkpoint)
+
+    def evaluate(self, checkpoint: Path, split: str, frames: list[FrameRef]) -> Evaluation:
+        return checked_evaluation(self.backend.evaluate(checkpoint, split, frames), self.backend)
 
 
 def check_pool_covered(engine, experiment: str, table: pd.DataFrame) -> None:
@@ -243,7 +245,11 @@ class ExternalBackend:
             raise AlworkError(f"train command exited 0 but wrote no checkpoint {ckpt}")
         return ckpt
 
-    def evaluate(self, checkpoint: Path, split: str, frames: list[FrameRef]) -> dict[str, float]:
+    def planned_steps(self, labeled: list[FrameRef], round_index: int, from_checkpoint: bool) -> None:
+        """None: the team's train command decides its own steps."""
+        return None
+
+    def evaluate(self, checkpoint: Path, split: str, frames: list[FrameRef]) -> Evaluation:
         m = _ROUND_OF.search(Path(checkpoint).name)
         tag = f"round_{int(m[1]):03d}" if m else Path(checkpoint).stem
         listing = _write_list(self.run_dir / f"{tag}.{split}.txt", frames)
@@ -251,7 +257,7 @@ class ExternalBackend:
         out.unlink(missing_ok=True)
         _run(self.options["evaluate"], {"checkpoint": str(checkpoint), "split": split, "frame_list": str(listing),
                                         "metrics": str(out), "round": m[1] if m else ""}, "evaluate")
-        return read_metrics(out)
+        return Evaluation(read_metrics(out))
 
 
 def read_metrics(path: Path) -> dict[str, float]:

@@ -12,7 +12,7 @@ The factory is called with a :class:`BackendContext` and returns the backend. (R
 registered by entry point: :mod:`alwork.acquire.plugins`.)
 
 Every failure (no such module, no such name, a factory that raises, an object without
-``score``, ``train`` or ``evaluate``) is one :class:`alwork.errors.PluginError` line
+``score``, ``train``, ``planned_steps`` or ``evaluate``) is one :class:`alwork.errors.PluginError` line
 naming what is missing.
 """
 
@@ -31,7 +31,7 @@ if TYPE_CHECKING:
     from alwork.config.settings import Settings
 
 BACKEND_GROUP = "alwork.backends"
-BACKEND_METHODS = ("score", "train", "evaluate")
+BACKEND_METHODS = ("score", "train", "planned_steps", "evaluate")
 
 # alwork's own backends, as its pyproject registers them: found even when the installed
 # metadata predates them.
@@ -99,7 +99,8 @@ def check_backend(obj: Any, where: str) -> Backend:
     if missing:
         raise PluginError(
             f"backend {where!r} returned a {type(obj).__name__} without "
-            f"{' and '.join(missing)} (a backend needs score, train and evaluate; see docs/backends.md)"
+            f"{' and '.join(missing)} (a backend needs score, train, planned_steps and evaluate; "
+            "see docs/backends.md)"
         )
     return obj
 

@@ -252,7 +252,10 @@ def status(
 
     engine = _engine(db)
     if html:
+        from alwork.process_setup import set_up_process
         from alwork.study.html_report import experiment_page, write_html
+
+        set_up_process()  # the page recomputes its picks' detections, as every computing command
 
         typer.echo(f"page: {write_html(experiment_page(engine, name), out or Path('reports') / name)}")
     table = status_table(engine, name)

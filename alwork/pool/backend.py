@@ -1,6 +1,6 @@
-"""What the round engine needs from a detector: score, train, evaluate.
+"""What the round engine needs from a detector: score, train, planned_steps, evaluate.
 
-The engine never imports the model; it talks to any object with these three methods
+The engine never imports the model; it talks to any object with these four methods
 (the real MC-dropout detector, or the small deterministic backend of the tests).
 Frames arrive as :class:`~alwork.pool.store.FrameRef` rows from the database, in
 frame-id order.
@@ -16,17 +16,19 @@ from typing import Any, NamedTuple, Protocol, runtime_checkable
 import numpy as np
 import pandas as pd
 
+from alwork.errors import PluginError
 from alwork.pool.schema import SCORE_COLUMNS
 from alwork.pool.store import FrameRef
 
 
 class Evaluation(NamedTuple):
-    """What ``Backend.evaluate`` may return instead of a bare metrics dict: the metrics
-    and each test frame's counts, a table with columns ``frame_id`` (:attr:`FrameRef.id`),
-    ``iou`` (3D IoU threshold), ``tp``, ``fp``, ``fn``."""
+    """What ``Backend.evaluate`` returns: the metrics (name -> value) and, optionally,
+    each test frame's counts, a table with columns ``frame_id`` (:attr:`FrameRef.id`),
+    ``iou`` (3D IoU threshold), ``tp``, ``fp``, ``fn``. A backend with metrics only
+    returns ``Evaluation({"f1@0.5": 0.61, ...})``."""
 
     metrics: Mapping[str, float]
-    per_frame: pd.DataFrame
+    per_frame: pd.DataFrame | None = None
 
 
 @runtime_checkable
@@ -52,14 +54,59 @@ class Backend(Protocol):
         """
         ...
 
-    def evaluate(self, checkpoint: Path, split: str, frames: list[FrameRef]) -> Mapping[str, float] | Evaluation:
-        """Metrics of ``checkpoint`` on test split ``split``: name -> value, or an
-        :class:`Evaluation` that adds per-frame counts (stored in ``frame_results``).
+    def planned_steps(self, labeled: list[FrameRef], round_index: int, from_checkpoint: bool) -> int | None:
+        """Optimiser steps :meth:`train` will take for ``labeled`` in round ``round_index``
+        (``from_checkpoint``: it starts from an earlier round's checkpoint).
+
+        Stored with the round (``alwork status``: "trained N steps", the study report's
+        steps table). None: the backend cannot know (a training run elsewhere); the round
+        stores no step count and the displays leave it out.
+        """
+        ...
+
+    def evaluate(self, checkpoint: Path, split: str, frames: list[FrameRef]) -> Evaluation:
+        """Metrics of ``checkpoint`` on test split ``split`` as an :class:`Evaluation`
+        (name -> value, and optional per-frame counts stored in ``frame_results``).
 
         ``alwork status`` shows ``f1@0.5``, ``f1@0.7`` and ``ap``; any other names are
         stored too. A NaN (an undefined metric) is not stored.
         """
         ...
+
+
+def backend_name(backend: object) -> str:
+    """``module.Class`` of ``backend``, to name it in an error."""
+    kind = type(backend)
+    return f"{kind.__module__}.{kind.__qualname__}"
+
+
+def checked_evaluation(result: object, backend: object) -> Evaluation:
+    """``result`` of ``backend.evaluate`` if it is an :class:`Evaluation`.
+
+    Raises PluginError naming the backend and what to return instead: a bare metrics
+    dict is refused rather than converted, so that every backend keeps one contract.
+    """
+    if isinstance(result, Evaluation):
+        return result
+    raise PluginError(
+        f"backend {backend_name(backend)}.evaluate returned a {type(result).__name__}, not an "
+        "alwork.api.Evaluation; return Evaluation(metrics) (or Evaluation(metrics, per_frame)), see docs/backends.md"
+    )
+
+
+def checked_steps(steps: object, backend: object) -> int | None:
+    """``backend.planned_steps``'s answer as an int >= 0, or None (it cannot know).
+
+    Raises PluginError for anything else.
+    """
+    if steps is None:
+        return None
+    if isinstance(steps, bool) or not isinstance(steps, (int, np.integer)) or steps < 0:
+        raise PluginError(
+            f"backend {backend_name(backend)}.planned_steps returned {steps!r}; it must return "
+            "an int >= 0, or None when it cannot know"
+        )
+    return int(steps)
 
 
 def score_rows(

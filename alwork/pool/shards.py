@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import math
 import os
-from collections.abc import Callable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
@@ -31,7 +31,7 @@ from typing import Any
 import pandas as pd
 
 from alwork.errors import AlworkError
-from alwork.pool.backend import Backend, Evaluation
+from alwork.pool.backend import Backend, Evaluation, checked_evaluation
 from alwork.pool.store import FrameRef
 
 INSTALL_RAY = "pip install -e '.[ray]'"
@@ -112,9 +112,9 @@ def shard_groups(n_frames: int, shards: int, align: int) -> list[list[int]]:
 def _score_shard(make_backend: Callable[[], Backend], checkpoint: str, frames: list[FrameRef],
                  threads: int) -> pd.DataFrame:
     """One Ray task: score ``frames`` with a backend of its own, on ``threads`` torch threads."""
-    import torch  # the worker's thread count only; the model is make_backend's
+    from alwork.process_setup import set_up_process
 
-    torch.set_num_threads(max(1, threads))
+    set_up_process(max(1, threads))  # the shard worker's edge
     return make_backend().score(Path(checkpoint), frames)
 
 
@@ -142,9 +142,6 @@ class ShardedScorer:
         self.align = max(1, int(align))
         self.resources = dict(resources or {"num_cpus": 1.0})
         self._task: Any = None  # the remote function, made on first use (Ray is open then)
-        # The backend's optional planned_steps (the steps a round trains) passes through.
-        if hasattr(backend, "planned_steps"):
-            self.planned_steps = backend.planned_steps
 
     def score(self, checkpoint: Path, frames: list[FrameRef]) -> pd.DataFrame:
         """The scores of ``frames``, one row each in the order given (as the wrapped
@@ -173,8 +170,11 @@ class ShardedScorer:
     def train(self, labeled: list[FrameRef], init_checkpoint: Path | None, round_index: int) -> Path:
         return self.backend.train(labeled, init_checkpoint, round_index)
 
-    def evaluate(self, checkpoint: Path, split: str, frames: list[FrameRef]) -> Mapping[str, float] | Evaluation:
-        return self.backend.evaluate(checkpoint, split, frames)
+    def planned_steps(self, labeled: list[FrameRef], round_index: int, from_checkpoint: bool) -> int | None:
+        return self.backend.planned_steps(labeled, round_index, from_checkpoint)
+
+    def evaluate(self, checkpoint: Path, split: str, frames: list[FrameRef]) -> Evaluation:
+        return checked_evaluation(self.backend.evaluate(checkpoint, split, frames), self.backend)
 
 
 def _in_order(parts: Sequence[pd.DataFrame], frames: list[FrameRef]) -> pd.DataFrame:

@@ -21,7 +21,7 @@ from alwork.errors import AlworkError
 from alwork.fileio import sha256_file
 from alwork.acquire.candidates import candidate_count, draw_candidates
 from alwork.pool.labelings import IN_CHUNK, chunks, pending_queries, record_labeling, update_label_counts
-from alwork.pool.backend import Backend, Evaluation, score_rows
+from alwork.pool.backend import Backend, checked_evaluation, checked_steps, score_rows
 from alwork.crash import crash_point
 from alwork.pool.db import transaction
 from alwork.pool.label_store import verify_label_files
@@ -294,8 +294,7 @@ class RoundSteps:
             init = self._init_checkpoint(s, rnd)
             labeled = frame_refs(s, rnd.experiment_id, "labeled")
             verify_label_files(s, rnd.experiment_id)  # people's labels, as imported
-        planned = getattr(self.backend, "planned_steps", None)
-        steps = planned(labeled, rnd.round_index, init is not None) if planned else None
+        steps = checked_steps(self.backend.planned_steps(labeled, rnd.round_index, init is not None), self.backend)
         t0 = time.perf_counter()
         path = self.backend.train(labeled, init, rnd.round_index)
         seconds = time.perf_counter() - t0
@@ -343,9 +342,9 @@ class RoundSteps:
             with transaction(self.engine) as s:
                 frames = frame_refs(s, rnd.experiment_id, split)
             t0 = time.perf_counter()
-            result = self.backend.evaluate(checkpoint, split, frames)
+            result = checked_evaluation(self.backend.evaluate(checkpoint, split, frames), self.backend)
             seconds = time.perf_counter() - t0
-            metrics, per_frame = (result.metrics, result.per_frame) if isinstance(result, Evaluation) else (result, None)
+            metrics, per_frame = result
             # An undefined metric (NaN, e.g. AP of a split without vehicles) is left out:
             # status shows it as missing, the same as a metric never computed.
             rows = [

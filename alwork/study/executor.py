@@ -29,6 +29,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, Protocol
 
 from alwork.errors import AlworkError, ConfigError
+from alwork.process_setup import set_up_process
 from alwork.pool.shards import MAX_RETRIES, ray_session, require_ray, task_resources
 
 if TYPE_CHECKING:
@@ -37,7 +38,8 @@ if TYPE_CHECKING:
 EXECUTORS = ("local", "ray")
 RUN_THREADS = 1  # torch threads of each local run (see LocalExecutor)
 
-# run_one's signature: (run, db, threads, only_round0, device) -> one-line summary.
+# run_one's signature: (run, db, only_round0, device) -> one-line summary. The process it
+# runs in was set up (set_up_process) for ``threads`` torch threads by the executor.
 RunTask = Callable[..., str]
 
 
@@ -172,13 +174,14 @@ def run_local(batch: list[Run], db: str | None, n: int, threads: int, only_round
     experiment (:func:`alwork.study.run.run_one`).
     """
     if n <= 1:
-        return [task(r, db, threads, only_round0, device) for r in batch]
+        set_up_process(threads)  # this process is the worker
+        return [task(r, db, only_round0, device) for r in batch]
     results, failed = [], []
     # spawn, not fork: a forked child would inherit the parent's open files and threads
     # (SQLite connections, torch's thread pools), which neither supports.
-    pool = ProcessPoolExecutor(n, mp_context=get_context("spawn"))
+    pool = ProcessPoolExecutor(n, mp_context=get_context("spawn"), initializer=set_up_process, initargs=(threads,))
     try:
-        futures = {pool.submit(task, r, db, threads, only_round0, device): r for r in batch}
+        futures = {pool.submit(task, r, db, only_round0, device): r for r in batch}
         for future in as_completed(futures):
             try:
                 results.append(future.result())
@@ -250,8 +253,9 @@ def _ray_task(task: RunTask, run: Run, threads: int, only_round0: bool, device: 
     os.environ["ALWORK_RUNS"] = runs
     if Path(cwd).is_dir():
         os.chdir(cwd)
+    set_up_process(threads)
     wait_for_foreign_lock(db, run.name)
-    return task(run, db, threads, only_round0, device)
+    return task(run, db, only_round0, device)
 
 
 def wait_for_foreign_lock(db: str, name: str, stale_after_s: float | None = None,

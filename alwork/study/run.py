@@ -239,16 +239,12 @@ def _publish_round0(run: Run, runs_dir: Path) -> None:
         _copy_atomically(own, shared)
 
 
-def run_one(run: Run, db: str | None, threads: int | None = None, only_round0: bool = False,
-            device: str | None = None) -> str:
+def run_one(run: Run, db: str | None, only_round0: bool = False, device: str | None = None) -> str:
     """Bring one experiment to ``run.rounds`` finished rounds (or only through round 0) on
-    ``device`` (None: the config's ``[runtime] device``); returns a one-line summary."""
-    import torch
-
+    ``device`` (None: the config's ``[runtime] device``); returns a one-line summary. The
+    process's torch settings are its executor's (:mod:`alwork.study.executor`)."""
     from alwork.pool import open_db
 
-    if threads:
-        torch.set_num_threads(threads)
     engine = open_db(db, create=True)
     try:
         return _run_one(run, engine, only_round0, device)

@@ -20,6 +20,7 @@ class Whole:
         self.context = context
     def score(self, checkpoint, frames): ...
     def train(self, labeled, init_checkpoint, round_index): ...
+    def planned_steps(self, labeled, round_index, from_checkpoint): ...
     def evaluate(self, checkpoint, split, frames): ...
 
 class NoEvaluate:
@@ -78,7 +79,8 @@ def test_the_builtin_detector_is_a_named_backend(tmp_path):
         ("nothere.mod:make", "backend factory 'nothere.mod:make': no module named 'nothere'"),
         ("myplugin:mkae", "module 'myplugin' has no attribute 'mkae'"),
         ("myplugin:make_broken", "backend factory 'myplugin:make_broken' raised RuntimeError: no GPU on this host"),
-        ("myplugin:make_half", "backend 'myplugin:make_half' returned a NoEvaluate without evaluate"),
+        ("myplugin:make_half", "backend 'myplugin:make_half' returned a NoEvaluate without planned_steps and "
+         "evaluate (a backend needs score, train, planned_steps and evaluate; see docs/backends.md)"),
         ("myplugin:not_callable", "is a int, not a callable"),
         ("myplugin", "unknown backend 'myplugin' (registered: detector, external, gone, mine; "),
         ("gone", "(entry point 'gone') 'notthere:make': no module named 'notthere'"),

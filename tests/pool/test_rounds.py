@@ -20,7 +20,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from alwork.errors import AlworkError, DataError
+from alwork.errors import AlworkError, DataError, PluginError
 from alwork.pool import (
     STRATEGIES,
     Budget,
@@ -671,4 +671,41 @@ def test_backend_breaking_the_score_protocol_writes_no_scores(exp):
         run_round(engine, "e", _BrokenBackend(work), RoundPlan("mi", Budget("frames", 3)))
     assert q(db, "SELECT COUNT(*) FROM scores") == [(0,)]
     assert q(db, "SELECT COUNT(*) FROM locks") == [(0,)]
+    engine.dispose()
+
+
+class _DictEvaluation(DeterministicBackend):
+    def evaluate(self, checkpoint, split, frames):
+        return dict(super().evaluate(checkpoint, split, frames).metrics)
+
+
+class _KnownSteps(DeterministicBackend):
+    def planned_steps(self, labeled, round_index, from_checkpoint):
+        return 100 + len(labeled) if from_checkpoint else -1
+
+
+def test_a_backend_returning_a_bare_dict_from_evaluate_is_named_and_the_rerun_resumes(exp):
+    url, db, work = exp
+    engine = open_db(url)
+    with pytest.raises(PluginError, match=r"backend \S*_DictEvaluation\.evaluate returned a dict, "
+                                          r"not an alwork.api.Evaluation; return Evaluation\(metrics\)"):
+        run_round(engine, "e", _DictEvaluation(work), RoundPlan("mi", Budget("frames", 3)))
+    assert q(db, "SELECT status FROM rounds WHERE round_index = 1") == [("trained",)]
+    assert q(db, "SELECT COUNT(*) FROM metrics m JOIN rounds r ON r.id = m.round_id WHERE r.round_index = 1") == [(0,)]
+    backend = DeterministicBackend(work)
+    assert run_round(engine, "e", backend, RoundPlan("mi", Budget("frames", 3))).status == "done"
+    assert [c for c, _ in backend.calls] == ["evaluate", "evaluate"]  # no second scoring or training
+    engine.dispose()
+
+
+def test_planned_steps_are_stored_with_the_round_and_a_bad_count_is_refused(exp):
+    url, db, work = exp
+    engine = open_db(url)
+    # Round 1 fine-tunes from round 0 on 8 + 3 labeled frames: 111 steps.
+    run_round(engine, "e", _KnownSteps(work), RoundPlan("mi", Budget("frames", 3)))
+    assert q(db, "SELECT round_index, train_steps FROM rounds ORDER BY round_index") == [(0, None), (1, 111)]
+    with pytest.raises(PluginError, match=r"_KnownSteps.planned_steps returned -1; it must return an int >= 0, "
+                                          "or None when it cannot know"):
+        run_round(engine, "e", _KnownSteps(work), RoundPlan("mi", Budget("frames", 3), init="scratch"))
+    assert q(db, "SELECT status, train_steps FROM rounds WHERE round_index = 2") == [("labeled", None)]
     engine.dispose()

@@ -109,7 +109,7 @@ def test_a_task_killed_mid_round_is_rerun_by_ray_and_resumes(local_ray, local_st
     tries = tmp_path / "tries"
     tries.mkdir()
 
-    def dies_once(run, db, threads, only_round0, device):
+    def dies_once(run, db, only_round0, device):
         # Runs in a Ray worker (pickled by value, as a nested function).
         import os as _os
 
@@ -121,7 +121,7 @@ def test_a_task_killed_mid_round_is_rerun_by_ray_and_resumes(local_ray, local_st
             fh.write(f"{_os.getpid()} {'round0' if only_round0 else 'all'}\n")
         if first and run.name == "tiny-mi-s0" and not only_round0:
             _os.environ["ALWORK_CRASH_AT"] = "label:inside"
-        return run_one(run, db, threads, only_round0, device)
+        return run_one(run, db, only_round0, device)
 
     study, base = load_study(cfg)
     lines = run_study_config(study, base, db, workers=2, executor=RayExecutor(task=dies_once))
@@ -151,10 +151,14 @@ def test_a_run_that_raises_is_one_line_and_the_batch_says_how_to_resume(local_ra
     study, base = load_study(cfg)
     runs = plan_runs(study, base)
 
-    def fails(run, db, threads, only_round0, device):
+    def fails(run, db, only_round0, device):
+        import torch
+
         if run.strategy == "mi":
             raise AlworkError(f"no model for {run.name}\nsecond line")
-        return f"{run.name}: fine with {threads} thread(s)"
+        # The worker's own settings, made by the executor at its edge (a denormal reads 0).
+        flushed = torch.tensor([1e-323], dtype=torch.float64).mul(1.0).item() == 0.0
+        return f"{run.name}: fine with {torch.get_num_threads()} thread(s), flushed {flushed}"
 
     with RayExecutor(task=fails) as executor, pytest.raises(AlworkError) as err:
         executor.run_batch(runs, db, 2, False, "cpu", fails)
@@ -164,8 +168,8 @@ def test_a_run_that_raises_is_one_line_and_the_batch_says_how_to_resume(local_ra
     with RayExecutor(task=fails) as executor:
         # One torch thread whatever the batch: a task alone reserves the local Ray's 2 CPUs
         # but computes as a run among two does, so the results do not depend on --workers.
-        assert executor.run_batch(random, db, 1, False, "cpu", fails) == ["tiny-random-s0: fine with 1 thread(s)"]
-        assert executor.run_batch(random * 2, db, 2, False, "cpu", fails) == ["tiny-random-s0: fine with 1 thread(s)"] * 2
+        assert executor.run_batch(random, db, 1, False, "cpu", fails) == ["tiny-random-s0: fine with 1 thread(s), flushed True"]
+        assert executor.run_batch(random * 2, db, 2, False, "cpu", fails) == ["tiny-random-s0: fine with 1 thread(s), flushed True"] * 2
 
 
 # -- scoring in shards ------------------------------------------------------------------

@@ -15,7 +15,8 @@ from alwork.pool import acquire_lock, create_experiment, open_db
 from alwork.pool.schema import Lock, utcnow
 from alwork.pool.shards import _in_order, shard_groups, task_resources
 from alwork.pool.store import FrameRef
-from alwork.study.executor import wait_for_foreign_lock
+from alwork.study.executor import run_local, wait_for_foreign_lock
+from alwork.study.run import Run
 from tiny import TINY
 
 INSTALL = "pip install -e '.[ray]'"
@@ -146,3 +147,26 @@ def test_the_ray_test_module_skips_cleanly_without_ray(no_ray, pytester):
     pytester.makepyfile(test_r=(Path(__file__).parent / "test_ray.py").read_text().split("\nfrom alwork.cli")[0])
     result = pytester.runpytest_inprocess("-q", "-p", "no:cacheprovider")
     result.assert_outcomes(skipped=1)
+
+
+def _worker_settings(run, db, only_round0, device):
+    """A study task reporting the torch settings of the process it runs in."""
+    import torch
+
+    flushed = torch.tensor([1e-323], dtype=torch.float64).mul(1.0).item() == 0.0  # a denormal reads 0
+    return f"{run.name}: {torch.get_num_threads()} thread(s), denormals flushed {flushed}"
+
+
+def test_local_study_workers_compute_on_one_thread_with_denormals_flushed():
+    import torch
+
+    runs = [Run(f"w{i}", "random", 0, 1, settings=None) for i in range(2)]
+    # Two spawned workers, each set up by the executor as it starts.
+    assert sorted(run_local(runs, None, 2, 1, False, None, _worker_settings)) == [
+        "w0: 1 thread(s), denormals flushed True", "w1: 1 thread(s), denormals flushed True"]
+    before = torch.get_num_threads()
+    try:  # one worker: this process is the worker, set up the same way
+        assert run_local(runs[:1], None, 1, 1, False, None, _worker_settings) == [
+            "w0: 1 thread(s), denormals flushed True"]
+    finally:
+        torch.set_num_threads(before)

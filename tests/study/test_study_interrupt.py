@@ -18,7 +18,7 @@ from alwork.study.run import Run
 SLEEP_S = 300.0
 
 
-def _sleeping_run(run: Run, db: str, threads: int, only_round0: bool, device: str | None) -> str:
+def _sleeping_run(run: Run, db: str, only_round0: bool, device: str | None) -> str:
     """Stands in for run_one in a worker: says it started, then runs 'for hours'."""
     (Path(db) / f"{run.name}.pid").write_text(str(os.getpid()))
     time.sleep(SLEEP_S)

@@ -31,7 +31,7 @@ import pandas as pd
 import torch
 import torch.nn.functional as F
 
-from alwork.api import BackendContext, FrameRef, derive_seed, numpy_rng
+from alwork.api import BackendContext, Evaluation, FrameRef, derive_seed, numpy_rng
 from alwork.data.dataset import KittiDataset
 from alwork_centrenet.bev import Grid, encode, heatmap
 from alwork_centrenet.model import CentreNet
@@ -141,6 +141,10 @@ class CentreNetBackend:
         torch.save(model.state_dict(), path)
         return path
 
+    def planned_steps(self, labeled: list[FrameRef], round_index: int, from_checkpoint: bool) -> int:
+        """Every round trains ``steps`` optimiser steps, whatever the labeled set."""
+        return int(self.opts["steps"])
+
     @torch.no_grad()
     def score(self, checkpoint: Path, frames: list[FrameRef]) -> pd.DataFrame:
         model = self._load(checkpoint)
@@ -167,7 +171,7 @@ class CentreNetBackend:
         return pd.DataFrame(rows)
 
     @torch.no_grad()
-    def evaluate(self, checkpoint: Path, split: str, frames: list[FrameRef]) -> dict[str, float]:
+    def evaluate(self, checkpoint: Path, split: str, frames: list[FrameRef]) -> Evaluation:
         model = self._load(checkpoint).eval()
         tp = fp = fn = 0
         for ref in frames:
@@ -180,7 +184,7 @@ class CentreNetBackend:
         precision = tp / (tp + fp) if tp + fp else float("nan")
         recall = tp / (tp + fn) if tp + fn else float("nan")
         f1 = 2 * tp / (2 * tp + fp + fn) if tp + fp + fn else float("nan")
-        return {"f1_centre@2m": f1, "precision_centre@2m": precision, "recall_centre@2m": recall}
+        return Evaluation({"f1_centre@2m": f1, "precision_centre@2m": precision, "recall_centre@2m": recall})
 
 
 def make_backend(context: BackendContext) -> CentreNetBackend:
