@@ -244,7 +244,8 @@ def init_experiment(engine: Engine, name: str, settings: Settings, progress=None
     check_name(name)
     state = _init_state(engine, name, settings)
     if state == "frames":
-        return {r.split: int(r.frames) for r in split_counts(engine, name).itertuples()}
+        with transaction(engine, read_only=True) as s:
+            return {r.split: int(r.frames) for r in split_counts(s, name).itertuples()}
     if settings.data.source == "sim":
         splits, source = _simulate(settings, name, progress), "sim"
     else:
@@ -252,10 +253,14 @@ def init_experiment(engine: Engine, name: str, settings: Settings, progress=None
     rows = [r for spec, folder in splits for r in frame_rows(spec, folder, source)]
     if settings.data.kitti_drive_ids:
         apply_drive_ids(rows, settings.data.kitti_drive_ids)  # refused here: nothing written
+    # Two transactions: an experiment created without its frames is continued by the
+    # next init (state "created"); the frames go in all together or not at all.
     if state == "new":
-        create_experiment(engine, name, settings.seed, to_dict(settings))
+        with transaction(engine) as s:
+            create_experiment(s, name, settings.seed, to_dict(settings))
         crash_point("init:created")
-    add_frames(engine, name, rows)
+    with transaction(engine) as s:
+        add_frames(s, name, rows)
     counts: dict[str, int] = {}
     for r in rows:
         counts[r["split"]] = counts.get(r["split"], 0) + 1
@@ -278,6 +283,7 @@ def _init_state(engine: Engine, name: str, settings: Settings) -> str:
         stored = json_value(exp.config)
         round0 = s.execute(select(Round.status).where(Round.experiment_id == exp.id,
                                                       Round.round_index == 0)).scalar_one_or_none()
+        n_frames = int(split_counts(s, name)["frames"].sum())
     if round0 == "done":
         raise AlworkError(f"experiment {name!r} already exists (alwork status {name})")
     given = _as_stored(settings)
@@ -287,7 +293,7 @@ def _init_state(engine: Engine, name: str, settings: Settings) -> str:
             f"experiment {name!r} was begun with another config ({diff}: "
             f"{_at(stored, diff)!r} there, {_at(given, diff)!r} now); rerun init with that "
             "config to finish it, or choose another name")
-    return "frames" if split_counts(engine, name)["frames"].sum() > 0 else "created"
+    return "frames" if n_frames > 0 else "created"
 
 
 def _at(config: Any, dotted: str) -> Any:

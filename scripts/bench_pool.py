@@ -100,7 +100,8 @@ def main() -> None:
         tmpdir = Path(tmp)
         db = tmpdir / "bench.sqlite"
         engine = open_db(f"sqlite:///{db}", create=True)
-        create_experiment(engine, "bench", 0, {"bench": True})
+        with transaction(engine) as s:
+            create_experiment(s, "bench", 0, {"bench": True})
         rows = []
         extra = {"labeled": 1000, "test_highway": 500, "test_urban": 500}
         k = 0
@@ -111,7 +112,11 @@ def main() -> None:
                              "domain": "urban", "split": split, "n_boxes": k % 9})
                 k += 1
         total_frames = len(rows)
-        t_frames, _ = _timed(lambda rows=rows: add_frames(engine, "bench", rows))
+        def insert(rows: list[dict]) -> int:
+            with transaction(engine) as s:
+                return add_frames(s, "bench", rows)
+
+        t_frames, _ = _timed(lambda rows=rows: insert(rows))
         del rows
 
         backend = InstantBackend(tmpdir)
@@ -131,7 +136,11 @@ def main() -> None:
         t_topk, picked = _timed(lambda: topk(Budget("frames", args.topk)), repeat=5)
         t_boxes, picked_boxes = _timed(lambda: topk(Budget("boxes", 4 * args.topk)), repeat=5)
         t_status, table = _timed(lambda: status_table(engine, "bench"), repeat=5)
-        t_counts, counts = _timed(lambda: split_counts(engine, "bench"), repeat=5)
+        def counts_now():
+            with transaction(engine, read_only=True) as s:
+                return split_counts(s, "bench")
+
+        t_counts, counts = _timed(counts_now, repeat=5)
 
         with engine.connect() as conn:
             stmt = ranked_pool_query(rid, "mi").limit(args.topk)

@@ -212,11 +212,12 @@ def _largest_difference(a: pd.DataFrame, b: pd.DataFrame) -> float:
 
 def bench_pool_ops(url: str, frames: int, topk: int, workdir: Path) -> dict[str, float]:
     """Seconds per operation on a pool of ``frames`` frames in the database at ``url``."""
-    from alwork.pool import export_queries, status_table
+    from alwork.pool import export_queries, status_table, transaction
     from alwork.pool.store import split_counts
 
     engine = open_db(url, create=True)
-    create_experiment(engine, "big", 0, {"bench": True})
+    with transaction(engine) as s:
+        create_experiment(s, "big", 0, {"bench": True})
     rows, k = [], 0
     for split, n in (("labeled", 1000), ("pool", frames), ("test_urban", 500)):
         for _ in range(n):
@@ -224,7 +225,15 @@ def bench_pool_ops(url: str, frames: int, topk: int, workdir: Path) -> dict[str,
                          "domain": "urban", "split": split, "n_boxes": k % 9})
             k += 1
     out: dict[str, float] = {}
-    out["insert frames (add_frames)"], _ = _timed(lambda rows=rows: add_frames(engine, "big", rows))
+    def insert(rows: list[dict]) -> int:
+        with transaction(engine) as s:
+            return add_frames(s, "big", rows)
+
+    def counts_now():
+        with transaction(engine, read_only=True) as s:
+            return split_counts(s, "big")
+
+    out["insert frames (add_frames)"], _ = _timed(lambda rows=rows: insert(rows))
     del rows
     backend = InstantBackend(workdir)
     run_round(engine, "big", backend)  # round 0
@@ -235,7 +244,7 @@ def bench_pool_ops(url: str, frames: int, topk: int, workdir: Path) -> dict[str,
     r2 = run_round(engine, "big", backend, RoundPlan("random", Budget("frames", topk), score_chunk=50_000))
     out[f"select {topk} at random (all candidates loaded)"] = r2.timings["select"]
     out["status (alwork status table)"], _ = _timed(lambda: status_table(engine, "big"), repeat=3)
-    out["frames per split (alwork status counts)"], _ = _timed(lambda: split_counts(engine, "big"), repeat=3)
+    out["frames per split (alwork status counts)"], _ = _timed(counts_now, repeat=3)
     csv = workdir / "queries.csv"
     out[f"export round 1's {topk} queries (CSV)"], _ = _timed(
         lambda: export_queries(engine, "big", 1, csv), repeat=3)

@@ -70,14 +70,16 @@ def build_study(tmp: Path, study: str = "pg", seeds: dict[str, tuple[int, ...]] 
     for strategy, own in runs.items():
         for seed in own:
             name = f"{study}-{strategy}-s{seed}"
-            exp_id = create_experiment(engine, name, seed, {"seed": seed, "al": {"strategy": strategy}})
+            with transaction(engine) as session:
+                exp_id = create_experiment(session, name, seed, {"seed": seed, "al": {"strategy": strategy}})
             frames = [dict(key=f"pool_urban/{i:06d}", path=str(pools[seed]), source="sim", domain="urban",
                            split="pool", n_boxes=1, drive_id=f"d{i % 3}", scenario="urban_street") for i in range(n)]
             frames += [dict(key=f"labeled/{i:06d}", path=str(tmp), source="sim", domain="highway", split="labeled",
                             n_boxes=2) for i in range(2)]
             frames += [dict(key=f"test_urban/{i:06d}", path=str(tmp), source="sim", domain="urban",
                             split="test_urban", n_boxes=2) for i in range(TEST_FRAMES)]
-            add_frames(engine, name, frames)
+            with transaction(engine) as session:
+                add_frames(session, name, frames)
             _rounds(engine, exp_id, strategy, seed, n, 1 if strategy == "full" else rounds,
                     n if strategy == "full" else per_round, unit)
     return engine

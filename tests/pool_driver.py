@@ -28,7 +28,7 @@ from pathlib import Path
 import pandas as pd
 
 from alwork.errors import AlworkError
-from alwork.pool import Budget, FrameRef, RoundPlan, add_frames, create_experiment, open_db, run_round
+from alwork.pool import Budget, FrameRef, RoundPlan, add_frames, create_experiment, open_db, run_round, transaction
 from alwork.pool.backend import Evaluation
 
 # Set to a directory: train() writes <dir>/ready and waits for <dir>/go (concurrency tests).
@@ -182,8 +182,10 @@ def make_experiment(url: str, name: str, workdir: Path, seed: int = 7, **frames)
     """Create the experiment, its frames, and run round 0 (in this process)."""
     engine = open_db(url, create=True)
     try:
-        create_experiment(engine, name, seed, {"test": True})
-        add_frames(engine, name, frame_rows(**frames))
+        with transaction(engine) as session:
+            create_experiment(session, name, seed, {"test": True})
+        with transaction(engine) as session:
+            add_frames(session, name, frame_rows(**frames))
         run_round(engine, name, DeterministicBackend(workdir))
     finally:
         engine.dispose()

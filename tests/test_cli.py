@@ -55,11 +55,12 @@ def test_pool_commands_refuse_bad_input_with_one_line(tmp_path, capsys):
     from alwork.pool import open_db
 
     from alwork.config.load import to_dict
-    from alwork.pool import create_experiment
+    from alwork.pool import create_experiment, transaction
     from alwork.config.settings import Settings
 
     db = f"sqlite:///{tmp_path}/a.sqlite"
-    create_experiment(open_db(db, create=True), "e", 0, to_dict(Settings()))
+    with transaction(open_db(db, create=True)) as session:
+        create_experiment(session, "e", 0, to_dict(Settings()))
     not_alwork = tmp_path / "other.sqlite"
     import sqlite3
 

@@ -37,13 +37,14 @@ def test_init_refuses_a_config_that_cannot_fit_before_writing_anything(tmp_path,
 
 def test_a_round_of_a_stored_config_that_cannot_fit_here_changes_nothing(tmp_path, capsys):
     from alwork.config.load import to_dict
-    from alwork.pool import create_experiment, open_db
+    from alwork.pool import create_experiment, open_db, transaction
     from alwork.config.settings import Settings
 
     s = Settings()
     s = replace(s, scoring=replace(s.scoring, mc_samples=10**8))
     engine = open_db(f"sqlite:///{tmp_path}/a.sqlite", create=True)
-    create_experiment(engine, "e", 0, to_dict(s))
+    with transaction(engine) as session:
+        create_experiment(session, "e", 0, to_dict(s))
     engine.dispose()
     before = table_rows(tmp_path / "a.sqlite")
     code, _, err = cli(capsys, "round", "e", "--db", f"sqlite:///{tmp_path}/a.sqlite", "--device", "cpu")

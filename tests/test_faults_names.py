@@ -48,13 +48,17 @@ def test_the_library_refuses_it_too(tmp_path):
 
     from alwork.experiment import init_experiment
     from alwork.names import runs_dir
-    from alwork.pool import create_experiment, open_db
+    from alwork.pool import create_experiment, open_db, transaction
     from alwork.config.settings import Settings
+
+    def create(name: str) -> None:
+        with transaction(engine) as session:
+            create_experiment(session, name, 0, {})
 
     engine = open_db(f"sqlite:///{tmp_path}/a.sqlite", create=True)
     s = Settings(seed=1)
     s = replace(s, data=replace(s.data, root=str(tmp_path / "data")))
-    for call in (lambda: init_experiment(engine, "../up", s), lambda: create_experiment(engine, "a/b", 0, {}),
+    for call in (lambda: init_experiment(engine, "../up", s), lambda: create("a/b"),
                  lambda: runs_dir("..")):
         with pytest.raises(ConfigError, match="must be letters"):
             call()

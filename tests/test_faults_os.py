@@ -43,12 +43,14 @@ def test_a_folder_where_a_file_should_be_and_the_reverse(tmp_path, capsys, argv,
 
 def test_export_to_a_folder_is_one_line_and_writes_nothing(tmp_path, capsys):
     from alwork.config.load import to_dict
-    from alwork.pool import add_frames, create_experiment, open_db
+    from alwork.pool import add_frames, create_experiment, open_db, transaction
     from alwork.config.settings import Settings
 
     engine = open_db(_db(tmp_path), create=True)
-    create_experiment(engine, "e", 0, to_dict(Settings()))
-    add_frames(engine, "e", [])
+    with transaction(engine) as session:
+        create_experiment(session, "e", 0, to_dict(Settings()))
+    with transaction(engine) as session:
+        add_frames(session, "e", [])
     (tmp_path / "q.csv").mkdir()
     code, _, err = cli(capsys, "export", "e", "--out", tmp_path / "q.csv", "--db", _db(tmp_path))
     assert code == 1 and "Traceback" not in err and err.count("\n") == 1
@@ -159,12 +161,13 @@ def test_a_damaged_memo_entry_is_computed_again(tmp_path):
 ])
 def test_an_integer_beyond_64_bits_is_one_line_and_writes_nothing(tmp_path, capsys, argv, message):
     from alwork.config.load import to_dict
-    from alwork.pool import create_experiment, open_db
+    from alwork.pool import create_experiment, open_db, transaction
     from alwork.config.settings import Settings
 
     cfg = tiny_config(tmp_path)
     engine = open_db(_db(tmp_path), create=True)
-    create_experiment(engine, "e", 0, to_dict(Settings()))
+    with transaction(engine) as session:
+        create_experiment(session, "e", 0, to_dict(Settings()))
     engine.dispose()
     before = table_rows(tmp_path / "a.sqlite")
     code, _, err = cli(capsys, *[a.format(cfg=cfg) for a in argv], "--db", _db(tmp_path))
@@ -185,9 +188,10 @@ def test_a_config_integer_beyond_64_bits_names_its_key(tmp_path):
 
 
 def test_the_database_refuses_an_oversized_integer_in_one_line(tmp_path):
-    from alwork.pool import create_experiment, open_db
+    from alwork.pool import create_experiment, open_db, transaction
 
     engine = open_db(_db(tmp_path), create=True)
     with pytest.raises(AlworkError, match="beyond what the database stores .*nothing was written"):
-        create_experiment(engine, "e", 2**64, {})
+        with transaction(engine) as session:
+            create_experiment(session, "e", 2**64, {})
     assert table_rows(tmp_path / "a.sqlite")["experiments"] == 0

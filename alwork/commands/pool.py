@@ -248,7 +248,7 @@ def status(
 ) -> None:
     """Table of rounds: labeled frames and boxes, F1 at IoU 0.5 / 0.7 and AP per test
     split, mean MI of the pool."""
-    from alwork.pool import split_counts, status_table
+    from alwork.pool import split_counts, status_table, transaction
 
     engine = _engine(db)
     if html:
@@ -256,10 +256,10 @@ def status(
         from alwork.study.html_report import experiment_page, write_html
 
         set_up_process()  # the page recomputes its picks' detections, as every computing command
-
         typer.echo(f"page: {write_html(experiment_page(engine, name), out or Path('reports') / name)}")
     table = status_table(engine, name)
-    counts = split_counts(engine, name)
+    with transaction(engine, read_only=True) as s:
+        counts = split_counts(s, name)
     typer.echo(counts.to_string(index=False))
     typer.echo("")
     typer.echo(_status_text(table) if len(table) else "no rounds yet")

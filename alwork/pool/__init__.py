@@ -2,7 +2,8 @@
 
 - ``db``: open the database (``open_db``), URL resolution, SQLite settings, schema checks.
 - ``schema``: the tables.
-- ``store``: experiments and frames (``create_experiment``, ``add_frames``, ``FrameRef``).
+- ``store``: experiments and frames (``create_experiment``, ``add_frames``, ``FrameRef``), each
+  in the caller's session: ``with transaction(engine) as s: add_frames(s, name, rows)``.
 - ``lock``: the experiment lock with its stale-lock rule.
 - (the selection maths, ``Budget`` and the strategy registry are ``alwork.acquire.strategies``,
   which imports no database code.)

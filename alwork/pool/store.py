@@ -1,4 +1,9 @@
-"""Experiments, their frames and rounds: creating them, bulk-adding frames, reading them back."""
+"""Experiments, their frames and rounds: creating them, bulk-adding frames, reading them back.
+
+Every function works in the caller's :class:`~sqlalchemy.orm.Session`: the caller (a
+round step, a command) opens the transaction (:func:`alwork.pool.db.transaction`) and
+decides what commits together.
+"""
 
 from __future__ import annotations
 
@@ -8,14 +13,13 @@ from pathlib import Path
 from typing import Any, NamedTuple
 
 import pandas as pd
-from sqlalchemy import ColumnElement, Engine, func, insert, or_, select
+from sqlalchemy import ColumnElement, func, insert, or_, select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from alwork.errors import AlworkError
 from alwork.names import check_name
 from alwork.fileio import read_error, sha256_file
-from alwork.pool.db import transaction
 from alwork.pool.schema import TRAIN_SPLITS, Experiment, Frame, Round, is_test_split, utcnow
 
 FRAME_FIELDS = ("key", "path", "source", "domain", "split", "n_boxes", "label_path", "drive_id", "scenario")
@@ -52,17 +56,17 @@ def check_split(split: str) -> str:
     raise AlworkError(f"split {split!r} is not 'labeled', 'pool' or a test split ('test_<name>')")
 
 
-def create_experiment(engine: Engine, name: str, seed: int, config: Mapping[str, Any]) -> int:
-    """Insert a new experiment; returns its id. A taken name is an error."""
+def create_experiment(session: Session, name: str, seed: int, config: Mapping[str, Any]) -> int:
+    """Insert a new experiment in the caller's transaction; returns its id. A taken name
+    is an error (the caller's transaction then rolls back)."""
     check_name(name)
+    exp = Experiment(name=name, seed=int(seed), config=dict(config), created=utcnow())
+    session.add(exp)
     try:
-        with transaction(engine) as s:
-            exp = Experiment(name=name, seed=int(seed), config=dict(config), created=utcnow())
-            s.add(exp)
-            s.flush()
-            return exp.id
+        session.flush()
     except IntegrityError:
         raise AlworkError(f"experiment {name!r} already exists") from None
+    return exp.id
 
 
 def get_experiment(session: Session, name: str) -> Experiment:
@@ -78,7 +82,7 @@ def get_experiment(session: Session, name: str) -> Experiment:
 
 
 def add_frames(
-    engine: Engine,
+    session: Session,
     experiment: str,
     frames: pd.DataFrame | Iterable[Mapping[str, Any]],
     chunk_size: int = 20_000,
@@ -90,61 +94,61 @@ def add_frames(
     drive or sequence it was recorded in, at most 64 characters; None: its own drive) and
     ``scenario`` (at most 64 characters). Frames in split
     'labeled' form the initial labeled set and may only be added before round 0; pool and
-    test frames may be added at any time. All frames are added in one transaction, or none.
+    test frames may be added at any time. The frames go in the caller's transaction: all of
+    them, or none when it rolls back (a refused frame raises before any is inserted).
     """
     rows = frames.to_dict("records") if isinstance(frames, pd.DataFrame) else list(frames)
-    with transaction(engine) as s:
-        exp = get_experiment(s, experiment)
-        has_rounds = s.execute(
-            select(func.count()).select_from(Round).where(Round.experiment_id == exp.id)
-        ).scalar_one()
-        batch: list[dict[str, Any]] = []
-        keys: set[str] = set()
-        for i, row in enumerate(rows):
-            unknown = sorted(set(row) - set(FRAME_FIELDS))
-            if unknown:
-                raise AlworkError(f"frame {i}: unknown field {unknown[0]!r} (known: {', '.join(FRAME_FIELDS)})")
-            missing = [k for k in ("key", "path", "source", "domain", "split") if row.get(k) is None]
-            if missing:
-                raise AlworkError(f"frame {i}: missing field {missing[0]!r}")
-            split = check_split(str(row["split"]))
-            key = str(row["key"])
-            if key in keys:
-                raise AlworkError(f"frame key {key!r} appears twice")
-            keys.add(key)
-            if split == "labeled" and has_rounds:
-                raise AlworkError(
-                    f"frame {key!r}: labeled frames can only be added before round 0 "
-                    "(later frames join the pool and are labeled by rounds)"
-                )
-            n_boxes = row.get("n_boxes")
-            if n_boxes is not None and pd.isna(n_boxes):
-                n_boxes = None
-            if n_boxes is not None and int(n_boxes) < 0:
-                raise AlworkError(f"frame {key!r}: n_boxes must be >= 0, got {n_boxes}")
-            label_path = row.get("label_path")
-            tags = {f: _optional_text(row.get(f), key, f) for f in ("drive_id", "scenario")}
-            batch.append(
-                {
-                    "experiment_id": exp.id,
-                    "key": key,
-                    "path": str(row["path"]),
-                    "label_path": None if label_path is None or pd.isna(label_path) else str(label_path),
-                    "source": str(row["source"]),
-                    "domain": str(row["domain"]),
-                    "split": split,
-                    "n_boxes": None if n_boxes is None else int(n_boxes),
-                    "labeled_round": 0 if split == "labeled" else None,
-                    **tags,
-                }
-            )
-        try:
-            for start in range(0, len(batch), chunk_size):
-                s.execute(insert(Frame.__table__), batch[start : start + chunk_size])
-        except IntegrityError:
+    exp = get_experiment(session, experiment)
+    has_rounds = session.execute(
+        select(func.count()).select_from(Round).where(Round.experiment_id == exp.id)
+    ).scalar_one()
+    batch: list[dict[str, Any]] = []
+    keys: set[str] = set()
+    for i, row in enumerate(rows):
+        unknown = sorted(set(row) - set(FRAME_FIELDS))
+        if unknown:
+            raise AlworkError(f"frame {i}: unknown field {unknown[0]!r} (known: {', '.join(FRAME_FIELDS)})")
+        missing = [k for k in ("key", "path", "source", "domain", "split") if row.get(k) is None]
+        if missing:
+            raise AlworkError(f"frame {i}: missing field {missing[0]!r}")
+        split = check_split(str(row["split"]))
+        key = str(row["key"])
+        if key in keys:
+            raise AlworkError(f"frame key {key!r} appears twice")
+        keys.add(key)
+        if split == "labeled" and has_rounds:
             raise AlworkError(
-                f"experiment {experiment!r} already has a frame with one of these keys"
-            ) from None
+                f"frame {key!r}: labeled frames can only be added before round 0 "
+                "(later frames join the pool and are labeled by rounds)"
+            )
+        n_boxes = row.get("n_boxes")
+        if n_boxes is not None and pd.isna(n_boxes):
+            n_boxes = None
+        if n_boxes is not None and int(n_boxes) < 0:
+            raise AlworkError(f"frame {key!r}: n_boxes must be >= 0, got {n_boxes}")
+        label_path = row.get("label_path")
+        tags = {f: _optional_text(row.get(f), key, f) for f in ("drive_id", "scenario")}
+        batch.append(
+            {
+                "experiment_id": exp.id,
+                "key": key,
+                "path": str(row["path"]),
+                "label_path": None if label_path is None or pd.isna(label_path) else str(label_path),
+                "source": str(row["source"]),
+                "domain": str(row["domain"]),
+                "split": split,
+                "n_boxes": None if n_boxes is None else int(n_boxes),
+                "labeled_round": 0 if split == "labeled" else None,
+                **tags,
+            }
+        )
+    try:
+        for start in range(0, len(batch), chunk_size):
+            session.execute(insert(Frame.__table__), batch[start : start + chunk_size])
+    except IntegrityError:
+        raise AlworkError(
+            f"experiment {experiment!r} already has a frame with one of these keys"
+        ) from None
     return len(batch)
 
 
@@ -180,12 +184,11 @@ def in_pool_at(round_index: int) -> ColumnElement[bool]:
     return or_(Frame.split == "pool", Frame.labeled_round >= round_index)
 
 
-def pool_size_at(engine: Engine, experiment: str, round_index: int) -> int:
+def pool_size_at(session: Session, experiment: str, round_index: int) -> int:
     """How many frames the pool held when round ``round_index`` scored it."""
-    with transaction(engine, read_only=True) as s:
-        exp = get_experiment(s, experiment)
-        return int(s.scalar(select(func.count()).select_from(Frame).where(
-            Frame.experiment_id == exp.id, in_pool_at(round_index))))
+    exp = get_experiment(session, experiment)
+    return int(session.scalar(select(func.count()).select_from(Frame).where(
+        Frame.experiment_id == exp.id, in_pool_at(round_index))))
 
 
 def eval_splits(session: Session, experiment_id: int) -> list[str]:
@@ -196,16 +199,15 @@ def eval_splits(session: Session, experiment_id: int) -> list[str]:
     return sorted(s for s in splits if is_test_split(s))
 
 
-def split_counts(engine: Engine, experiment: str) -> pd.DataFrame:
+def split_counts(session: Session, experiment: str) -> pd.DataFrame:
     """Frames and known boxes per split: columns ``split, frames, boxes``."""
-    with transaction(engine, read_only=True) as s:
-        exp = get_experiment(s, experiment)
-        rows = s.execute(
-            select(Frame.split, func.count(), func.coalesce(func.sum(Frame.n_boxes), 0))
-            .where(Frame.experiment_id == exp.id)
-            .group_by(Frame.split)
-            .order_by(Frame.split)
-        ).all()
+    exp = get_experiment(session, experiment)
+    rows = session.execute(
+        select(Frame.split, func.count(), func.coalesce(func.sum(Frame.n_boxes), 0))
+        .where(Frame.experiment_id == exp.id)
+        .group_by(Frame.split)
+        .order_by(Frame.split)
+    ).all()
     return pd.DataFrame(rows, columns=["split", "frames", "boxes"])
 
 

@@ -257,6 +257,7 @@ def _run_one(run: Run, engine, only_round0: bool, device: str | None = None) -> 
     from alwork.names import runs_dir, runs_root
     from alwork.backends.plugins import make_backend
     from alwork.pool import Budget, RoundPlan, run_round, status_table
+    from alwork.pool.db import transaction
     from alwork.pool.store import pool_size_at
     from alwork.progress import StageProgress
 
@@ -276,7 +277,8 @@ def _run_one(run: Run, engine, only_round0: bool, device: str | None = None) -> 
         al = run.settings.al
         if run.strategy == FULL:
             # The whole pool of round 1: after that round the 'pool' split is empty.
-            pool = pool_size_at(engine, run.name, 1)
+            with transaction(engine, read_only=True) as s:
+                pool = pool_size_at(s, run.name, 1)
             plan = RoundPlan(strategy="random", budget=Budget("frames", pool), init=al.round_init())
         else:
             plan = RoundPlan(strategy=run.strategy, budget=al.budget(run.settings.cost), init=al.round_init(),

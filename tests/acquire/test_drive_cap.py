@@ -170,7 +170,7 @@ def _ranked_keys(db_url: str, experiment: str, round_index: int) -> list[tuple[s
 
 @pytest.mark.parametrize("budget", [Budget("frames", 6), Budget("boxes", 12)], ids=str)
 def test_rounds_honour_the_cap_on_the_sql_strategies_too(tmp_path, budget):
-    from alwork.pool import RoundPlan, add_frames, create_experiment, open_db, run_round
+    from alwork.pool import RoundPlan, add_frames, create_experiment, open_db, run_round, transaction
 
     from pool_driver import DeterministicBackend, frame_rows
 
@@ -182,8 +182,10 @@ def test_rounds_honour_the_cap_on_the_sql_strategies_too(tmp_path, budget):
             r["drive_id"] = f"d{int(r['key']) % 3}"
     try:
         for name in ("capped", "plain"):
-            create_experiment(engine, name, 7, {"test": True})
-            add_frames(engine, name, rows)
+            with transaction(engine) as session:
+                create_experiment(session, name, 7, {"test": True})
+            with transaction(engine) as session:
+                add_frames(session, name, rows)
             backend = DeterministicBackend(tmp_path / name)
             run_round(engine, name, backend)
             options = {"max_per_drive": 2} if name == "capped" else {}

@@ -477,7 +477,7 @@ test_urban = 1
 @NO_CUDA
 def test_device_cuda_without_cuda_is_one_line_and_exit_1_before_anything_is_written(tmp_path, capsys):
     from alwork.config.load import to_dict
-    from alwork.pool import create_experiment, open_db, status_table
+    from alwork.pool import create_experiment, open_db, status_table, transaction
 
     cfg = tmp_path / "tiny.toml"
     cfg.write_text(TINY_CONFIG.format(root=tmp_path))
@@ -499,7 +499,8 @@ def test_device_cuda_without_cuda_is_one_line_and_exit_1_before_anything_is_writ
 
     # round / run: the experiment's stored [runtime] is overridden, and refused alike.
     existing = f"sqlite:///{tmp_path}/old.sqlite"
-    create_experiment(open_db(existing, create=True), "e", 0, to_dict(Settings()))
+    with transaction(open_db(existing, create=True)) as session:
+        create_experiment(session, "e", 0, to_dict(Settings()))
     for command in ("round", "run"):
         code, _, err = _run(capsys, command, "e", "--db", existing, "--device", "cuda")
         assert code == 1

@@ -13,7 +13,7 @@ import pytest
 from alwork.acquire.cost import CostSettings
 from alwork.errors import AlworkError
 from alwork.data.kitti import default_calib, read_labels, write_calib, write_labels, write_points
-from alwork.pool import Budget, RoundPlan, add_frames, create_experiment, open_db, run_round
+from alwork.pool import Budget, RoundPlan, add_frames, create_experiment, open_db, run_round, transaction
 from alwork.pool.bundle import export_bundle, import_bundle, read_manifest
 from alwork.pool.effort import Effort, match_boxes
 from alwork.pool.labels import export_queries
@@ -49,8 +49,10 @@ def job(tmp_path):
         row["path"] = str(data)
         row["drive_id"] = f"d{int(row['key']) % 2}"
     engine = open_db(f"sqlite:///{tmp_path / 'al.sqlite'}", create=True)
-    create_experiment(engine, "e", 7, {})
-    add_frames(engine, "e", rows)
+    with transaction(engine) as session:
+        create_experiment(session, "e", 7, {})
+    with transaction(engine) as session:
+        add_frames(session, "e", rows)
     backend = DeterministicBackend(tmp_path / "work")
     run_round(engine, "e", backend)
     run_round(engine, "e", backend, RoundPlan("mi", Budget("frames", 3), label_source="people"))

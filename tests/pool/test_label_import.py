@@ -12,7 +12,7 @@ import pytest
 
 from alwork.cli import main
 from alwork.errors import AlworkError
-from alwork.pool import Budget, RoundPlan, add_frames, create_experiment, export_queries, import_labels, open_db, run_round
+from alwork.pool import Budget, RoundPlan, add_frames, create_experiment, export_queries, import_labels, open_db, run_round, transaction
 
 from plain_sql import dump, q
 from pool_driver import DeterministicBackend, frame_rows
@@ -28,8 +28,10 @@ def waiting(tmp_path):
     url = f"sqlite:///{tmp_path}/pool.sqlite"
     rows = [{**r, "key": f"{r['split']}/{r['key']}"} for r in frame_rows(n_labeled=4, n_pool=10, n_test=2)]
     engine = open_db(url, create=True)
-    create_experiment(engine, "e", 7, {"test": True})
-    add_frames(engine, "e", rows)
+    with transaction(engine) as session:
+        create_experiment(session, "e", 7, {"test": True})
+    with transaction(engine) as session:
+        add_frames(session, "e", rows)
     backend = DeterministicBackend(tmp_path / "work")
     run_round(engine, "e", backend)
     run_round(engine, "e", backend, RoundPlan("mi", Budget("frames", 3), label_source="people"))

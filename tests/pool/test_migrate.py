@@ -33,6 +33,7 @@ from alwork.pool import (
     import_labels,
     open_db,
     run_round,
+    transaction,
 )
 from alwork.pool import migrate
 from alwork.pool.db import DatabaseUnavailable, make_engine, upgrade_db
@@ -195,8 +196,10 @@ def make_rounds(url: str, work: Path) -> None:
     """The rows of :func:`make_v3`, written by today's engine at ``url`` (any backend)."""
     engine = open_db(url, create=True)
     try:
-        create_experiment(engine, "e", 7, {"test": True})
-        add_frames(engine, "e", frame_rows())
+        with transaction(engine) as session:
+            create_experiment(session, "e", 7, {"test": True})
+        with transaction(engine) as session:
+            add_frames(session, "e", frame_rows())
         backend = DeterministicBackend(work / "e")
         run_round(engine, "e", backend)
         run_round(engine, "e", backend, RoundPlan("mi", Budget("frames", 3)))
@@ -205,8 +208,10 @@ def make_rounds(url: str, work: Path) -> None:
         waiting = run_round(engine, "e", backend,
                             RoundPlan("entropy", Budget("frames", 2), init="scratch", label_source="people"))
         assert waiting.status == "awaiting_labels"
-        create_experiment(engine, "f", 3, {"test": True})
-        add_frames(engine, "f", frame_rows(n_labeled=2, n_pool=4, n_test=1))
+        with transaction(engine) as session:
+            create_experiment(session, "f", 3, {"test": True})
+        with transaction(engine) as session:
+            add_frames(session, "f", frame_rows(n_labeled=2, n_pool=4, n_test=1))
         run_round(engine, "f", DeterministicBackend(work / "f"))
     finally:
         engine.dispose()
@@ -504,9 +509,10 @@ def test_db_upgrade_migrates_schema_2_keeping_every_row_and_frames_take_drives(v
     # New frames carry their drive; rounds go on.
     engine = open_db(url)
     try:
-        add_frames(engine, "f", [{"key": "900000", "path": "/d/900000.bin", "source": "sim",
-                                  "domain": "urban", "split": "pool", "n_boxes": 2,
-                                  "drive_id": "2011_09_26_drive_0005", "scenario": "queue"}])
+        with transaction(engine) as session:
+            add_frames(session, "f", [{"key": "900000", "path": "/d/900000.bin", "source": "sim",
+                                       "domain": "urban", "split": "pool", "n_boxes": 2,
+                                       "drive_id": "2011_09_26_drive_0005", "scenario": "queue"}])
         r = run_round(engine, "f", DeterministicBackend(work / "f"),
                       RoundPlan("mi", Budget("frames", 2), strategy_options={"max_per_drive": 1}))
         assert (r.round_index, r.status, r.frames_acquired) == (1, "done", 2)
@@ -580,8 +586,10 @@ def test_a_current_database_from_before_alembic_opens_as_it_is_and_upgrade_only_
     url = f"sqlite:///{fresh}"
     engine = open_db(url)
     try:
-        create_experiment(engine, "e", 7, {"test": True})
-        add_frames(engine, "e", frame_rows(n_labeled=2, n_pool=4, n_test=1))
+        with transaction(engine) as session:
+            create_experiment(session, "e", 7, {"test": True})
+        with transaction(engine) as session:
+            add_frames(session, "e", frame_rows(n_labeled=2, n_pool=4, n_test=1))
     finally:
         engine.dispose()
     plain_sql.execute(fresh, [f"DROP TABLE {VERSION_TABLE}"])
@@ -818,8 +826,10 @@ def test_the_history_replayed_on_an_empty_database_builds_the_models_schema_on_e
     assert plain_sql.q(db_url, f"SELECT version_num FROM {VERSION_TABLE}") == [(HEAD,)]
     engine = open_db(db_url)
     try:
-        create_experiment(engine, "e", 7, {"test": True})
-        add_frames(engine, "e", frame_rows(n_labeled=2, n_pool=4, n_test=1))
+        with transaction(engine) as session:
+            create_experiment(session, "e", 7, {"test": True})
+        with transaction(engine) as session:
+            add_frames(session, "e", frame_rows(n_labeled=2, n_pool=4, n_test=1))
     finally:
         engine.dispose()
 

@@ -24,6 +24,7 @@ from alwork.errors import AlworkError
 from alwork.pool import SCHEMA_VERSION, acquire_lock, add_frames, create_experiment, open_db, resolve_url
 from alwork.pool.db import transaction
 from alwork.pool.lock import lock_holder
+from alwork.pool.store import pool_size_at, split_counts
 from alwork.pool.schema import Lock, utcnow
 
 
@@ -34,7 +35,8 @@ def _digest(path: Path) -> str:
 def _new_db(path: Path) -> str:
     url = f"sqlite:///{path}"
     engine = open_db(url, create=True)
-    create_experiment(engine, "exp", 1, {})
+    with transaction(engine) as session:
+        create_experiment(session, "exp", 1, {})
     engine.dispose()  # closes the last connection: WAL checkpointed into the file
     return url
 
@@ -140,27 +142,54 @@ def test_read_only_file_is_refused_before_any_change(tmp_path):
 
 def test_experiment_names_are_unique_and_unknown_ones_listed(db_url):
     engine = open_db(db_url, create=True)
-    create_experiment(engine, "alpha", 1, {"a": 1})
+    with transaction(engine) as session:
+        create_experiment(session, "alpha", 1, {"a": 1})
     with pytest.raises(AlworkError, match="experiment 'alpha' already exists"):
-        create_experiment(engine, "alpha", 2, {})
+        with transaction(engine) as session:
+            create_experiment(session, "alpha", 2, {})
     with pytest.raises(AlworkError, match=r"unknown experiment 'beta' \(known: alpha\)"):
-        add_frames(engine, "beta", [])
+        with transaction(engine) as session:
+            add_frames(session, "beta", [])
     engine.dispose()
 
 
 def test_add_frames_is_all_or_nothing(db_url):
     engine = open_db(db_url, create=True)
-    create_experiment(engine, "e", 1, {})
+    with transaction(engine) as session:
+        create_experiment(session, "e", 1, {})
     good = {"key": "1", "path": "p", "source": "sim", "domain": "urban", "split": "pool"}
     with pytest.raises(AlworkError, match="split 'train' is not 'labeled', 'pool' or a test split"):
-        add_frames(engine, "e", [good, {**good, "key": "2", "split": "train"}])
+        with transaction(engine) as session:
+            add_frames(session, "e", [good, {**good, "key": "2", "split": "train"}])
     with pytest.raises(AlworkError, match="unknown field 'boxes'"):
-        add_frames(engine, "e", [{**good, "boxes": 3}])
-    assert add_frames(engine, "e", [good, {**good, "key": "2", "split": "test_urban"}]) == 2
+        with transaction(engine) as session:
+            add_frames(session, "e", [{**good, "boxes": 3}])
+    with transaction(engine) as session:
+        assert add_frames(session, "e", [good, {**good, "key": "2", "split": "test_urban"}]) == 2
     with pytest.raises(AlworkError, match="already has a frame with one of these keys"):
-        add_frames(engine, "e", [{**good, "key": "3"}, good])
+        with transaction(engine) as session:
+            add_frames(session, "e", [{**good, "key": "3"}, good])
     with engine.connect() as conn:
         assert conn.exec_driver_sql("SELECT COUNT(*) FROM frames").scalar() == 2
+    engine.dispose()
+
+
+def test_the_caller_owns_the_transaction_so_an_experiment_and_its_frames_commit_together(db_url):
+    engine = open_db(db_url, create=True)
+    good = {"key": "1", "path": "p", "source": "sim", "domain": "urban", "split": "pool", "n_boxes": 4}
+    with pytest.raises(AlworkError, match="frame key '1' appears twice"):
+        with transaction(engine) as session:
+            create_experiment(session, "e", 1, {})
+            add_frames(session, "e", [good, good])
+    with engine.connect() as conn:  # the refused frames took the experiment with them
+        assert conn.exec_driver_sql("SELECT COUNT(*) FROM experiments").scalar() == 0
+    with transaction(engine) as session:
+        create_experiment(session, "e", 1, {})
+        add_frames(session, "e", [good, {**good, "key": "2", "split": "test_urban"}])
+        # Read in the same transaction, before it commits.
+        assert split_counts(session, "e").values.tolist() == [["pool", 1, 4], ["test_urban", 1, 4]]
+    with transaction(engine, read_only=True) as session:
+        assert pool_size_at(session, "e", 0) == 1
     engine.dispose()
 
 
@@ -169,7 +198,8 @@ def test_add_frames_is_all_or_nothing(db_url):
 
 def _lock_engine(url):
     engine = open_db(url, create=True)
-    create_experiment(engine, "e", 1, {})
+    with transaction(engine) as session:
+        create_experiment(session, "e", 1, {})
     return engine
 
 
@@ -323,16 +353,19 @@ def test_readers_do_not_wait_for_a_writer_and_a_stuck_writer_is_one_line(tmp_pat
     monkeypatch.setattr(pool_db, "BUSY_TIMEOUT_MS", 300)
     path = tmp_path / "a.sqlite"
     engine = open_db(f"sqlite:///{path}", create=True)
-    create_experiment(engine, "e", 1, {})
+    with transaction(engine) as session:
+        create_experiment(session, "e", 1, {})
     other = sqlite3.connect(path, isolation_level=None)
     other.execute("BEGIN IMMEDIATE")  # another process holds the write lock
     try:
         # A snapshot read: were it to take the write lock it would fail after 0.3 s.
         assert status_table(engine, "e").empty
         with pytest.raises(AlworkError, match="stayed locked by another process"):
-            create_experiment(engine, "f", 1, {})
+            with transaction(engine) as session:
+                create_experiment(session, "f", 1, {})
     finally:
         other.execute("ROLLBACK")
         other.close()
-    create_experiment(engine, "f", 1, {})
+    with transaction(engine) as session:
+        create_experiment(session, "f", 1, {})
     engine.dispose()

@@ -192,7 +192,8 @@ def test_three_takeovers_of_one_stale_lock_one_swap_succeeds(pg_url, monkeypatch
     from alwork.pool.schema import Lock, utcnow
 
     engine = open_db(pg_url, create=True)
-    create_experiment(engine, "e", 1, {})
+    with transaction(engine) as session:
+        create_experiment(session, "e", 1, {})
     now = utcnow()
     with transaction(engine) as s:
         s.add(Lock(experiment_id=1, token="x" * 32, pid=12345, host="elsewhere", purpose="round",

@@ -598,8 +598,10 @@ def test_in_memory_database_runs_rounds(tmp_path):
     from pool_driver import frame_rows
 
     engine = open_db("sqlite://", create=True)
-    create_experiment(engine, "m", 3, {})
-    add_frames(engine, "m", frame_rows(n_pool=20))
+    with transaction(engine) as session:
+        create_experiment(session, "m", 3, {})
+    with transaction(engine) as session:
+        add_frames(session, "m", frame_rows(n_pool=20))
     backend = DeterministicBackend(tmp_path)
     results = run_rounds(engine, "m", backend, 3, RoundPlan("mi_tv", Budget("frames", 4)))
     assert [(r.round_index, r.status, r.frames_labeled) for r in results] == [(0, "done", 8), (1, "done", 12), (2, "done", 16)]

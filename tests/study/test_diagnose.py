@@ -103,9 +103,10 @@ def _round(s, exp_id: int, index: int) -> Round:
 def _experiment(engine, name: str, seed: int, strategy: str, picks: list[list[str]], mi_offset: float) -> None:
     """Round 0 labels L0; round r >= 1 stores features and scores of every frame (the
     labeled ones too, which the diagnostics must leave out) and acquires ``picks[r - 1]``."""
-    exp_id = create_experiment(engine, name, seed, {"seed": seed, "al": {"strategy": strategy}})
-    add_frames(engine, name, [dict(key=k, path="/nowhere", source="sim", domain="urban",
-                                   split="labeled" if k == "L0" else "pool", n_boxes=1) for k in POSITIONS])
+    with transaction(engine) as session:
+        exp_id = create_experiment(session, name, seed, {"seed": seed, "al": {"strategy": strategy}})
+        add_frames(session, name, [dict(key=k, path="/nowhere", source="sim", domain="urban",
+                                        split="labeled" if k == "L0" else "pool", n_boxes=1) for k in POSITIONS])
     with transaction(engine) as s:
         frames = {f.key: f for f in s.execute(select(Frame).where(Frame.experiment_id == exp_id)).scalars()}
         frames["L0"].labeled_round = 0
@@ -135,7 +136,8 @@ def study_engine(study_db):
     _experiment(engine, "d-mi-s0", 0, "mi", [["P1", "P2"], ["P3", "P4"]], mi_offset=0.0)
     _experiment(engine, "d-random-s1", 1, "random", [["P1", "P5"], ["P3"], ["P2", "P4"]], mi_offset=100.0)
     _experiment(engine, "d-full-s0", 0, "full", [["P1", "P2", "P3", "P4", "P5"]], mi_offset=200.0)
-    create_experiment(engine, "other-mi-s0", 0, {"seed": 0, "al": {"strategy": "mi"}})
+    with transaction(engine) as session:
+        create_experiment(session, "other-mi-s0", 0, {"seed": 0, "al": {"strategy": "mi"}})
     yield engine
     engine.dispose()
 

@@ -253,8 +253,10 @@ def _build(tmp: Path, study: str, curves: dict) -> None:
     dirs = _write_data(tmp / "data" / study)
     for (strategy, seed), f1 in curves.items():
         name = f"{study}-{strategy}-s{seed}"
-        exp_id = create_experiment(engine, name, seed, {"seed": seed, "al": {"strategy": strategy}})
-        add_frames(engine, name, _frames(dirs))
+        with transaction(engine) as session:
+            exp_id = create_experiment(session, name, seed, {"seed": seed, "al": {"strategy": strategy}})
+        with transaction(engine) as session:
+            add_frames(session, name, _frames(dirs))
         with transaction(engine) as s:
             r0 = _round(s, exp_id, 0, "initial")
             _label(s, exp_id, r0, ["labeled_highway/000100", "labeled_highway/000101"])

@@ -11,7 +11,7 @@ import pytest
 from sqlalchemy import update
 
 from alwork.cli import main
-from alwork.pool import acquire_lock, create_experiment, open_db
+from alwork.pool import acquire_lock, create_experiment, open_db, transaction
 from alwork.pool.schema import Lock, utcnow
 from alwork.pool.shards import _in_order, shard_groups, task_resources
 from alwork.pool.store import FrameRef
@@ -128,7 +128,8 @@ def test_each_task_gets_its_share_of_the_cluster_at_most_a_node_and_a_gpu():
 def test_a_retry_waits_for_a_lock_held_on_another_node_until_it_is_stale(tmp_path):
     db = f"sqlite:///{tmp_path / 'a.sqlite'}"
     engine = open_db(db, create=True)
-    create_experiment(engine, "exp", 0, {})
+    with transaction(engine) as session:
+        create_experiment(session, "exp", 0, {})
     assert wait_for_foreign_lock(db, "exp", 0.5, 0.05) < 0.5  # unlocked
     assert wait_for_foreign_lock(db, "nobody", 0.5, 0.05) < 0.5  # no such experiment
     lock = acquire_lock(engine, "exp", heartbeat=False)

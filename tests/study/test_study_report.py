@@ -109,8 +109,10 @@ def _build(tmp: Path) -> object:
             name = f"{STUDY}-{strategy}-s{seed}"
             # The reference of seed 1 says 'random' in its config: its name marks it.
             stored = "random" if (strategy, seed) == ("full", 1) else strategy
-            exp_id = create_experiment(engine, name, seed, {"seed": seed, "al": {"strategy": stored}})
-            add_frames(engine, name, _frames(dirs))
+            with transaction(engine) as session:
+                exp_id = create_experiment(session, name, seed, {"seed": seed, "al": {"strategy": stored}})
+            with transaction(engine) as session:
+                add_frames(session, name, _frames(dirs))
             with transaction(engine) as s:
                 r0 = _round(s, exp_id, 0, "initial")
                 _label(s, exp_id, r0, ["labeled_highway/000100", "labeled_highway/000101"])
@@ -124,7 +126,8 @@ def _build(tmp: Path) -> object:
                     _round(s, exp_id, 3, "mi", status="scoring")  # in progress: no labels yet
     # Experiments of other studies, one of them a prefix collision.
     for name in ("st-extra-mi-s0", "other-mi-s0"):
-        create_experiment(engine, name, 0, {"seed": 0, "al": {"strategy": "mi"}})
+        with transaction(engine) as session:
+            create_experiment(session, name, 0, {"seed": 0, "al": {"strategy": "mi"}})
     return engine
 
 
@@ -560,8 +563,10 @@ def build_box_study(engine, root: Path, study: str, runs: dict, units: dict | No
     root.mkdir(parents=True, exist_ok=True)
     for (strategy, seed), (f1, picks) in runs.items():
         name = f"{study}-{strategy}-s{seed}"
-        exp_id = create_experiment(engine, name, seed, {"seed": seed, "al": {"strategy": strategy}})
-        add_frames(engine, name, _box_frames(root))
+        with transaction(engine) as session:
+            exp_id = create_experiment(session, name, seed, {"seed": seed, "al": {"strategy": strategy}})
+        with transaction(engine) as session:
+            add_frames(session, name, _box_frames(root))
         unit = (units or {}).get((strategy, seed), "frames" if strategy == "full" else "boxes")
         with transaction(engine) as s:
             tests = s.execute(select(Frame.id).where(Frame.experiment_id == exp_id,
