@@ -273,9 +273,9 @@ def _acquire(
     raise AlworkError(f"experiment {experiment!r} is busy: could not take its lock")
 
 
-def lock_holder(engine: Engine, experiment: str) -> Lock | None:
-    """The current lock row of ``experiment`` (for status displays), or None."""
-    with transaction(engine, read_only=True) as s:
-        exp = get_experiment(s, experiment)
-        return s.execute(select(Lock).where(Lock.experiment_id == exp.id)).scalar_one_or_none()
+def lock_holder(session: Session, experiment: str) -> Lock | None:
+    """The current lock row of ``experiment`` (for status displays), or None, read in the
+    caller's transaction."""
+    exp = get_experiment(session, experiment)
+    return session.execute(select(Lock).where(Lock.experiment_id == exp.id)).scalar_one_or_none()
 

@@ -268,7 +268,7 @@ def wait_for_foreign_lock(db: str, name: str, stale_after_s: float | None = None
     once its heartbeat is ``stale_after_s`` old. Without this wait the re-run would be
     refused as busy instead of resuming. A holder on this host is left to that rule.
     """
-    from alwork.pool import open_db
+    from alwork.pool import open_db, transaction
     from alwork.pool.lock import DEFAULT_STALE_AFTER_S, lock_holder, this_host
     from alwork.pool.schema import utcnow
 
@@ -281,7 +281,8 @@ def wait_for_foreign_lock(db: str, name: str, stale_after_s: float | None = None
     try:
         while time.monotonic() - t0 < limit + poll_s:
             try:
-                row = lock_holder(engine, name)
+                with transaction(engine, read_only=True) as s:
+                    row = lock_holder(s, name)
             except AlworkError:
                 break  # no such experiment yet: nobody holds it
             if row is None or row.host == this_host():

@@ -203,6 +203,11 @@ def _lock_engine(url):
     return engine
 
 
+def _holder(engine):
+    with transaction(engine, read_only=True) as s:
+        return lock_holder(s, "e")
+
+
 def _dump(engine) -> list:
     with engine.connect() as conn:
         return conn.exec_driver_sql("SELECT * FROM locks").all()
@@ -241,7 +246,7 @@ def test_lock_of_a_dead_pid_on_this_host_is_taken_over(db_url):
     _plant_lock(engine, dead_pid, this_host(), heartbeat_age_s=1)
     with acquire_lock(engine, "e", heartbeat=False) as lock:
         assert f"pid {dead_pid} is gone" in lock.taken_over
-        assert lock_holder(engine, "e").pid == os.getpid()
+        assert _holder(engine).pid == os.getpid()
     engine.dispose()
 
 
@@ -288,7 +293,7 @@ def test_holder_whose_lock_was_taken_over_cannot_write(db_url):
         with transaction(engine) as s:
             first.assert_held(s)
     first.release()  # deletes nothing: the row is not its own any more
-    assert lock_holder(engine, "e").token == second.token
+    assert _holder(engine).token == second.token
     second.release()
     engine.dispose()
 
@@ -296,9 +301,9 @@ def test_holder_whose_lock_was_taken_over_cannot_write(db_url):
 def test_heartbeat_keeps_a_long_holder_fresh(db_url):
     engine = _lock_engine(db_url)
     with acquire_lock(engine, "e", stale_after_s=0.4) as lock:
-        start = lock_holder(engine, "e").heartbeat
+        start = _holder(engine).heartbeat
         time.sleep(0.5)
-        assert lock_holder(engine, "e").heartbeat > start
+        assert _holder(engine).heartbeat > start
         with transaction(engine) as s:
             lock.assert_held(s)
     engine.dispose()
@@ -342,7 +347,7 @@ def test_processes_racing_for_a_stale_lock_leave_exactly_one_holder(db_url, tmp_
         if line not in winners:
             assert line.startswith(f"busy: experiment 'e' is busy: round 5 running in pid {winner_pid} "), line
     engine = open_db(db_url)
-    assert lock_holder(engine, "e") is None  # the winner released it
+    assert _holder(engine) is None  # the winner released it
     engine.dispose()
 
 
