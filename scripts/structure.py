@@ -4,7 +4,8 @@ back up the layers, functions over 80 lines.
     python scripts/structure.py [--layers]
 
 Layers, lowest first (a module may import its own layer and those below): the foundation
-(errors, fileio, seeding, geometry, markdown, progress, names, stopping, crash, config), data, sim, model,
+(errors, fileio, seeding, geometry, markdown, progress, names, stopping, crash, config,
+process_setup), data, sim, model,
 uncertainty, eval, acquire, pool (beside it the settings tree, which composes every
 section), the orchestration (backends, experiment, memo, api, footprint), study,
 commands and cli. Every import executed counts, also those inside functions (not those
@@ -21,7 +22,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1] / "alwork"
 LAYERS = [
     {"errors", "fileio", "seeding", "geometry", "geometry_torch", "markdown", "progress", "runtime", "config",
-     "names", "stopping", "crash", "entry_points", "ranks", "__init__"},
+     "names", "stopping", "crash", "entry_points", "ranks", "process_setup", "__init__"},
     {"data"},
     {"sim"},
     {"model"},
