@@ -29,6 +29,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, Protocol
 
 from alwork.errors import AlworkError, ConfigError
+from alwork.process_setup import set_up_process
 from alwork.pool.shards import MAX_RETRIES, ray_session, require_ray, task_resources
 
 if TYPE_CHECKING:
@@ -37,7 +38,8 @@ if TYPE_CHECKING:
 EXECUTORS = ("local", "ray")
 RUN_THREADS = 1  # torch threads of each local run (see LocalExecutor)
 
-# run_one's signature: (run, db, threads, only_round0, device) -> one-line summary.
+# run_one's signature: (run, db, only_round0, device) -> one-line summary. The process it
+# runs in was set up (set_up_process) for ``threads`` torch threads by the executor.
 RunTask = Callable[..., str]
 
 
@@ -172,13 +174,14 @@ def run_local(batch: list[Run], db: str | None, n: int, threads: int, only_round
     experiment (:func:`alwork.study.run.run_one`).
     """
     if n <= 1:
-        return [task(r, db, threads, only_round0, device) for r in batch]
+        set_up_process(threads)  # this process is the worker
+        return [task(r, db, only_round0, device) for r in batch]
     results, failed = [], []
     # spawn, not fork: a forked child would inherit the parent's open files and threads
     # (SQLite connections, torch's thread pools), which neither supports.
-    pool = ProcessPoolExecutor(n, mp_context=get_context("spawn"))
+    pool = ProcessPoolExecutor(n, mp_context=get_context("spawn"), initializer=set_up_process, initargs=(threads,))
     try:
-        futures = {pool.submit(task, r, db, threads, only_round0, device): r for r in batch}
+        futures = {pool.submit(task, r, db, only_round0, device): r for r in batch}
         for future in as_completed(futures):
             try:
                 results.append(future.result())
@@ -250,8 +253,9 @@ def _ray_task(task: RunTask, run: Run, threads: int, only_round0: bool, device: 
     os.environ["ALWORK_RUNS"] = runs
     if Path(cwd).is_dir():
         os.chdir(cwd)
+    set_up_process(threads)
     wait_for_foreign_lock(db, run.name)
-    return task(run, db, threads, only_round0, device)
+    return task(run, db, only_round0, device)
 
 
 def wait_for_foreign_lock(db: str, name: str, stale_after_s: float | None = None,
@@ -264,7 +268,7 @@ def wait_for_foreign_lock(db: str, name: str, stale_after_s: float | None = None
     once its heartbeat is ``stale_after_s`` old. Without this wait the re-run would be
     refused as busy instead of resuming. A holder on this host is left to that rule.
     """
-    from alwork.pool import open_db
+    from alwork.pool import open_db, transaction
     from alwork.pool.lock import DEFAULT_STALE_AFTER_S, lock_holder, this_host
     from alwork.pool.schema import utcnow
 
@@ -277,7 +281,8 @@ def wait_for_foreign_lock(db: str, name: str, stale_after_s: float | None = None
     try:
         while time.monotonic() - t0 < limit + poll_s:
             try:
-                row = lock_holder(engine, name)
+                with transaction(engine, read_only=True) as s:
+                    row = lock_holder(s, name)
             except AlworkError:
                 break  # no such experiment yet: nobody holds it
             if row is None or row.host == this_host():

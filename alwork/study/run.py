@@ -90,16 +90,12 @@ def _publish_round0(run: Run, runs_dir: Path) -> None:
         _copy_atomically(own, shared)
 
 
-def run_one(run: Run, db: str | None, threads: int | None = None, only_round0: bool = False,
-            device: str | None = None) -> str:
+def run_one(run: Run, db: str | None, only_round0: bool = False, device: str | None = None) -> str:
     """Bring one experiment to ``run.rounds`` finished rounds (or only through round 0) on
-    ``device`` (None: the config's ``[runtime] device``); returns a one-line summary."""
-    import torch
-
+    ``device`` (None: the config's ``[runtime] device``); returns a one-line summary. The
+    process's torch settings are its executor's (:mod:`alwork.study.executor`)."""
     from alwork.pool import open_db
 
-    if threads:
-        torch.set_num_threads(threads)
     engine = open_db(db, create=True)
     try:
         return _run_one(run, engine, only_round0, device)
@@ -112,6 +108,7 @@ def _run_one(run: Run, engine, only_round0: bool, device: str | None = None) -> 
     from alwork.names import runs_dir, runs_root
     from alwork.backends.plugins import make_backend
     from alwork.pool import run_round, status_table
+    from alwork.pool.db import transaction
     from alwork.pool.plan import resolve_plan, whole_pool_plan
     from alwork.pool.store import pool_size_at
     from alwork.progress import StageProgress
@@ -132,7 +129,9 @@ def _run_one(run: Run, engine, only_round0: bool, device: str | None = None) -> 
         al = run.settings.al
         if run.full_pool:
             # The whole pool of round 1: after that round the 'pool' split is empty.
-            plan = whole_pool_plan(pool_size_at(engine, run.name, 1), al.round_init())
+            with transaction(engine, read_only=True) as s:
+                pool = pool_size_at(s, run.name, 1)
+            plan = whole_pool_plan(pool, al.round_init())
         else:
             # Resolved once for all of the run's rounds; the run's rule is the one its
             # name says, and its labels come from the oracle (label_source None): a
