@@ -37,6 +37,44 @@ def kitti_dir() -> Path:
     return path
 
 
+# -- the tiny configs and the deterministic backend ----------------------------------------
+
+
+@pytest.fixture
+def tiny_experiment(tmp_path) -> Callable[..., Path]:
+    """Writes the tiny experiment (``tiny.EXPERIMENT``, data under ``tmp_path/data``) to
+    ``tmp_path/NAME`` (``tiny.toml``), with changes as ``tiny.tiny`` takes them:
+    ``tiny_experiment(train={"steps": 2})``. Returns the file's path."""
+    from tiny import EXPERIMENT, write_tiny
+
+    def write(name: str = "tiny.toml", **changes) -> Path:
+        return write_tiny(tmp_path / name, EXPERIMENT, tmp_path, **changes)
+
+    return write
+
+
+@pytest.fixture
+def tiny_study(tmp_path) -> Callable[..., Path]:
+    """Writes the tiny study (``tiny.STUDY``: data under ``tmp_path/data``, reports under
+    ``tmp_path/reports``) to ``tmp_path/NAME`` (``study.toml``), with changes as
+    ``tiny.tiny`` takes them. Returns the file's path."""
+    from tiny import STUDY, write_tiny
+
+    def write(name: str = "study.toml", **changes) -> Path:
+        return write_tiny(tmp_path / name, STUDY, tmp_path, **changes)
+
+    return write
+
+
+@pytest.fixture
+def deterministic_backend(tmp_path):
+    """``pool_driver.DeterministicBackend`` writing its checkpoints to ``tmp_path/work``:
+    scores fixed by frame key and round, so that two runs agree bit for bit."""
+    from pool_driver import DeterministicBackend
+
+    return DeterministicBackend(tmp_path / "work")
+
+
 @pytest.fixture(scope="session")
 def finished_tiny_study(tmp_path_factory):
     """The tiny study of ``tests/study/test_study.py`` run once per session with one worker: the

@@ -1,5 +1,6 @@
-"""Shared pieces of the fault-injection tests (``tests/test_faults_*.py``): a tiny
-experiment config, the CLI run in this process, and the checks every fault test makes."""
+"""Shared pieces of the fault-injection tests (``tests/test_faults_*.py``): the tiny
+experiment config (``tiny.EXPERIMENT``), the CLI run in this process, and the checks every
+fault test makes."""
 
 from __future__ import annotations
 
@@ -7,39 +8,14 @@ import sqlite3
 from pathlib import Path
 
 from alwork.cli import main
-
-# Two highway frames to learn from, two urban pool frames, one test frame each; one
-# training step on a 16 m grid: round 0 of `alwork init` takes a few seconds on a CPU.
-TINY = """
-seed = 0
-[grid]
-x_range = [0.0, 16.0]
-y_range = [-8.0, 8.0]
-[model]
-width_multiplier = 0.25
-rpn_pre_nms_top_n_test = 100
-rpn_post_nms_top_n_test = 10
-[train]
-steps = 1
-checkpoint_every = 1
-[scoring]
-mc_samples = 2
-[data]
-root = "{root}/data"
-labeled_highway = 2
-pool_urban = 2
-test_highway = 1
-test_urban = 1
-[al]
-batch_frames = 1
-epochs = 1
-min_steps = 1
-"""
+from tiny import EXPERIMENT, tiny_toml
 
 
-def tiny_config(tmp_path: Path, extra: str = "") -> Path:
+def tiny_config(tmp_path: Path, extra: str = "", **changes) -> Path:
+    """``tmp_path/tiny.toml``: :data:`tiny.EXPERIMENT` with ``changes`` (see
+    :func:`tiny.tiny`), then the raw TOML ``extra`` (sections the base lacks)."""
     cfg = tmp_path / "tiny.toml"
-    cfg.write_text(TINY.format(root=tmp_path) + extra)
+    cfg.write_text(tiny_toml(EXPERIMENT, tmp_path, **changes) + extra)
     return cfg
 
 

@@ -42,30 +42,26 @@ def test_init_reads_the_experiment_part_of_every_shipped_config(config):
     assert settings == load_study(config)[1]
 
 
-def test_init_refuses_an_unknown_study_key_and_runs_a_study_config(tmp_path, capsys, monkeypatch):
-    from tiny import TINY
-
+def test_init_refuses_an_unknown_study_key_and_runs_a_study_config(tmp_path, capsys, monkeypatch, tiny_study):
     monkeypatch.setenv("ALWORK_RUNS", str(tmp_path / "runs"))
     url = f"sqlite:///{tmp_path}/alwork.sqlite"
-    bad = tmp_path / "bad.toml"
-    bad.write_text(TINY.format(root=tmp_path).replace('name = "tiny"', 'name = "tiny"\nrunds = 3'))
+    bad = tiny_study("bad.toml", study={"runds": 3})
     code, out, err = _run(capsys, "init", "x", "--config", bad, "--db", url)
     assert (code, out) == (1, "") and err.count("\n") == 1 and "study.runds: unknown key" in err, err
     assert not (tmp_path / "alwork.sqlite").exists()
 
-    cfg = tmp_path / "study.toml"
-    cfg.write_text(TINY.format(root=tmp_path))
+    cfg = tiny_study()
     code, out, err = _run(capsys, "init", "x", "--config", cfg, "--db", url)
     assert code == 0, err
     assert f"note: {cfg} is a study config; using its experiment part (all but [study])" in err
     assert out.startswith("x: ") and "x round 0 [initial] done" in out
 
 
-def test_status_fits_100_columns_and_keeps_every_number(tmp_path, capsys):
+def test_status_fits_100_columns_and_keeps_every_number(tmp_path, capsys, deterministic_backend):
     url = f"sqlite:///{tmp_path}/pool.sqlite"
     make_experiment(url, "e", tmp_path / "work")
     engine = open_db(url)
-    run_round(engine, "e", DeterministicBackend(tmp_path / "work"), RoundPlan("mi_diverse", Budget("frames", 5)))
+    run_round(engine, "e", deterministic_backend, RoundPlan("mi_diverse", Budget("frames", 5)))
     engine.dispose()
     code, out, _ = _run(capsys, "status", "e", "--db", url)
     assert code == 0
@@ -130,12 +126,12 @@ class BlindBackend(DeterministicBackend):
         return df
 
 
-def test_a_round_whose_model_finds_nothing_says_so(tmp_path):
+def test_a_round_whose_model_finds_nothing_says_so(tmp_path, deterministic_backend):
     url = f"sqlite:///{tmp_path}/pool.sqlite"
     make_experiment(url, "e", tmp_path / "work")
     engine = open_db(url)
     blind = run_round(engine, "e", BlindBackend(tmp_path / "work"), RoundPlan("mi", Budget("frames", 3)))
-    seeing = run_round(engine, "e", DeterministicBackend(tmp_path / "work"), RoundPlan("mi", Budget("frames", 3)))
+    seeing = run_round(engine, "e", deterministic_backend, RoundPlan("mi", Budget("frames", 3)))
     engine.dispose()
     assert [n for n in blind.notes if "found no vehicle" in n] == [
         "the model of round 0 found no vehicle in any of the 60 pool frames, so every uncertainty score is 0 "

@@ -7,6 +7,7 @@ its file is read, so a command fails before it simulates, trains or writes anyth
 
 import re
 import sqlite3
+import tomllib
 from dataclasses import replace
 
 import pytest
@@ -15,43 +16,15 @@ from alwork.cli import main
 from alwork.errors import ConfigError, DataError
 from alwork.config.settings import ALSettings, DataSettings, Settings, load_settings, settings_from_dict
 from alwork.model.train import TrainConfig
+from tiny import EXPERIMENT, tiny, write_tiny
 
-# The smallest config that runs: a few frames on a 16 m x 16 m grid.
-TINY = """
-seed = 0
-[grid]
-x_range = [0.0, 16.0]
-y_range = [-8.0, 8.0]
-[model]
-rpn_pre_nms_top_n_test = 200
-rpn_post_nms_top_n_test = 20
-[train]
-steps = 2
-[scoring]
-mc_samples = 2
-[data]
-root = "{root}/data"
-labeled_highway = 2
-pool_urban = 2
-test_highway = 1
-test_urban = 1
-"""
+# The tiny experiment, trained 2 steps: the refusals below are about the value, not the config.
+VALID = tiny(EXPERIMENT, train={"steps": 2})
 
 
 def _config(tmp_path, section: str, line: str, name: str = "bad.toml"):
-    """TINY with ``line`` set in ``[section]`` (replacing that key if TINY has it)."""
-    text = TINY.format(root=tmp_path)
-    key = line.split("=")[0].strip()
-    lines = text.splitlines()
-    if f"[{section}]" not in lines:
-        lines.append(f"[{section}]")
-    start = lines.index(f"[{section}]")
-    end = next((i for i in range(start + 1, len(lines)) if lines[i].startswith("[")), len(lines))
-    body = [entry for entry in lines[start + 1 : end] if entry.split("=")[0].strip() != key]
-    lines[start + 1 : end] = [line, *body]
-    path = tmp_path / name
-    path.write_text("\n".join(lines) + "\n")
-    return path
+    """VALID with the TOML ``line`` set in ``[section]`` (replacing that key if VALID has it)."""
+    return write_tiny(tmp_path / name, VALID, tmp_path, **{section: tomllib.loads(line)})
 
 
 def _cli(capsys, *argv) -> tuple[int, str]:
@@ -183,10 +156,6 @@ def test_init_with_a_bad_value_creates_no_database(tmp_path, capsys):
     assert not (tmp_path / "new.sqlite").exists()
 
 
-STUDY = """
-[study]
-out = "{root}/reports"
-"""
 
 
 @pytest.mark.parametrize("line, message", [
@@ -201,9 +170,8 @@ out = "{root}/reports"
 ])
 def test_study_with_a_bad_study_value_exits_1_before_any_run(tmp_path, capsys, line, message):
     """Before: `seeds = []` ended in ZeroDivisionError."""
-    path = tmp_path / "study.toml"
     name = "" if line.startswith("name") else 'name = "s"\n'
-    path.write_text(TINY.format(root=tmp_path) + STUDY.format(root=tmp_path) + name + line + "\n")
+    path = write_tiny(tmp_path / "study.toml", VALID, study={"out": "{root}/reports", **tomllib.loads(name + line)})
     code, err = _cli(capsys, "study", path, "--db", f"sqlite:///{tmp_path}/s.sqlite")
     assert code == 1
     _one_line(err, f"{path}: {message}")

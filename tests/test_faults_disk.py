@@ -46,8 +46,7 @@ def test_init_on_a_full_disk_resumes_once_space_is_back(disks, capsys, monkeypat
     """The data's disk full, then the checkpoint's: each time one line and exit 1; the
     same init then finishes, the pool's invariants intact and no temporary file left."""
     data_disk, runs_disk = disks.mount("d", "8m"), disks.mount("r", "64m")
-    tiny_config(disks.base).write_text(tiny_config(disks.base).read_text().replace(
-        f'root = "{disks.base}/data"', f'root = "{data_disk}/data"'))
+    tiny_config(disks.base, data={"root": f"{data_disk}/data"})
     monkeypatch.setenv("ALWORK_RUNS", str(runs_disk / "runs"))
     db = disks.base / "a.sqlite"
 

@@ -11,22 +11,13 @@ from faults import cli, one_line, table_rows, tiny_config
 from alwork.footprint import GIB, check_fits, device_memory, scoring_footprint, training_footprint
 
 
-@pytest.mark.parametrize("extra, message", [
-    ("[scoring]\nmc_samples = 10000000\n", "MC scoring would need about"),
-    ("[train]\nbatch_size = 100000\n", "training would need about"),
-    ("[grid]\nresolution = 0.001\n", "of 16000 x 16000 cells"),
+@pytest.mark.parametrize("change, message", [
+    ({"scoring": {"mc_samples": 10000000}}, "MC scoring would need about"),
+    ({"train": {"batch_size": 100000}}, "training would need about"),
+    ({"grid": {"resolution": 0.001}}, "of 16000 x 16000 cells"),
 ])
-def test_init_refuses_a_config_that_cannot_fit_before_writing_anything(tmp_path, capsys, monkeypatch, extra, message):
-    cfg = tiny_config(tmp_path)
-    text = cfg.read_text()
-    section, line = extra.split("\n", 1)
-    key = line.split(" =")[0]
-    # Replace the key in its section, or add it there.
-    lines = text.splitlines()
-    start = lines.index(section)
-    end = next((i for i in range(start + 1, len(lines)) if lines[i].startswith("[")), len(lines))
-    body = [ln for ln in lines[start + 1:end] if not ln.startswith(f"{key} =")] + [line.strip()]
-    cfg.write_text("\n".join(lines[:start + 1] + body + lines[end:]) + "\n")
+def test_init_refuses_a_config_that_cannot_fit_before_writing_anything(tmp_path, capsys, monkeypatch, change, message):
+    cfg = tiny_config(tmp_path, **change)
     monkeypatch.setenv("ALWORK_RUNS", str(tmp_path / "runs"))
     code, _, err = cli(capsys, "init", "e", "--config", cfg, "--db", f"sqlite:///{tmp_path}/a.sqlite",
                        "--device", "cpu")

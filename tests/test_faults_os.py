@@ -178,8 +178,7 @@ def test_a_config_integer_beyond_64_bits_names_its_key(tmp_path):
     from alwork.errors import ConfigError
     from alwork.config.settings import load_settings
 
-    cfg = tiny_config(tmp_path, f"[train]\nsteps = {2**70}\n".replace("[train]\n", ""))
-    cfg.write_text(cfg.read_text().replace("steps = 1\n", f"steps = {2**70}\n"))
+    cfg = tiny_config(tmp_path, train={"steps": 2**70})
     with pytest.raises(ConfigError, match=f"train.steps: {2**70} is beyond what the database stores"):
         load_settings(cfg)
 

@@ -458,31 +458,13 @@ def _one_line(err: str, *parts: str) -> None:
         assert p in err, err
 
 
-TINY_CONFIG = """
-[grid]
-x_range = [0.0, 16.0]
-y_range = [-8.0, 8.0]
-[train]
-steps = 1
-checkpoint_every = 1
-[data]
-root = "{root}/data"
-labeled_highway = 2
-pool_urban = 2
-test_highway = 1
-test_urban = 1
-"""
-
-
 @NO_CUDA
-def test_device_cuda_without_cuda_is_one_line_and_exit_1_before_anything_is_written(tmp_path, capsys):
+def test_device_cuda_without_cuda_is_one_line_and_exit_1_before_anything_is_written(tmp_path, capsys, tiny_experiment):
     from alwork.config.load import to_dict
     from alwork.pool import create_experiment, open_db, status_table
 
-    cfg = tmp_path / "tiny.toml"
-    cfg.write_text(TINY_CONFIG.format(root=tmp_path))
-    study_cfg = tmp_path / "study.toml"
-    study_cfg.write_text(TINY_CONFIG.format(root=tmp_path) + f'[study]\nname = "t"\nout = "{tmp_path}/reports"\n')
+    cfg = tiny_experiment()
+    study_cfg = tiny_experiment("study.toml", study={"name": "t", "out": "{root}/reports"})
     db = f"sqlite:///{tmp_path}/new.sqlite"
     cases = [
         ["train", "--data", tmp_path / "nowhere", "--out", tmp_path / "a.pt", "--device", "cuda"],
@@ -517,11 +499,10 @@ def test_device_cuda_without_cuda_is_one_line_and_exit_1_before_anything_is_writ
 
 
 @NO_CUDA
-def test_device_auto_trains_on_the_cpu_here_and_bf16_is_noted_as_ignored(tmp_path, capsys):
+def test_device_auto_trains_on_the_cpu_here_and_bf16_is_noted_as_ignored(tmp_path, capsys, tiny_experiment):
     code, _, _ = _run(capsys, "sim", "--domain", "highway", "--frames", "1", "--seed", "0", "--out", tmp_path / "hw")
     assert code == 0
-    cfg = tmp_path / "tiny.toml"
-    cfg.write_text(TINY_CONFIG.format(root=tmp_path) + '[runtime]\nautocast = "bf16"\n')
+    cfg = tiny_experiment(runtime={"autocast": "bf16"})
     code, out, err = _run(capsys, "train", "--data", tmp_path / "hw", "--out", tmp_path / "m.pt",
                           "--config", cfg, "--device", "auto")
     assert code == 0, err

@@ -19,7 +19,8 @@ from alwork.pool.effort import Effort, match_boxes
 from alwork.pool.labels import export_queries
 from alwork.pool.supervisely import read_annotation
 
-from pool_driver import DeterministicBackend, frame_rows
+from pool_driver import frame_rows
+from tiny import DROP, EXPERIMENT, tiny, write_tiny
 
 
 # Three boxes per frame, in front of the camera; frame k's first box moves with k.
@@ -36,7 +37,7 @@ def _detect(checkpoint: Path, frames):
 
 
 @pytest.fixture
-def job(tmp_path):
+def job(tmp_path, deterministic_backend):
     """Experiment 'e' with real KITTI files, round 1 waiting for 3 frames from people."""
     data = tmp_path / "data"
     rows = frame_rows(n_labeled=4, n_pool=8, n_test=2)
@@ -51,7 +52,7 @@ def job(tmp_path):
     engine = open_db(f"sqlite:///{tmp_path / 'al.sqlite'}", create=True)
     create_experiment(engine, "e", 7, {})
     add_frames(engine, "e", rows)
-    backend = DeterministicBackend(tmp_path / "work")
+    backend = deterministic_backend
     run_round(engine, "e", backend)
     run_round(engine, "e", backend, RoundPlan("mi", Budget("frames", 3), label_source="people"))
     yield engine, tmp_path, backend
@@ -210,28 +211,10 @@ def test_export_refuses_a_folder_that_holds_something_else(job):
     assert not (tmp / "runs").exists()
 
 
-TINY_PEOPLE = """
-seed = 0
-[grid]
-x_range = [0.0, 16.0]
-y_range = [-8.0, 8.0]
-[model]
-rpn_pre_nms_top_n_test = 200
-rpn_post_nms_top_n_test = 20
-[train]
-steps = 2
-[scoring]
-mc_samples = 2
-[data]
-root = "{root}/data"
-labeled_highway = 2
-pool_urban = 4
-test_highway = 1
-test_urban = 1
-[al]
-label_source = "people"
-batch_frames = 2
-"""
+# The tiny experiment, its pool of 4 frames labeled by people (a bundle each round).
+PEOPLE = tiny(EXPERIMENT, model={"rpn_pre_nms_top_n_test": 200, "rpn_post_nms_top_n_test": 20},
+              train={"steps": 2, "checkpoint_every": DROP}, data={"pool_urban": 4},
+              al={"label_source": "people", "batch_frames": 2, "epochs": DROP, "min_steps": DROP})
 
 
 @pytest.mark.slow
@@ -239,8 +222,7 @@ def test_cli_exports_a_bundle_with_the_detectors_prelabels_and_imports_it(tmp_pa
     from alwork.cli import main
 
     monkeypatch.chdir(tmp_path)  # runs/ goes here
-    cfg = tmp_path / "tiny.toml"
-    cfg.write_text(TINY_PEOPLE.format(root=tmp_path))
+    cfg = write_tiny(tmp_path / "tiny.toml", PEOPLE)
     db = f"sqlite:///{tmp_path / 'al.sqlite'}"
     assert main(["init", "t", "--config", str(cfg), "--db", db]) == 0
     assert main(["round", "t", "--db", db]) == 0

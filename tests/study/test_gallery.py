@@ -36,49 +36,19 @@ from alwork.study.gallery import (
 )
 
 import plain_sql
+from tiny import DROP, tiny, write_tiny
+from tiny import STUDY as TINY_STUDY
 
 STUDY = "gal"
 SEED = 3
 # 3 drives of 3 frames, batches of 4: mi_cap2 can take at most 2 frames of a drive.
 # prob_floor 0 lets the 3-step model's weak boxes count as detections, so that panels
 # have some and the MI of each is checked against the stored frame score.
-TINY = """
-seed = 0
-[study]
-name = "gal"
-strategies = ["random", "mi", "mi_cap2"]
-seeds = [3]
-rounds = 1
-random_rounds = 1
-full_reference = false
-workers = 1
-out = "{root}/reports"
-[grid]
-x_range = [0.0, 16.0]
-y_range = [-8.0, 8.0]
-[model]
-variant = "epistemic"
-rpn_pre_nms_top_n_test = 200
-rpn_post_nms_top_n_test = 20
-[train]
-steps = 3
-checkpoint_every = 3
-lr = 1e-3
-[scoring]
-mc_samples = 3
-prob_floor = 0.0
-[data]
-root = "{root}/data"
-labeled_highway = 3
-pool_drives = 3
-frames_per_drive = 3
-test_highway = 0
-test_urban = 0
-[al]
-batch_frames = 4
-epochs = 0.25
-min_steps = 1
-"""
+GALLERY = tiny(TINY_STUDY, study={"name": STUDY, "strategies": ["random", "mi", "mi_cap2"], "seeds": [SEED],
+                                   "rounds": 1, "random_rounds": 1, "aa_control": DROP, "full_reference": False},
+               scoring={"prob_floor": 0.0},
+               data={"pool_urban": DROP, "pool_drives": 3, "frames_per_drive": 3, "test_highway": 0, "test_urban": 0},
+               al={"batch_frames": 4, "epochs": 0.25, "min_steps": 1})
 
 
 @pytest.fixture(scope="module")
@@ -87,8 +57,7 @@ def study_db(tmp_path_factory) -> Path:
     from alwork.study.run import load_study, plan_runs, run_one
 
     root = tmp_path_factory.mktemp("gallery")
-    cfg = root / "study.toml"
-    cfg.write_text(TINY.format(root=root))
+    cfg = write_tiny(root / "study.toml", GALLERY)
     path = root / "alwork.sqlite"
     with pytest.MonkeyPatch.context() as mp:
         mp.setenv("ALWORK_RUNS", str(root / "runs"))

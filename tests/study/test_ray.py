@@ -19,15 +19,13 @@ ray = pytest.importorskip("ray")
 
 from alwork.cli import main  # noqa: E402
 from alwork.pool.schema import SCORE_COLUMNS, unpack_frame_scores  # noqa: E402
-from tiny import TINY, _selections  # noqa: E402
+from tiny import DROP, STUDY, _selections, tiny, write_tiny  # noqa: E402
 
 # The tiny study cut to two runs of one round each (random and mi of seed 0): phase 1
 # trains the seed's round 0, phase 2 runs both at once.
-SMALL = (TINY.replace("seeds = [0, 1]", "seeds = [0]")
-         .replace("rounds = 2\nrandom_rounds = 3\naa_control = true", "rounds = 1\nrandom_rounds = 1\nfull_reference = false")
-         .replace("workers = 1", "workers = 2")
-         .replace("test_highway = 2\ntest_urban = 2", "test_highway = 1\ntest_urban = 1"))
-assert SMALL.count("rounds = 1") == 2 and "full_reference = false" in SMALL and "seeds = [0]" in SMALL
+SMALL = tiny(STUDY, study={"seeds": [0], "rounds": 1, "random_rounds": 1, "aa_control": DROP,
+                           "full_reference": False, "workers": 2},
+             data={"test_highway": 1, "test_urban": 1})
 
 RUNS = ("tiny-mi-s0", "tiny-random-s0")
 
@@ -44,10 +42,9 @@ def local_ray():
     ray.cloudpickle.unregister_pickle_by_value(sys.modules[__name__])
 
 
-def _study_dir(root: Path, text: str = SMALL) -> tuple[Path, str]:
+def _study_dir(root: Path, table: dict = SMALL) -> tuple[Path, str]:
     root.mkdir(parents=True)
-    cfg = root / "study.toml"
-    cfg.write_text(text.format(root=root))
+    cfg = write_tiny(root / "study.toml", table)
     return cfg, f"sqlite:///{root}/alwork.sqlite"
 
 
@@ -209,9 +206,7 @@ def test_an_error_in_a_shard_is_raised_as_the_backends_own(local_ray):
         scorer.score(Path("model.pt"), frames)
 
 
-SCORED = (TINY.replace("pool_urban = 6", "pool_urban = 10")
-          .replace("[scoring]\nmc_samples = 3", "[scoring]\nmc_samples = 3\nbatch_size = 2")
-          .replace("test_highway = 2\ntest_urban = 2", "test_highway = 1\ntest_urban = 1"))
+SCORED = tiny(STUDY, scoring={"batch_size": 2}, data={"pool_urban": 10, "test_highway": 1, "test_urban": 1})
 
 
 def _stored(db_file: Path) -> tuple[list[tuple], pd.DataFrame, pd.DataFrame]:
@@ -249,9 +244,8 @@ def test_score_workers_2_stores_and_selects_what_one_process_does(local_ray, tmp
 
     root = tmp_path / "e"
     root.mkdir()
-    cfg = root / "exp.toml"
     # The experiment config: the study's without its [study] table.
-    cfg.write_text("seed = 0\n[grid]" + SCORED.format(root=root).split("[grid]", 1)[1])
+    cfg = write_tiny(root / "exp.toml", SCORED, study=DROP)
     monkeypatch.setenv("ALWORK_RUNS", str(root / "runs"))
     monkeypatch.chdir(root)
     one, two = root / "one.sqlite", root / "two.sqlite"

@@ -16,7 +16,6 @@ from alwork.pool.schema import Lock, utcnow
 from alwork.pool.shards import _in_order, shard_groups, task_resources
 from alwork.pool.store import FrameRef
 from alwork.study.executor import wait_for_foreign_lock
-from tiny import TINY
 
 INSTALL = "pip install -e '.[ray]'"
 
@@ -27,9 +26,9 @@ def no_ray(monkeypatch):
     monkeypatch.setitem(sys.modules, "ray", None)
 
 
-def test_without_ray_the_ray_executor_is_one_line_naming_the_extra_and_writes_nothing(no_ray, tmp_path, capsys):
-    cfg = tmp_path / "study.toml"
-    cfg.write_text(TINY.format(root=tmp_path))
+def test_without_ray_the_ray_executor_is_one_line_naming_the_extra_and_writes_nothing(no_ray, tmp_path, capsys,
+                                                                                       tiny_study):
+    cfg = tiny_study()
     db = tmp_path / "alwork.sqlite"
     assert main(["study", str(cfg), "--db", f"sqlite:///{db}", "--executor", "ray"]) == 1
     captured = capsys.readouterr()
@@ -49,9 +48,8 @@ def test_without_ray_score_workers_is_one_line_before_the_database_is_opened(no_
     (["--executor", "dask"], "error: --executor: 'dask' is not one of 'local', 'ray'"),
     (["--address", "auto"], "error: --address names a Ray cluster: use it with --executor ray"),
 ])
-def test_a_wrong_executor_option_is_one_line(tmp_path, capsys, argv, message):
-    cfg = tmp_path / "study.toml"
-    cfg.write_text(TINY.format(root=tmp_path))
+def test_a_wrong_executor_option_is_one_line(tmp_path, capsys, argv, message, tiny_study):
+    cfg = tiny_study()
     assert main(["study", str(cfg), "--db", f"sqlite:///{tmp_path / 'a.sqlite'}", *argv]) == 1
     assert capsys.readouterr().err.splitlines() == [message]
 

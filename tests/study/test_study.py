@@ -14,7 +14,7 @@ from sqlalchemy import select
 
 from alwork.pool import open_db
 
-from tiny import TINY, _query, _selections, _setup, run_tiny_study  # noqa: F401 (run_tiny_study: conftest's fixture)
+from tiny import _query, _selections, _setup, run_tiny_study  # noqa: F401 (run_tiny_study: conftest's fixture)
 
 def _sql(path: Path, query: str, *args) -> list[tuple]:
     with sqlite3.connect(path) as con:
