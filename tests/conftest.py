@@ -2,6 +2,7 @@
 
 import os
 import shutil
+import time
 import uuid
 from collections.abc import Callable
 from pathlib import Path
@@ -35,6 +36,33 @@ def kitti_dir() -> Path:
             pytest.fail(f"{message}; CI is set, and CI must run the real-data tests", pytrace=False)
         pytest.skip(message)
     return path
+
+
+# -- test times -----------------------------------------------------------------------------
+
+TIMES_ENV = "ALWORK_TEST_TIMES"
+
+
+def _cpu_seconds() -> float:
+    t = os.times()
+    return t.user + t.system + t.children_user + t.children_system
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_protocol(item, nextitem):
+    """With ``ALWORK_TEST_TIMES=FILE``, append ``cpu_s<TAB>wall_s<TAB>node id`` per test
+    (setup, call and teardown, a module fixture counted in its first test). CPU seconds
+    (this process and the subprocesses it waited for, not Ray's workers) barely change
+    with the machine's load, so they rank tests on a busy machine too; with one torch
+    thread they are about the seconds a test takes on an idle one."""
+    path = os.environ.get(TIMES_ENV)
+    if not path:
+        yield
+        return
+    cpu, wall = _cpu_seconds(), time.monotonic()
+    yield
+    with open(path, "a") as fh:
+        fh.write(f"{_cpu_seconds() - cpu:.2f}\t{time.monotonic() - wall:.2f}\t{item.nodeid}\n")
 
 
 # -- the tiny configs and the deterministic backend ----------------------------------------

@@ -331,10 +331,21 @@ def _crash_and_resume(exp, reference, new_database, point, spec=RANDOM_BOXES):
     assert hashlib.sha256(Path(path).read_bytes()).hexdigest() == sha
 
 
-# Every step boundary, for both plans: each case is one driver process killed, then a
-# resume in this process (about a second), so all of them stay in the default run.
-@pytest.mark.parametrize("point", CRASH_POINTS)
-@pytest.mark.parametrize("spec", [RANDOM_BOXES, DIVERSE_FRAMES], ids=["random-boxes", "mi_diverse-frames"])
+def _crash_cases() -> list:
+    """Every step boundary for both plans. Each case is one driver process killed, then a
+    resume in this process. From labeling on, a round does the same whatever chose its
+    frames, so the diversity plan's cases there repeat the random plan's and run under
+    ``-m slow``; its scoring and selection cases (features, k-center) stay in the default run."""
+    cases = []
+    for spec, name in ((RANDOM_BOXES, "random-boxes"), (DIVERSE_FRAMES, "mi_diverse-frames")):
+        for point in CRASH_POINTS:
+            same_as_random = spec is DIVERSE_FRAMES and not point.startswith(("score:", "select:"))
+            marks = [pytest.mark.slow] if same_as_random else []
+            cases.append(pytest.param(spec, point, id=f"{name}-{point}", marks=marks))
+    return cases
+
+
+@pytest.mark.parametrize("spec, point", _crash_cases())
 def test_round_killed_at_a_step_boundary_resumes_to_the_same_result(exp, reference, new_database, spec, point):
     _crash_and_resume(exp, reference, new_database, point, spec)
 
