@@ -159,6 +159,10 @@ def test_running_a_finished_study_again_changes_nothing(finished):
     pd.testing.assert_frame_equal(_selections(db), before)
 
 
+# Two more whole studies (about a minute of CPU): the default run resumes a killed study in
+# test_study_parallel.py (the same crash point, two workers), and the killed round's rollback
+# at every step in tests/pool/test_rounds.py.
+@pytest.mark.slow
 def test_a_killed_study_resumes_to_the_same_selections(finished, tmp_path):
     _, _, db_ref, _ = finished
     cfg, db = _setup(tmp_path, "b")
@@ -188,10 +192,9 @@ def _metrics(db: str) -> pd.DataFrame:
                       "ORDER BY e.name, r.round_index, m.split, m.name")
 
 
-def test_the_memo_shares_each_seeds_round_0_and_changes_no_selection_or_metric(finished, tmp_path):
+def test_the_memo_shares_each_seeds_round_0(finished):
     """The finished study ran with the memo (alwork.memo): round 0's evaluation was
-    computed once per seed and split, not once per run; the same study without it selects
-    the same frames and logs the same metrics, bit for bit."""
+    computed once per seed and split, not once per run."""
     tmp, _, db_ref, _ = finished
     memo = tmp / "a" / "runs" / "_memo"
     evaluated = _metrics(db_ref)[["name", "round_index", "split"]].drop_duplicates()
@@ -207,6 +210,15 @@ def test_the_memo_shares_each_seeds_round_0_and_changes_no_selection_or_metric(f
     round0 = evaluated[evaluated["round_index"] == 0]
     assert round0["name"].nunique() == 8 and round0["sha256"].nunique() == 2
     assert len(distinct) <= len(evaluated) - len(round0) + 2 * round0["split"].nunique()
+
+
+# A whole second study (about a minute of CPU); tests/pool/test_memo.py checks in the
+# default run that a memo hit gives what computing afresh gives.
+@pytest.mark.slow
+def test_without_the_memo_a_study_selects_the_same_frames_and_logs_the_same_metrics(finished, tmp_path):
+    """The same study with the memo off selects the same frames and logs the same
+    metrics as the finished one, bit for bit."""
+    _, _, db_ref, _ = finished
     cfg, db = _setup(tmp_path, "c")
     env = dict(os.environ, ALWORK_RUNS=str(tmp_path / "c" / "runs"), ALWORK_MEMO="0")
     out = subprocess.run([sys.executable, "-m", "alwork", "study", str(cfg), "--db", db],

@@ -11,16 +11,18 @@ from pathlib import Path
 
 import pandas as pd
 
-from tiny import _selections, _setup
+from tiny import STUDY, _selections, _setup, write_tiny
 
 
 class _Watcher:
-    """Reads the study's SQLite file as a user would, every 0.2 s: plain ``sqlite3`` queries
-    (connect, read, close) and ``alwork status``, until stopped."""
+    """Reads the study's SQLite file as a user would until stopped: plain ``sqlite3`` queries
+    (connect, read, close) every 0.2 s, and ``alwork status`` (a new Python process, about a
+    second of CPU) every 2 s."""
 
     def __init__(self, db_file: Path, experiment: str, env: dict) -> None:
         self.db_file, self.experiment, self.env = db_file, experiment, env
         self.reads = 0
+        self.status_runs = 0
         self._stop = threading.Event()
         self._threads = [threading.Thread(target=self._raw), threading.Thread(target=self._status)]
 
@@ -37,9 +39,10 @@ class _Watcher:
                 pass  # schema not made yet
 
     def _status(self) -> None:
-        while not self._stop.wait(0.2):
+        while not self._stop.wait(2.0):
             subprocess.run([sys.executable, "-m", "alwork", "status", self.experiment,
                             "--db", f"sqlite:///{self.db_file}"], capture_output=True, env=self.env)
+            self.status_runs += 1
 
     def __enter__(self) -> "_Watcher":
         for t in self._threads:
@@ -53,9 +56,11 @@ class _Watcher:
 
 
 def test_two_workers_killed_then_resumed_under_readers_select_what_one_worker_did(finished_tiny_study, tmp_path):
+    # Seed 0 alone: a run's selections depend on its own seed only, so they are the seed-0
+    # rows of the one-worker study, and the kill and resume cost half as much.
     _, _, db_ref, _ = finished_tiny_study
     cfg, db = _setup(tmp_path, "p")
-    cfg.write_text(cfg.read_text().replace("workers = 1", "workers = 2"))
+    write_tiny(cfg, STUDY, study={"workers": 2, "seeds": [0]})
     env = dict(os.environ, ALWORK_RUNS=str(tmp_path / "p" / "runs"))
     study = [sys.executable, "-m", "alwork", "study", str(cfg), "--db", db]
     db_file = tmp_path / "p" / "alwork.sqlite"
@@ -65,10 +70,10 @@ def test_two_workers_killed_then_resumed_under_readers_select_what_one_worker_di
                                 env=dict(env, ALWORK_CRASH_AT="label:inside"))
         resumed = subprocess.run(study, capture_output=True, text=True, cwd=tmp_path, env=env)
 
-    # Round 0 has no labeling step, so the seeds' round-0 models are trained and every run
-    # dies in its round 1; a dead worker breaks the pool, so all eight runs stop. One line
+    # Round 0 has no labeling step, so the seed's round-0 model is trained and every run
+    # dies in its round 1; a dead worker breaks the pool, so all four runs stop. One line
     # each, no traceback, and a last line that says how to go on.
-    runs = sorted(f"tiny-{s}-s{seed}" for s in ("random", "random_aa", "mi", "full") for seed in (0, 1))
+    runs = sorted(f"tiny-{s}-s0" for s in ("random", "random_aa", "mi", "full"))
     assert killed.returncode == 1, killed.stderr[-2000:]
     assert "Traceback" not in killed.stderr
     errors = [line for line in killed.stderr.splitlines() if line.startswith("error: ")]
@@ -76,10 +81,13 @@ def test_two_workers_killed_then_resumed_under_readers_select_what_one_worker_di
         f"error: {run} failed: its worker process died (killed, or out of memory); "
         "what it committed is kept" for run in runs
     ]
-    assert errors[-1] == (f"error: 8 of 8 runs failed ({', '.join(runs)}); "
+    assert errors[-1] == (f"error: 4 of 4 runs failed ({', '.join(runs)}); "
                           "run the same study command again to resume them")
 
     assert resumed.returncode == 0, resumed.stderr[-2000:]
     assert "Traceback" not in resumed.stderr
-    assert watcher.reads > 10  # the readers really ran beside the workers
-    pd.testing.assert_frame_equal(_selections(db), _selections(db_ref))
+    assert watcher.reads > 10 and watcher.status_runs >= 3  # the readers really ran beside the workers
+    reference = _selections(db_ref)
+    reference = reference[reference["name"].str.endswith("-s0")].reset_index(drop=True)
+    assert len(reference) > 0
+    pd.testing.assert_frame_equal(_selections(db), reference)
