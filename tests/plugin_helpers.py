@@ -1,33 +1,28 @@
-"""Helpers of the plug-in tests: a tiny experiment config, a package registered by entry
-point without installing it, and the CLI run in this process."""
+"""Helpers of the plug-in tests: a tiny experiment config (rendered by ``tiny.tiny_toml``), a
+package registered by entry point without installing it, and the CLI run in this process."""
 
 from __future__ import annotations
 
 from pathlib import Path
 
 from alwork.cli import main
+from tiny import tiny_toml
 
-TINY_CONFIG = """
-seed = 3
-[sim.lidar]
-max_range = 24.0
-azimuth_resolution_deg = 0.8
-[data]
-root = "{root}"
-labeled_highway = 3
-pool_urban = 6
-test_highway = 2
-test_urban = 2
-[al]
-strategy = "random"
-batch_frames = 2
-"""
+# A sim experiment of 3 labeled, 6 pool and 2 + 2 test frames (simulated in < 1 s), for
+# the plug-in backends (so no [model] or [train] of the detector).
+PLUGIN_EXPERIMENT = {
+    "seed": 3,
+    "sim": {"lidar": {"max_range": 24.0, "azimuth_resolution_deg": 0.8}},
+    "data": {"root": "{root}/data", "labeled_highway": 3, "pool_urban": 6, "test_highway": 2, "test_urban": 2},
+    "al": {"strategy": "random", "batch_frames": 2},
+}
 
 
 def tiny_config(tmp_path: Path, extra: str = "") -> Path:
-    """A sim experiment of 3 labeled, 6 pool and 2 + 2 test frames (simulated in < 1 s)."""
+    """``tmp_path/tiny.toml``: :data:`PLUGIN_EXPERIMENT`, then the raw TOML ``extra``
+    (sections it lacks: ``[backend]``, ``[study]``)."""
     path = tmp_path / "tiny.toml"
-    path.write_text(TINY_CONFIG.format(root=tmp_path / "data") + extra)
+    path.write_text(tiny_toml(PLUGIN_EXPERIMENT, tmp_path) + extra)
     return path
 
 
