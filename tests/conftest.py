@@ -2,6 +2,7 @@
 
 import os
 import shutil
+import time
 import uuid
 from collections.abc import Callable
 from pathlib import Path
@@ -35,6 +36,71 @@ def kitti_dir() -> Path:
             pytest.fail(f"{message}; CI is set, and CI must run the real-data tests", pytrace=False)
         pytest.skip(message)
     return path
+
+
+# -- test times -----------------------------------------------------------------------------
+
+TIMES_ENV = "ALWORK_TEST_TIMES"
+
+
+def _cpu_seconds() -> float:
+    t = os.times()
+    return t.user + t.system + t.children_user + t.children_system
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_protocol(item, nextitem):
+    """With ``ALWORK_TEST_TIMES=FILE``, append ``cpu_s<TAB>wall_s<TAB>node id`` per test
+    (setup, call and teardown, a module fixture counted in its first test). CPU seconds
+    (this process and the subprocesses it waited for, not Ray's workers) barely change
+    with the machine's load, so they rank tests on a busy machine too; with one torch
+    thread they are about the seconds a test takes on an idle one."""
+    path = os.environ.get(TIMES_ENV)
+    if not path:
+        yield
+        return
+    cpu, wall = _cpu_seconds(), time.monotonic()
+    yield
+    with open(path, "a") as fh:
+        fh.write(f"{_cpu_seconds() - cpu:.2f}\t{time.monotonic() - wall:.2f}\t{item.nodeid}\n")
+
+
+# -- the tiny configs and the deterministic backend ----------------------------------------
+
+
+@pytest.fixture
+def tiny_experiment(tmp_path) -> Callable[..., Path]:
+    """Writes the tiny experiment (``tiny.EXPERIMENT``, data under ``tmp_path/data``) to
+    ``tmp_path/NAME`` (``tiny.toml``), with changes as ``tiny.tiny`` takes them:
+    ``tiny_experiment(train={"steps": 2})``. Returns the file's path."""
+    from tiny import EXPERIMENT, write_tiny
+
+    def write(name: str = "tiny.toml", **changes) -> Path:
+        return write_tiny(tmp_path / name, EXPERIMENT, tmp_path, **changes)
+
+    return write
+
+
+@pytest.fixture
+def tiny_study(tmp_path) -> Callable[..., Path]:
+    """Writes the tiny study (``tiny.STUDY``: data under ``tmp_path/data``, reports under
+    ``tmp_path/reports``) to ``tmp_path/NAME`` (``study.toml``), with changes as
+    ``tiny.tiny`` takes them. Returns the file's path."""
+    from tiny import STUDY, write_tiny
+
+    def write(name: str = "study.toml", **changes) -> Path:
+        return write_tiny(tmp_path / name, STUDY, tmp_path, **changes)
+
+    return write
+
+
+@pytest.fixture
+def deterministic_backend(tmp_path):
+    """``pool_driver.DeterministicBackend`` writing its checkpoints to ``tmp_path/work``:
+    scores fixed by frame key and round, so that two runs agree bit for bit."""
+    from pool_driver import DeterministicBackend
+
+    return DeterministicBackend(tmp_path / "work")
 
 
 @pytest.fixture(scope="session")
