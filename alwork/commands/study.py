@@ -30,6 +30,7 @@ def study(
     from alwork.study.report import write_report
     from alwork.errors import AlworkError
     from alwork.study.design import load_study, plan_runs
+    from alwork.study.gate_scores import write_gate_scores
     from alwork.study.run import run_study, write_mi_before
     from alwork.pool import open_db
     from alwork.study.tracking import load_tracking, sync_study
@@ -52,6 +53,7 @@ def study(
         raise
     out = Path(study_cfg.out) / study_cfg.name
     write_mi_before(study_cfg, plan_runs(study_cfg, with_backend(base, backend)), db, out, device=dev.type)
+    write_gate_scores(open_db(db), study_cfg.name, out, device=dev.type)
     report = write_report(open_db(db), study_cfg.name, out, config_text=read_text_file(config, "the study config"),
                           primary=study_cfg.primary, html=True)
     if tracking.backend != "none" and sync_study(open_db(db), study_cfg.name, tracking, out):
@@ -106,8 +108,9 @@ def report(
 ) -> None:
     """Regenerate a study's CSV tables, figures and Markdown report from the database."""
     from alwork.pool import open_db
-    from alwork.study.report import write_report
     from alwork.study.design import load_study
+    from alwork.study.gate_scores import write_gate_scores
+    from alwork.study.report import write_report
 
     primary: tuple[str, ...] = ()
     config_text = None
@@ -115,7 +118,11 @@ def report(
         study_cfg, _ = load_study(config)
         primary, config_text = study_cfg.primary, config.read_text()
     out = out or Path("reports") / name
-    path = write_report(open_db(db), name, out, config_text=config_text, primary=primary, html=html,
+    engine = open_db(db)
+    # The gate's scores: each seed's round-0 model on the urban test frames, scored once
+    # (kept in the folder) where the checkpoints are on disk; the report says when not.
+    write_gate_scores(engine, name, out)
+    path = write_report(engine, name, out, config_text=config_text, primary=primary, html=html,
                         detect_top=detections)
     typer.echo(f"report: {path}")
     if html:

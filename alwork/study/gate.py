@@ -6,8 +6,9 @@ the score and the frame's false positives + false negatives at 3D IoU 0.5, below
 random says nothing about active learning; the report says so next to it.
 
 :func:`study_gates` gives every score-ranked rule of a study its gate, the Spearman
-measured from the study's database where it holds the round-0 model's scores and errors
-on common urban test frames, else read from the estimator table
+measured on the study's own round-0 models where their scores of the urban test frames are
+known (``gate_scores.csv``, :mod:`alwork.study.gate_scores`, or the database) beside the
+errors the database holds, else read from the estimator table
 (``docs/results/uncertainty/estimators.csv``) when the study's settings are the table's;
 both reports print :meth:`Gate.words` after the rule's verdict and :func:`gate_frame` as
 ``gate.csv`` (docs/uncertainty.md, "The gate").
@@ -33,6 +34,7 @@ if TYPE_CHECKING:
     from alwork.config.settings import Settings
 
 __all__ = ["MIN_SPEARMAN", "NOT_RANKING", "gate_sentence", "Gate", "gated_score", "measured_spearman",
+           "round0_errors", "scored_spearman",
            "table_spearman", "study_gates", "gate_frame", "read_gates", "GATE_COLUMNS", "MIN_FRAMES", "ESTIMATOR_TABLE"]
 
 MIN_SPEARMAN = 0.2
@@ -95,12 +97,23 @@ def gated_score(strategy: str) -> str | None:
     return rule.column if rule.column != "n_detections" else None
 
 
+def _pooled(frame: pd.DataFrame) -> tuple[float, int, int]:
+    """``(mean Spearman, frames, seeds)`` of ``frame`` (``experiment, score, errors``, one
+    row per frame): the per-experiment Spearman averaged over the experiments with at
+    least :data:`MIN_FRAMES` frames (NaN and 0 seeds where none has)."""
+    from alwork.eval.estimator_table import spearman
+
+    rhos = [spearman(g["score"], g["errors"]) for _, g in frame.groupby("experiment") if len(g) >= MIN_FRAMES]
+    rhos = [r for r in rhos if not math.isnan(r)]
+    used = frame.groupby("experiment").size()
+    return (float(np.mean(rhos)) if rhos else math.nan, int(used[used >= MIN_FRAMES].sum()), len(rhos))
+
+
 def measured_spearman(engine: Engine, experiment_ids: Sequence[int], column: str) -> tuple[float, int, int]:
     """``(mean Spearman, frames, seeds)``: per experiment, the frame-level Spearman of the
     round-0 model's ``column`` score with its errors (FP + FN at 3D IoU 0.5) on the urban
     test frames that have both, averaged over the experiments with at least
     :data:`MIN_FRAMES` such frames (NaN and 0 seeds where none has)."""
-    from alwork.eval.estimator_table import spearman
     from alwork.pool.db import transaction
     from alwork.pool.schema import Frame, FrameResult, Round, Score
 
@@ -114,11 +127,39 @@ def measured_spearman(engine: Engine, experiment_ids: Sequence[int], column: str
                    r1.round_index == _SCORED_BY_ROUND0, r0.round_index == 0, FrameResult.iou == 0.5,
                    getattr(Score, column).is_not(None))
         ).all()
-    frame = pd.DataFrame(rows, columns=["experiment", "score", "errors"])
-    rhos = [spearman(g["score"], g["errors"]) for _, g in frame.groupby("experiment") if len(g) >= MIN_FRAMES]
-    rhos = [r for r in rhos if not math.isnan(r)]
-    used = frame.groupby("experiment").size()
-    return (float(np.mean(rhos)) if rhos else math.nan, int(used[used >= MIN_FRAMES].sum()), len(rhos))
+    return _pooled(pd.DataFrame(rows, columns=["experiment", "score", "errors"]))
+
+
+def round0_errors(engine: Engine, experiment_ids: Sequence[int]) -> pd.DataFrame:
+    """``experiment_id, frame_key, errors``: the round-0 model's FP + FN at 3D IoU 0.5 on
+    every urban test frame of the experiments."""
+    from alwork.pool.db import transaction
+    from alwork.pool.schema import Frame, FrameResult, Round
+
+    with transaction(engine, read_only=True) as s:
+        rows = s.execute(
+            select(Frame.experiment_id, Frame.key, FrameResult.fp + FrameResult.fn)
+            .join(FrameResult, FrameResult.frame_id == Frame.id).join(Round, Round.id == FrameResult.round_id)
+            .where(Frame.experiment_id.in_([int(i) for i in experiment_ids]), Frame.split == URBAN_SPLIT,
+                   Round.round_index == 0, FrameResult.iou == 0.5)
+        ).all()
+    return pd.DataFrame(rows, columns=["experiment_id", "frame_key", "errors"])
+
+
+def scored_spearman(engine: Engine, exps: pd.DataFrame, column: str, scores: pd.DataFrame) -> tuple[float, int, int]:
+    """:func:`measured_spearman` with the scores read from ``scores`` (``gate_scores.csv``,
+    :mod:`alwork.study.gate_scores`: the round-0 model of each seed on its urban test
+    frames) instead of the database: each experiment of ``exps`` (``experiment_id``,
+    ``seed``) pairs its round-0 errors with its seed's ``column`` by frame key; the
+    per-experiment Spearman is averaged as there."""
+    if column not in scores.columns:
+        return math.nan, 0, 0
+    errors = round0_errors(engine, exps["experiment_id"].tolist())
+    errors = errors.merge(exps[["experiment_id", "seed"]].astype({"seed": int}), on="experiment_id")
+    mine = scores[["seed", "frame_key", column]].dropna().astype({"seed": int})
+    frame = errors.merge(mine, on=["seed", "frame_key"])
+    return _pooled(pd.DataFrame({"experiment": frame["experiment_id"], "score": frame[column],
+                                 "errors": frame["errors"]}))
 
 
 def _first_difference(study: Settings, table: Settings) -> str | None:
@@ -162,34 +203,73 @@ def table_spearman(settings: Settings, column: str, table_csv: Path = ESTIMATOR_
     return math.nan, f"the estimator table has no `{column}` row for this study's [uncertainty] design"
 
 
-def study_gates(engine: Engine, exps: pd.DataFrame, table_csv: Path = ESTIMATOR_TABLE) -> list[Gate]:
+def _seeds(n: int) -> str:
+    return f"{n} seed{'s' if n != 1 else ''}"
+
+
+def _no_scores(engine: Engine, exps: pd.DataFrame, column: str, scores_csv: Path | None,
+               scores: pd.DataFrame | None) -> str:
+    """Why the round-0 models' own scores of the urban test frames gave no Spearman."""
+    from alwork.study.gate_scores import missing_round0
+
+    if scores_csv is None:
+        return "the study stores no round-0 scores of test frames"
+    if scores is not None:
+        if column not in scores.columns or scores[column].isna().all():
+            return f"{scores_csv.name} has no `{column}` score (the model gives none)"
+        return f"{scores_csv.name} has fewer than {MIN_FRAMES} urban test frames with a score and errors per seed"
+    missing = missing_round0(engine, exps)
+    if missing:
+        return (f"no {scores_csv.name}: no round-0 checkpoint of seed{'s' if len(missing) != 1 else ''} "
+                f"{', '.join(map(str, missing))} is on disk")
+    return f"no {scores_csv.name} beside the report (`alwork report` scores the round-0 models)"
+
+
+def _fallback(engine: Engine, own: pd.DataFrame, column: str, table_csv: Path, no_scores: str) -> tuple[float, str]:
+    """The estimator table's Spearman for ``column`` when the study's settings are the
+    table's (:func:`table_spearman`), with where it comes from and why it is not measured."""
+    from alwork.config.settings import stored_settings
+    from alwork.study.tables import stored_config
+
+    first = str(own["experiment"].iloc[0])
+    try:
+        settings = stored_settings(stored_config(engine, first), f"experiment {first}")
+    except AlworkError as exc:
+        return math.nan, f"the stored config cannot be compared ({exc}); {no_scores}"
+    rho, why = table_spearman(settings, column, table_csv)
+    return rho, f"{why}; {no_scores}"
+
+
+def study_gates(engine: Engine, exps: pd.DataFrame, table_csv: Path = ESTIMATOR_TABLE,
+                scores_csv: Path | None = None) -> list[Gate]:
     """The gate of every rule of the study that ranks by one stored score (see
-    :func:`gated_score`), from the study's database where it holds both the round-0
-    model's scores and its errors on common urban test frames, else from the estimator
-    table when the settings match (:func:`table_spearman`), else not measured.
+    :func:`gated_score`), measured where the round-0 model's scores and errors of common
+    urban test frames are known: ``scores_csv`` (``gate_scores.csv``,
+    :func:`alwork.study.gate_scores.write_gate_scores`) with the errors in the database
+    (:func:`scored_spearman`), else both in the database (:func:`measured_spearman`);
+    else from the estimator table when the settings match (:func:`table_spearman`), else
+    not measured. Seeds pool as the mean of the per-seed Spearman.
 
     ``exps``: :func:`alwork.study.tables.study_experiments` of the study."""
-    from alwork.config.settings import stored_settings
-    from alwork.study.tables import stored_config, strategies_in
+    from alwork.study.gate_scores import read_gate_scores
+    from alwork.study.tables import strategies_in
 
+    scores = read_gate_scores(scores_csv) if scores_csv is not None else None
     gates = []
     for strategy in strategies_in(exps):
         column = gated_score(strategy)
         if column is None:
             continue
         own = exps[exps["strategy"] == strategy]
-        rho, frames, seeds = measured_spearman(engine, own["experiment_id"].tolist(), column)
+        rho, frames, seeds = scored_spearman(engine, own, column, scores) if scores is not None else (math.nan, 0, 0)
         if seeds:
-            source = f"measured in this study: {frames} urban test frames, {seeds} seed{'s' if seeds != 1 else ''}"
+            source = f"measured on this study's round-0 models: {frames} urban test frames, {_seeds(seeds)}"
+        elif (measured := measured_spearman(engine, own["experiment_id"].tolist(), column))[2]:
+            rho, frames, seeds = measured
+            source = f"measured in this study: {frames} urban test frames, {_seeds(seeds)}"
         else:
-            first = str(own["experiment"].iloc[0])
-            try:
-                settings = stored_settings(stored_config(engine, first), f"experiment {first}")
-            except AlworkError as exc:
-                settings, why = None, f"the stored config cannot be compared ({exc})"
-            if settings is not None:
-                rho, why = table_spearman(settings, column, table_csv)
-            source = why if math.isnan(rho) else f"{why}; the study stores no round-0 scores of test frames"
+            rho, source = _fallback(engine, own, column, table_csv,
+                                    _no_scores(engine, own, column, scores_csv, scores))
         gates.append(Gate(strategy, column, rho, source, gate_sentence(rho)))
     return gates
 

@@ -51,6 +51,7 @@ from alwork.study.figures import (
     plot_picks,
 )
 from alwork.study.gate import Gate, gate_frame, study_gates
+from alwork.study.gate_scores import GATE_SCORES
 from alwork.study.paired import paired_table
 from alwork.study.gallery import write_gallery
 from alwork.study.plan_report import plan_section
@@ -201,7 +202,8 @@ def write_report(
     budget axis, for the README),
     ``forgetting.png`` (highway test F1@0.5 over rounds), ``mi_before.png`` (from
     ``mi_before_csv``, default ``out_dir/mi_before.csv``; skipped with a note when absent),
-    ``picks.png``, ``timings.csv`` (minutes per round stage and strategy), ``plan.csv`` and
+    ``picks.png``, ``gate.csv`` (the gates, measured from ``out_dir/gate_scores.csv`` when
+    present: :mod:`alwork.study.gate_scores`), ``timings.csv`` (minutes per round stage and strategy), ``plan.csv`` and
     ``plan_validation.csv`` (:mod:`alwork.study.plan_report`), ``gallery_<strategy>.png``
     (:func:`~alwork.study.gallery.write_gallery`); then
     ``report.md`` linking them by relative path.
@@ -241,7 +243,7 @@ def write_report(
     _write_csv(out / "labels_saved.csv", saved)
     paired, span = _paired(engine, study, table, axis, primary, notes)
     _write_csv(out / "paired.csv", paired)
-    gates = study_gates(engine, exps)
+    gates = study_gates(engine, exps, scores_csv=out / GATE_SCORES)
     _write_csv(out / "gate.csv", gate_frame(gates))
     _draw_curves(figures, table, axis)
     mi_summary = _mi_before(figures, Path(mi_before_csv) if mi_before_csv is not None else out / "mi_before.csv")
@@ -474,6 +476,7 @@ def _closing_lines(d: ReportData) -> list[str]:
         "and seed t intervals, t, sign-flip and Holm p-values, role and minimum detectable effect",
         "- `labels_saved.csv`: the labels-saved table, unrounded",
         "- `gate.csv`: each score-ranked rule's Spearman with the round-0 model's errors, its source and gate",
+        "- `gate_scores.csv`: every seed's round-0 model's scores of its urban test frames (what the gate ranks)",
         "- `plan.csv`, `plan_validation.csv`: the label budget planner's fits and its hold-out check",
         "- `timings.csv`: minutes per round stage and strategy",
     ]

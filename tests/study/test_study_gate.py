@@ -137,7 +137,8 @@ def test_both_reports_print_the_gate_beside_the_verdict(tmp_path):
     page = read_page_data((out / "report.html").read_text())
     assert f"f1@0.5: {mi[0][2:]}" in page["verdicts"]  # the same sentence, from the same code
     assert page["tables"]["gate"]["display"] == [["mi", "mi", "0.279", gate.split(" (", 1)[1].rstrip("`") + "`"
-                                                  + "; the study stores no round-0 scores of test frames", "passes"]]
+                                                  + "; no gate_scores.csv: no round-0 checkpoint of seeds 0, 1, 2 is on disk",
+                                                  "passes"]]
     assert pd.read_csv(out / "gate.csv")["spearman"].tolist() == [pytest.approx(0.2794)]
     (back,) = read_gates(out / "gate.csv")  # what `alwork study` prints beside its verdicts
     assert mi[0].endswith(back.words())
