@@ -207,6 +207,12 @@ STRATEGIES: dict[str, Strategy] = {
 _CAPPED = re.compile(r"^(?P<base>[a-z][a-z_]*?)_cap(?P<cap>[1-9][0-9]*)$")
 
 
+def uncapped_name(name: str) -> str:
+    """The rule a ``<strategy>_cap<K>`` name caps (``mi_cap2`` -> ``'mi'``); ``name`` itself otherwise."""
+    m = _CAPPED.match(name)
+    return m["base"] if m else name
+
+
 def _capped(base: Strategy, name: str, cap: int) -> Strategy:
     """``base`` with ``max_per_drive = cap`` built in, under its own ``name``.
 

@@ -133,8 +133,7 @@ def _track(engine, name: str, cfg, warn=None) -> None:
     once its round has committed: a tracker that fails is warned about, the round stays done."""
     from alwork.study.tracking import sync_experiment, warn_once
 
-    if cfg.backend != "none":
-        sync_experiment(engine, name, cfg, warn=warn or warn_once())
+    sync_experiment(engine, name, cfg, warn=warn or warn_once())  # off: it returns at once
 
 
 def init(

@@ -87,11 +87,10 @@ def gated_score(strategy: str) -> str | None:
     ``'se'``, ``mi_cap2`` -> ``'mi'``), None for a rule the gate does not judge: random,
     its A/A control and per-drive variant, the count and the other baselines, the mixed
     rules (``mi_tv``, ``mi_diverse``, the hybrids), the full-pool reference."""
-    from alwork.acquire.strategies import _CAPPED, get_strategy
+    from alwork.acquire.strategies import get_strategy, uncapped_name
 
-    m = _CAPPED.match(strategy)
     try:
-        rule = get_strategy(m["base"] if m else strategy)
+        rule = get_strategy(uncapped_name(strategy))
     except AlworkError:
         return None  # the full-pool reference, or a plug-in this install lacks
     return rule.column if rule.column != "n_detections" else None

@@ -69,9 +69,15 @@ def load_tracking(path: str | Path) -> TrackingConfig:
         ConfigError: a bad section, or ``backend = "mlflow"`` without MLflow installed
             (found here, before a study runs, not when it has finished).
     """
-    data = load_toml(path).get("tracking", {})
+    return _checked(load_toml(path).get("tracking", {}), path, "tracking: must be a table")
+
+
+def _checked(data: Any, path: str | Path, not_a_table: str) -> TrackingConfig:
+    """``data`` (the section read from ``path``) as a checked :class:`TrackingConfig`;
+    ``not_a_table`` is the error when it is not a mapping. MLflow must be importable
+    when it is named."""
     if not isinstance(data, dict):
-        raise ConfigError(f"{path}: tracking: must be a table")
+        raise ConfigError(f"{path}: {not_a_table}")
     cfg = from_dict(TrackingConfig, data, f"{path}: tracking: ")
     if cfg.backend == "mlflow":
         _mlflow_client(f"{path}: ")
@@ -275,12 +281,7 @@ def experiment_tracking(folder: Path) -> TrackingConfig:
         data = json.loads(path.read_text())
     except ValueError as exc:
         raise ConfigError(f"{path}: not JSON ({exc})") from None
-    if not isinstance(data, dict):
-        raise ConfigError(f"{path}: must be a JSON object")
-    cfg = from_dict(TrackingConfig, data, f"{path}: tracking: ")
-    if cfg.backend == "mlflow":
-        _mlflow_client(f"{path}: ")
-    return cfg
+    return _checked(data, path, "must be a JSON object")
 
 
 def _log_selection(client: Any, engine: Engine, run_id: str, experiment_id: int, round_index: int) -> None:
