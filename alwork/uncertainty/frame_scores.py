@@ -6,6 +6,9 @@ log-variance head's total spatial variance; NaN without that head), ``softmax_en
 (one deterministic pass: the non-Bayesian baseline), and the detection count. Detection
 scores are aggregated by :func:`alwork.uncertainty.scores.frame_score`; a frame without any
 detection above the floor is scored from its most probable proposals instead of zero.
+
+The per-proposal values stay tensors (on the scoring device) until each heuristic's frame
+score becomes one float of the row; the backend turns the rows into its DataFrame.
 """
 
 from __future__ import annotations
@@ -59,11 +62,6 @@ class FrameScores(TypedDict):
     n_detections: int
 
 
-def _numpy(t: torch.Tensor) -> np.ndarray:
-    # The frame may come straight from mc_predict on a GPU: numpy needs the CPU.
-    return t.detach().cpu().numpy()
-
-
 def miss_mass(frame: McFrame, prob_floor: float) -> float:
     """The expected number of vehicles the frame's detections miss, as the model sees
     it: the sum of the fused vehicle probabilities ``p`` of the boxes that survive NMS
@@ -72,15 +70,15 @@ def miss_mass(frame: McFrame, prob_floor: float) -> float:
     floor and adds here instead. 0.0 for a frame without such boxes."""
     if frame.low_index is None:
         return float("nan")
-    p = _numpy(frame.p)[_numpy(frame.low_index)]
+    p = frame.p[frame.low_index]
     return float(p[p < prob_floor].sum())
 
 
-def _at_detections(frame: McFrame, cfg: ScoringConfig, values: np.ndarray) -> FrameScore:
-    idx = _numpy(frame.index)
-    p = _numpy(frame.p)
-    return frame_score(values[idx], p[idx], cfg.aggregate, cfg.topk, cfg.prob_floor,
-                       fallback_scores=values, fallback_prob=p)
+def _at_detections(frame: McFrame, cfg: ScoringConfig, values: torch.Tensor) -> FrameScore:
+    """``values [R]`` (per proposal) aggregated at the frame's detections, falling back to
+    its most probable proposals (:func:`alwork.uncertainty.scores.frame_score`)."""
+    return frame_score(values[frame.index], frame.p[frame.index], cfg.aggregate, cfg.topk, cfg.prob_floor,
+                       fallback_scores=values, fallback_prob=frame.p)
 
 
 def cluster_score(clusters: Clusters, cfg: ScoringConfig, values: np.ndarray) -> float:
@@ -95,28 +93,27 @@ def frame_scores(frame: McFrame, cfg: ScoringConfig, members: McFrame | None = N
     """Every heuristic's score of one frame (see :class:`FrameScores`), on any device;
     ``members``: the frame's multi-head ensemble (:func:`alwork.uncertainty.mc.ensemble_predict`),
     ``clusters``: its cluster-fused passes."""
-    def at_detections(values: np.ndarray) -> FrameScore:
+    def at_detections(values: torch.Tensor) -> FrameScore:
         return _at_detections(frame, cfg, values)
 
     # The deterministic baseline sees only its own pass: its detections are the proposals
     # it scores above the floor.
-    det_se, det_p = _numpy(frame.det_se), _numpy(frame.det_p)
-    det = frame_score(det_se, det_p, cfg.aggregate, cfg.topk, cfg.prob_floor,
-                      fallback_scores=det_se, fallback_prob=det_p)
-    se = at_detections(_numpy(frame.se))
+    det = frame_score(frame.det_se, frame.det_p, cfg.aggregate, cfg.topk, cfg.prob_floor,
+                      fallback_scores=frame.det_se, fallback_prob=frame.det_p)
+    se = at_detections(frame.se)
     nan = float("nan")
     out: FrameScores = {
         "se": float(se.score),
-        "mi": float(at_detections(_numpy(frame.mi)).score),
-        "tv": float(at_detections(_numpy(frame.tv)).score),
+        "mi": float(at_detections(frame.mi).score),
+        "tv": float(at_detections(frame.tv).score),
         # No log-variance head: a score this model cannot give (stored as missing). Told
         # by the head, not by all-NaN values: a frame without any proposal has empty
         # arrays and scores 0.0, like any frame where nothing is found.
-        "aleatoric": float("nan") if frame.sigma2 is None else float(at_detections(_numpy(frame.ale)).score),
+        "aleatoric": float("nan") if frame.sigma2 is None else float(at_detections(frame.ale).score),
         "softmax_entropy": float(det.score),
         "miss_mass": miss_mass(frame, cfg.prob_floor),
-        "ens_mi": nan if members is None else float(_at_detections(members, cfg, _numpy(members.mi)).score),
-        "ens_entropy": nan if members is None else float(_at_detections(members, cfg, _numpy(members.se)).score),
+        "ens_mi": nan if members is None else float(_at_detections(members, cfg, members.mi).score),
+        "ens_entropy": nan if members is None else float(_at_detections(members, cfg, members.se).score),
         "mi_fused": nan if clusters is None else cluster_score(clusters, cfg, clusters.mi),
         "n_detections": int(se.n_detections),
     }
