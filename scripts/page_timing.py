@@ -1,7 +1,9 @@
 """How fast a report page opens: load it in headless Chromium and print the navigation
 timings, the JSON.parse of its data and one click on its second pick (milliseconds).
 
-    python scripts/page_timing.py reports/demo/report.html [--runs 2]
+    python scripts/page_timing.py reports/demo/report.html [--runs 2] [--screenshot docs/report_page.png]
+
+``--screenshot`` saves the whole page (1280 px wide, as tall as the page) after the timings.
 
 Needs Chromium, its driver and selenium (docs/report.md, "Browser tests").
 """
@@ -27,6 +29,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("page", type=Path)
     parser.add_argument("--runs", type=int, default=2)
+    parser.add_argument("--screenshot", type=Path, default=None, help="PNG of the whole page")
     args = parser.parse_args()
     from selenium import webdriver
     from selenium.webdriver.chrome.service import Service
@@ -43,8 +46,20 @@ def main() -> None:
             browser.get(args.page.resolve().as_uri())
             t = browser.execute_script(TIMINGS)
             print("  " + ", ".join(f"{k} {v:.0f} ms" if v is not None else f"{k} n/a" for k, v in t.items()))
+        if args.screenshot is not None:
+            _screenshot(browser, args.screenshot)
     finally:
         browser.quit()
+
+
+def _screenshot(browser, path: Path) -> None:
+    """The whole page as one PNG: the window is resized to the page's height first, since
+    a headless screenshot covers only the window."""
+    height = browser.execute_script("return document.documentElement.scrollHeight")
+    browser.set_window_size(1280, int(height) + 100)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    browser.save_screenshot(str(path))
+    print(f"  screenshot {path} (1280 x {int(height) + 100} px)")
 
 
 if __name__ == "__main__":
