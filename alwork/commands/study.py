@@ -33,7 +33,7 @@ def study(
     from alwork.study.gate_scores import write_gate_scores
     from alwork.study.run import run_study, write_mi_before
     from alwork.pool import open_db
-    from alwork.study.tracking import load_tracking, sync_study
+    from alwork.study.tracking import describe, load_tracking, sync_study
 
     study_cfg, base = load_study(config)
     tracking = load_tracking(config)  # a bad [tracking] section fails before any run
@@ -48,7 +48,7 @@ def study(
     except AlworkError:
         # A run failed: its siblings' finished rounds still go to the tracker (the rerun
         # that resumes the study adds the rest, once).
-        if tracking.backend != "none":
+        if tracking.backends:
             sync_study(open_db(db), study_cfg.name, tracking)
         raise
     out = Path(study_cfg.out) / study_cfg.name
@@ -56,8 +56,8 @@ def study(
     write_gate_scores(open_db(db), study_cfg.name, out, device=dev.type)
     report = write_report(open_db(db), study_cfg.name, out, config_text=read_text_file(config, "the study config"),
                           primary=study_cfg.primary, html=True)
-    if tracking.backend != "none" and sync_study(open_db(db), study_cfg.name, tracking, out):
-        typer.echo(f"tracked: {tracking.backend} at {tracking.tracking_uri} (experiment {tracking.experiment})")
+    if tracking.backends and sync_study(open_db(db), study_cfg.name, tracking, out):
+        typer.echo("tracked: " + "; ".join(describe(tracking, study_cfg.name)))
     _echo_verdicts(out)
     _echo_picks(open_db(db), study_cfg.name)
     typer.echo(f"report: {report}")

@@ -1,8 +1,11 @@
-"""Experiment tracking: a study's runs in MLflow, read from the database.
+"""Experiment tracking: a study's runs in MLflow and as TensorBoard event files, read
+from the database.
 
-``[tracking]`` in a study config (``backend = "mlflow"``, ``tracking_uri`` default the
-local folder ``mlruns/``, ``experiment`` the MLflow experiment, default ``"alwork"``)
-makes ``alwork study`` mirror the study into MLflow when it has written its report:
+``[tracking]`` in a study config (``backend = "mlflow"``, ``"tensorboard"`` or both as a
+list; ``tracking_uri`` MLflow's store, default the local folder ``mlruns/``;
+``experiment`` the MLflow experiment, default ``"alwork"``; ``logdir`` TensorBoard's
+folder, default ``runs/<study or experiment>/tensorboard``) makes ``alwork study`` mirror
+the study when it has written its report. In MLflow:
 
 - the study is one parent run (tag ``alwork.study``) holding the report's files
   (``report.md``, ``report.html``, ``paired.csv``, ``labels_saved.csv``) as artifacts;
@@ -12,6 +15,11 @@ makes ``alwork study`` mirror the study into MLflow when it has written its repo
   round's selection table (``selections/round_<r>.csv``: rank, frame, score) as an
   artifact.
 
+In TensorBoard each experiment is a run folder ``<logdir>/<experiment>`` with its stored
+config as a text (tag ``config``) and every finished round's metrics as scalars, under
+MLflow's names and steps; the folder's one event file is rebuilt from the database at
+every sync (:mod:`alwork.study.event_files`).
+
 A lone experiment (``alwork init --config`` with ``[tracking]``, then ``alwork round`` /
 ``alwork run``) is mirrored the same way, one run per experiment without a parent, after
 every round the command finishes (:func:`sync_experiment`, called by
@@ -20,9 +28,10 @@ of tracking). ``alwork init`` keeps the section beside the experiment's checkpoi
 (``runs/<name>/tracking.json``, :func:`save_experiment_tracking`), so the later rounds,
 which read no config file, mirror to the same place.
 
-The database stays the source of truth: :func:`sync_study` finds the runs by their tags
-and logs only the rounds they lack, so a study resumed after a crash, or synced twice,
-has one run per experiment and one point per round. A tracker that cannot be reached (or
+The database stays the source of truth: :func:`sync_study` finds the MLflow runs by their
+tags and logs only the rounds they lack, and rewrites each event file whole, so a study
+resumed after a crash, or synced twice, has one run per experiment and one point per
+round. A tracker that cannot be reached (or
 refuses a write) is warned about once and the study goes on: tracking never loses or
 blocks a round.
 """
@@ -45,21 +54,34 @@ from sqlalchemy import Engine, select
 from alwork.config.load import from_dict, load_toml
 from alwork.errors import AlworkError, ConfigError
 from alwork.fileio import atomic_write
+from alwork.names import runs_dir
 
 STUDY_TAG = "alwork.study"
 EXPERIMENT_TAG = "alwork.experiment"
 LAST_ROUND_TAG = "alwork.last_round"
 REPORT_FILES = ("report.md", "report.html", "paired.csv", "labels_saved.csv")
 TRACKING_FILE = "tracking.json"
+CONFIG_TEXT = "config"  # the TensorBoard text tag of a run's stored config
+
+Backend = Literal["none", "mlflow", "tensorboard"]
 
 
 @dataclass(frozen=True)
 class TrackingConfig:
-    """The ``[tracking]`` section: where runs are mirrored (``backend = "none"``: nowhere)."""
+    """The ``[tracking]`` section: where runs are mirrored (``backend = "none"``: nowhere;
+    a list names several trackers). ``tracking_uri`` and ``experiment`` are MLflow's,
+    ``logdir`` TensorBoard's (empty: ``runs/<study or experiment>/tensorboard``)."""
 
-    backend: Literal["none", "mlflow"] = "none"
+    backend: Backend | tuple[Backend, ...] = "none"
     tracking_uri: str = "mlruns"
     experiment: str = "alwork"
+    logdir: str = ""
+
+    @property
+    def backends(self) -> tuple[str, ...]:
+        """The trackers named, in order, each once (empty: tracking is off)."""
+        named = (self.backend,) if isinstance(self.backend, str) else self.backend
+        return tuple(dict.fromkeys(b for b in named if b != "none"))
 
 
 def load_tracking(path: str | Path) -> TrackingConfig:
@@ -74,14 +96,21 @@ def load_tracking(path: str | Path) -> TrackingConfig:
 
 def _checked(data: Any, path: str | Path, not_a_table: str) -> TrackingConfig:
     """``data`` (the section read from ``path``) as a checked :class:`TrackingConfig`;
-    ``not_a_table`` is the error when it is not a mapping. MLflow must be importable
-    when it is named."""
+    ``not_a_table`` is the error when it is not a mapping. A tracker named must be
+    importable."""
     if not isinstance(data, dict):
         raise ConfigError(f"{path}: {not_a_table}")
     cfg = from_dict(TrackingConfig, data, f"{path}: tracking: ")
-    if cfg.backend == "mlflow":
-        _mlflow_client(f"{path}: ")
+    _require(cfg, f"{path}: ")
     return cfg
+
+
+def _require(cfg: TrackingConfig, where: str = "") -> None:
+    """Refuse a tracker ``cfg`` names that is not installed (a ConfigError naming ``where``)."""
+    if "mlflow" in cfg.backends:
+        _mlflow_client(where)
+    if "tensorboard" in cfg.backends:
+        _require_tensorboard(where)
 
 
 def _mlflow_client(where: str = "") -> Any:
@@ -90,6 +119,31 @@ def _mlflow_client(where: str = "") -> Any:
     except ImportError:
         raise ConfigError(f"{where}tracking.backend = 'mlflow' needs MLflow: pip install -e '.[tracking]'") from None
     return MlflowClient
+
+
+def _require_tensorboard(where: str = "") -> None:
+    try:
+        import tensorboard.summary.writer.record_writer  # noqa: F401 - only whether it imports
+    except ImportError:
+        raise ConfigError(f"{where}tracking.backend = 'tensorboard' needs TensorBoard: "
+                          "pip install -e '.[tracking]'") from None
+
+
+def describe(cfg: TrackingConfig, name: str) -> list[str]:
+    """Where ``cfg`` mirrors the study or experiment ``name``, one line per tracker."""
+    out = []
+    for backend in cfg.backends:
+        if backend == "mlflow":
+            out.append(f"mlflow at {cfg.tracking_uri} (experiment {cfg.experiment})")
+        else:
+            out.append(f"tensorboard at {logdir(cfg, name)} (tensorboard --logdir {logdir(cfg, name)})")
+    return out
+
+
+def logdir(cfg: TrackingConfig, name: str) -> Path:
+    """TensorBoard's folder for the study or experiment ``name``: ``cfg.logdir``, or
+    ``runs/<name>/tensorboard`` beside its checkpoints."""
+    return Path(cfg.logdir) if cfg.logdir else runs_dir(name) / "tensorboard"
 
 
 def metric_key(column: str) -> str:
@@ -121,26 +175,34 @@ def _warn(message: str) -> None:
 
 def sync_study(engine: Engine, study: str, cfg: TrackingConfig, report_dir: str | Path | None = None,
                warn: Callable[[str], None] = _warn) -> list[str]:
-    """Mirror ``study`` into the tracker ``cfg`` names; return the child runs' ids (empty
-    when tracking is off or the tracker failed, which ``warn`` is told once).
+    """Mirror ``study`` into each tracker ``cfg`` names; return what was written, in the
+    order of ``cfg.backends``: MLflow's child runs' ids, TensorBoard's run folders. Empty
+    when tracking is off; a tracker that failed adds nothing and ``warn`` is told once.
 
     Raises:
-        ConfigError: ``backend = "mlflow"`` without MLflow installed.
+        ConfigError: a tracker named that is not installed.
     """
-    if cfg.backend == "none":
+    if not cfg.backends:
         return []
-    client_class = _mlflow_client()
-    from alwork.study.tables import study_experiments
+    _require(cfg)
+    from alwork.study.tables import rounds_table, study_experiments
 
     try:
         study_experiments(engine, study)
     except AlworkError:
         return []  # nothing of the study in the database yet: nothing to mirror
-    try:
-        return _sync(_client(client_class, cfg), engine, study, cfg, report_dir)
-    except Exception as exc:  # noqa: BLE001 - any tracker failure: the study's data is safe in the database
-        warn(_failed(cfg, exc, "the study goes on, and its results are in the database"))
-        return []
+    written: list[str] = []
+    for backend in cfg.backends:
+        try:
+            if backend == "mlflow":
+                written += _sync(_client(_mlflow_client(), cfg), engine, study, cfg, report_dir)
+            else:
+                table, folder = rounds_table(engine, study), logdir(cfg, study)
+                written += [_sync_events(engine, folder, row, table)
+                            for row in study_experiments(engine, study).itertuples(index=False)]
+        except Exception as exc:  # noqa: BLE001 - any tracker failure: the study's data is safe in the database
+            warn(_failed(_target(cfg, backend, study), exc, "the study goes on, and its results are in the database"))
+    return written
 
 
 def _client(client_class: Any, cfg: TrackingConfig) -> Any:
@@ -152,8 +214,12 @@ def _client(client_class: Any, cfg: TrackingConfig) -> Any:
     return client_class(tracking_uri=uri)
 
 
-def _failed(cfg: TrackingConfig, exc: Exception, goes_on: str) -> str:
-    return f"tracking: could not write to {cfg.tracking_uri} ({type(exc).__name__}: {exc}); {goes_on}"
+def _failed(target: str, exc: Exception, goes_on: str) -> str:
+    return f"tracking: could not write to {target} ({type(exc).__name__}: {exc}); {goes_on}"
+
+
+def _target(cfg: TrackingConfig, backend: str, name: str) -> str:
+    return cfg.tracking_uri if backend == "mlflow" else str(logdir(cfg, name))
 
 
 def _find_run(client: Any, exp_id: str, tag: str, value: str) -> Any | None:
@@ -207,8 +273,7 @@ def _sync_run(client: Any, exp_id: str, engine: Engine, row: Any, table: pd.Data
     axis, metrics = budget_axis(table), metric_columns(table)
     for values in own.to_dict("records"):
         step, now = int(values[axis]), int(time.time() * 1000)
-        points = [Metric(metric_key(c), float(values[c]), now, step) for c in metrics if pd.notna(values[c])]
-        points.append(Metric("labeled_frames", float(values["labeled_frames"]), now, step))
+        points = [Metric(key, value, now, step) for key, value in round_values(values, metrics).items()]
         _log_selection(client, engine, run_id, int(row.experiment_id), int(values["round"]))
         # The round's points and its "logged" mark in one batch: a sync cut short
         # between them would log the round twice on the next one.
@@ -216,28 +281,77 @@ def _sync_run(client: Any, exp_id: str, engine: Engine, row: Any, table: pd.Data
     return run_id
 
 
+def round_values(values: dict[str, Any], metrics: list[str]) -> dict[str, float]:
+    """A rounds-table row's points: each metric of ``metrics`` it has (under
+    :func:`metric_key`), then ``labeled_frames``."""
+    points = {metric_key(c): float(values[c]) for c in metrics if pd.notna(values[c])}
+    points["labeled_frames"] = float(values["labeled_frames"])
+    return points
+
+
+def _sync_events(engine: Engine, folder: Path, row: Any, table: pd.DataFrame) -> str:
+    """Rewrite the TensorBoard run ``folder/<experiment>`` of one experiment (``row``: a
+    row of :func:`~alwork.study.tables.study_experiments`) from the database: its stored
+    config as text, then each done round of ``table`` as scalars at the labels acquired
+    so far, stamped when the round finished. Returns the run folder."""
+    from alwork.markdown import markdown_table
+    from alwork.study.event_files import Step, event_file, write_run
+    from alwork.study.tables import budget_axis, metric_columns, stored_config
+
+    name = str(row.experiment)
+    created, finished = _round_times(engine, int(row.experiment_id))
+    own = table[(table["experiment"] == name) & (table["status"] == "done")]
+    axis, metrics = budget_axis(table), metric_columns(table)
+    steps = [Step(int(v[axis]), finished.get(int(v["round"]), created), round_values(v, metrics))
+             for v in own.to_dict("records")]
+    params = pd.DataFrame(list(flat_params(stored_config(engine, name)).items()), columns=["key", "value"])
+    write_run(folder / name, event_file(created, {CONFIG_TEXT: markdown_table(params)}, steps))
+    return str(folder / name)
+
+
+def _round_times(engine: Engine, experiment_id: int) -> tuple[float, dict[int, float]]:
+    """When the experiment was created and when each of its rounds finished (started,
+    for one not finished), in seconds since the epoch: the event files' wall times, read
+    from the database so that a rewrite gives the same bytes."""
+    from alwork.pool.db import transaction
+    from alwork.pool.schema import Experiment, Round
+
+    with transaction(engine, read_only=True) as s:
+        created = s.execute(select(Experiment.created).where(Experiment.id == experiment_id)).scalar_one()
+        rows = s.execute(select(Round.round_index, Round.finished, Round.started)
+                         .where(Round.experiment_id == experiment_id)).all()
+    return created.timestamp(), {int(r): (done or begun).timestamp() for r, done, begun in rows}
+
+
 def sync_experiment(engine: Engine, experiment: str, cfg: TrackingConfig,
                     warn: Callable[[str], None] = _warn) -> str | None:
-    """Mirror the lone experiment ``experiment`` into its own run of the tracker ``cfg``
-    names (no parent run); return the run's id, None when tracking is off or the
-    tracker failed (which ``warn`` is told).
+    """Mirror the lone experiment ``experiment`` into its own run of each tracker ``cfg``
+    names (no parent run); return the MLflow run's id (with TensorBoard alone, or MLflow
+    failed, the TensorBoard run folder), None when tracking is off or every tracker
+    failed (``warn`` is told of each failure).
 
     Raises:
-        ConfigError: ``backend = "mlflow"`` without MLflow installed.
+        ConfigError: a tracker named that is not installed.
     """
-    if cfg.backend == "none":
+    if not cfg.backends:
         return None
-    client_class = _mlflow_client()
+    _require(cfg)
     from alwork.study.tables import experiment_row, rounds_table
 
     exps = experiment_row(engine, experiment)
     table = rounds_table(engine, experiment, exps=exps)
-    try:
-        client = _client(client_class, cfg)
-        return _sync_run(client, _experiment_id(client, cfg), engine, next(exps.itertuples(index=False)), table, {})
-    except Exception as exc:  # noqa: BLE001 - any tracker failure: the round is committed in the database
-        warn(_failed(cfg, exc, "the round is done and kept in the database"))
-        return None
+    row = next(exps.itertuples(index=False))
+    written: dict[str, str] = {}
+    for backend in cfg.backends:
+        try:
+            if backend == "mlflow":
+                client = _client(_mlflow_client(), cfg)
+                written[backend] = _sync_run(client, _experiment_id(client, cfg), engine, row, table, {})
+            else:
+                written[backend] = _sync_events(engine, logdir(cfg, experiment), row, table)
+        except Exception as exc:  # noqa: BLE001 - any tracker failure: the round is committed in the database
+            warn(_failed(_target(cfg, backend, experiment), exc, "the round is done and kept in the database"))
+    return written.get("mlflow", written.get("tensorboard"))
 
 
 def warn_once(warn: Callable[[str], None] = _warn) -> Callable[[str], None]:
@@ -258,12 +372,13 @@ def save_experiment_tracking(cfg: TrackingConfig, folder: Path) -> None:
     experiment's later rounds find it (:func:`experiment_tracking`); ``backend = "none"``
     removes it."""
     path = folder / TRACKING_FILE
-    if cfg.backend == "none":
+    if not cfg.backends:
         path.unlink(missing_ok=True)
         return
-    # A folder store as its absolute URI: a round run from another working directory
-    # writes to the store init named, not to a new one there.
-    cfg = replace(cfg, tracking_uri=_uri(cfg.tracking_uri))
+    # A folder store (and TensorBoard's folder) absolute: a round run from another
+    # working directory writes where init named, not to a new folder there.
+    cfg = replace(cfg, tracking_uri=_uri(cfg.tracking_uri),
+                  logdir=str(Path(cfg.logdir).resolve()) if cfg.logdir else "")
     folder.mkdir(parents=True, exist_ok=True)
     atomic_write(path, json.dumps(asdict(cfg), indent=2, sort_keys=True) + "\n")
 
@@ -272,7 +387,7 @@ def experiment_tracking(folder: Path) -> TrackingConfig:
     """The tracking :func:`save_experiment_tracking` kept in ``folder`` (none: off).
 
     Raises:
-        ConfigError: the file is not a tracking section, or names MLflow and it is not installed.
+        ConfigError: the file is not a tracking section, or names a tracker that is not installed.
     """
     path = folder / TRACKING_FILE
     if not path.is_file():
