@@ -31,9 +31,8 @@ which read no config file, mirror to the same place.
 The database stays the source of truth: :func:`sync_study` finds the MLflow runs by their
 tags and logs only the rounds they lack, and rewrites each event file whole, so a study
 resumed after a crash, or synced twice, has one run per experiment and one point per
-round. A tracker that cannot be reached (or
-refuses a write) is warned about once and the study goes on: tracking never loses or
-blocks a round.
+round. A tracker that cannot be reached (or refuses a write) is warned about once and
+the study goes on: tracking never loses or blocks a round.
 """
 
 from __future__ import annotations

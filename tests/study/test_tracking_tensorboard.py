@@ -17,10 +17,11 @@ from alwork.commands.pool import _track, _tracking
 from alwork.errors import ConfigError
 from alwork.pool import transaction
 from alwork.pool.schema import Experiment, Round
-from alwork.study.event_files import EVENT_FILE
+from alwork.study.event_files import EVENT_FILE, Step, event_file, write_run
 from alwork.study.tables import experiment_row, metric_columns, rounds_table
 from alwork.study.tracking import (
     TrackingConfig,
+    describe,
     load_tracking,
     metric_key,
     save_experiment_tracking,
@@ -65,6 +66,8 @@ def test_each_experiment_is_a_run_whose_scalars_are_its_rounds_in_the_database(s
     engine, cfg = study
     folders = sync_study(engine, "pg", cfg)
     assert folders == [str(tmp_path / "tb" / n) for n in ("pg-random-s0", "pg-mi-s0", "pg-full-s0")]
+    # What `alwork study` prints once it has synced.
+    assert describe(cfg, "pg") == [f"tensorboard at {tmp_path / 'tb'} (tensorboard --logdir {tmp_path / 'tb'})"]
     table = rounds_table(engine, "pg")
     for name in ("pg-random-s0", "pg-mi-s0", "pg-full-s0"):
         acc = _read(tmp_path / "tb" / name)
@@ -111,6 +114,26 @@ def test_a_resumed_round_leaves_one_value_per_step_and_a_watching_tensorboard_se
     watching.Reload()
     assert [s for s, _ in _series(watching, F1)] == [0, 3, 6]
     assert [s for s, _ in _series(_read(run), "labeled_frames")] == [0, 3, 6]
+
+
+def test_the_file_is_built_under_a_name_tensorboard_does_not_read(tmp_path, monkeypatch):
+    import os
+
+    from tensorboard.backend.event_processing.io_wrapper import IsSummaryEventsFile
+
+    renames: list[tuple[str, str]] = []
+    real = os.replace
+
+    def replace_(src, dst):
+        renames.append((Path(src).name, Path(dst).name))
+        real(src, dst)
+
+    monkeypatch.setattr(os, "replace", replace_)
+    path = write_run(tmp_path / "run", event_file(0.0, {}, [Step(3, 1.0, {"b": 2.0, "a": 1.0})]))
+    ((temporary, final),) = renames
+    # A watching TensorBoard would read a half-written *tfevents* file as a second run file.
+    assert final == EVENT_FILE and IsSummaryEventsFile(final) and not IsSummaryEventsFile(temporary)
+    assert [(e.step, e.value) for e in _read(path.parent).Scalars("a")] == [(3, 1.0)]
 
 
 def test_a_folder_that_cannot_be_written_warns_once_and_the_rounds_go_on(tmp_path):
