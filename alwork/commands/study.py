@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from contextlib import suppress
 from pathlib import Path
 from typing import Annotated, Optional
 
@@ -47,9 +48,11 @@ def study(
                                  backend=backend)
     except AlworkError:
         # A run failed: its siblings' finished rounds still go to the tracker (the rerun
-        # that resumes the study adds the rest, once).
+        # that resumes the study adds the rest, once). A study refused before it made
+        # its database has nothing to mirror, and its own error is the one to show.
         if tracking.backends:
-            sync_study(open_db(db), study_cfg.name, tracking)
+            with suppress(AlworkError):
+                sync_study(open_db(db), study_cfg.name, tracking)
         raise
     out = Path(study_cfg.out) / study_cfg.name
     write_mi_before(study_cfg, plan_runs(study_cfg, with_backend(base, backend)), db, out, device=dev.type)

@@ -241,3 +241,11 @@ def test_init_round_and_run_write_each_round_they_commit(tmp_path, monkeypatch, 
     assert _series(acc, "labeled_frames") == [(int(r.acquired_frames), float(r.labeled_frames))
                                               for _, r in table.iterrows()]
     engine.dispose()
+
+
+def test_a_study_refused_before_its_database_shows_its_own_error_not_the_trackers(tmp_path, capsys):
+    config = tiny_config(tmp_path, '[study]\nname = "big"\nstrategies = ["random"]\nseeds = [0]\nrounds = 9\n'
+                                   '[tracking]\nbackend = "tensorboard"\n')
+    assert cli("study", config, "--db", f"sqlite:///{tmp_path}/none.sqlite") == 1
+    err = capsys.readouterr().err
+    assert "need" in err and "pool frames" in err and "no alwork database" not in err
