@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from contextlib import suppress
 from pathlib import Path
 from typing import Annotated, Optional
 
@@ -33,7 +34,7 @@ def study(
     from alwork.study.gate_scores import write_gate_scores
     from alwork.study.run import run_study, write_mi_before
     from alwork.pool import open_db
-    from alwork.study.tracking import load_tracking, sync_study
+    from alwork.study.tracking import describe, load_tracking, sync_study
 
     study_cfg, base = load_study(config)
     tracking = load_tracking(config)  # a bad [tracking] section fails before any run
@@ -47,17 +48,19 @@ def study(
                                  backend=backend)
     except AlworkError:
         # A run failed: its siblings' finished rounds still go to the tracker (the rerun
-        # that resumes the study adds the rest, once).
-        if tracking.backend != "none":
-            sync_study(open_db(db), study_cfg.name, tracking)
+        # that resumes the study adds the rest, once). A study refused before it made
+        # its database has nothing to mirror, and its own error is the one to show.
+        if tracking.backends:
+            with suppress(AlworkError):
+                sync_study(open_db(db), study_cfg.name, tracking)
         raise
     out = Path(study_cfg.out) / study_cfg.name
     write_mi_before(study_cfg, plan_runs(study_cfg, with_backend(base, backend)), db, out, device=dev.type)
     write_gate_scores(open_db(db), study_cfg.name, out, device=dev.type)
     report = write_report(open_db(db), study_cfg.name, out, config_text=read_text_file(config, "the study config"),
                           primary=study_cfg.primary, html=True)
-    if tracking.backend != "none" and sync_study(open_db(db), study_cfg.name, tracking, out):
-        typer.echo(f"tracked: {tracking.backend} at {tracking.tracking_uri} (experiment {tracking.experiment})")
+    if tracking.backends and sync_study(open_db(db), study_cfg.name, tracking, out):
+        typer.echo("tracked: " + "; ".join(describe(tracking, study_cfg.name)))
     _echo_verdicts(out)
     _echo_picks(open_db(db), study_cfg.name)
     typer.echo(f"report: {report}")
