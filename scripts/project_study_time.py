@@ -87,7 +87,8 @@ def main() -> None:
         cost["score"] += (u["scored"] + u["features"]) * args.score_s
         cost["evaluate"] += u["evaluated"] * args.eval_s
     n = len(seeds)
-    cost["round 0 (train, evaluate)"] = n * (base.train.steps * args.step_s + (n_test_urban + d.test_highway) * args.eval_s)
+    round0_steps = base.train.steps * base.uncertainty.n_members  # a deep ensemble trains K members
+    cost["round 0 (train, evaluate)"] = n * (round0_steps * args.step_s + (n_test_urban + d.test_highway) * args.eval_s)
     cost["round-1 scoring (once per seed)"] = n * (per_seed_round1 + (d.labeled_highway if feature_rules else 0)) * args.score_s
     sim_frames = d.labeled_highway + pool + d.test_highway + n_test_urban
     cost["simulation"] = n * sim_frames * args.sim_s

@@ -31,13 +31,23 @@ from alwork.memo import Memo
 from alwork.pool.backend import Evaluation
 from alwork.pool.store import FrameRef
 from alwork.data.samples import Sample, load_sample
-from alwork.uncertainty.frame_scores import frame_scores
+from alwork.uncertainty.frame_scores import cluster_score, frame_scores
 from alwork.uncertainty.estimators import UncertaintyConfig, model_config
 from alwork.uncertainty.mc import LOW_FLOOR
-from alwork.uncertainty.sampling import clusters_over_samples
+from alwork.uncertainty.ensemble import Clusters
+from alwork.uncertainty.sampling import clusters_over_samples, fused_clusters, member_detections
 from alwork.seeding import derive_seed
 from alwork.config.settings import Settings
+from alwork.model.members import is_manifest, member_path, member_paths, save_manifest
 from alwork.model.train import Mix, load_detector, train
+
+
+def member_seed(seed: int, member: int, round_index: int) -> int:
+    """The training seed of a deep ensemble's ``member`` in round ``round_index``: member 0
+    has the single detector's (``(seed, "round", r)``), so a one-member round is today's."""
+    if member == 0:
+        return derive_seed(seed, "round", round_index)
+    return derive_seed(seed, "member", member, "round", round_index)
 
 
 def frame_id_of(ref: FrameRef) -> str:
@@ -56,7 +66,7 @@ class DetectorBackend:
         self.progress = progress  # progress(stage, total) -> advance callable, or None
         self._datasets: dict[str, KittiDataset] = {}
         self._samples: dict[tuple[str, str], Sample] = {}
-        self._model: tuple[str, object] | None = None
+        self._model: tuple[str, list] | None = None
         self.memo = Memo(self.run_dir.parent / "_memo")
 
     # ---- frames ---------------------------------------------------------------------
@@ -84,10 +94,16 @@ class DetectorBackend:
         return self.runtime.torch_device(self._device_source)
 
     def _detector(self, checkpoint: Path):
+        """The checkpoint's detector (a deep ensemble's member 0: :func:`load_detector`)."""
+        return self._members(checkpoint)[0]
+
+    def _members(self, checkpoint: Path) -> list:
+        """Every detector the checkpoint holds: one, or a deep ensemble's K members in
+        member order (each verified against the manifest)."""
         key = str(Path(checkpoint).resolve())
         if self._model is None or self._model[0] != key:
-            model, _ = load_detector(Path(checkpoint), self.device)
-            self._model = (key, model)
+            paths = member_paths(checkpoint) if is_manifest(checkpoint) else [Path(checkpoint)]
+            self._model = (key, [load_detector(p, self.device)[0] for p in paths])
         return self._model[1]
 
     def _advance(self, stage: str, total: int):
@@ -101,28 +117,48 @@ class DetectorBackend:
         """Round 0 trains from scratch for ``train.steps`` on the initial labeled set; a
         later round trains by the ``[al]`` rule (:class:`alwork.config.settings.ALSettings`)
         from ``init_checkpoint`` (at ``al.finetune_lr``), or from scratch when None (at
-        ``train.lr``)."""
+        ``train.lr``).
+
+        A deep ensemble (``[uncertainty] estimator = "deep_ensemble"``) trains its K
+        members here one after the other, each for those steps: member 0 from the seed
+        stream and with the checkpoint of the single detector, member k >= 1 from its own
+        seed (:func:`member_seed`), each later round's member k from ``init_checkpoint``'s
+        member k; the returned path is their manifest (:mod:`alwork.model.members`)."""
         s = self.settings
         ckpt = self.run_dir / f"round_{round_index:03d}.pt"
         cfg, mix, ordered = s.train, None, labeled
         if round_index > 0:
             initial = [f for f in labeled if f.labeled_round == 0]
             acquired = [f for f in labeled if f.labeled_round != 0]
-            steps = self.planned_steps(labeled, round_index, init_checkpoint is not None)
+            steps = self._member_steps(labeled, round_index, init_checkpoint is not None)
             lr = s.al.finetune_lr if init_checkpoint is not None else s.train.lr
             cfg = replace(cfg, steps=steps, lr=lr)
             if s.al.epochs > 0 and acquired:
                 ordered = initial + acquired
                 mix = Mix(len(initial), s.al.target_per_batch(cfg.batch_size, len(initial)))
         samples = self.samples(ordered)
-        seed = derive_seed(s.seed, "round", round_index)
-        train(samples, s.grid, model_config(s.model, s.uncertainty), cfg, s.labels, seed, ckpt, init_from=init_checkpoint,
-              progress=self._advance("train", cfg.steps), mix=mix, device=self.device,
-              autocast=self.runtime.autocast_dtype(self.device))
+        k = s.uncertainty.n_members
+        if k == 1:
+            outputs, inits = [ckpt], [init_checkpoint]
+        else:
+            outputs = [member_path(ckpt, m) for m in range(k)]
+            inits = [None] * k if init_checkpoint is None else member_paths(init_checkpoint, k)
+        progress = self._advance("train", cfg.steps * k)
+        for m, (out, init) in enumerate(zip(outputs, inits)):
+            train(samples, s.grid, model_config(s.model, s.uncertainty), cfg, s.labels,
+                  member_seed(s.seed, m, round_index), out, init_from=init, progress=progress, mix=mix,
+                  device=self.device, autocast=self.runtime.autocast_dtype(self.device))
+        if k > 1:
+            save_manifest(ckpt, outputs)
         return ckpt
 
     def planned_steps(self, labeled: list[FrameRef], round_index: int, from_checkpoint: bool) -> int:
-        """Optimiser steps :meth:`train` takes for this labeled set and round."""
+        """Optimiser steps :meth:`train` takes for this labeled set and round, over all of
+        a deep ensemble's members."""
+        return self._member_steps(labeled, round_index, from_checkpoint) * self.settings.uncertainty.n_members
+
+    def _member_steps(self, labeled: list[FrameRef], round_index: int, from_checkpoint: bool) -> int:
+        """Optimiser steps of one detector (one member) in this round."""
         s = self.settings
         if round_index == 0 or (s.al.epochs == 0 and not from_checkpoint):
             return s.train.steps  # the fixed-steps rule retrains from scratch for the full schedule
@@ -140,7 +176,12 @@ class DetectorBackend:
         return self.memo.key(kind, checkpoint, [(f.path, frame_id_of(f)) for f in frames], params, runtime)
 
     def score(self, checkpoint: Path, frames: list[FrameRef]) -> pd.DataFrame:
-        """MC-dropout scores of every heuristic per frame, plus pooled backbone features."""
+        """MC-dropout scores of every heuristic per frame, plus pooled backbone features.
+
+        A deep ensemble's ``ens_mi`` / ``ens_entropy`` are its K members' disagreement and
+        entropy at their cluster-fused detections (:func:`alwork.uncertainty.sampling.fused_clusters`,
+        aggregated by :func:`alwork.uncertainty.frame_scores.cluster_score`); every other
+        column is member 0's, as for a single detector."""
         rows = self.memo.get_or_compute(self._memo_key("score", checkpoint, frames),
                                         lambda: self._score(checkpoint, frames))
         return rows.assign(frame_id=[ref.id for ref in frames])
@@ -162,12 +203,30 @@ class DetectorBackend:
                                       score_threshold=s.prob_floor, members=True)
         if u.fusion == "cluster":
             clusters = clusters_over_samples(model, samples, passes, seed, u, LOW_FLOOR, s.batch_size)
+        deep = [None] * len(mc)
+        if len(self._members(checkpoint)) > 1:
+            deep = self._deep_clusters(self._members(checkpoint), samples)
         rows = []
-        for f, m, c in zip(mc, members, clusters):
+        for f, m, c, d in zip(mc, members, clusters, deep):
             row = frame_scores(f, s, m, c)
+            if d is not None:
+                # The deep ensemble's disagreement, as scripts/uncertainty_estimators.py
+                # measures it: the members' cluster-fused detections.
+                row["ens_mi"] = cluster_score(d, s, d.mi)
+                row["ens_entropy"] = cluster_score(d, s, d.entropy)
             row["feature"] = f.pooled.cpu().numpy().astype(np.float32)
             rows.append(row)
         return pd.DataFrame(rows)
+
+    def _deep_clusters(self, models: list, samples: list[Sample]) -> list[Clusters]:
+        """Per frame, the K members' deterministic detections (down to
+        :data:`alwork.uncertainty.mc.LOW_FLOOR`) clustered at ``uncertainty.cluster_iou``."""
+        bs, iou = self.settings.scoring.batch_size, self.settings.uncertainty.cluster_iou
+        out = []
+        for start in range(0, len(samples), bs):
+            bev = torch.from_numpy(np.stack([x.bev for x in samples[start:start + bs]])).to(self.device)
+            out += [fused_clusters(f, iou) for f in member_detections(models, bev, LOW_FLOOR)]
+        return out
 
     def detect(self, checkpoint: Path, frames: list[FrameRef]) -> list[tuple[np.ndarray, np.ndarray]]:
         """The model's boxes per frame, one deterministic pass at its own score threshold:
@@ -178,7 +237,9 @@ class DetectorBackend:
 
     def evaluate(self, checkpoint: Path, split: str, frames: list[FrameRef]) -> Evaluation:
         """Headline metrics on a test split and each frame's counts at 3D IoU 0.5 / 0.7;
-        epistemic variants use fused MC detections."""
+        epistemic variants use fused MC detections. A deep ensemble is evaluated by its
+        member 0 alone, so that every rule's learning curve measures the same kind of
+        detector (one network, trained as a single-model round trains it)."""
         metrics, counts = self.memo.get_or_compute(self._memo_key("evaluate", checkpoint, frames),
                                                    lambda: self._evaluate(checkpoint, split, frames))
         counts = counts.copy()

@@ -349,10 +349,6 @@ class Settings:
         # fail when the first detector is built, after the data are simulated.
         check_int64("seed", self.seed)
         check_grid(self.model, self.grid)
-        if self.uncertainty.estimator == "deep_ensemble":
-            # Refused rather than silently scored by MC-dropout: rounds train one detector.
-            raise ConfigError("uncertainty.estimator: 'deep_ensemble' (K detectors per round) is not trained "
-                              "in rounds; scripts/uncertainty_estimators.py measures it (docs/uncertainty.md)")
         fpd = self.sim.drives.frames_per_drive
         if self.data.pool_drives and fpd not in (DriveConfig().frames_per_drive, self.data.frames_per_drive):
             # Two places for one number: refuse the one experiments do not read rather

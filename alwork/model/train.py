@@ -28,6 +28,7 @@ import torch
 
 from alwork.data.bev import BevGrid
 from alwork.model.checkpoint import first_difference, load_checkpoint, save_checkpoint
+from alwork.model.members import first_member
 from alwork.config.load import check_range
 from alwork.errors import AlworkError
 from alwork.model import Detector, ModelConfig
@@ -369,10 +370,12 @@ def train(
 
 def load_detector(path: Path, device: torch.device | str | None = None) -> tuple[Detector, dict[str, Any]]:
     """Rebuild the detector a checkpoint describes, in eval mode, on ``device`` (None: the
-    CPU); a checkpoint written on any device loads (it is read onto the CPU first)."""
+    CPU); a checkpoint written on any device loads (it is read onto the CPU first). A deep
+    ensemble's manifest (:mod:`alwork.model.members`) loads its member 0, after verifying
+    every member: the detector a round evaluates."""
     from alwork.config.load import from_dict
 
-    payload = load_checkpoint(path)
+    payload = load_checkpoint(first_member(path))
     cfg = payload["config"]
     grid = from_dict(BevGrid, cfg["grid"], "grid")
     model_cfg = from_dict(ModelConfig, cfg["model"], "model")

@@ -159,14 +159,16 @@ def _check_pool_budget(study: StudyConfig, base: Settings) -> None:
 def expected_steps(run: Run) -> int:
     """Optimiser steps ``run`` takes after round 0 with a frame budget (a box budget's
     frames are not known before: one frame per box then, an upper bound), from the
-    ``[al]`` rule; the full-pool reference labels the whole pool in its one round."""
+    ``[al]`` rule; the full-pool reference labels the whole pool in its one round. A deep
+    ensemble trains each of its members for those steps."""
     s = run.settings
     per_round = s.al.batch_frames if s.al.batch_boxes == 0 else s.al.batch_boxes
     pool = s.data.urban_pool_frames() + s.data.pool_highway
     n_init, batch = s.data.labeled_highway, s.train.batch_size
     if run.full_pool:
-        return s.al.round_steps(pool, n_init, batch)
-    return sum(s.al.round_steps(min(r * per_round, pool), n_init, batch) for r in range(1, run.rounds + 1))
+        return s.al.round_steps(pool, n_init, batch) * s.uncertainty.n_members
+    steps = sum(s.al.round_steps(min(r * per_round, pool), n_init, batch) for r in range(1, run.rounds + 1))
+    return steps * s.uncertainty.n_members
 
 
 def longest_first(runs: list[Run]) -> list[Run]:

@@ -12,7 +12,9 @@ Three estimators of a detector's epistemic uncertainty:
 - ``multihead``: ``heads`` ROI heads on one backbone and RPN, trained together, each on
   its own ROI sample; their disagreement is the score (about one backbone and K heads).
 - ``deep_ensemble``: ``members`` detectors trained from different seeds (K full
-  trainings; measured by ``scripts/uncertainty_estimators.py``, not trained in rounds).
+  trainings per round, one after the other in the round's process:
+  :meth:`alwork.backends.detector.DetectorBackend.train`; their checkpoint is
+  :mod:`alwork.model.members`).
 
 ``fusion`` says how the samples (passes, heads, members) become detections: ``proposal``
 averages each proposal's samples (the passes share the proposals); ``cluster`` runs NMS
@@ -89,6 +91,11 @@ class UncertaintyConfig:
     @property
     def samples_rpn(self) -> bool:
         return "rpn" in self.dropout_layers
+
+    @property
+    def n_members(self) -> int:
+        """Detectors a round trains: ``members`` for ``deep_ensemble``, else 1."""
+        return self.members if self.estimator == "deep_ensemble" else 1
 
 
 def model_config(model: ModelConfig, uncertainty: UncertaintyConfig) -> ModelConfig:

@@ -284,6 +284,12 @@ def test_runs_go_longest_first_by_their_steps_by_hand(tmp_path):
     assert {r.strategy: expected_steps(r) for r in runs} == {"random": 1600, "mi": 480, FULL: 800}
     assert [r.name for r in longest_first(runs)] == [
         "t-random-s0", "t-random-s1", "t-full-s0", "t-full-s1", "t-mi-s0", "t-mi-s1"]
+    # A deep ensemble of 3 trains each member for those steps.
+    _, _, runs = _plan(tmp_path, 'strategies = ["random", "mi"]\nseeds = [0, 1]\nrounds = 2\nrandom_rounds = 4',
+                       "[al]\nbatch_frames = 20\nepochs = 8\ntarget_share = 0.5\n"
+                       "[train]\nbatch_size = 2\n[data]\npool_urban = 100\n"
+                       '[uncertainty]\nestimator = "deep_ensemble"\nmembers = 3')
+    assert {r.strategy: expected_steps(r) for r in runs} == {"random": 4800, "mi": 1440, FULL: 2400}
 
 
 def test_version_1_full_reference_gets_a_whole_runs_steps(tmp_path):

@@ -45,8 +45,11 @@ def test_the_section_is_read_from_a_config_and_refuses_what_cannot_run():
         UncertaintyConfig(heads=1)
     with pytest.raises(ConfigError, match="estimator"):
         settings_from_dict({"uncertainty": {"estimator": "bagging"}})
-    with pytest.raises(ConfigError, match="not trained in rounds"):
-        settings_from_dict({"uncertainty": {"estimator": "deep_ensemble"}})
+    # A deep ensemble is trained in rounds: K members per round (tests/pool/test_deep_ensemble.py).
+    assert settings_from_dict({"uncertainty": {"estimator": "deep_ensemble"}}).uncertainty.n_members == 3
+    assert settings_from_dict({"uncertainty": {"members": 4}}).uncertainty.n_members == 1
+    with pytest.raises(ConfigError, match="uncertainty.members"):
+        UncertaintyConfig(estimator="deep_ensemble", members=1)
 
 
 def test_passes_and_rate_default_to_the_scoring_and_model_settings():
