@@ -20,6 +20,10 @@ the same grid, model, batch size and MC samples (docs/results/highway_to_urban/:
 - everything else (process start, database, report): 18 s per run (what v2's 1 h 49 min
   on 2 cores left over its round stages and simulation, 779 core-s, over its 44 runs).
 
+A deep ensemble (``[uncertainty] estimator = "deep_ensemble"``) trains K members, so its
+steps count K times; its scoring is priced at one detector's cost per frame, which
+understates it (about 3x at K = 3, docs/uncertainty.md).
+
 With these costs the projection of v2's own config is 1 h 49 min, its measured wall time
 (a consistency check of the counting, not an independent test: the costs come from it).
 

@@ -10,14 +10,16 @@ manifest's folder, with its SHA-256. The round's stored hash covers the manifest
 hashes cover the members, so a missing or changed member is refused when the ensemble is
 loaded (:func:`member_paths`), as a changed single checkpoint is.
 
-Training writes the members one after the other and the manifest last, so a killed round
-resumes member by member: a finished member's file is at its last step and is kept, an
+Training writes the members one after the other and the manifest last (as
+:func:`copy_checkpoint` does: a study's runs of one seed share round 0 by copying it), so a
+killed round resumes member by member: a finished member's file is at its last step and is kept, an
 interrupted one resumes from its own last save (:func:`alwork.model.train.train`).
 """
 
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from pathlib import Path
 
 from alwork.errors import AlworkError
@@ -97,3 +99,19 @@ def member_paths(path: str | Path, expected: int | None = None) -> list[Path]:
 def first_member(path: str | Path) -> Path:
     """``path`` itself for a single checkpoint, member 0 (verified) for a manifest."""
     return member_paths(path)[0] if is_manifest(path) else Path(path)
+
+
+def copy_checkpoint(src: str | Path, dst: str | Path, copy_file: Callable[[Path, Path], None]) -> None:
+    """Copy a checkpoint with ``copy_file(from, to)``: a single one as it is; an ensemble
+    as its members (verified first) to ``member_path(dst, k)`` and then a manifest at
+    ``dst`` naming those copies, written last, so that a manifest at ``dst`` means every
+    member is there."""
+    src, dst = Path(src), Path(dst)
+    if not is_manifest(src):
+        copy_file(src, dst)
+        return
+    copies = []
+    for k, member in enumerate(member_paths(src)):
+        copies.append(member_path(dst, k))
+        copy_file(member, copies[-1])
+    save_manifest(dst, copies)

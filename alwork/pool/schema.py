@@ -217,7 +217,7 @@ class Score(Base):
     n_detections: Mapped[int]
     # Schema 5, after n_detections where its migration appends them.
     miss_mass: Mapped[float | None]
-    ens_mi: Mapped[float | None]  # NULL: the model has a single head
+    ens_mi: Mapped[float | None]  # NULL: one detector with one head (no ensemble)
     ens_entropy: Mapped[float | None]
     mi_fused: Mapped[float | None]  # NULL: scored with proposal-aligned fusion
 

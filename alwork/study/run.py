@@ -24,6 +24,7 @@ from alwork.uncertainty.estimators import model_config
 from alwork.fileio import atomic_path, atomic_write, remove_stale_temps
 from alwork.config.settings import Settings
 from alwork.study.design import Run, StudyConfig, load_study, longest_first, plan_runs
+from alwork.model.members import copy_checkpoint
 from alwork.model.train import model_dict
 
 if TYPE_CHECKING:  # pandas loads in the functions that need it, not with the CLI
@@ -64,6 +65,8 @@ def _round0_paths(run: Run, runs_dir: Path) -> tuple[Path, Path]:
            "train": asdict(s.train), "labels": asdict(s.labels)}
     if s.backend.factory != "detector":  # another model's round 0 is another file
         key["backend"] = asdict(s.backend)
+    if s.uncertainty.n_members > 1:  # a deep ensemble's round 0 is K detectors and their manifest
+        key["members"] = s.uncertainty.n_members
     digest = hashlib.sha256(json.dumps(key, sort_keys=True, default=str).encode()).hexdigest()[:16]
     return runs_dir / run.name / "round_000.pt", runs_dir / f"_round0-s{run.seed}-{digest}.pt"
 
@@ -81,13 +84,13 @@ def _shared_round0(run: Run, runs_dir: Path) -> None:
     config and seed are the same, so training again would write the same weights."""
     own, shared = _round0_paths(run, runs_dir)
     if not own.exists() and shared.exists():
-        _copy_atomically(shared, own)
+        copy_checkpoint(shared, own, _copy_atomically)
 
 
 def _publish_round0(run: Run, runs_dir: Path) -> None:
     own, shared = _round0_paths(run, runs_dir)
     if own.exists() and not shared.exists():
-        _copy_atomically(own, shared)
+        copy_checkpoint(own, shared, _copy_atomically)
 
 
 def run_one(run: Run, db: str | None, only_round0: bool = False, device: str | None = None) -> str:

@@ -384,7 +384,7 @@ def test_a_round_trains_scores_and_evaluates_on_the_backends_device(tmp_path):
         got = backend.train(refs, None, 0)
         scores, evaluation = backend.score(got, refs), backend.evaluate(got, "test_urban", refs)
     assert load_checkpoint(got)["runtime"]["device"] == DEVICE.type  # trained there
-    assert backend._model[1].device == DEVICE  # and scored and evaluated there
+    assert backend._detector(got).device == DEVICE  # and scored and evaluated there (cached)
     assert load_checkpoint(got)["weights_hash"] == load_checkpoint(want)["weights_hash"]
     features = np.stack(scores.pop("feature"))
     assert features.dtype == np.float32 and np.array_equal(features, np.stack(want_scores.pop("feature")))

@@ -144,6 +144,33 @@ def test_a_missing_or_changed_member_is_refused(rounds, tmp_path):
         member_paths(folder / "bad.pt")
 
 
+def test_a_copied_round_0_brings_its_members_and_is_not_trained_again(refs, rounds, tmp_path, monkeypatch):
+    """A study's runs of one seed share round 0 by copying it (alwork.study.run): an
+    ensemble is copied as its members and a manifest naming the copies."""
+    from alwork.fileio import atomic_write
+    from alwork.model.members import copy_checkpoint
+
+    def copy(a, b):
+        atomic_write(b, Path(a).read_bytes())
+
+    shared = tmp_path / "_round0-s7-x.pt"
+    copy_checkpoint(rounds["deep0"], shared, copy)
+    assert [p.name for p in member_paths(shared, 2)] == ["_round0-s7-x.member_0.pt", "_round0-s7-x.member_1.pt"]
+    (tmp_path / "run").mkdir()
+    own = tmp_path / "run" / "round_000.pt"
+    copy_checkpoint(shared, own, copy)
+    assert sha256_file(own) == sha256_file(rounds["deep0"])  # the manifest training writes
+    steps = []
+    real = detector_module.train
+    monkeypatch.setattr(detector_module, "train", lambda *a, progress=None, **kw: real(
+        *a, progress=lambda n=1, info="": steps.append(n), **kw))
+    assert DetectorBackend(DEEP, tmp_path / "run").train(refs[:2], None, 0) == own
+    assert steps == [] and sha256_file(own) == sha256_file(rounds["deep0"])
+    single = tmp_path / "single.pt"
+    copy_checkpoint(rounds["single0"], single, copy)
+    assert sha256_file(single) == sha256_file(rounds["single0"])
+
+
 def test_a_round_killed_after_member_0_resumes_to_the_same_files(refs, rounds, tmp_path, monkeypatch):
     real, calls = detector_module.train, []
 

@@ -429,4 +429,7 @@ def test_round_0_is_shared_across_pools_but_not_across_initial_sets_or_training(
     # The initial set or the round-0 training decide the weights: not shared.
     assert shared('strategies = ["mi"]\nrounds = 2', "[data]\nlabeled_highway = 61") != base
     assert shared('strategies = ["mi"]\nrounds = 2', "[train]\nsteps = 7") != base
+    # A deep ensemble's round 0 is K detectors; another MC design scores the same one.
+    assert shared('strategies = ["mi"]\nrounds = 2', '[uncertainty]\nestimator = "deep_ensemble"') != base
+    assert shared('strategies = ["mi"]\nrounds = 2', "[uncertainty]\npasses = 40") == base
     assert base.name.startswith("_round0-s0-")
