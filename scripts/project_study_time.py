@@ -20,6 +20,10 @@ the same grid, model, batch size and MC samples (docs/results/highway_to_urban/:
 - everything else (process start, database, report): 18 s per run (what v2's 1 h 49 min
   on 2 cores left over its round stages and simulation, 779 core-s, over its 44 runs).
 
+A deep ensemble (``[uncertainty] estimator = "deep_ensemble"``) trains K members, so its
+steps count K times; its scoring is priced at one detector's cost per frame, which
+understates it (about 3x at K = 3, docs/uncertainty.md).
+
 With these costs the projection of v2's own config is 1 h 49 min, its measured wall time
 (a consistency check of the counting, not an independent test: the costs come from it).
 
@@ -87,7 +91,8 @@ def main() -> None:
         cost["score"] += (u["scored"] + u["features"]) * args.score_s
         cost["evaluate"] += u["evaluated"] * args.eval_s
     n = len(seeds)
-    cost["round 0 (train, evaluate)"] = n * (base.train.steps * args.step_s + (n_test_urban + d.test_highway) * args.eval_s)
+    round0_steps = base.train.steps * base.uncertainty.n_members  # a deep ensemble trains K members
+    cost["round 0 (train, evaluate)"] = n * (round0_steps * args.step_s + (n_test_urban + d.test_highway) * args.eval_s)
     cost["round-1 scoring (once per seed)"] = n * (per_seed_round1 + (d.labeled_highway if feature_rules else 0)) * args.score_s
     sim_frames = d.labeled_highway + pool + d.test_highway + n_test_urban
     cost["simulation"] = n * sim_frames * args.sim_s

@@ -284,6 +284,12 @@ def test_runs_go_longest_first_by_their_steps_by_hand(tmp_path):
     assert {r.strategy: expected_steps(r) for r in runs} == {"random": 1600, "mi": 480, FULL: 800}
     assert [r.name for r in longest_first(runs)] == [
         "t-random-s0", "t-random-s1", "t-full-s0", "t-full-s1", "t-mi-s0", "t-mi-s1"]
+    # A deep ensemble of 3 trains each member for those steps.
+    _, _, runs = _plan(tmp_path, 'strategies = ["random", "mi"]\nseeds = [0, 1]\nrounds = 2\nrandom_rounds = 4',
+                       "[al]\nbatch_frames = 20\nepochs = 8\ntarget_share = 0.5\n"
+                       "[train]\nbatch_size = 2\n[data]\npool_urban = 100\n"
+                       '[uncertainty]\nestimator = "deep_ensemble"\nmembers = 3')
+    assert {r.strategy: expected_steps(r) for r in runs} == {"random": 4800, "mi": 1440, FULL: 2400}
 
 
 def test_version_1_full_reference_gets_a_whole_runs_steps(tmp_path):
@@ -423,4 +429,7 @@ def test_round_0_is_shared_across_pools_but_not_across_initial_sets_or_training(
     # The initial set or the round-0 training decide the weights: not shared.
     assert shared('strategies = ["mi"]\nrounds = 2', "[data]\nlabeled_highway = 61") != base
     assert shared('strategies = ["mi"]\nrounds = 2', "[train]\nsteps = 7") != base
+    # A deep ensemble's round 0 is K detectors; another MC design scores the same one.
+    assert shared('strategies = ["mi"]\nrounds = 2', '[uncertainty]\nestimator = "deep_ensemble"') != base
+    assert shared('strategies = ["mi"]\nrounds = 2', "[uncertainty]\npasses = 40") == base
     assert base.name.startswith("_round0-s0-")
