@@ -44,8 +44,9 @@ class FrameScores(TypedDict):
     """One frame's score per heuristic (what a round stores for it): ``se``, ``mi`` (nats),
     ``tv``, ``aleatoric`` (m^2; NaN without a log-variance head), ``softmax_entropy``
     (nats, one deterministic pass), ``miss_mass`` (:func:`miss_mass`), ``ens_mi`` /
-    ``ens_entropy`` (nats, a multi-head ensemble's disagreement and entropy at its fused
-    detections; NaN for a single head), ``mi_fused`` (nats, MI of the cluster-fused passes,
+    ``ens_entropy`` (nats, a multi-head or deep ensemble's disagreement and entropy at its
+    fused detections: the backend fills a deep ensemble's from its cluster-fused members;
+    NaN for a single detector), ``mi_fused`` (nats, MI of the cluster-fused passes,
     :func:`alwork.uncertainty.ensemble.cluster_detections`; NaN unless ``[uncertainty] fusion =
     "cluster"``) and ``n_detections`` (fused MC detections at or above the probability
     floor). A TypedDict, so that it is the row the pool's table is built from."""
