@@ -24,7 +24,7 @@ import pandas as pd
 import torch
 
 from alwork.data.dataset import KittiDataset
-from alwork.eval.metrics import table_i
+from alwork.eval.metrics import FrameResult, table_i
 from alwork.eval.run import frame_counts, frame_results, headline, predict
 from alwork.uncertainty.mc import as_detections, mc_over_samples
 from alwork.memo import Memo
@@ -185,8 +185,10 @@ class DetectorBackend:
         counts.insert(0, "frame_id", [frames[i].id for i in counts.pop("frame")])
         return Evaluation(dict(metrics), counts)
 
-    def _evaluate(self, checkpoint: Path, split: str, frames: list[FrameRef]) -> tuple[dict, pd.DataFrame]:
-        """``(headline metrics, per-frame counts by position in frames)``."""
+    def test_results(self, checkpoint: Path, split: str, frames: list[FrameRef]) -> list[FrameResult]:
+        """Each frame's detections (down to probability 0.05, for AP) beside its ground
+        truth, as :meth:`evaluate` scores them: fused MC detections for epistemic variants,
+        one deterministic pass otherwise."""
         model = self._detector(checkpoint)
         samples = self.samples(frames)
         adv = self._advance(f"eval {split}", len(samples))
@@ -196,8 +198,12 @@ class DetectorBackend:
             dets = as_detections(mc)
         else:
             dets = predict(model, samples, score_floor=0.05, progress=adv)
-        results = frame_results(samples, dets)
-        threshold = model.config.score_threshold
+        return frame_results(samples, dets)
+
+    def _evaluate(self, checkpoint: Path, split: str, frames: list[FrameRef]) -> tuple[dict, pd.DataFrame]:
+        """``(headline metrics, per-frame counts by position in frames)``."""
+        results = self.test_results(checkpoint, split, frames)
+        threshold = self._detector(checkpoint).config.score_threshold
         counts = frame_counts(results, score_threshold=threshold)
         return headline(table_i(results, score_threshold=threshold)), counts
 
