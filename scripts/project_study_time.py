@@ -24,6 +24,7 @@ With these costs the projection of v2's own config is 1 h 49 min, its measured w
 (a consistency check of the counting, not an independent test: the costs come from it).
 
     python scripts/project_study_time.py configs/highway_to_urban_v3.toml
+    python scripts/project_study_time.py configs/highway_to_urban_v3_candidates.toml --round0-reused
 """
 
 from __future__ import annotations
@@ -65,6 +66,9 @@ def main() -> None:
     ap.add_argument("--sim-s", type=float, default=0.03)
     ap.add_argument("--run-s", type=float, default=18.0)
     ap.add_argument("--cores", type=int, default=2)
+    ap.add_argument("--round0-reused", action="store_true",
+                    help="round 0's checkpoint is another study's (the shared copy under the runs root): "
+                         "count its evaluation, not its training")
     args = ap.parse_args()
     study, base = load_study(args.config)
     runs = plan_runs(study, base)
@@ -87,7 +91,8 @@ def main() -> None:
         cost["score"] += (u["scored"] + u["features"]) * args.score_s
         cost["evaluate"] += u["evaluated"] * args.eval_s
     n = len(seeds)
-    cost["round 0 (train, evaluate)"] = n * (base.train.steps * args.step_s + (n_test_urban + d.test_highway) * args.eval_s)
+    round0_steps = 0 if args.round0_reused else base.train.steps
+    cost["round 0 (train, evaluate)"] = n * (round0_steps * args.step_s + (n_test_urban + d.test_highway) * args.eval_s)
     cost["round-1 scoring (once per seed)"] = n * (per_seed_round1 + (d.labeled_highway if feature_rules else 0)) * args.score_s
     sim_frames = d.labeled_highway + pool + d.test_highway + n_test_urban
     cost["simulation"] = n * sim_frames * args.sim_s

@@ -68,6 +68,13 @@ def _round0_paths(run: Run, runs_dir: Path) -> tuple[Path, Path]:
     return runs_dir / run.name / "round_000.pt", runs_dir / f"_round0-s{run.seed}-{digest}.pt"
 
 
+def shared_round0_path(run: Run, runs_dir: Path) -> Path:
+    """The copy of round 0's checkpoint that every run with ``run``'s round-0 settings
+    shares under ``runs_dir`` (whatever its study): another study finds it there and
+    copies it instead of training."""
+    return _round0_paths(run, runs_dir)[1]
+
+
 def _copy_atomically(src: Path, dst: Path) -> None:
     # Two workers of one seed may publish the same file at once: each writes its own
     # temporary file (atomic_path names it by pid), and the renames replace whole files.
