@@ -101,6 +101,10 @@ def _same_result_key(settings, sha256: str, frames) -> str:
     return hashlib.sha256(json.dumps(ident, sort_keys=True, default=str).encode()).hexdigest()
 
 
+def _prefixed(progress, prefix: str):
+    return lambda stage, total: progress(f"{prefix}: {stage}", total)
+
+
 def _read(path: Path) -> pd.DataFrame:
     import pandas as pd
 
@@ -152,8 +156,8 @@ def write_distance_ap(engine: Engine, study: str, out_dir: str | Path, rounds: S
             settings = experiment_settings(engine, experiment)
             key = _same_result_key(settings, sha256, frames)
             if key not in cache:
-                shown = lambda stage, total, e=experiment, r=r: progress(f"{e} round {r}: {stage}", total)  # noqa: E731
-                backend = make_backend(settings, runs_dir(experiment), progress=shown, device=device)
+                backend = make_backend(settings, runs_dir(experiment), device=device,
+                                       progress=_prefixed(progress, f"{experiment} round {r}"))
                 if not hasattr(backend, "test_results"):
                     raise AlworkError(f"{experiment}: distance AP needs per-frame detections "
                                       f"(DetectorBackend.test_results); backend {settings.backend.factory!r} "
