@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from sqlalchemy import Engine
+from sqlalchemy.orm import Session
 
 from alwork.config.load import to_dict
 from alwork.data.dataset import KittiDataset
@@ -303,9 +304,6 @@ def _at(config: Any, dotted: str) -> Any:
     return config
 
 
-def experiment_settings(engine: Engine, name: str) -> Settings:
+def experiment_settings(s: Session, name: str) -> Settings:
     """The resolved config stored with the experiment (the source of truth for its rounds)."""
-    with transaction(engine, read_only=True) as s:
-        exp = get_experiment(s, name)
-        config = json_value(exp.config)
-    return stored_settings(config, f"experiment {name}")
+    return stored_settings(json_value(get_experiment(s, name).config), f"experiment {name}")

@@ -23,7 +23,7 @@ import torch
 
 from alwork.process_setup import set_up_process
 from alwork.eval.analysis import markdown_table
-from alwork.pool import open_db
+from alwork.pool import open_db, transaction
 from alwork.study.diagnose import redundancy_table, signal_table
 from alwork.study.tables import study_experiments
 
@@ -41,15 +41,17 @@ def main() -> None:
     out = args.out or Path("reports") / args.study
     out.mkdir(parents=True, exist_ok=True)
 
-    seeds = sorted(int(s) for s in study_experiments(engine, args.study)["seed"].unique())
-    signal = pd.concat([signal_table(engine, args.study, s) for s in seeds], ignore_index=True)
+    # One read-only transaction: both tables read the same snapshot of the study.
+    with transaction(engine, read_only=True) as session:
+        seeds = sorted(int(s) for s in study_experiments(session, args.study)["seed"].unique())
+        signal = pd.concat([signal_table(session, args.study, s) for s in seeds], ignore_index=True)
+        spread = redundancy_table(session, args.study)
     signal.to_csv(out / "diagnose_signal.csv", index=False)
     mean = signal.drop(columns="seed").groupby("heuristic", sort=False).mean().reset_index()
     print(f"## Signal: Spearman of the round-1 frame score with the round-0 model's errors "
           f"on the pool (mean over seeds {seeds})\n")
     print(markdown_table(mean))
 
-    spread = redundancy_table(engine, args.study)
     spread.to_csv(out / "diagnose_spread.csv", index=False)
     summary = spread.groupby("strategy", sort=False)["spread"].agg(["mean", "min", "max", "count"]).reset_index()
     print("\n## Spread: mean pairwise feature distance of a round's picks over the pool's "

@@ -25,7 +25,7 @@ import pandas as pd
 
 from alwork.process_setup import set_up_process
 from alwork.markdown import markdown_table
-from alwork.pool import open_db
+from alwork.pool import open_db, transaction
 from alwork.study.paired import aubc, curves
 from alwork.study.design import load_study
 from alwork.study.run import run_study_config
@@ -41,9 +41,10 @@ def pilot_run(config: Path, epochs: float, seeds: list[int], db: str | None, wor
     run_study_config(study, base, db, workers)
     engine = open_db(db)
     try:
-        axis = budget_axis(rounds_table(engine, name))
-        # pilot_epochs.csv names the x column by its unit, as rounds.csv does.
-        c = curves(frame_counts(engine, name, axis=axis)).rename(columns={"budget": axis})
+        with transaction(engine, read_only=True) as s:
+            axis = budget_axis(rounds_table(s, name))
+            # pilot_epochs.csv names the x column by its unit, as rounds.csv does.
+            c = curves(frame_counts(s, name, axis=axis)).rename(columns={"budget": axis})
     finally:
         engine.dispose()
     c["epochs"] = epochs

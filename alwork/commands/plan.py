@@ -42,7 +42,7 @@ def plan(
     unreachable. With --validate, the hold-out error of the fit on random (a target is
     then optional)."""
     from alwork.markdown import markdown_table
-    from alwork.pool import open_db
+    from alwork.pool import open_db, transaction
     from alwork.study import plan_report, planner
     from alwork.study.tables import TARGET_METRIC, axis_unit, check_axis, rounds_table
 
@@ -51,7 +51,8 @@ def plan(
         planner.check_target(target, target_f1)
     if axis is not None:
         axis = check_axis(f"acquired_{axis}")
-    table = rounds_table(open_db(db), study)
+    with transaction(open_db(db), read_only=True) as s:
+        table = rounds_table(s, study)
     metric = planner.resolve_metric(table, metric or TARGET_METRIC)
     # The study's own unless --axis: refuses one that mixes frame and box budgets.
     axis = planner.resolve_axis(table, axis)

@@ -111,8 +111,10 @@ def _backend(engine, name: str, progress, device: str | None, note: bool = True,
     from alwork.fileio import remove_stale_temps
     from alwork.footprint import check_fits
     from alwork.backends.plugins import make_backend, with_backend
+    from alwork.pool import transaction
 
-    settings = with_backend(experiment_settings(engine, name), spec)
+    with transaction(engine, read_only=True) as s:
+        settings = with_backend(experiment_settings(s, name), spec)
     remove_stale_temps(runs_dir(name))  # what a killed checkpoint writer left
     dev, _ = resolve_runtime(settings.runtime, device, f"experiment {name}: runtime.device", note)
     check_fits(settings, dev.type, f"experiment {name}")
@@ -282,7 +284,9 @@ def status(
         from alwork.study.html_report import experiment_page, write_html
 
         set_up_process()  # the page recomputes its picks' detections, as every computing command
-        typer.echo(f"page: {write_html(experiment_page(engine, name), out or Path('reports') / name)}")
+        with transaction(engine, read_only=True) as s:  # the page reads one snapshot
+            page = experiment_page(s, name)
+        typer.echo(f"page: {write_html(page, out or Path('reports') / name)}")
     table = status_table(engine, name)
     with transaction(engine, read_only=True) as s:
         counts = split_counts(s, name)
@@ -392,10 +396,12 @@ def _export_bundle(name: str, round_index: int | None, bundle: Path, db: str | N
 def _import_bundle(name: str, bundle: Path, supervisely: Path | None, db: str | None) -> None:
     from alwork.experiment import experiment_settings
     from alwork.names import runs_dir
+    from alwork.pool import transaction
     from alwork.pool.bundle import import_bundle
 
     engine = _engine(db)
-    cost = experiment_settings(engine, name).cost
+    with transaction(engine, read_only=True) as s:
+        cost = experiment_settings(s, name).cost
     result, table = import_bundle(engine, name, bundle, runs_dir(name), supervisely, cost)
     typer.echo(_import_summary(name, result, bundle / "labels"))
     total = table.iloc[-1]

@@ -88,9 +88,11 @@ def _echo_picks(engine, name: str) -> None:
     one-seed study can and cannot show."""
     from alwork.markdown import markdown_table
     from alwork.study.picks import one_seed_note, pick_summary
+    from alwork.pool import transaction
     from alwork.study.tables import acquired_frames
 
-    summary = pick_summary(acquired_frames(engine, name))
+    with transaction(engine, read_only=True) as s:
+        summary = pick_summary(acquired_frames(s, name))
     if len(summary):
         typer.echo("What each rule picked (all rounds; full: the whole pool):")
         typer.echo(markdown_table(summary, digits=2))

@@ -20,12 +20,11 @@ from collections.abc import Sequence
 import numpy as np
 import pandas as pd
 from sqlalchemy import select
-from sqlalchemy.engine import Engine
+from sqlalchemy.orm import Session
 
 from alwork.eval.analysis import spearman
 from alwork.eval.metrics import FrameResult
 from alwork.eval.run import frame_counts
-from alwork.pool import transaction
 from alwork.pool.schema import Acquisition, Frame, Round, Score
 from alwork.uncertainty.score_columns import SCORE_COLUMNS
 from alwork.pool.selection import feature_vectors
@@ -87,52 +86,50 @@ def spread_ratio(features: np.ndarray, picked: np.ndarray) -> float:
     return _mean_pairwise_distance(features[picked]) / _mean_pairwise_distance(features)
 
 
-def redundancy_table(engine: Engine, study: str) -> pd.DataFrame:
+def redundancy_table(s: Session, study: str) -> pd.DataFrame:
     """``strategy, seed, round, spread`` for every acquisition round of the study, from
     the features each round scored and the frames it acquired (no model is run)."""
-    exps = study_experiments(engine, study)
+    exps = study_experiments(s, study)
     exps = exps[exps["strategy"] != FULL]
     rows = []
-    with transaction(engine, read_only=True) as s:
-        for e in exps.itertuples():
-            rounds = s.execute(select(Round.id, Round.round_index).where(
-                Round.experiment_id == int(e.experiment_id), Round.round_index >= 1)).all()
-            for rid, index in rounds:
-                vecs = feature_vectors(s, rid, in_pool_at(index))
-                picked = set(s.execute(select(Acquisition.frame_id).where(Acquisition.round_id == rid)).scalars())
-                if len(vecs) < 2 or len(picked) < 2:
-                    continue
-                fids = sorted(vecs)
-                x = np.stack([vecs[f] for f in fids])
-                mask = np.array([f in picked for f in fids])
-                rows.append({"strategy": e.strategy, "seed": int(e.seed), "round": int(index),
-                             "spread": spread_ratio(x, mask)})
+    for e in exps.itertuples():
+        rounds = s.execute(select(Round.id, Round.round_index).where(
+            Round.experiment_id == int(e.experiment_id), Round.round_index >= 1)).all()
+        for rid, index in rounds:
+            vecs = feature_vectors(s, rid, in_pool_at(index))
+            picked = set(s.execute(select(Acquisition.frame_id).where(Acquisition.round_id == rid)).scalars())
+            if len(vecs) < 2 or len(picked) < 2:
+                continue
+            fids = sorted(vecs)
+            x = np.stack([vecs[f] for f in fids])
+            mask = np.array([f in picked for f in fids])
+            rows.append({"strategy": e.strategy, "seed": int(e.seed), "round": int(index),
+                         "spread": spread_ratio(x, mask)})
     return pd.DataFrame(rows, columns=["strategy", "seed", "round", "spread"])
 
 
-def round1_scores(engine: Engine, study: str, seed: int) -> tuple[pd.DataFrame, list[FrameRef], str]:
+def round1_scores(s: Session, study: str, seed: int) -> tuple[pd.DataFrame, list[FrameRef], str]:
     """The round-0 model's frame scores of the whole pool (round 1's scoring of one
     non-reference experiment of ``seed``), the pool's frame refs, and that experiment."""
-    exps = study_experiments(engine, study)
+    exps = study_experiments(s, study)
     exps = exps[(exps["strategy"] != FULL) & (exps["seed"] == seed)]
     if exps.empty:
         raise ValueError(f"study {study!r} has no acquisition experiment for seed {seed}")
     e = exps.iloc[0]
     cols = [Score.__table__.c[h] for h in SCORE_COLUMNS]
-    with transaction(engine, read_only=True) as s:
-        rid = s.execute(select(Round.id).where(Round.experiment_id == int(e.experiment_id),
-                                               Round.round_index == 1)).scalar_one()
-        rows = s.execute(
-            select(Frame, Score.n_detections, *cols).join(Score, Score.frame_id == Frame.id)
-            .where(Score.round_id == rid, in_pool_at(1)).order_by(Frame.id)
-        ).all()
-        refs = [FrameRef.from_row(r[0]) for r in rows]
+    rid = s.execute(select(Round.id).where(Round.experiment_id == int(e.experiment_id),
+                                           Round.round_index == 1)).scalar_one()
+    rows = s.execute(
+        select(Frame, Score.n_detections, *cols).join(Score, Score.frame_id == Frame.id)
+        .where(Score.round_id == rid, in_pool_at(1)).order_by(Frame.id)
+    ).all()
+    refs = [FrameRef.from_row(r[0]) for r in rows]
     table = pd.DataFrame([[r[0].key, *r[1:]] for r in rows],
                          columns=["frame_key", "n_detections", *SCORE_COLUMNS])
     return table, refs, str(e.experiment)
 
 
-def signal_table(engine: Engine, study: str, seed: int) -> pd.DataFrame:
+def signal_table(s: Session, study: str, seed: int) -> pd.DataFrame:
     """Spearman of every heuristic's round-1 frame score with the round-0 model's frame
     errors, 1 - F1 and vehicle counts on the pool (one deterministic pass per frame)."""
     from alwork.backends.detector import DetectorBackend
@@ -141,8 +138,8 @@ def signal_table(engine: Engine, study: str, seed: int) -> pd.DataFrame:
     from alwork.names import runs_dir
     from alwork.model.train import load_detector
 
-    scores, refs, experiment = round1_scores(engine, study, seed)
-    settings = experiment_settings(engine, experiment)
+    scores, refs, experiment = round1_scores(s, study, seed)
+    settings = experiment_settings(s, experiment)
     model, _ = load_detector(runs_dir(experiment) / "round_000.pt")
     samples = DetectorBackend(settings, runs_dir(experiment)).samples(refs)
     errors = frame_errors(frame_results(samples, predict(model, samples)))

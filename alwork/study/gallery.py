@@ -35,14 +35,13 @@ from matplotlib.cm import ScalarMappable
 from matplotlib.colors import Colormap, ListedColormap, Normalize
 from matplotlib.figure import Figure
 from matplotlib.patches import Polygon
-from sqlalchemy import Engine, select
+from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from alwork.data.bev import BevGrid
 from alwork.errors import AlworkError
 from alwork.fileio import atomic_path
 from alwork.markdown import markdown_table
-from alwork.pool.db import transaction
 from alwork.pool.schema import Frame, FrameScore, Query, Round, unpack_frame_scores
 from alwork.pool.store import verify_checkpoint
 from alwork.study.roles import FULL
@@ -126,7 +125,7 @@ class GalleryResult:
 
 
 def round_picks(
-    engine: Engine,
+    s: Session,
     study: str,
     seed: int | None = None,
     strategies: Sequence[str] = DEFAULT_STRATEGIES,
@@ -148,9 +147,9 @@ def round_picks(
     """
     if round_index < 1:
         raise AlworkError(f"gallery: round must be >= 1 (round 0 selects nothing), got {round_index}")
-    exps = study_experiments(engine, study)
+    exps = study_experiments(s, study)
     exps = exps[exps["strategy"] != FULL]
-    seeds = sorted(int(s) for s in exps["seed"].unique())
+    seeds = sorted(int(x) for x in exps["seed"].unique())
     if seed is None and seeds:
         seed = seeds[0]
     if seed not in seeds:
@@ -158,27 +157,26 @@ def round_picks(
     exps = exps[exps["seed"] == seed]
     by_strategy = dict(zip(exps["strategy"], zip(exps["experiment_id"], exps["experiment"])))
     wanted = list(dict.fromkeys(strategies))
-    asked = [s for s in wanted if s in by_strategy]
+    asked = [name for name in wanted if name in by_strategy]
     if not asked:
         raise AlworkError(f"study {study!r}, seed {seed}, has none of the strategies {', '.join(wanted) or '(none)'} "
                           f"(it has {', '.join(sorted(by_strategy))})")
-    notes = [f"strategy {s!r} is not in study {study!r} (seed {seed}): not drawn" for s in wanted if s not in asked]
-    ids = [int(by_strategy[s][0]) for s in asked]
-    with transaction(engine, read_only=True) as s:
-        rows = s.execute(
-            select(Round.experiment_id, Query.round_id, Query.frame_id, Query.rank, Frame.key, Frame.path,
-                   Query.score, Frame.scenario, Frame.drive_id)
-            .join(Query, Query.round_id == Round.id)
-            .join(Frame, Frame.id == Query.frame_id)
-            .where(Round.experiment_id.in_(ids), Round.round_index == round_index)
-            .order_by(Round.experiment_id, Query.rank)
-        ).all()
-        stored = _round_frame_scores(s, {int(r.round_id) for r in rows})
-        checkpoints = {
-            int(e): (p, h) for e, p, h in s.execute(
-                select(Round.experiment_id, Round.checkpoint_path, Round.checkpoint_sha256)
-                .where(Round.experiment_id.in_(ids), Round.round_index == round_index - 1))
-        }
+    notes = [f"strategy {name!r} is not in study {study!r} (seed {seed}): not drawn" for name in wanted if name not in asked]
+    ids = [int(by_strategy[name][0]) for name in asked]
+    rows = s.execute(
+        select(Round.experiment_id, Query.round_id, Query.frame_id, Query.rank, Frame.key, Frame.path,
+               Query.score, Frame.scenario, Frame.drive_id)
+        .join(Query, Query.round_id == Round.id)
+        .join(Frame, Frame.id == Query.frame_id)
+        .where(Round.experiment_id.in_(ids), Round.round_index == round_index)
+        .order_by(Round.experiment_id, Query.rank)
+    ).all()
+    stored = _round_frame_scores(s, {int(r.round_id) for r in rows})
+    checkpoints = {
+        int(e): (p, h) for e, p, h in s.execute(
+            select(Round.experiment_id, Round.checkpoint_path, Round.checkpoint_sha256)
+            .where(Round.experiment_id.in_(ids), Round.round_index == round_index - 1))
+    }
     picked: dict[int, list[tuple[Any, ...]]] = {}
     for exp_id, round_id, frame_id, rank, key, path, query_score, scenario, drive in rows:
         score = _ranked_by(stored.get(int(round_id)), int(frame_id), query_score)
@@ -248,7 +246,7 @@ def _frame_source(path: str, frame_key: str) -> tuple[Path, str]:
     return p, frame_key.rsplit("/", 1)[-1]
 
 
-def load_panels(engine: Engine, picks: pd.DataFrame) -> dict[str, list[Panel]]:
+def load_panels(s: Session, picks: pd.DataFrame) -> dict[str, list[Panel]]:
     """Read, encode and MC-score every frame of ``picks`` (rows of :func:`round_picks`)
     with its experiment's checkpoint; strategy -> panels in row order.
 
@@ -265,7 +263,7 @@ def load_panels(engine: Engine, picks: pd.DataFrame) -> dict[str, list[Panel]]:
     models: dict[str, Any] = {}  # by checkpoint sha256: one seed's runs share round 0's weights
     panels: dict[str, list[Panel]] = {}
     for experiment, rows in picks.groupby("experiment", sort=False):
-        settings = experiment_settings(engine, str(experiment))
+        settings = experiment_settings(s, str(experiment))
         first = rows.iloc[0]
         # verify_checkpoint reads only these three fields: a transient row carries them.
         stored = Round(round_index=int(first["round"]) - 1, checkpoint_path=first["checkpoint_path"],
@@ -435,7 +433,7 @@ def gallery_table(panels: dict[str, list[Panel]]) -> pd.DataFrame:
 
 
 def write_gallery(
-    engine: Engine,
+    s: Session,
     study: str,
     out_dir: str | Path,
     seed: int | None = None,
@@ -451,8 +449,8 @@ def write_gallery(
         AlworkError: no such study or seed, no strategy with a selected round yet, a
             missing or changed checkpoint, unreadable frame data. Nothing is written then.
     """
-    picks, notes, seed = round_picks(engine, study, seed, strategies, round_index)
-    panels = load_panels(engine, top_picks(picks, top))
+    picks, notes, seed = round_picks(s, study, seed, strategies, round_index)
+    panels = load_panels(s, top_picks(picks, top))
     norm = shared_norm([p for ps in panels.values() for p in ps])
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)

@@ -20,12 +20,12 @@ import math
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, cast
 
 import numpy as np
 import pandas as pd
 from sqlalchemy import Engine, select
-from sqlalchemy.orm import aliased
+from sqlalchemy.orm import Session, aliased
 
 from alwork.errors import AlworkError
 from alwork.study.tables import URBAN_SPLIT
@@ -129,23 +129,29 @@ def measured_spearman(engine: Engine, experiment_ids: Sequence[int], column: str
     return _pooled(pd.DataFrame(rows, columns=["experiment", "score", "errors"]))
 
 
-def round0_errors(engine: Engine, experiment_ids: Sequence[int]) -> pd.DataFrame:
+def _joined(s: Session) -> Engine:
+    """``s``'s connection, for :func:`measured_spearman` and
+    :func:`~alwork.study.gate_scores.missing_round0`, which take an Engine and open their
+    own read transaction: handed the connection, that transaction joins ``s``'s, so the
+    gates read the report's snapshot and no second transaction begins."""
+    return cast("Engine", s.connection())
+
+
+def round0_errors(s: Session, experiment_ids: Sequence[int]) -> pd.DataFrame:
     """``experiment_id, frame_key, errors``: the round-0 model's FP + FN at 3D IoU 0.5 on
     every urban test frame of the experiments."""
-    from alwork.pool.db import transaction
     from alwork.pool.schema import Frame, FrameResult, Round
 
-    with transaction(engine, read_only=True) as s:
-        rows = s.execute(
-            select(Frame.experiment_id, Frame.key, FrameResult.fp + FrameResult.fn)
-            .join(FrameResult, FrameResult.frame_id == Frame.id).join(Round, Round.id == FrameResult.round_id)
-            .where(Frame.experiment_id.in_([int(i) for i in experiment_ids]), Frame.split == URBAN_SPLIT,
-                   Round.round_index == 0, FrameResult.iou == 0.5)
-        ).all()
+    rows = s.execute(
+        select(Frame.experiment_id, Frame.key, FrameResult.fp + FrameResult.fn)
+        .join(FrameResult, FrameResult.frame_id == Frame.id).join(Round, Round.id == FrameResult.round_id)
+        .where(Frame.experiment_id.in_([int(i) for i in experiment_ids]), Frame.split == URBAN_SPLIT,
+               Round.round_index == 0, FrameResult.iou == 0.5)
+    ).all()
     return pd.DataFrame(rows, columns=["experiment_id", "frame_key", "errors"])
 
 
-def scored_spearman(engine: Engine, exps: pd.DataFrame, column: str, scores: pd.DataFrame) -> tuple[float, int, int]:
+def scored_spearman(s: Session, exps: pd.DataFrame, column: str, scores: pd.DataFrame) -> tuple[float, int, int]:
     """:func:`measured_spearman` with the scores read from ``scores`` (``gate_scores.csv``,
     :mod:`alwork.study.gate_scores`: the round-0 model of each seed on its urban test
     frames) instead of the database: each experiment of ``exps`` (``experiment_id``,
@@ -153,7 +159,7 @@ def scored_spearman(engine: Engine, exps: pd.DataFrame, column: str, scores: pd.
     per-experiment Spearman is averaged as there."""
     if column not in scores.columns:
         return math.nan, 0, 0
-    errors = round0_errors(engine, exps["experiment_id"].tolist())
+    errors = round0_errors(s, exps["experiment_id"].tolist())
     errors = errors.merge(exps[["experiment_id", "seed"]].astype({"seed": int}), on="experiment_id")
     mine = scores[["seed", "frame_key", column]].dropna().astype({"seed": int})
     frame = errors.merge(mine, on=["seed", "frame_key"])
@@ -206,7 +212,7 @@ def _seeds(n: int) -> str:
     return f"{n} seed{'s' if n != 1 else ''}"
 
 
-def _no_scores(engine: Engine, exps: pd.DataFrame, column: str, scores_csv: Path | None,
+def _no_scores(s: Session, exps: pd.DataFrame, column: str, scores_csv: Path | None,
                scores: pd.DataFrame | None) -> str:
     """Why the round-0 models' own scores of the urban test frames gave no Spearman."""
     from alwork.study.gate_scores import missing_round0
@@ -217,14 +223,14 @@ def _no_scores(engine: Engine, exps: pd.DataFrame, column: str, scores_csv: Path
         if column not in scores.columns or scores[column].isna().all():
             return f"{scores_csv.name} has no `{column}` score (the model gives none)"
         return f"{scores_csv.name} has fewer than {MIN_FRAMES} urban test frames with a score and errors per seed"
-    missing = missing_round0(engine, exps)
+    missing = missing_round0(_joined(s), exps)
     if missing:
         return (f"no {scores_csv.name}: no round-0 checkpoint of seed{'s' if len(missing) != 1 else ''} "
                 f"{', '.join(map(str, missing))} is on disk")
     return f"no {scores_csv.name} beside the report (`alwork report` scores the round-0 models)"
 
 
-def _fallback(engine: Engine, own: pd.DataFrame, column: str, table_csv: Path, no_scores: str) -> tuple[float, str]:
+def _fallback(s: Session, own: pd.DataFrame, column: str, table_csv: Path, no_scores: str) -> tuple[float, str]:
     """The estimator table's Spearman for ``column`` when the study's settings are the
     table's (:func:`table_spearman`), with where it comes from and why it is not measured."""
     from alwork.config.settings import stored_settings
@@ -232,14 +238,14 @@ def _fallback(engine: Engine, own: pd.DataFrame, column: str, table_csv: Path, n
 
     first = str(own["experiment"].iloc[0])
     try:
-        settings = stored_settings(stored_config(engine, first), f"experiment {first}")
+        settings = stored_settings(stored_config(s, first), f"experiment {first}")
     except AlworkError as exc:
         return math.nan, f"the stored config cannot be compared ({exc}); {no_scores}"
     rho, why = table_spearman(settings, column, table_csv)
     return rho, f"{why}; {no_scores}"
 
 
-def study_gates(engine: Engine, exps: pd.DataFrame, table_csv: Path = ESTIMATOR_TABLE,
+def study_gates(s: Session, exps: pd.DataFrame, table_csv: Path = ESTIMATOR_TABLE,
                 scores_csv: Path | None = None) -> list[Gate]:
     """The gate of every rule of the study that ranks by one stored score (see
     :func:`gated_score`), measured where the round-0 model's scores and errors of common
@@ -260,15 +266,15 @@ def study_gates(engine: Engine, exps: pd.DataFrame, table_csv: Path = ESTIMATOR_
         if column is None:
             continue
         own = exps[exps["strategy"] == strategy]
-        rho, frames, seeds = scored_spearman(engine, own, column, scores) if scores is not None else (math.nan, 0, 0)
+        rho, frames, seeds = scored_spearman(s, own, column, scores) if scores is not None else (math.nan, 0, 0)
         if seeds:
             source = f"measured on this study's round-0 models: {frames} urban test frames, {_seeds(seeds)}"
-        elif (measured := measured_spearman(engine, own["experiment_id"].tolist(), column))[2]:
+        elif (measured := measured_spearman(_joined(s), own["experiment_id"].tolist(), column))[2]:
             rho, frames, seeds = measured
             source = f"measured in this study: {frames} urban test frames, {_seeds(seeds)}"
         else:
-            rho, source = _fallback(engine, own, column, table_csv,
-                                    _no_scores(engine, own, column, scores_csv, scores))
+            rho, source = _fallback(s, own, column, table_csv,
+                                    _no_scores(s, own, column, scores_csv, scores))
         gates.append(Gate(strategy, column, rho, source, gate_sentence(rho)))
     return gates
 

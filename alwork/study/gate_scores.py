@@ -86,11 +86,11 @@ def seed_test_scores(engine: Engine, experiment: str, checkpoint: Path, seed: in
         rows = s.execute(select(Frame).where(Frame.experiment_id == exp.id, Frame.split == URBAN_SPLIT)
                          .order_by(Frame.id)).scalars().all()
         refs = [FrameRef.from_row(r) for r in rows]
+        settings = experiment_settings(s, experiment)
     if not refs:
         return pd.DataFrame(columns=[*GATE_SCORE_KEYS, *SCORE_COLUMNS])
     shown = None if progress is None else (lambda stage, total: progress(f"gate scores s{seed}: {stage}", total))
-    backend = make_backend(experiment_settings(engine, experiment), runs_dir(experiment), progress=shown,
-                           device=device)
+    backend = make_backend(settings, runs_dir(experiment), progress=shown, device=device)
     scores = backend.score(checkpoint, refs).set_index("frame_id").reindex([r.id for r in refs])
     table = pd.DataFrame({"seed": seed, "experiment": experiment, "frame_key": [r.key for r in refs]})
     for column in SCORE_COLUMNS:  # a plug-in's model may give some scores only: the others stay empty
@@ -120,8 +120,11 @@ def write_gate_scores(engine: Engine, study: str, out_dir: str | Path, device: s
     path = Path(out_dir) / GATE_SCORES
     kept = read_gate_scores(path)
     done = set() if kept is None else {int(s) for s in kept["seed"]}
-    todo = {seed: m for seed, m in round0_models(engine, study_experiments(engine, study)).items()
-            if seed not in done and m[1] is not None}
+    from alwork.pool.db import transaction
+
+    with transaction(engine, read_only=True) as s:
+        exps = study_experiments(s, study)
+    todo = {seed: m for seed, m in round0_models(engine, exps).items() if seed not in done and m[1] is not None}
     if todo:
         with StageProgress() as progress:
             new = [seed_test_scores(engine, name, ckpt, seed, device, progress)

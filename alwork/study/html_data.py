@@ -29,10 +29,10 @@ from typing import Any
 
 import numpy as np
 import pandas as pd
-from sqlalchemy import Engine, select
+from sqlalchemy import select
+from sqlalchemy.orm import Session
 
 from alwork.errors import AlworkError
-from alwork.pool.db import transaction
 from alwork.pool.schema import Acquisition, Frame, Query, Round
 from alwork.study.gallery import _round_frame_scores, _ranked_by, load_panels
 from alwork.study.picks import VEHICLE_CLASSES
@@ -76,7 +76,7 @@ def table_payload(df: pd.DataFrame, display: pd.DataFrame | None = None) -> dict
     return out
 
 
-def queue_rows(engine: Engine, exps: pd.DataFrame) -> pd.DataFrame:
+def queue_rows(s: Session, exps: pd.DataFrame) -> pd.DataFrame:
     """Every frame the rounds >= 1 of ``exps`` (rows of
     :func:`~alwork.study.tables.study_experiments`) queued: :data:`QUEUE_COLUMNS`, by
     experiment, round and rank. A round without stored queries (a database written
@@ -84,24 +84,23 @@ def queue_rows(engine: Engine, exps: pd.DataFrame) -> pd.DataFrame:
     is the model of the round before, the one that scored the pool."""
     ids = [int(i) for i in exps["experiment_id"]]
     frame_cols = (Frame.id, Frame.key, Frame.path, Frame.domain, Frame.n_boxes, Frame.drive_id, Frame.scenario)
-    with transaction(engine, read_only=True) as s:
-        queued = s.execute(
-            select(Round.experiment_id, Round.round_index, Query.round_id, Query.rank, Query.score, *frame_cols)
-            .join(Query, Query.round_id == Round.id).join(Frame, Frame.id == Query.frame_id)
-            .where(Round.experiment_id.in_(ids), Round.round_index >= 1)
-        ).all()
-        with_queries = {int(r.round_id) for r in queued}
-        acquired = s.execute(
-            select(Round.experiment_id, Round.round_index, Acquisition.round_id, Acquisition.rank,
-                   Acquisition.score, *frame_cols)
-            .join(Acquisition, Acquisition.round_id == Round.id).join(Frame, Frame.id == Acquisition.frame_id)
-            .where(Round.experiment_id.in_(ids), Round.round_index >= 1)
-        ).all()
-        rows = list(queued) + [r for r in acquired if int(r.round_id) not in with_queries]
-        stored = _round_frame_scores(s, {int(r.round_id) for r in rows})
-        checkpoints = {(int(e), int(i)): (p, h) for e, i, p, h in s.execute(
-            select(Round.experiment_id, Round.round_index, Round.checkpoint_path, Round.checkpoint_sha256)
-            .where(Round.experiment_id.in_(ids)))}
+    queued = s.execute(
+        select(Round.experiment_id, Round.round_index, Query.round_id, Query.rank, Query.score, *frame_cols)
+        .join(Query, Query.round_id == Round.id).join(Frame, Frame.id == Query.frame_id)
+        .where(Round.experiment_id.in_(ids), Round.round_index >= 1)
+    ).all()
+    with_queries = {int(r.round_id) for r in queued}
+    acquired = s.execute(
+        select(Round.experiment_id, Round.round_index, Acquisition.round_id, Acquisition.rank,
+               Acquisition.score, *frame_cols)
+        .join(Acquisition, Acquisition.round_id == Round.id).join(Frame, Frame.id == Acquisition.frame_id)
+        .where(Round.experiment_id.in_(ids), Round.round_index >= 1)
+    ).all()
+    rows = list(queued) + [r for r in acquired if int(r.round_id) not in with_queries]
+    stored = _round_frame_scores(s, {int(r.round_id) for r in rows})
+    checkpoints = {(int(e), int(i)): (p, h) for e, i, p, h in s.execute(
+        select(Round.experiment_id, Round.round_index, Round.checkpoint_path, Round.checkpoint_sha256)
+        .where(Round.experiment_id.in_(ids)))}
     meta = exps.set_index("experiment_id")
     out = []
     for r in rows:
@@ -114,7 +113,7 @@ def queue_rows(engine: Engine, exps: pd.DataFrame) -> pd.DataFrame:
     return table.sort_values(["seed", "round", "experiment", "rank"], kind="stable").reset_index(drop=True)
 
 
-def other_ranks(engine: Engine, exps: pd.DataFrame, queue: pd.DataFrame) -> dict[str, dict[str, dict[str, Any]]]:
+def other_ranks(s: Session, exps: pd.DataFrame, queue: pd.DataFrame) -> dict[str, dict[str, dict[str, Any]]]:
     """``"<seed>|<round>" -> frame ref -> strategy -> {rank, score_rank, of}``: for every
     frame any rule queued at that seed and round, its rank in each rule's queue there
     (None: not queued) and, where that rule's round stored frame scores, its rank by
@@ -124,14 +123,13 @@ def other_ranks(engine: Engine, exps: pd.DataFrame, queue: pd.DataFrame) -> dict
         return {}
     ids = [int(i) for i in exps["experiment_id"]]
     id_of = dict(zip(exps["experiment"], exps["experiment_id"].astype(int)))
-    with transaction(engine, read_only=True) as s:
-        round_of = {(int(e), int(i)): int(r) for r, e, i in s.execute(
-            select(Round.id, Round.experiment_id, Round.round_index).where(Round.experiment_id.in_(ids)))}
-        wanted = {round_of[(id_of[x], int(r))] for x, r in zip(queue["experiment"], queue["round"])}
-        stored = _round_frame_scores(s, wanted)
-        seed_of = dict(zip(exps["experiment_id"].astype(int), exps["seed"].astype(int)))
-        refs = {int(i): frame_ref(seed_of[int(e)], k) for i, e, k in s.execute(
-            select(Frame.id, Frame.experiment_id, Frame.key).where(Frame.experiment_id.in_(ids)))}
+    round_of = {(int(e), int(i)): int(r) for r, e, i in s.execute(
+        select(Round.id, Round.experiment_id, Round.round_index).where(Round.experiment_id.in_(ids)))}
+    wanted = {round_of[(id_of[x], int(r))] for x, r in zip(queue["experiment"], queue["round"])}
+    stored = _round_frame_scores(s, wanted)
+    seed_of = dict(zip(exps["experiment_id"].astype(int), exps["seed"].astype(int)))
+    refs = {int(i): frame_ref(seed_of[int(e)], k) for i, e, k in s.execute(
+        select(Frame.id, Frame.experiment_id, Frame.key).where(Frame.experiment_id.in_(ids)))}
     out: dict[str, dict[str, dict[str, Any]]] = {}
     for (seed, rnd), group in queue.groupby(["seed", "round"], sort=True):
         here = list(dict.fromkeys(frame_ref(seed, k) for k in group["frame_key"]))
@@ -198,19 +196,18 @@ def bev_boxes(boxes: np.ndarray) -> list[list[float]]:
     return [[round(float(v), 2) for v in row] for row in b[:, [0, 1, 3, 4, 6]]]
 
 
-def pool_frames(engine: Engine, exps: pd.DataFrame) -> pd.DataFrame:
+def pool_frames(s: Session, exps: pd.DataFrame) -> pd.DataFrame:
     """The pool every rule of a seed chose from: the frames of the seed's first experiment
     that began in the pool (still there, or labeled by a round >= 1). Columns ``seed,
     frame_key, path, domain, n_boxes, drive_id, scenario``."""
     first = exps.sort_values("experiment_id").groupby("seed", as_index=False).first()
     seed_of = dict(zip(first["experiment_id"].astype(int), first["seed"].astype(int)))
-    with transaction(engine, read_only=True) as s:
-        rows = s.execute(
-            select(Frame.experiment_id, Frame.key, Frame.path, Frame.domain, Frame.n_boxes, Frame.drive_id,
-                   Frame.scenario)
-            .where(Frame.experiment_id.in_(list(seed_of)), (Frame.split == "pool") | (Frame.labeled_round >= 1))
-            .order_by(Frame.experiment_id, Frame.key)
-        ).all()
+    rows = s.execute(
+        select(Frame.experiment_id, Frame.key, Frame.path, Frame.domain, Frame.n_boxes, Frame.drive_id,
+               Frame.scenario)
+        .where(Frame.experiment_id.in_(list(seed_of)), (Frame.split == "pool") | (Frame.labeled_round >= 1))
+        .order_by(Frame.experiment_id, Frame.key)
+    ).all()
     out = pd.DataFrame(rows, columns=["experiment_id", "frame_key", "path", "domain", "n_boxes", "drive_id",
                                       "scenario"])
     out.insert(0, "seed", out.pop("experiment_id").map(seed_of))
@@ -273,7 +270,7 @@ def mix(objects: pd.DataFrame, pool_objects: pd.DataFrame) -> dict[str, Any]:
 
 
 def frame_views(
-    engine: Engine, queue: pd.DataFrame, detect_top: int, notes: list[str]
+    s: Session, queue: pd.DataFrame, detect_top: int, notes: list[str]
 ) -> tuple[dict[str, dict[str, Any]], dict[str, dict[str, Any]]]:
     """``(frames, detections)`` of every queued frame.
 
@@ -295,7 +292,7 @@ def frame_views(
 
     def grid_of(experiment: str) -> Any:
         if experiment not in grids:
-            grids[experiment] = experiment_settings(engine, experiment).grid
+            grids[experiment] = experiment_settings(s, experiment).grid
         return grids[experiment]
 
     def remember(row: Any, points: np.ndarray, gt: np.ndarray, ignored: np.ndarray | None) -> None:
@@ -313,12 +310,12 @@ def frame_views(
     failed: list[str] = []
     for (experiment, rnd), rows in top.groupby(["experiment", "round"], sort=False):
         try:
-            panels = load_panels(engine, rows)
+            panels = load_panels(s, rows)
         except AlworkError as exc:
             failed.append(f"round {rnd} ({exc})")
             continue
         flat = [p for ps in panels.values() for p in ps]
-        ordered = [r for s in panels for r in rows[rows["strategy"] == s].itertuples(index=False)]
+        ordered = [r for strategy in panels for r in rows[rows["strategy"] == strategy].itertuples(index=False)]
         for row, panel in zip(ordered, flat):
             ref = frame_ref(row.seed, row.frame_key)
             if ref not in frames:

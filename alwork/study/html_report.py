@@ -34,7 +34,7 @@ from pathlib import Path
 from typing import Any
 
 import pandas as pd
-from sqlalchemy import Engine
+from sqlalchemy.orm import Session
 
 import alwork
 from alwork.errors import AlworkError
@@ -79,12 +79,12 @@ def _plans(table: pd.DataFrame) -> dict[str, Any] | None:
     return hd.table_payload(plans, shown)
 
 
-def _viewer(engine: Engine, exps: pd.DataFrame, picked: pd.DataFrame, detect_top: int,
+def _viewer(s: Session, exps: pd.DataFrame, picked: pd.DataFrame, detect_top: int,
             notes: list[str]) -> dict[str, Any]:
     """The picks viewer, coverage and mix parts of a page (see :mod:`alwork.study.html_data`)."""
-    queue = hd.queue_rows(engine, exps)
-    frames, dets = hd.frame_views(engine, queue, detect_top, notes)
-    pool = hd.pool_frames(engine, exps)
+    queue = hd.queue_rows(s, exps)
+    frames, dets = hd.frame_views(s, queue, detect_top, notes)
+    pool = hd.pool_frames(s, exps)
     objects = sim_objects(picked) if len(picked) else pd.DataFrame(columns=["strategy", "name", "distance"])
     pool_objects = sim_objects(pool.assign(strategy="pool")) if len(pool) else objects.iloc[0:0]
     queues = []
@@ -97,15 +97,15 @@ def _viewer(engine: Engine, exps: pd.DataFrame, picked: pd.DataFrame, detect_top
     if len(exps):
         from alwork.experiment import experiment_settings
 
-        g = experiment_settings(engine, str(exps["experiment"].iloc[0])).grid
+        g = experiment_settings(s, str(exps["experiment"].iloc[0])).grid
         grid = {"x_range": list(g.x_range), "y_range": list(g.y_range)}
-    return {"queues": queues, "ranks": hd.other_ranks(engine, exps, queue), "frames": frames,
+    return {"queues": queues, "ranks": hd.other_ranks(s, exps, queue), "frames": frames,
             "detections": dets, "detect_top": detect_top, "grid": grid, "point_scale": hd.POINT_SCALE,
             "coverage": hd.coverage(picked, pool), "mix": hd.mix(objects, pool_objects)}
 
 
 def study_page(
-    engine: Engine,
+    s: Session,
     study: str,
     table: pd.DataFrame,
     paired: pd.DataFrame,
@@ -123,7 +123,7 @@ def study_page(
     from alwork.study.report_sections import gate_markdown, gate_words, paired_markdown, saved_markdown
     from alwork.study.tables import study_experiments
 
-    exps = study_experiments(engine, study) if exps is None else exps
+    exps = study_experiments(s, study) if exps is None else exps
     axis: BudgetAxis = budget_axis(table)
     verdicts = []
     for metric in dict.fromkeys(paired["metric"]) if len(paired) else ():
@@ -131,14 +131,14 @@ def study_page(
                      for line in verdict_lines(paired, metric, min_seeds=MIN_SEEDS, gates=gate_words(gates))]
     if len(saved):
         verdicts.append(goal_verdict(saved, paired, unit=axis_unit(axis)))
-    picked = acquired_frames(engine, study, exps=exps)
+    picked = acquired_frames(s, study, exps=exps)
     own_notes: list[str] = []
     page = {
         "title": study, "kind": "study", "alwork": alwork.__version__,
         "generated": f"{datetime.now(timezone.utc):%Y-%m-%d %H:%M} UTC",
         "axis": axis, "unit": axis_unit(axis),
-        "seeds": sorted(int(s) for s in exps["seed"].unique()),
-        "strategies": [str(s) for s in dict.fromkeys(table["strategy"])] if len(table) else [],
+        "seeds": sorted(int(x) for x in exps["seed"].unique()),
+        "strategies": [str(x) for x in dict.fromkeys(table["strategy"])] if len(table) else [],
         "verdicts": verdicts,
         "tables": {
             "paired": hd.table_payload(paired, paired_markdown(paired) if len(paired) else None),
@@ -146,7 +146,7 @@ def study_page(
             "gate": hd.table_payload(gate_frame(gates), gate_markdown(gates) if gates else None),
         },
         "curves": _curves(table),
-        **_viewer(engine, exps, picked, detect_top, own_notes),
+        **_viewer(s, exps, picked, detect_top, own_notes),
     }
     plans = _plans(table) if len(saved) else None
     if plans is not None:
@@ -156,7 +156,7 @@ def study_page(
     return page
 
 
-def experiment_page(engine: Engine, experiment: str, detect_top: int = DETECT_TOP) -> dict[str, Any]:
+def experiment_page(s: Session, experiment: str, detect_top: int = DETECT_TOP) -> dict[str, Any]:
     """The page's data for one experiment: its rounds, curve and each round's picks (no
     paired or labels-saved tables: they compare rules).
 
@@ -165,11 +165,11 @@ def experiment_page(engine: Engine, experiment: str, detect_top: int = DETECT_TO
     """
     from alwork.study.tables import experiment_row
 
-    exps = experiment_row(engine, experiment)
-    table = rounds_table(engine, experiment, exps=exps)
+    exps = experiment_row(s, experiment)
+    table = rounds_table(s, experiment, exps=exps)
     empty = pd.DataFrame(columns=["strategy", "metric"])
     notes: list[str] = [] if len(table) else ["no round has started yet"]
-    page = study_page(engine, experiment, table, empty, empty, notes, detect_top, exps=exps)
+    page = study_page(s, experiment, table, empty, empty, notes, detect_top, exps=exps)
     page["kind"] = "experiment"
     return page
 

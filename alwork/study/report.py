@@ -26,15 +26,18 @@ from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from importlib import metadata
 from pathlib import Path
+from typing import Any
 
 import pandas as pd
 from matplotlib.figure import Figure
 from sqlalchemy import Engine
+from sqlalchemy.orm import Session
 
 import alwork
 from alwork.errors import AlworkError
 from alwork.fileio import atomic_path, atomic_write
 from alwork.markdown import fence, markdown_table
+from alwork.pool.db import transaction
 from alwork.study.budget import (
     LABELS_SAVED_COLUMNS,
     MIN_SEEDS,
@@ -175,12 +178,13 @@ class ReportData:
     mi_summary: pd.DataFrame | None
     notes: Sequence[str]
     config_text: str | None
-    engine: Engine
+    source: str  # the database's URL, its password hidden
     times: pd.DataFrame
     plan_lines: Sequence[str] = ()
     gallery_lines: Sequence[str] = ()
     axis: BudgetAxis = "acquired_frames"
     gates: Sequence[Gate] = ()
+    stored_config: Mapping[str, Any] | None = None  # the first experiment's, shown without config_text
 
 
 def write_report(
@@ -222,18 +226,27 @@ def write_report(
     (:func:`~alwork.study.tables.budget_axis`): acquired boxes for a study whose rounds
     are budgeted in boxes, else acquired frames.
 
+    Every table is read in one read-only transaction, so the report is one snapshot of
+    the database even while a study is committing rounds.
+
     Raises:
         AlworkError: an unknown study, or one whose AL rounds mix frame and box budgets
             (before any file is written).
     """
-    out = Path(out_dir)
-    exps = study_experiments(engine, study)  # an unknown study fails before any file is written
-    table = rounds_table(engine, study)
+    with transaction(engine, read_only=True) as s:
+        return _write_report(s, study, Path(out_dir), config_text, mi_before_csv, primary, html, detect_top)
+
+
+def _write_report(s: Session, study: str, out: Path, config_text: str | None, mi_before_csv: str | Path | None,
+                  primary: Sequence[str], html: bool, detect_top: int | None) -> Path:
+    """:func:`write_report` in the session ``s``."""
+    exps = study_experiments(s, study)  # an unknown study fails before any file is written
+    table = rounds_table(s, study)
     # So does one mixing frame and box budgets: its AUBC and plan would have no one x-axis.
     axis = budget_axis(table)
     out.mkdir(parents=True, exist_ok=True)
     _write_csv(out / "rounds.csv", table)
-    times = time_summary(stage_seconds(engine, study))
+    times = time_summary(stage_seconds(s, study))
     _write_csv(out / "timings.csv", times)
     notes: list[str] = []
     if not len(table):
@@ -241,25 +254,28 @@ def write_report(
     figures = _Figures(out, notes)
     saved = _labels_saved(table, notes)
     _write_csv(out / "labels_saved.csv", saved)
-    paired, span = _paired(engine, study, table, axis, primary, notes)
+    paired, span = _paired(s, study, table, axis, primary, notes)
     _write_csv(out / "paired.csv", paired)
-    gates = study_gates(engine, exps, scores_csv=out / GATE_SCORES)
+    gates = study_gates(s, exps, scores_csv=out / GATE_SCORES)
     _write_csv(out / "gate.csv", gate_frame(gates))
     _draw_curves(figures, table, axis)
     mi_summary = _mi_before(figures, Path(mi_before_csv) if mi_before_csv is not None else out / "mi_before.csv")
-    picked = acquired_frames(engine, study)
+    picked = acquired_frames(s, study)
     picks = _picks(figures, picked)
     plan_lines = plan_section(table, out, notes) if TARGET_METRIC in table.columns else []
-    gallery_lines = _gallery_lines(engine, study, out, notes)
+    gallery_lines = _gallery_lines(s, study, out, notes)
+    source = s.get_bind().engine.url.render_as_string(hide_password=True)
+    stored = stored_config(s, str(exps["experiment"].iloc[0])) if config_text is None else None
     report = _render(ReportData(study, exps, table, saved, paired, span, figures.drawn, picks, drive_lines(picked),
-                                mi_summary, notes, config_text, engine, times, plan_lines, gallery_lines, axis, gates))
+                                mi_summary, notes, config_text, source, times, plan_lines, gallery_lines, axis, gates,
+                                stored))
     path = out / "report.md"
     atomic_write(path, report)
     if html:
         from alwork.study.html_report import DETECT_TOP, study_page, write_html
 
         top = DETECT_TOP if detect_top is None else detect_top
-        write_html(study_page(engine, study, table, paired, saved, list(notes), top, exps=exps, gates=gates), out)
+        write_html(study_page(s, study, table, paired, saved, list(notes), top, exps=exps, gates=gates), out)
     return path
 
 
@@ -275,13 +291,13 @@ def _labels_saved(table: pd.DataFrame, notes: list[str]) -> pd.DataFrame:
     return saved
 
 
-def _paired(engine: Engine, study: str, table: pd.DataFrame, axis: BudgetAxis, primary: Sequence[str],
+def _paired(s: Session, study: str, table: pd.DataFrame, axis: BudgetAxis, primary: Sequence[str],
             notes: list[str]) -> tuple[pd.DataFrame, str]:
     """The paired AUBC table of :data:`PAIRED_METRICS` on the urban test split over
     ``axis``, and the AUBC's label span; empty (with a note) when there is nothing to pair."""
     counts = {}
     for metric, iou in PAIRED_METRICS.items():
-        c = frame_counts(engine, study, URBAN_SPLIT, iou, axis)
+        c = frame_counts(s, study, URBAN_SPLIT, iou, axis)
         counts[metric] = c[c["strategy"] != FULL]
     try:
         paired = paired_table(counts, primary=primary, n_boot=BOOTSTRAP_REPLICATES, seed=0)
@@ -348,10 +364,10 @@ def _picks(figures: _Figures, picked: pd.DataFrame) -> pd.DataFrame:
     return picks
 
 
-def _gallery_lines(engine: Engine, study: str, out: Path, notes: list[str]) -> list[str]:
+def _gallery_lines(s: Session, study: str, out: Path, notes: list[str]) -> list[str]:
     """The gallery's markdown lines (:func:`~alwork.study.gallery.write_gallery`), none with a note when it fails."""
     try:
-        gallery = write_gallery(engine, study, out)
+        gallery = write_gallery(s, study, out)
         return gallery.markdown_lines(relative_to=out)
     except AlworkError as exc:
         notes.append(f"no gallery: {exc}")
@@ -372,7 +388,7 @@ def _intro_lines(d: ReportData) -> list[str]:
         f"# Study `{d.study}`",
         "",
         f"Generated {datetime.now(timezone.utc):%Y-%m-%d %H:%M} UTC from "
-        f"`{d.engine.url.render_as_string(hide_password=True)}` by alwork {alwork.__version__}.",
+        f"`{d.source}` by alwork {alwork.__version__}.",
         "",
         f"{len(d.exps)} experiment{'s' if len(d.exps) != 1 else ''}: strategies {', '.join(strategies)}; seeds "
         f"{', '.join(str(s) for s in seeds)}."
@@ -488,7 +504,7 @@ def _closing_lines(d: ReportData) -> list[str]:
     else:
         first = str(d.exps["experiment"].iloc[0])
         lines += [f"The resolved config stored with `{first}` (strategy and seed differ per experiment):",
-                  "", fence(json.dumps(stored_config(d.engine, first), indent=2, sort_keys=True), "json"), ""]
+                  "", fence(json.dumps(d.stored_config, indent=2, sort_keys=True), "json"), ""]
     lines += ["## Versions", "", markdown_table(pd.DataFrame(list(versions().items()),
                                                             columns=["package", "version"])), ""]
     return lines

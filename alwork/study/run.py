@@ -122,7 +122,8 @@ def _run_one(run: Run, engine, only_round0: bool, device: str | None = None) -> 
             init_experiment(engine, run.name, run.settings, progress)
         # The experiment's stored config rules its rounds (and its round-0 sharing key): a
         # study begun before a default changed resumes as it was started.
-        run = replace(run, settings=experiment_settings(engine, run.name))
+        with transaction(engine, read_only=True) as s:
+            run = replace(run, settings=experiment_settings(s, run.name))
         shown = _prefixed(progress, run.name)
         backend = make_backend(run.settings, runs_dir(run.name), progress=shown, device=device)
         _shared_round0(run, root)

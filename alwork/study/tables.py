@@ -2,7 +2,10 @@
 
 A study is the set of experiments named ``<study>-<strategy>-s<seed>``, with the
 full-pool reference ``<study>-full-s<seed>`` (every pool frame labeled in round 1) as the
-ceiling. These are the only database reads of the report; everything after them
+ceiling. These are the only database reads of the report; each takes the caller's
+``Session``, so that a report opens one read-only transaction
+(``alwork.pool.db.transaction(engine, read_only=True)``) and every table of it reads the
+same snapshot, even while a study is committing rounds. Everything after them
 (:mod:`alwork.study.budget`, :mod:`alwork.study.picks`, :mod:`alwork.study.figures`) is
 pure functions of the tables returned here.
 
@@ -32,11 +35,11 @@ from typing import Any, Literal, get_args
 
 import numpy as np
 import pandas as pd
-from sqlalchemy import Engine, func, select
+from sqlalchemy import func, select
+from sqlalchemy.orm import Session
 
 from alwork.acquire.cost import stored_cost
 from alwork.errors import AlworkError
-from alwork.pool.db import transaction
 from alwork.pool.schema import Acquisition, Experiment, Frame, Metric, Round
 from alwork.pool.store import json_value
 from alwork.study.roles import FULL
@@ -75,7 +78,7 @@ def stored_config_of(exp: Experiment) -> dict[str, Any]:
     return config if isinstance(config, dict) else {}
 
 
-def study_experiments(engine: Engine, study: str) -> pd.DataFrame:
+def study_experiments(s: Session, study: str) -> pd.DataFrame:
     """The study's experiments: ``experiment_id, experiment, strategy, seed``.
 
     Strategy and seed come from the stored config (``config['al']['strategy']``,
@@ -87,21 +90,20 @@ def study_experiments(engine: Engine, study: str) -> pd.DataFrame:
             lists the studies the database does hold.
     """
     pattern = _name_pattern(study)
-    with transaction(engine, read_only=True) as s:
-        experiments = s.execute(select(Experiment).order_by(Experiment.id)).scalars().all()
-        rows = []
-        for exp in experiments:
-            m = pattern.match(exp.name)
-            if m is None:
-                continue
-            config = stored_config_of(exp)
-            al = config.get("al") if isinstance(config.get("al"), dict) else {}
-            strategy = str(al.get("strategy") or m["strategy"])
-            if strategy == FULL or m["strategy"] == FULL:
-                strategy = FULL
-            seed = config.get("seed", exp.seed)
-            rows.append((exp.id, exp.name, strategy, int(seed)))
-        names = [e.name for e in experiments]
+    experiments = s.execute(select(Experiment).order_by(Experiment.id)).scalars().all()
+    rows = []
+    for exp in experiments:
+        m = pattern.match(exp.name)
+        if m is None:
+            continue
+        config = stored_config_of(exp)
+        al = config.get("al") if isinstance(config.get("al"), dict) else {}
+        strategy = str(al.get("strategy") or m["strategy"])
+        if strategy == FULL or m["strategy"] == FULL:
+            strategy = FULL
+        seed = config.get("seed", exp.seed)
+        rows.append((exp.id, exp.name, strategy, int(seed)))
+    names = [e.name for e in experiments]
     if not rows:
         studies = sorted({m[1] for n in names if (m := re.match(r"^(.+)-[^-]+-s\d+$", n))})
         known = ", ".join(studies) if studies else "none"
@@ -133,7 +135,7 @@ def metric_columns(table: pd.DataFrame) -> list[str]:
     return [c for c in table.columns if c not in BASE_COLUMNS]
 
 
-def rounds_table(engine: Engine, study: str, exps: pd.DataFrame | None = None) -> pd.DataFrame:
+def rounds_table(s: Session, study: str, exps: pd.DataFrame | None = None) -> pd.DataFrame:
     """Every round of every experiment of ``study``, one row each.
 
     ``exps`` (rows of :func:`study_experiments`) takes those experiments instead of the
@@ -146,8 +148,8 @@ def rounds_table(engine: Engine, study: str, exps: pd.DataFrame | None = None) -
     (NaN where a round has not been evaluated yet). Rows are ordered by strategy
     (random first, full last), seed and round.
     """
-    exps = study_experiments(engine, study) if exps is None else exps
-    rounds, acquired, costs, metrics = _round_rows(engine, [int(i) for i in exps["experiment_id"]])
+    exps = study_experiments(s, study) if exps is None else exps
+    rounds, acquired, costs, metrics = _round_rows(s, [int(i) for i in exps["experiment_id"]])
     table = pd.DataFrame(
         rounds,
         columns=["round_id", "experiment_id", "round", "round_strategy", "status",
@@ -164,35 +166,34 @@ def rounds_table(engine: Engine, study: str, exps: pd.DataFrame | None = None) -
     return table[BASE_COLUMNS + metric_cols]
 
 
-def _round_rows(engine: Engine, ids: list[int]) -> tuple[list, list, dict[int, Any], list]:
-    """What :func:`rounds_table` reads of experiments ``ids``, in one read-only transaction:
-    their rounds, the frames (and boxes) each round acquired per domain, each experiment's
-    labelling cost and every stored metric."""
-    with transaction(engine, read_only=True) as s:
-        rounds = s.execute(
-            select(
-                Round.id, Round.experiment_id, Round.round_index, Round.strategy, Round.status,
-                Round.budget_unit, Round.budget, Round.pool_mi_mean, Round.init, Round.train_steps,
-            ).where(Round.experiment_id.in_(ids))
-        ).all()
-        boxes = func.coalesce(Frame.n_boxes, Acquisition.n_boxes, 0)
-        acquired = s.execute(
-            select(
-                Acquisition.experiment_id, Round.round_index, Frame.domain,
-                func.count(), func.sum(boxes),
-            )
-            .join(Round, Round.id == Acquisition.round_id)
-            .join(Frame, Frame.id == Acquisition.frame_id)
-            .where(Acquisition.experiment_id.in_(ids))
-            .group_by(Acquisition.experiment_id, Round.round_index, Frame.domain)
-        ).all()
-        costs = {i: stored_cost(c) for i, c in s.execute(
-            select(Experiment.id, Experiment.config).where(Experiment.id.in_(ids)))}
-        metrics = s.execute(
-            select(Metric.round_id, Metric.split, Metric.name, Metric.value)
-            .join(Round, Round.id == Metric.round_id)
-            .where(Round.experiment_id.in_(ids))
-        ).all()
+def _round_rows(s: Session, ids: list[int]) -> tuple[list, list, dict[int, Any], list]:
+    """What :func:`rounds_table` reads of experiments ``ids``: their rounds, the frames
+    (and boxes) each round acquired per domain, each experiment's labelling cost and every
+    stored metric."""
+    rounds = s.execute(
+        select(
+            Round.id, Round.experiment_id, Round.round_index, Round.strategy, Round.status,
+            Round.budget_unit, Round.budget, Round.pool_mi_mean, Round.init, Round.train_steps,
+        ).where(Round.experiment_id.in_(ids))
+    ).all()
+    boxes = func.coalesce(Frame.n_boxes, Acquisition.n_boxes, 0)
+    acquired = s.execute(
+        select(
+            Acquisition.experiment_id, Round.round_index, Frame.domain,
+            func.count(), func.sum(boxes),
+        )
+        .join(Round, Round.id == Acquisition.round_id)
+        .join(Frame, Frame.id == Acquisition.frame_id)
+        .where(Acquisition.experiment_id.in_(ids))
+        .group_by(Acquisition.experiment_id, Round.round_index, Frame.domain)
+    ).all()
+    costs = {i: stored_cost(c) for i, c in s.execute(
+        select(Experiment.id, Experiment.config).where(Experiment.id.in_(ids)))}
+    metrics = s.execute(
+        select(Metric.round_id, Metric.split, Metric.name, Metric.value)
+        .join(Round, Round.id == Metric.round_id)
+        .where(Round.experiment_id.in_(ids))
+    ).all()
     return rounds, acquired, costs, metrics
 
 
@@ -290,7 +291,7 @@ def check_axis(axis: str) -> BudgetAxis:
 
 
 def frame_counts(
-    engine: Engine, study: str, split: str = URBAN_SPLIT, iou: float = 0.5, axis: BudgetAxis | None = None
+    s: Session, study: str, split: str = URBAN_SPLIT, iou: float = 0.5, axis: BudgetAxis | None = None
 ) -> pd.DataFrame:
     """Per-frame test counts of every evaluated round (``frame_results``): columns
     ``strategy, seed, round, budget, frame_key, tp, fp, fn, drive`` at 3D IoU ``iou`` on
@@ -302,19 +303,18 @@ def frame_counts(
     mixing the two)."""
     from alwork.pool.schema import FrameResult
 
-    exps = study_experiments(engine, study)
+    exps = study_experiments(s, study)
     ids = [int(i) for i in exps["experiment_id"]]
-    with transaction(engine, read_only=True) as s:
-        rows = s.execute(
-            select(Round.experiment_id, Round.round_index, Frame.key, FrameResult.tp, FrameResult.fp,
-                   FrameResult.fn, Frame.drive_id)
-            .join(Round, Round.id == FrameResult.round_id)
-            .join(Frame, Frame.id == FrameResult.frame_id)
-            .where(Round.experiment_id.in_(ids), Frame.split == split, FrameResult.iou == iou)
-        ).all()
+    rows = s.execute(
+        select(Round.experiment_id, Round.round_index, Frame.key, FrameResult.tp, FrameResult.fp,
+               FrameResult.fn, Frame.drive_id)
+        .join(Round, Round.id == FrameResult.round_id)
+        .join(Frame, Frame.id == FrameResult.frame_id)
+        .where(Round.experiment_id.in_(ids), Frame.split == split, FrameResult.iou == iou)
+    ).all()
     counts = pd.DataFrame(rows, columns=["experiment_id", "round", "frame_key", "tp", "fp", "fn", "drive"])
     counts = exps.merge(counts, on="experiment_id", how="inner")
-    table = rounds_table(engine, study)
+    table = rounds_table(s, study)
     axis = budget_axis(table) if axis is None else check_axis(axis)
     acquired = table[["experiment", "round", axis]].rename(columns={axis: "budget"})
     counts = counts.merge(acquired, on=["experiment", "round"], how="left")
@@ -323,55 +323,52 @@ def frame_counts(
 
 
 def acquired_frames(
-    engine: Engine, study: str, include_initial: bool = False, exps: pd.DataFrame | None = None
+    s: Session, study: str, include_initial: bool = False, exps: pd.DataFrame | None = None
 ) -> pd.DataFrame:
     """One row per frame a study's rounds acquired: ``experiment, strategy, seed, round,
     frame_key, path, domain, n_boxes, drive_id, scenario`` (round 0's initial set only
     with ``include_initial``). ``drive_id`` is None for a frame without a drive (i.i.d.:
     its own), ``scenario`` None where unknown (KITTI, frames migrated without one).
     ``exps`` as in :func:`rounds_table`."""
-    exps = study_experiments(engine, study) if exps is None else exps
+    exps = study_experiments(s, study) if exps is None else exps
     ids = [int(i) for i in exps["experiment_id"]]
-    with transaction(engine, read_only=True) as s:
-        q = (
-            select(Acquisition.experiment_id, Round.round_index, Frame.key, Frame.path, Frame.domain,
-                   func.coalesce(Frame.n_boxes, Acquisition.n_boxes), Frame.drive_id, Frame.scenario)
-            .join(Round, Round.id == Acquisition.round_id)
-            .join(Frame, Frame.id == Acquisition.frame_id)
-            .where(Acquisition.experiment_id.in_(ids))
-        )
-        if not include_initial:
-            q = q.where(Round.round_index >= 1)
-        rows = s.execute(q.order_by(Acquisition.experiment_id, Round.round_index, Acquisition.rank)).all()
+    q = (
+        select(Acquisition.experiment_id, Round.round_index, Frame.key, Frame.path, Frame.domain,
+               func.coalesce(Frame.n_boxes, Acquisition.n_boxes), Frame.drive_id, Frame.scenario)
+        .join(Round, Round.id == Acquisition.round_id)
+        .join(Frame, Frame.id == Acquisition.frame_id)
+        .where(Acquisition.experiment_id.in_(ids))
+    )
+    if not include_initial:
+        q = q.where(Round.round_index >= 1)
+    rows = s.execute(q.order_by(Acquisition.experiment_id, Round.round_index, Acquisition.rank)).all()
     columns = ["frame_key", "path", "domain", "n_boxes", "drive_id", "scenario"]
     frames = pd.DataFrame(rows, columns=["experiment_id", "round", *columns])
     frames = exps.merge(frames, on="experiment_id", how="inner").drop(columns="experiment_id")
     return frames[["experiment", "strategy", "seed", "round", *columns]]
 
 
-def stored_config(engine: Engine, experiment: str) -> dict[str, Any]:
+def stored_config(s: Session, experiment: str) -> dict[str, Any]:
     """The resolved config stored with ``experiment``."""
-    with transaction(engine, read_only=True) as s:
-        exp = s.execute(select(Experiment).where(Experiment.name == experiment)).scalar_one()
-        return stored_config_of(exp)
+    exp = s.execute(select(Experiment).where(Experiment.name == experiment)).scalar_one()
+    return stored_config_of(exp)
 
 
 STAGES = ("score", "select", "label", "train", "evaluate")
 
 
-def stage_seconds(engine: Engine, study: str) -> pd.DataFrame:
+def stage_seconds(s: Session, study: str) -> pd.DataFrame:
     """Wall time of every round of the study by stage, from ``rounds.timings``.
 
     One row per (experiment, round): ``experiment, strategy, seed, round`` and one column
     per stage of :data:`STAGES` in seconds (0.0 where the stage did not run, e.g. scoring
     in round 0); stages a backend adds beyond these are summed into ``other``.
     """
-    exps = study_experiments(engine, study)
+    exps = study_experiments(s, study)
     ids = [int(i) for i in exps["experiment_id"]]
-    with transaction(engine, read_only=True) as s:
-        rows = s.execute(
-            select(Round.experiment_id, Round.round_index, Round.timings).where(Round.experiment_id.in_(ids))
-        ).all()
+    rows = s.execute(
+        select(Round.experiment_id, Round.round_index, Round.timings).where(Round.experiment_id.in_(ids))
+    ).all()
     records = []
     for experiment_id, index, timings in rows:
         timings = json_value(timings)
@@ -403,7 +400,7 @@ def time_summary(seconds: pd.DataFrame) -> pd.DataFrame:
     return out
 
 
-def experiment_row(engine: Engine, experiment: str) -> pd.DataFrame:
+def experiment_row(s: Session, experiment: str) -> pd.DataFrame:
     """One experiment as a one-row :func:`study_experiments` table (``experiment_id,
     experiment, strategy, seed``), whatever its name: a lone experiment's page and
     tracking read its rounds through :func:`rounds_table` with it.
@@ -411,11 +408,10 @@ def experiment_row(engine: Engine, experiment: str) -> pd.DataFrame:
     Raises:
         AlworkError: no experiment of that name.
     """
-    with transaction(engine, read_only=True) as s:
-        exp = s.execute(select(Experiment).where(Experiment.name == experiment)).scalar_one_or_none()
-        if exp is None:
-            raise AlworkError(f"no experiment {experiment!r} in the database (alwork init creates one)")
-        config, row = stored_config_of(exp), (exp.id, exp.name, exp.seed)
+    exp = s.execute(select(Experiment).where(Experiment.name == experiment)).scalar_one_or_none()
+    if exp is None:
+        raise AlworkError(f"no experiment {experiment!r} in the database (alwork init creates one)")
+    config, row = stored_config_of(exp), (exp.id, exp.name, exp.seed)
     al = config.get("al") if isinstance(config.get("al"), dict) else {}
     return pd.DataFrame([(row[0], row[1], str(al.get("strategy") or "?"), int(config.get("seed", row[2])))],
                         columns=["experiment_id", "experiment", "strategy", "seed"])

@@ -130,10 +130,12 @@ def sync_study(engine: Engine, study: str, cfg: TrackingConfig, report_dir: str 
     if cfg.backend == "none":
         return []
     client_class = _mlflow_client()
+    from alwork.pool.db import transaction
     from alwork.study.tables import study_experiments
 
     try:
-        study_experiments(engine, study)
+        with transaction(engine, read_only=True) as s:
+            study_experiments(s, study)
     except AlworkError:
         return []  # nothing of the study in the database yet: nothing to mirror
     try:
@@ -162,14 +164,16 @@ def _find_run(client: Any, exp_id: str, tag: str, value: str) -> Any | None:
 
 
 def _sync(client: Any, engine: Engine, study: str, cfg: TrackingConfig, report_dir: str | Path | None) -> list[str]:
+    from alwork.pool.db import transaction
     from alwork.study.tables import rounds_table, study_experiments
 
     exp_id = _experiment_id(client, cfg)
     parent = _find_run(client, exp_id, STUDY_TAG, study) or client.create_run(
         exp_id, run_name=study, tags={STUDY_TAG: study})
-    table = rounds_table(engine, study)
+    with transaction(engine, read_only=True) as s:
+        table, exps = rounds_table(s, study), study_experiments(s, study)
     ids = [_sync_run(client, exp_id, engine, row, table, {"mlflow.parentRunId": parent.info.run_id})
-           for row in study_experiments(engine, study).itertuples(index=False)]
+           for row in exps.itertuples(index=False)]
     if report_dir is not None:
         for name in REPORT_FILES:
             if (Path(report_dir) / name).is_file():
@@ -190,6 +194,7 @@ def _sync_run(client: Any, exp_id: str, engine: Engine, row: Any, table: pd.Data
     the run's id."""
     from mlflow.entities import Metric, RunTag
 
+    from alwork.pool.db import transaction
     from alwork.study.tables import budget_axis, metric_columns, stored_config
 
     name = str(row.experiment)
@@ -200,7 +205,9 @@ def _sync_run(client: Any, exp_id: str, engine: Engine, row: Any, table: pd.Data
             LAST_ROUND_TAG: "-1", **tags})
     run_id = run.info.run_id
     if not run.data.params:  # also a run created by a sync cut short before its parameters
-        for key, value in flat_params(stored_config(engine, name)).items():
+        with transaction(engine, read_only=True) as s:
+            config = stored_config(s, name)
+        for key, value in flat_params(config).items():
             client.log_param(run_id, key, value)
     last = int(client.get_run(run_id).data.tags.get(LAST_ROUND_TAG, "-1"))
     own = table[(table["experiment"] == name) & (table["status"] == "done") & (table["round"] > last)]
@@ -228,10 +235,12 @@ def sync_experiment(engine: Engine, experiment: str, cfg: TrackingConfig,
     if cfg.backend == "none":
         return None
     client_class = _mlflow_client()
+    from alwork.pool.db import transaction
     from alwork.study.tables import experiment_row, rounds_table
 
-    exps = experiment_row(engine, experiment)
-    table = rounds_table(engine, experiment, exps=exps)
+    with transaction(engine, read_only=True) as s:
+        exps = experiment_row(s, experiment)
+        table = rounds_table(s, experiment, exps=exps)
     try:
         client = _client(client_class, cfg)
         return _sync_run(client, _experiment_id(client, cfg), engine, next(exps.itertuples(index=False)), table, {})

@@ -25,7 +25,8 @@ def test_init_writes_splits_and_stores_the_resolved_config(tmp_path):
     with transaction(engine, read_only=True) as session:
         table = split_counts(session, "e").set_index("split")
     assert table.loc["pool", "frames"] == 3 and table.loc["pool", "boxes"] > 0
-    assert experiment_settings(engine, "e") == s
+    with transaction(engine, read_only=True) as session:
+        assert experiment_settings(session, "e") == s
     assert (tmp_path / "data" / "e" / "pool_urban" / "manifest.json").exists()
     # No round 0 yet: an init interrupted there continues, adding no frame twice.
     assert init_experiment(engine, "e", s) == counts

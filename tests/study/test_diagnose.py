@@ -142,12 +142,19 @@ def study_engine(study_db):
     engine.dispose()
 
 
-def test_redundancy_table_reads_each_rounds_pool_and_picks(study_engine):
+@pytest.fixture
+def study_session(study_engine):
+    """A read-only session of the study, as a report or the diagnose script holds one."""
+    with transaction(study_engine, read_only=True) as s:
+        yield s
+
+
+def test_redundancy_table_reads_each_rounds_pool_and_picks(study_session):
     """Round 1 of d-mi-s0: pool positions 0, 1, 2, 3, 5 (mean pair distance 24 / 10), picks
     0 and 1. Round 2: pool 2, 3, 5 (mean 2; the frames labeled before left out), picks 2
     and 3. A round of one pick has no spread, the rounds after it do; a pool of two, both
     picked, spreads 1; the full reference is not a strategy."""
-    table = redundancy_table(study_engine, "d")
+    table = redundancy_table(study_session, "d")
     assert list(table.columns) == ["strategy", "seed", "round", "spread"]
     rows = {(r.strategy, r.seed, r.round): r.spread for r in table.itertuples()}
     assert rows == {
@@ -156,7 +163,7 @@ def test_redundancy_table_reads_each_rounds_pool_and_picks(study_engine):
         ("random", 1, 1): pytest.approx(5 / 2.4),
         ("random", 1, 3): pytest.approx(1.0),
     }
-    never_ran = redundancy_table(study_engine, "other")
+    never_ran = redundancy_table(study_session, "other")
     assert never_ran.empty and list(never_ran.columns) == ["strategy", "seed", "round", "spread"]
 
 
@@ -172,16 +179,17 @@ def test_diagnostics_read_while_a_study_holds_the_write_lock(study_db, study_eng
     writer = sqlite3.connect(study_db, isolation_level=None)
     writer.execute("BEGIN IMMEDIATE")
     try:
-        assert len(redundancy_table(engine, "d")) == 4
-        assert len(round1_scores(engine, "d", 0)[0]) == 5
+        with transaction(engine, read_only=True) as s:
+            assert len(redundancy_table(s, "d")) == 4
+            assert len(round1_scores(s, "d", 0)[0]) == 5
     finally:
         writer.execute("ROLLBACK")
         writer.close()
         engine.dispose()
 
 
-def test_round1_scores_are_the_pool_of_round_one_of_the_seeds_first_experiment(study_engine):
-    table, refs, experiment = round1_scores(study_engine, "d", 0)
+def test_round1_scores_are_the_pool_of_round_one_of_the_seeds_first_experiment(study_session):
+    table, refs, experiment = round1_scores(study_session, "d", 0)
     assert experiment == "d-mi-s0"  # not the full reference of the same seed
     assert [r.key for r in refs] == ["P1", "P2", "P3", "P4", "P5"]  # L0 was labeled before
     assert table["frame_key"].tolist() == ["P1", "P2", "P3", "P4", "P5"]
@@ -189,7 +197,7 @@ def test_round1_scores_are_the_pool_of_round_one_of_the_seeds_first_experiment(s
     assert table["n_detections"].tolist() == [2] * 5 and table["softmax_entropy"].tolist() == [0.5] * 5
     assert table["aleatoric"].isna().all()
     assert list(table.columns) == ["frame_key", "n_detections", *SCORE_COLUMNS]
-    other, _, name = round1_scores(study_engine, "d", 1)
+    other, _, name = round1_scores(study_session, "d", 1)
     assert name == "d-random-s1" and other["mi"].tolist() == [101.0, 102.0, 103.0, 104.0, 106.0]
     with pytest.raises(ValueError, match="study 'd' has no acquisition experiment for seed 5"):
-        round1_scores(study_engine, "d", 5)
+        round1_scores(study_session, "d", 5)

@@ -12,6 +12,8 @@ own, in-process with the study's own code (``plan_runs`` / ``run_one``).
 from __future__ import annotations
 
 import sqlite3
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -20,9 +22,10 @@ import pytest
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.colors import Normalize
 from matplotlib.figure import Figure
+from sqlalchemy.orm import Session
 
 from alwork.errors import AlworkError
-from alwork.pool import open_db
+from alwork.pool import open_db, transaction
 from alwork.study.gallery import (
     MI_CMAP,
     TABLE_COLUMNS,
@@ -106,6 +109,17 @@ def _copy(path: Path, dst: Path, *statements: str) -> str:
     return f"sqlite:///{dst}"
 
 
+@contextmanager
+def _session(url: str) -> Iterator[Session]:
+    """A read-only session of the database at ``url``, as the report holds one."""
+    engine = open_db(url)
+    try:
+        with transaction(engine, read_only=True) as s:
+            yield s
+    finally:
+        engine.dispose()
+
+
 def _png_size(path: Path) -> tuple[int, int]:
     data = path.read_bytes()
     assert data[:8] == b"\x89PNG\r\n\x1a\n", f"{path} is not a PNG"
@@ -113,11 +127,8 @@ def _png_size(path: Path) -> tuple[int, int]:
 
 
 def test_gallery_shows_the_top_picks_of_round_one(study_db, tmp_path):
-    engine = open_db(f"sqlite:///{study_db}")
-    try:
-        result = write_gallery(engine, STUDY, tmp_path / "out")
-    finally:
-        engine.dispose()
+    with _session(f"sqlite:///{study_db}") as s:
+        result = write_gallery(s, STUDY, tmp_path / "out")
     picks = _round1(study_db)
     assert result.seed == SEED and result.round_index == 1 and result.notes == []
     assert list(result.paths) == ["random", "mi", "mi_cap2"]
@@ -160,17 +171,14 @@ def test_panels_and_captions_follow_the_ranks_and_absent_strategies_are_noted(st
     # mi_cap2's round 1 removed: as if that run had not got there yet.
     url = _copy(study_db, tmp_path / "copy.sqlite", f"DELETE FROM rounds WHERE round_index = 1 AND experiment_id = "
                                     f"(SELECT id FROM experiments WHERE name = '{STUDY}-mi_cap2-s{SEED}')")
-    engine = open_db(url)
-    try:
-        picks, notes, seed = round_picks(engine, STUDY, None, ("mi", "mi_cap2", "softmax_entropy"))
+    with _session(url) as s:
+        picks, notes, seed = round_picks(s, STUDY, None, ("mi", "mi_cap2", "softmax_entropy"))
         assert seed == SEED and set(picks["strategy"]) == {"mi"}
         assert notes == [f"strategy 'softmax_entropy' is not in study '{STUDY}' (seed {SEED}): not drawn",
                          f"{STUDY}-mi_cap2-s{SEED} has not selected round 1 yet: 'mi_cap2' not drawn"]
-        panels = load_panels(engine, top_picks(picks, 3))
-        result = write_gallery(engine, STUDY, tmp_path / "out", strategies=("mi", "mi_cap2", "softmax_entropy"),
+        panels = load_panels(s, top_picks(picks, 3))
+        result = write_gallery(s, STUDY, tmp_path / "out", strategies=("mi", "mi_cap2", "softmax_entropy"),
                                top=3)
-    finally:
-        engine.dispose()
     expected = _round1(study_db).query("strategy == 'mi'").head(3)
     assert list(panels) == ["mi"] and list(result.paths) == ["mi"]
     assert result.notes == notes and len(result.table) == 3
@@ -186,34 +194,25 @@ def test_panels_and_captions_follow_the_ranks_and_absent_strategies_are_noted(st
 
 
 def test_a_study_without_round_one_or_its_checkpoint_is_one_clear_line(study_db, tmp_path):
-    engine = open_db(f"sqlite:///{study_db}")
-    try:
+    with _session(f"sqlite:///{study_db}") as s:
         with pytest.raises(AlworkError, match=r"no experiments of study 'nope'"):
-            write_gallery(engine, "nope", tmp_path / "a")
+            write_gallery(s, "nope", tmp_path / "a")
         with pytest.raises(AlworkError, match=rf"study '{STUDY}' has no seed 7 \(seeds: {SEED}\)"):
-            write_gallery(engine, STUDY, tmp_path / "a", seed=7)
+            write_gallery(s, STUDY, tmp_path / "a", seed=7)
         with pytest.raises(AlworkError, match=r"has none of the strategies coreset \(it has mi, mi_cap2, random\)"):
-            write_gallery(engine, STUDY, tmp_path / "a", strategies=("coreset",))
-    finally:
-        engine.dispose()
+            write_gallery(s, STUDY, tmp_path / "a", strategies=("coreset",))
     url = _copy(study_db, tmp_path / "no_round1.sqlite", "DELETE FROM rounds WHERE round_index >= 1")
-    engine = open_db(url)
-    try:
+    with _session(url) as s:
         with pytest.raises(AlworkError) as info:
-            write_gallery(engine, STUDY, tmp_path / "a")
-    finally:
-        engine.dispose()
+            write_gallery(s, STUDY, tmp_path / "a")
     message = str(info.value)
     assert message.startswith(f"study '{STUDY}', seed {SEED}: no round 1 has selected frames yet")
     assert "\n" not in message
     url = _copy(study_db, tmp_path / "no_checkpoint.sqlite",
                 f"UPDATE rounds SET checkpoint_path = '{tmp_path}/gone.pt' WHERE round_index = 0")
-    engine = open_db(url)
-    try:
+    with _session(url) as s:
         with pytest.raises(AlworkError, match=rf"^{STUDY}-random-s{SEED}: checkpoint .*gone.pt of round 0 is missing$"):
-            write_gallery(engine, STUDY, tmp_path / "a")
-    finally:
-        engine.dispose()
+            write_gallery(s, STUDY, tmp_path / "a")
     assert not (tmp_path / "a").exists()  # refused before anything was written
 
 
@@ -273,14 +272,11 @@ def test_the_report_page_carries_the_galleries_detections(study_db, tmp_path):
     from alwork.study.tables import rounds_table
 
     empty = pd.DataFrame(columns=["strategy", "metric"])
-    engine = open_db(f"sqlite:///{study_db}")
-    try:
-        picks, _, _ = round_picks(engine, STUDY, strategies=("random", "mi", "mi_cap2"))
+    with _session(f"sqlite:///{study_db}") as s:
+        picks, _, _ = round_picks(s, STUDY, strategies=("random", "mi", "mi_cap2"))
         top = top_picks(picks, 2)
-        panels = load_panels(engine, top)
-        page = study_page(engine, STUDY, rounds_table(engine, STUDY), empty, empty, [], detect_top=2)
-    finally:
-        engine.dispose()
+        panels = load_panels(s, top)
+        page = study_page(s, STUDY, rounds_table(s, STUDY), empty, empty, [], detect_top=2)
     assert len(page["detections"]) == len(top) == 6
     for row, panel in zip(top.itertuples(index=False), [p for ps in panels.values() for p in ps]):
         det = page["detections"][f"{row.experiment}|1|{frame_ref(SEED, row.frame_key)}"]
@@ -289,12 +285,9 @@ def test_the_report_page_carries_the_galleries_detections(study_db, tmp_path):
         assert det["p"] == pytest.approx(panel.det_p, abs=1e-4)
     url = _copy(study_db, tmp_path / "no_checkpoint.sqlite",
                 f"UPDATE rounds SET checkpoint_path = '{tmp_path}/gone.pt' WHERE round_index = 0")
-    engine = open_db(url)
-    try:
+    with _session(url) as s:
         notes: list[str] = []
-        page = study_page(engine, STUDY, rounds_table(engine, STUDY), empty, empty, notes, detect_top=2)
-    finally:
-        engine.dispose()
+        page = study_page(s, STUDY, rounds_table(s, STUDY), empty, empty, notes, detect_top=2)
     assert page["detections"] == {}
     assert set(page["frames"]) == {frame_ref(SEED, k) for k in picks["frame_key"]}
     assert [n for n in notes if "without detections" in n] == [n for n in notes if "queues" in n]

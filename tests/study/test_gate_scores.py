@@ -38,6 +38,12 @@ def _plant_errors(engine, tmp_path) -> None:
                 s.add(FrameResult(round_id=r0.id, frame_id=f.id, iou=0.5, tp=0, fp=i, fn=seed % 2))
 
 
+def _gates(engine, study: str = "pg", **kwargs):
+    """:func:`study_gates` of ``study``, read in one read-only transaction as a report reads it."""
+    with transaction(engine, read_only=True) as s:
+        return study_gates(s, study_experiments(s, study), **kwargs)
+
+
 def test_planted_scores_equal_to_the_errors_rank_them_perfectly(tmp_path):
     """mi equal to the errors gives Spearman 1 on each seed, se their negative -1; the
     source names this study's round-0 models, frames and seeds."""
@@ -47,7 +53,7 @@ def test_planted_scores_equal_to_the_errors_rank_them_perfectly(tmp_path):
              "mi": float(i + seed % 2), "se": -float(i)} for seed in (0, 1) for i in range(PLANTED)]
     path = tmp_path / GATE_SCORES
     pd.DataFrame(rows).to_csv(path, index=False)
-    gates = {g.strategy: g for g in study_gates(engine, study_experiments(engine, "pg"), scores_csv=path)}
+    gates = {g.strategy: g for g in _gates(engine, scores_csv=path)}
     assert sorted(gates) == ["entropy", "mi"]
     assert gates["mi"].spearman == pytest.approx(1.0) and gates["mi"].sentence is None
     assert gates["mi"].source == "measured on this study's round-0 models: 24 urban test frames, 2 seeds"
@@ -56,7 +62,7 @@ def test_planted_scores_equal_to_the_errors_rank_them_perfectly(tmp_path):
     # Seed 1's scores reversed: the mean of the per-seed Spearman, (1 + -1) / 2.
     flipped = pd.DataFrame(rows).assign(mi=lambda d: np.where(d["seed"] == 1, -d["mi"], d["mi"]))
     flipped.to_csv(path, index=False)
-    (mi,) = [g for g in study_gates(engine, study_experiments(engine, "pg"), scores_csv=path) if g.strategy == "mi"]
+    (mi,) = [g for g in _gates(engine, scores_csv=path) if g.strategy == "mi"]
     assert mi.spearman == pytest.approx(0.0)
     engine.dispose()
 

@@ -158,13 +158,14 @@ def test_the_pages_tables_equal_the_csv_files(page, name):
 
 
 def test_an_experiments_page_loads_and_draws_its_picks(browser, tmp_path):
-    from alwork.pool import open_db
+    from alwork.pool import open_db, transaction
     from alwork.study.html_report import experiment_page, write_html
 
     build_study(tmp_path, seeds={"mi": (0,)}, full=False).dispose()
     engine = open_db(f"sqlite:///{tmp_path}/pg.sqlite")
     try:
-        path = write_html(experiment_page(engine, "pg-mi-s0", detect_top=0), tmp_path / "exp")
+        with transaction(engine, read_only=True) as s:
+            path = write_html(experiment_page(s, "pg-mi-s0", detect_top=0), tmp_path / "exp")
     finally:
         engine.dispose()
     browser.get(path.as_uri())

@@ -136,14 +136,16 @@ def test_a_1000_frame_pool_renders_under_8_mb_and_60_s(tmp_path):
     # Every scan holds more occupied cells than the page keeps: each frame at its cap.
     engine = build_study(tmp_path, seeds={"random": (0,), "mi": (0,)}, n=1000, rounds=2, per_round=100,
                          clutter=3000)
+    from alwork.pool import transaction
     from alwork.study.html_report import study_page
     from alwork.study.tables import rounds_table
 
-    table = rounds_table(engine, "pg")
     empty = pd.DataFrame(columns=["strategy", "metric"])
-    start = time.perf_counter()
-    text = render(study_page(engine, "pg", table, empty, empty, [], detect_top=0))
-    seconds = time.perf_counter() - start
+    with transaction(engine, read_only=True) as s:
+        table = rounds_table(s, "pg")
+        start = time.perf_counter()
+        text = render(study_page(s, "pg", table, empty, empty, [], detect_top=0))
+        seconds = time.perf_counter() - start
     data = read_page_data(text)
     assert len(data["frames"]) == 1000  # the full reference queues the whole pool
     assert {len(hd.decode_points(f["points"])) for f in data["frames"].values()} == {hd.MAX_POINTS}
@@ -178,7 +180,8 @@ def test_a_string_that_would_end_the_script_stays_inside_it():
 
 def test_experiment_page_of_an_unknown_experiment_is_refused(tmp_path):
     from alwork.errors import AlworkError
-    from alwork.pool import open_db
+    from alwork.pool import open_db, transaction
 
-    with pytest.raises(AlworkError, match="no experiment 'nope'"):
-        experiment_page(open_db(f"sqlite:///{tmp_path}/e.sqlite", create=True), "nope")
+    with transaction(open_db(f"sqlite:///{tmp_path}/e.sqlite", create=True), read_only=True) as s:
+        with pytest.raises(AlworkError, match="no experiment 'nope'"):
+            experiment_page(s, "nope")

@@ -313,9 +313,11 @@ def test_plan_prints_each_strategys_need(plan_db, capsys):
 
 
 def test_plan_counts_hours_of_annotation_when_asked(plan_db, capsys):
+    from alwork.pool import transaction
     from alwork.study.tables import rounds_table
 
-    table = rounds_table(open_db(plan_db), "pl")
+    with transaction(open_db(plan_db), read_only=True) as s:
+        table = rounds_table(s, "pl")
     # The experiments store no [cost]: 30 s a frame and 90 s a box, the defaults.
     want = (table["acquired_frames"] * 30 + table["acquired_boxes"] * 90) / 3600
     assert table["acquired_hours"].tolist() == pytest.approx(want.tolist())

@@ -248,7 +248,8 @@ def test_diagnostics_read_the_finished_study(finished, monkeypatch):
     monkeypatch.setenv("ALWORK_RUNS", str(tmp / "a" / "runs"))
     path = tmp / "a" / "alwork.sqlite"
     engine = open_db(db)
-    spread = redundancy_table(engine, "tiny")
+    with transaction(engine, read_only=True) as s:
+        spread = redundancy_table(s, "tiny")
     # 2 seeds x (random's rounds 1..3, mi's and random_aa's 1..2), each picking 2 frames
     assert len(spread) == 2 * (3 + 2 + 2) and set(spread["round"]) == {1, 2, 3}
     by_hand = _spreads_by_hand(path)
@@ -271,14 +272,16 @@ def test_diagnostics_read_the_finished_study(finished, monkeypatch):
         rows = s.execute(select(Frame).join(Experiment, Experiment.id == Frame.experiment_id).where(
             Experiment.name == experiment, Frame.key.in_(list(table.index))).order_by(Frame.key.desc()))
         refs = [FrameRef.from_row(f) for f in rows.scalars()]
+        settings = experiment_settings(s, experiment)
     assert [r.key for r in refs] == list(table.index[::-1])
     model, _ = load_detector(runs_dir(experiment) / "round_000.pt")
-    samples = DetectorBackend(experiment_settings(engine, experiment), runs_dir(experiment)).samples(refs)
+    samples = DetectorBackend(settings, runs_dir(experiment)).samples(refs)
     errors = frame_errors(frame_results(samples, predict(model, samples)))
     key_of = {ref.key.split("/")[-1]: ref.key for ref in refs}  # frame id within its split
     table = table.join(errors.set_index(errors["frame_key"].map(key_of)))
 
-    signal = signal_table(engine, "tiny", 0)
+    with transaction(engine, read_only=True) as s:
+        signal = signal_table(s, "tiny", 0)
     assert list(signal["heuristic"]) == list(SCORE_COLUMNS) and (signal["seed"] == 0).all()
     signal = signal.set_index("heuristic")
     finite = 0

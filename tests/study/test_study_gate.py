@@ -52,6 +52,12 @@ def _set_configs(engine, config: dict) -> None:
             exp.config = {**config, "seed": exp.config["seed"], "al": {"strategy": exp.config["al"]["strategy"]}}
 
 
+def _gates(engine, study: str = "pg", **kwargs):
+    """:func:`study_gates` of ``study``, read in one read-only transaction as a report reads it."""
+    with transaction(engine, read_only=True) as s:
+        return study_gates(s, study_experiments(s, study), **kwargs)
+
+
 def _estimator_config(**scoring) -> dict:
     """The estimator table's config resolved and stored as `alwork init` stores one."""
     config = json.loads(json.dumps(to_dict(load_settings(ESTIMATORS))))
@@ -75,7 +81,7 @@ def test_the_table_gives_the_row_of_the_studys_own_design(tmp_path):
     table = pd.read_csv(ESTIMATOR_TABLE)
     paper = table[table["setting"].str.startswith("paper")].set_index("score")["spearman_frame_errors"]
     _set_configs(engine, _estimator_config())  # 20 passes: the paper design
-    gates = {g.strategy: g for g in study_gates(engine, study_experiments(engine, "pg"))}
+    gates = {g.strategy: g for g in _gates(engine)}
     assert sorted(gates) == ["entropy", "mi", "miss_mass"]  # random is not gated
     assert gates["mi"].spearman == paper["mi"] and gates["mi"].sentence is None
     assert gates["entropy"].spearman == paper["se"] and gates["entropy"].score == "se"
@@ -85,7 +91,7 @@ def test_the_table_gives_the_row_of_the_studys_own_design(tmp_path):
     assert "stores no round-0 scores of test frames" in gates["mi"].source
     # 10 passes (the demo's): only MI was measured at 10 passes.
     _set_configs(engine, _estimator_config(mc_samples=10))
-    gates = {g.strategy: g for g in study_gates(engine, study_experiments(engine, "pg"))}
+    gates = {g.strategy: g for g in _gates(engine)}
     assert gates["mi"].spearman == pytest.approx(0.2794) and "`10 passes`" in gates["mi"].source
     assert math.isnan(gates["entropy"].spearman) and gates["entropy"].sentence == NOT_RANKING
     assert "no `se` row for this study's [uncertainty] design" in gates["entropy"].source
@@ -96,7 +102,7 @@ def test_a_study_unlike_the_table_is_not_measured_and_says_which_setting_differs
     engine = build_study(tmp_path, seeds={"random": (0,), "mi": (0,)}, full=False)
     config = _estimator_config()
     _set_configs(engine, {**config, "train": {**config["train"], "steps": 200}})
-    (gate,) = study_gates(engine, study_experiments(engine, "pg"))
+    (gate,) = _gates(engine)
     assert math.isnan(gate.spearman) and gate.sentence == NOT_RANKING
     assert "train.steps: 200 vs 300" in gate.source
     assert "gate: not measured" in gate.words()
@@ -118,7 +124,7 @@ def test_a_database_with_round0_scores_of_test_frames_is_measured_from_them(tmp_
                 s.flush()
                 s.add(Score(round_id=rounds[1].id, frame_id=f.id, mi=float(i), n_detections=1))
                 s.add(FrameResult(round_id=rounds[0].id, frame_id=f.id, iou=0.5, tp=0, fp=12 - i, fn=0))
-    (gate,) = study_gates(engine, study_experiments(engine, "pg"))
+    (gate,) = _gates(engine)
     assert gate.spearman == pytest.approx(-1.0) and gate.sentence == NOT_RANKING
     assert gate.source == "measured in this study: 24 urban test frames, 2 seeds"
     engine.dispose()

@@ -131,6 +131,12 @@ def _build(tmp: Path) -> object:
     return engine
 
 
+def _read(engine, read, *args, **kwargs):
+    """``read(session, *args, **kwargs)`` in one read-only transaction, as a report reads."""
+    with transaction(engine, read_only=True) as s:
+        return read(s, *args, **kwargs)
+
+
 @pytest.fixture(scope="module")
 def study_db(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("study")
@@ -141,7 +147,7 @@ def study_db(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def table(study_db):
-    return rep.rounds_table(study_db[0], STUDY)
+    return _read(study_db[0], rep.rounds_table, STUDY)
 
 
 def _row(table: pd.DataFrame, strategy: str, seed: int, rnd: int) -> pd.Series:
@@ -193,7 +199,7 @@ def test_round_in_progress_keeps_labels_and_has_no_metrics(table):
 
 def test_unknown_study_lists_the_studies_there(study_db):
     with pytest.raises(AlworkError, match=r"no experiments of study 'nope'.*other, st, st-extra"):
-        rep.rounds_table(study_db[0], "nope")
+        _read(study_db[0], rep.rounds_table, "nope")
 
 
 # --- labels saved ---------------------------------------------------------------------------------
@@ -358,7 +364,7 @@ def test_final_table_uses_the_last_round_all_seeds_evaluated(table):
 def test_stage_seconds_and_where_the_time_went(study_db, table):
     from alwork.study.tables import STAGES, stage_seconds, time_summary
 
-    seconds = stage_seconds(study_db[0], STUDY)
+    seconds = _read(study_db[0], stage_seconds, STUDY)
     assert len(seconds) == len(table)  # one row per round of the study
     own = seconds[seconds["experiment"] == f"{STUDY}-random-s{SEEDS[0]}"].set_index("round")
     assert own["train"].tolist() == [60.0, 120.0, 180.0] and own["score"].tolist() == [0.0, 30.0, 30.0]
@@ -394,7 +400,7 @@ def test_sim_classes_match_the_simulator():
 
 
 def test_picks_table_from_sim_gt(study_db):
-    frames = rep.acquired_frames(study_db[0], STUDY)
+    frames = _read(study_db[0], rep.acquired_frames, STUDY)
     assert len(frames) == 2 * (4 + 4 + 6) and (frames["round"] >= 1).all()
     # The study's frames were added without drives or scenarios: each its own drive.
     assert list(frames.columns[-2:]) == ["drive_id", "scenario"]
@@ -472,6 +478,29 @@ def test_write_report_writes_tables_figures_and_markdown(study_db):
     # Two rounds per run cannot fix a three-parameter curve: a note, no plan, no plan.csv.
     assert "no label budget plan: no run of the study has 3 evaluated rounds" in text
     assert "## Label budget plan" not in text and not (out / "plan.csv").exists()
+
+
+def test_a_report_reads_the_database_in_one_read_only_transaction(study_db):
+    """Every table, the gates, the picks, the gallery and the page of one report come from
+    one read-only transaction, so they are one snapshot even while a study commits rounds
+    (a transaction per table could read two tables at two moments)."""
+    from sqlalchemy import event
+
+    from alwork.pool.db import READ_ONLY_OPTION
+
+    engine, tmp = study_db
+    begins: list[bool] = []
+
+    def on_begin(conn) -> None:
+        begins.append(conn.get_execution_options().get(READ_ONLY_OPTION, False))
+
+    event.listen(engine, "begin", on_begin)
+    try:
+        rep.write_report(engine, STUDY, tmp / "one_snapshot", html=True, detect_top=0)
+    finally:
+        event.remove(engine, "begin", on_begin)
+    assert begins == [True]
+    assert (tmp / "one_snapshot" / "report.html").is_file() and (tmp / "one_snapshot" / "gate.csv").is_file()
 
 
 def test_write_report_without_mi_before_notes_it_and_embeds_the_stored_config(study_db):
@@ -599,7 +628,7 @@ def box_db(tmp_path_factory):
 def test_budget_axis_follows_the_al_rounds_not_the_reference_or_round_zero(box_db, table):
     from alwork.study.tables import budget_axis
 
-    boxes = rep.rounds_table(box_db[0], "bx")
+    boxes = _read(box_db[0], rep.rounds_table, "bx")
     # The reference's round is stored in frames and round 0 has no unit: neither counts.
     assert set(boxes.loc[boxes["strategy"] == "full", "budget_unit"].dropna()) == {"frames"}
     assert boxes.loc[boxes["round"] == 0, "budget_unit"].isna().all()
@@ -616,9 +645,9 @@ def test_a_study_mixing_frame_and_box_budgets_is_refused_with_one_error(box_db):
     message = (r"the study's AL rounds mix budget units: 2 in boxes \(random\) and 2 in frames \(mi\); "
                "AUBC and the label plan need one budget axis")
     with pytest.raises(AlworkError, match=message):
-        budget_axis(rep.rounds_table(engine, "mix"))
+        budget_axis(_read(engine, rep.rounds_table, "mix"))
     with pytest.raises(AlworkError, match=message):
-        frame_counts(engine, "mix")
+        _read(engine, frame_counts, "mix")
     with pytest.raises(AlworkError, match=message):
         rep.write_report(engine, "mix", tmp / "mix_report")
     assert not (tmp / "mix_report").exists()  # refused before any file is written
@@ -629,7 +658,7 @@ def test_a_box_studys_aubc_is_over_acquired_boxes(box_db):
     from alwork.study.tables import frame_counts
 
     engine, _ = box_db
-    counts = frame_counts(engine, "bx")
+    counts = _read(engine, frame_counts, "bx")
     runs = curves(counts[counts["strategy"] != "full"]).set_index(["strategy", "round"])
     assert runs.loc["random", "budget"].tolist() == [0, 100, 300]
     assert runs.loc["random", "f1"].tolist() == pytest.approx([0.2, 0.4, 0.5])
@@ -640,7 +669,7 @@ def test_a_box_studys_aubc_is_over_acquired_boxes(box_db):
     assert paired.loc["mi", ["aubc_diff", "ci_low", "ci_high"]].tolist() == pytest.approx([-0.1] * 3)
     # Over frames the same points read otherwise: random (0.3 x 2 + 0.45 x 1) / 3 = 0.35,
     # mi (0.25 x 1 + 0.4 x 1) / 2 = 0.325.
-    frames = frame_counts(engine, "bx", axis="acquired_frames")
+    frames = _read(engine, frame_counts, "bx", axis="acquired_frames")
     by_frames = paired_aubc(frames[frames["strategy"] != "full"], n_boot=50).set_index("strategy")
     assert by_frames.loc[["random", "mi"], "aubc"].tolist() == pytest.approx([0.35, 0.325])
 
