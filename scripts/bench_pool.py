@@ -135,7 +135,11 @@ def main() -> None:
 
         t_topk, picked = _timed(lambda: topk(Budget("frames", args.topk)), repeat=5)
         t_boxes, picked_boxes = _timed(lambda: topk(Budget("boxes", 4 * args.topk)), repeat=5)
-        t_status, table = _timed(lambda: status_table(engine, "bench"), repeat=5)
+        def status_now():
+            with transaction(engine, read_only=True) as s:
+                return status_table(s, "bench")
+
+        t_status, table = _timed(status_now, repeat=5)
         def counts_now():
             with transaction(engine, read_only=True) as s:
                 return split_counts(s, "bench")

@@ -233,6 +233,10 @@ def bench_pool_ops(url: str, frames: int, topk: int, workdir: Path) -> dict[str,
         with transaction(engine, read_only=True) as s:
             return split_counts(s, "big")
 
+    def status_now():
+        with transaction(engine, read_only=True) as s:
+            return status_table(s, "big")
+
     out["insert frames (add_frames)"], _ = _timed(lambda rows=rows: insert(rows))
     del rows
     backend = InstantBackend(workdir)
@@ -243,7 +247,7 @@ def bench_pool_ops(url: str, frames: int, topk: int, workdir: Path) -> dict[str,
     out[f"label {topk} frames"] = r1.timings["label"]
     r2 = run_round(engine, "big", backend, RoundPlan("random", Budget("frames", topk), score_chunk=50_000))
     out[f"select {topk} at random (all candidates loaded)"] = r2.timings["select"]
-    out["status (alwork status table)"], _ = _timed(lambda: status_table(engine, "big"), repeat=3)
+    out["status (alwork status table)"], _ = _timed(status_now, repeat=3)
     out["frames per split (alwork status counts)"], _ = _timed(counts_now, repeat=3)
     csv = workdir / "queries.csv"
     out[f"export round 1's {topk} queries (CSV)"], _ = _timed(

@@ -287,14 +287,15 @@ def check_next_round(engine, experiment: str, backend: Any) -> None:
     """Before a round opens: refuse a score file that does not cover the pool of the
     round about to score (a new one after a finished round, or one stopped in scoring),
     so that nothing of the round is stored. Other backends: nothing to check."""
-    from alwork.pool import status_table
+    from alwork.pool import status_table, transaction
 
     if isinstance(backend, FileScores):
         check_pool_covered(engine, experiment, backend.table)
         return
     if not isinstance(backend, ExternalBackend):
         return
-    table = status_table(engine, experiment)
+    with transaction(engine, read_only=True) as s:
+        table = status_table(s, experiment)
     if table.empty:
         return
     last = table.iloc[-1]

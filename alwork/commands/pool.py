@@ -279,16 +279,15 @@ def status(
     from alwork.pool import split_counts, status_table, transaction
 
     engine = _engine(db)
-    if html:
-        from alwork.process_setup import set_up_process
-        from alwork.study.html_report import experiment_page, write_html
-
-        set_up_process()  # the page recomputes its picks' detections, as every computing command
-        with transaction(engine, read_only=True) as s:  # the page reads one snapshot
-            page = experiment_page(s, name)
-        typer.echo(f"page: {write_html(page, out or Path('reports') / name)}")
-    table = status_table(engine, name)
+    # One read-only transaction: the page, the splits and the rounds are one snapshot.
     with transaction(engine, read_only=True) as s:
+        if html:
+            from alwork.process_setup import set_up_process
+            from alwork.study.html_report import experiment_page, write_html
+
+            set_up_process()  # the page recomputes its picks' detections, as every computing command
+            typer.echo(f"page: {write_html(experiment_page(s, name), out or Path('reports') / name)}")
+        table = status_table(s, name)
         counts = split_counts(s, name)
     typer.echo(counts.to_string(index=False))
     typer.echo("")

@@ -7,9 +7,9 @@ selected, so the table costs the same at a thousand frames as at a million.
 from __future__ import annotations
 
 import pandas as pd
-from sqlalchemy import Engine, select
+from sqlalchemy import select
+from sqlalchemy.orm import Session
 
-from alwork.pool.db import transaction
 from alwork.pool.schema import Metric, Round
 from alwork.pool.store import get_experiment
 
@@ -22,27 +22,26 @@ BASE_COLUMNS = [
 
 
 def status_table(
-    engine: Engine, experiment: str, metrics: dict[str, str] | None = None
+    s: Session, experiment: str, metrics: dict[str, str] | None = None
 ) -> pd.DataFrame:
     """The experiment's rounds: labeled frames and boxes (cumulative and this round's),
     the pool's mean MI as scored that round, and per test split the ``metrics`` columns
     (``'<split> F1@0.5'``, ...; NaN where a round has no such metric yet)."""
     metrics = STATUS_METRICS if metrics is None else metrics
-    with transaction(engine, read_only=True) as s:
-        exp = get_experiment(s, experiment)
-        rounds = s.execute(
-            select(
-                Round.id, Round.round_index, Round.strategy, Round.status, Round.frames_labeled,
-                Round.boxes_labeled, Round.frames_acquired, Round.boxes_acquired, Round.pool_mi_mean,
-            )
-            .where(Round.experiment_id == exp.id)
-            .order_by(Round.round_index)
-        ).all()
-        values = s.execute(
-            select(Metric.round_id, Metric.split, Metric.name, Metric.value)
-            .join(Round, Round.id == Metric.round_id)
-            .where(Round.experiment_id == exp.id, Metric.name.in_(list(metrics)))
-        ).all()
+    exp = get_experiment(s, experiment)
+    rounds = s.execute(
+        select(
+            Round.id, Round.round_index, Round.strategy, Round.status, Round.frames_labeled,
+            Round.boxes_labeled, Round.frames_acquired, Round.boxes_acquired, Round.pool_mi_mean,
+        )
+        .where(Round.experiment_id == exp.id)
+        .order_by(Round.round_index)
+    ).all()
+    values = s.execute(
+        select(Metric.round_id, Metric.split, Metric.name, Metric.value)
+        .join(Round, Round.id == Metric.round_id)
+        .where(Round.experiment_id == exp.id, Metric.name.in_(list(metrics)))
+    ).all()
     table = pd.DataFrame(rounds, columns=["id", *BASE_COLUMNS])
     if values:
         m = pd.DataFrame(values, columns=["id", "split", "name", "value"])

@@ -35,10 +35,11 @@ if TYPE_CHECKING:  # pandas loads in the functions that need it, not with the CL
 
 def _done_rounds(engine, name: str) -> int | None:
     """Finished rounds after round 0, or None when the experiment does not exist yet."""
-    from alwork.pool import status_table
+    from alwork.pool import status_table, transaction
 
     try:
-        table = status_table(engine, name)
+        with transaction(engine, read_only=True) as s:
+            table = status_table(s, name)
     except AlworkError:
         return None
     done = table[(table["status"] == "done") & (table["round"] > 0)]
@@ -139,14 +140,16 @@ def _run_one(run: Run, engine, only_round0: bool, device: str | None = None) -> 
             # study's rounds run unattended.
             plan = resolve_plan(replace(al.round_plan(run.settings.cost), strategy=run.strategy,
                                         label_source=None))
-        table = status_table(engine, run.name)
+        with transaction(engine, read_only=True) as s:
+            table = status_table(s, run.name)
         if table.empty or table["status"].iloc[0] != "done":
             # round 0, or the rest of it
             run_round(engine, run.name, backend, _eval_plan(plan, run, 0), progress=shown)
         _publish_round0(run, root)
         while not only_round0 and (done := _done_rounds(engine, run.name) or 0) < run.rounds:
             run_round(engine, run.name, backend, _eval_plan(plan, run, done + 1), progress=shown)
-    table = status_table(engine, run.name, metrics={"f1@0.5": "f1@0.5"})  # the stored name
+    with transaction(engine, read_only=True) as s:
+        table = status_table(s, run.name, metrics={"f1@0.5": "f1@0.5"})  # the stored name
     last = table.iloc[-1]
     f1 = last.get("test_urban f1@0.5", float("nan"))
     return (f"{run.name}: {int(last['round'])} rounds, {int(last['frames'])} frames labeled, "

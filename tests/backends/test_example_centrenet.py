@@ -52,7 +52,8 @@ def test_the_example_detector_and_rule_run_two_rounds(on_path, tmp_path):
     assert cli("init", "e", "--config", tiny_config(tmp_path, OPTIONS), "--db", db) == 0
     assert cli("round", "e", "--db", db, "--strategy", "mi_per_box", "--batch", "2") == 0
     assert cli("round", "e", "--db", db, "--strategy", "coreset", "--batch", "2") == 0
-    table = status_table(open_db(db), "e", metrics={"f1_centre@2m": "f1_centre@2m"})
+    with transaction(open_db(db), read_only=True) as s:
+        table = status_table(s, "e", metrics={"f1_centre@2m": "f1_centre@2m"})
     assert list(table["status"]) == ["done"] * 3 and list(table["frames"]) == [3, 5, 7]
     assert "test_urban f1_centre@2m" in table.columns
     # Round 1 took the two frames of largest MI per box, computed here from what it stored.
@@ -98,7 +99,8 @@ def test_the_example_package_installs_and_runs(tmp_path):
                  ["round", "e", "--strategy", "mi", "--batch", "2"]):
         subprocess.run([sys.executable, "-m", "alwork", *args, "--db", db], env=env, check=True,
                        capture_output=True, text=True)
-    assert list(status_table(open_db(db), "e")["frames"]) == [3, 5, 7]
+    with transaction(open_db(db), read_only=True) as s:
+        assert list(status_table(s, "e")["frames"]) == [3, 5, 7]
 
 
 STUDY = """

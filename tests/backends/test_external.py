@@ -14,7 +14,7 @@ from sqlalchemy import func, select
 
 from alwork.errors import DataError
 from alwork.backends.external import read_score_file, scores_for
-from alwork.pool import FrameRef, export_queries, open_db, status_table
+from alwork.pool import FrameRef, export_queries, open_db, status_table, transaction
 from alwork.pool.schema import Score
 
 TRAIN = """
@@ -91,9 +91,16 @@ def _n_scores(db: str) -> int:
         return c.execute(select(func.count()).select_from(Score)).scalar_one()
 
 
+def _rounds(db: str) -> int:
+    """The experiment's rounds, as ``alwork status`` lists them."""
+    with transaction(open_db(db), read_only=True) as s:
+        return len(status_table(s, "e"))
+
+
 def test_round_zero_runs_the_teams_commands_and_reads_their_metrics(exp):
     db, pool = exp
-    table = status_table(open_db(db), "e", metrics={"f1@0.5": "f1@0.5"})
+    with transaction(open_db(db), read_only=True) as s:
+        table = status_table(s, "e", metrics={"f1@0.5": "f1@0.5"})
     assert list(table["frames"]) == [3] and list(table["status"]) == ["done"]
     # eval.py: f1 = n / (n + 10) for the n = 3 frames train.py was given.
     assert table["test_urban f1@0.5"].iloc[0] == pytest.approx(3 / 13)
@@ -129,10 +136,10 @@ def test_a_bad_score_file_is_refused_and_nothing_is_stored(exp, tmp_path, capsys
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1
     assert message.format(first=pool[0], second=pool[1], third=pool[2]) in err[0]
-    assert len(status_table(open_db(db), "e")) == 1 and _n_scores(db) == 0
+    assert _rounds(db) == 1 and _n_scores(db) == 0
     # The same file given with --scores is refused the same way.
     assert cli("round", "e", "--db", db, "--scores", tmp_path / "farm" / "round1.csv") == 1
-    assert len(status_table(open_db(db), "e")) == 1 and _n_scores(db) == 0
+    assert _rounds(db) == 1 and _n_scores(db) == 0
 
 
 def test_round_scores_file_selects_without_the_backends_scoring(exp, tmp_path):

@@ -11,7 +11,7 @@ from plugin_helpers import cli, register, tiny_config
 from alwork.backends.detector import DetectorBackend
 from alwork.errors import AlworkError, ConfigError, PluginError
 from alwork.backends.plugins import backend_names, make_backend
-from alwork.pool import open_db, status_table
+from alwork.pool import open_db, status_table, transaction
 from alwork.config.settings import BackendSettings, Settings
 
 PLUGIN = '''
@@ -102,8 +102,8 @@ def test_a_refused_backend_writes_nothing(plugin, tmp_path, monkeypatch, capsys)
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and err[0].startswith("error: ") and spec in err[0]
     assert not (tmp_path / "data").exists() and not (tmp_path / "runs").exists()
-    with pytest.raises(AlworkError, match="unknown experiment 'e'"):
-        status_table(open_db(db), "e")
+    with transaction(open_db(db), read_only=True) as s, pytest.raises(AlworkError, match="unknown experiment 'e'"):
+        status_table(s, "e")
 
 
 def _doc_example() -> str:
@@ -124,7 +124,8 @@ def test_the_documented_minimal_backend_runs_two_rounds(tmp_path, monkeypatch, c
     # The stored [backend] factory serves the next rounds: no --backend given.
     assert cli("round", "e", "--db", db, "--strategy", "mi") == 0
     assert cli("run", "e", "--db", db, "--rounds", "1") == 0
-    table = status_table(open_db(db), "e", metrics={"f1@0.5": "f1@0.5"})
+    with transaction(open_db(db), read_only=True) as s:
+        table = status_table(s, "e", metrics={"f1@0.5": "f1@0.5"})
     assert list(table["frames"]) == [3, 5, 7]
     # evaluate: f1@0.5 = n / (n + 10) of the n labeled frames the checkpoint was trained on.
     f1 = [c for c in table.columns if c.endswith("f1@0.5")]

@@ -488,7 +488,8 @@ def test_device_cuda_without_cuda_is_one_line_and_exit_1_before_anything_is_writ
         code, _, err = _run(capsys, command, "e", "--db", existing, "--device", "cuda")
         assert code == 1
         _one_line(err, "--device: 'cuda' asked for")
-    assert status_table(open_db(existing), "e").empty  # no round was started
+    with transaction(open_db(existing), read_only=True) as s:
+        assert status_table(s, "e").empty  # no round was started
 
     # From a config file, the message names the file and the key.
     (tmp_path / "gpu.toml").write_text('[runtime]\ndevice = "cuda"\n')

@@ -364,7 +364,8 @@ def test_readers_do_not_wait_for_a_writer_and_a_stuck_writer_is_one_line(tmp_pat
     other.execute("BEGIN IMMEDIATE")  # another process holds the write lock
     try:
         # A snapshot read: were it to take the write lock it would fail after 0.3 s.
-        assert status_table(engine, "e").empty
+        with transaction(engine, read_only=True) as s:
+            assert status_table(s, "e").empty
         with pytest.raises(AlworkError, match="stayed locked by another process"):
             with transaction(engine) as session:
                 create_experiment(session, "f", 1, {})

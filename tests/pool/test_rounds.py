@@ -129,7 +129,8 @@ def test_rounds_label_within_budget_and_status_reports_them(exp):
                      "FROM scores s JOIN rounds r ON r.id = s.round_id WHERE r.round_index = ?", idx)[0] == (pool,) * 5
     check_invariants(db)
 
-    table = status_table(engine, "e")
+    with transaction(engine, read_only=True) as s:
+        table = status_table(s, "e")
     assert table["round"].tolist() == [0, 1, 2]
     assert table["frames"].tolist() == [8, 13, r2.frames_labeled]
     assert table["+frames"].tolist() == [8, 5, r2.frames_acquired]
