@@ -27,6 +27,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 from sqlalchemy import Engine, func, select
+from sqlalchemy.orm import Session
 
 from alwork.acquire.cost import round_budget
 from alwork.pool.labelings import pending_queries
@@ -75,44 +76,45 @@ def no_detections_note(pool: int, round_index: int) -> str:
             "(train.steps, the labeled set) and the model's score_threshold")
 
 
-def round_result(engine: Engine, round_id: int, resumed_from: str | None, notes: list[str]) -> RoundResult:
-    with transaction(engine) as s:
-        rnd = s.get_one(Round, round_id)
-        exp = s.get_one(Experiment, rnd.experiment_id)
-        metrics: dict[str, dict[str, float]] = {}
-        for split, name, value in s.execute(
-            select(Metric.split, Metric.name, Metric.value)
-            .where(Metric.round_id == rnd.id)
-            .order_by(Metric.split, Metric.name)
-        ):
-            metrics.setdefault(split, {})[name] = value
-        waiting = len(pending_queries(s, rnd.id)) if rnd.status == "awaiting_labels" else 0
-        scored, detections = s.execute(
-            select(func.count(), func.coalesce(func.sum(Score.n_detections), 0)).where(Score.round_id == rnd.id)
-        ).one()
-        if scored and not detections:
-            notes = [*notes, no_detections_note(int(scored), rnd.round_index)]
-        return RoundResult(
-            experiment=exp.name,
-            round_index=rnd.round_index,
-            strategy=rnd.strategy,
-            status=rnd.status,
-            resumed_from=resumed_from,
-            budget=round_budget(rnd.budget_unit, int(rnd.budget), exp.config) if rnd.budget_unit else None,
-            pool_size=rnd.pool_size,
-            pool_mi_mean=rnd.pool_mi_mean,
-            frames_acquired=rnd.frames_acquired,
-            boxes_acquired=rnd.boxes_acquired,
-            frames_labeled=rnd.frames_labeled,
-            boxes_labeled=rnd.boxes_labeled,
-            checkpoint=Path(rnd.checkpoint_path) if rnd.checkpoint_path else None,
-            metrics=metrics,
-            timings=dict(rnd.timings or {}),
-            waiting_for=waiting,
-            notes=notes,
-            init=rnd.init,
-            train_steps=rnd.train_steps,
-        )
+def round_result(s: Session, round_id: int, resumed_from: str | None, notes: list[str]) -> RoundResult:
+    """The result of round ``round_id`` as stored, with ``notes`` (and a note when its
+    model detected nothing in the pool); read in the caller's session."""
+    rnd = s.get_one(Round, round_id)
+    exp = s.get_one(Experiment, rnd.experiment_id)
+    metrics: dict[str, dict[str, float]] = {}
+    for split, name, value in s.execute(
+        select(Metric.split, Metric.name, Metric.value)
+        .where(Metric.round_id == rnd.id)
+        .order_by(Metric.split, Metric.name)
+    ):
+        metrics.setdefault(split, {})[name] = value
+    waiting = len(pending_queries(s, rnd.id)) if rnd.status == "awaiting_labels" else 0
+    scored, detections = s.execute(
+        select(func.count(), func.coalesce(func.sum(Score.n_detections), 0)).where(Score.round_id == rnd.id)
+    ).one()
+    if scored and not detections:
+        notes = [*notes, no_detections_note(int(scored), rnd.round_index)]
+    return RoundResult(
+        experiment=exp.name,
+        round_index=rnd.round_index,
+        strategy=rnd.strategy,
+        status=rnd.status,
+        resumed_from=resumed_from,
+        budget=round_budget(rnd.budget_unit, int(rnd.budget), exp.config) if rnd.budget_unit else None,
+        pool_size=rnd.pool_size,
+        pool_mi_mean=rnd.pool_mi_mean,
+        frames_acquired=rnd.frames_acquired,
+        boxes_acquired=rnd.boxes_acquired,
+        frames_labeled=rnd.frames_labeled,
+        boxes_labeled=rnd.boxes_labeled,
+        checkpoint=Path(rnd.checkpoint_path) if rnd.checkpoint_path else None,
+        metrics=metrics,
+        timings=dict(rnd.timings or {}),
+        waiting_for=waiting,
+        notes=notes,
+        init=rnd.init,
+        train_steps=rnd.train_steps,
+    )
 
 
 def run_round(
@@ -169,7 +171,8 @@ def run_round(
         }
         while (status := runner.status()) in steps:
             steps[status]()
-        return round_result(engine, opened.round_id, opened.resumed_from, notes)
+        with transaction(engine, read_only=True) as s:
+            return round_result(s, opened.round_id, opened.resumed_from, notes)
 
 
 def run_rounds(

@@ -89,32 +89,11 @@ from alwork.study.tables import (
     time_summary,
 )
 
-__all__ = [
-    "FULL",
-    "TARGET_METRIC",
-    "BASE_COLUMNS",
-    "LABELS_SAVED_COLUMNS",
-    "MIN_SEEDS",
-    "study_experiments",
-    "rounds_table",
-    "budget_axis",
-    "metric_columns",
-    "reference_values",
-    "labels_saved",
-    "curve_summary",
-    "final_table",
-    "goal_verdict",
-    "acquired_frames",
-    "sim_objects",
-    "picks_table",
-    "plot_learning_curves",
-    "plot_forgetting",
-    "plot_mi_before",
-    "plot_picks",
-    "markdown_table",
-    "versions",
-    "write_report",
-]
+__all__ = ["FULL", "TARGET_METRIC", "BASE_COLUMNS", "LABELS_SAVED_COLUMNS", "MIN_SEEDS", "study_experiments",
+           "rounds_table", "budget_axis", "metric_columns", "reference_values", "labels_saved",
+           "curve_summary", "final_table", "goal_verdict", "acquired_frames", "sim_objects", "picks_table",
+           "plot_learning_curves", "plot_forgetting", "plot_mi_before", "plot_picks", "markdown_table",
+           "versions", "write_report"]
 
 FIGURE_DPI = 120
 # The metrics of the paired table: name -> 3D IoU of the stored per-frame counts.
