@@ -84,7 +84,7 @@ def round0_check(subset_config: Path, full_config: Path, db: str | None) -> list
 
     from alwork.experiment import experiment_settings
     from alwork.names import runs_root
-    from alwork.pool import open_db
+    from alwork.pool import open_db, transaction
     from alwork.study.design import plan_runs
     from alwork.study.run import shared_round0_path
 
@@ -95,7 +95,8 @@ def round0_check(subset_config: Path, full_config: Path, db: str | None) -> list
         twin = subset.get((run.strategy, run.seed))
         if twin is None:
             raise AlworkError(f"{subset_config}: no run of {run.strategy} on seed {run.seed}")
-        twin = replace(twin, settings=experiment_settings(engine, twin.name))
+        with transaction(engine, read_only=True) as s:
+            twin = replace(twin, settings=experiment_settings(s, twin.name))
         theirs, ours = shared_round0_path(twin, runs_root()), shared_round0_path(run, runs_root())
         if theirs != ours:
             raise AlworkError(f"{run.name}: its round 0 would be {ours.name}, not {twin.name}'s {theirs.name}: "
@@ -115,7 +116,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--check-round0", action="store_true",
                     help="before running the second study: check that it will copy the first's round 0")
     args = ap.parse_args(argv)
-    from alwork.pool import open_db
+    from alwork.pool import open_db, transaction
 
     if args.check_round0:
         print("\n".join(round0_check(args.subset_config, args.full_config, args.subset_db or args.db)))
@@ -127,8 +128,11 @@ def main(argv: list[str] | None = None) -> None:
         raise AlworkError(f"{args.full_config}: al.candidates is {full_base.al.candidates}, expected 0 (every frame)")
     engine = open_db(args.db)
     subset_engine = open_db(args.subset_db) if args.subset_db else engine
-    table = compare(rounds_table(subset_engine, subset_study.name), rounds_table(engine, full_study.name),
-                    subset_base.al.candidates)
+    with transaction(subset_engine, read_only=True) as s:
+        subset_rounds = rounds_table(s, subset_study.name)
+    with transaction(engine, read_only=True) as s:
+        full_rounds = rounds_table(s, full_study.name)
+    table = compare(subset_rounds, full_rounds, subset_base.al.candidates)
     out = Path(full_study.out) / full_study.name
     out.mkdir(parents=True, exist_ok=True)
     atomic_write(out / "candidates_diagnostic.csv", table.to_csv(index=False))

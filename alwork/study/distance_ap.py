@@ -137,13 +137,15 @@ def write_distance_ap(engine: Engine, study: str, out_dir: str | Path, rounds: S
     from alwork.backends.plugins import make_backend
     from alwork.experiment import experiment_settings
     from alwork.names import runs_dir
+    from alwork.pool.db import transaction
     from alwork.progress import StageProgress
 
     out_dir = Path(out_dir)
     path = out_dir / DISTANCE_AP_CSV
     table = _read(path)
     done = set(map(tuple, table[_KEY].itertuples(index=False, name=None)))
-    exps = study_experiments(engine, study)
+    with transaction(engine, read_only=True) as s:
+        exps = study_experiments(s, study)
     todo = [(row.experiment, row.strategy, int(row.seed), r)
             for row in exps.itertuples(index=False)
             for r in round_indices(rounds, _finished_rounds(engine, int(row.experiment_id)))
@@ -153,7 +155,8 @@ def write_distance_ap(engine: Engine, study: str, out_dir: str | Path, rounds: S
         advance = progress("distance AP", len(todo))
         for experiment, strategy, seed, r in todo:
             checkpoint, sha256, frames, labeled = _round_inputs(engine, experiment, r)
-            settings = experiment_settings(engine, experiment)
+            with transaction(engine, read_only=True) as s:
+                settings = experiment_settings(s, experiment)
             key = _same_result_key(settings, sha256, frames)
             if key not in cache:
                 backend = make_backend(settings, runs_dir(experiment), device=device,

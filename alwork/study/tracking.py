@@ -49,6 +49,7 @@ from typing import Any, Literal
 
 import pandas as pd
 from sqlalchemy import Engine, select
+from sqlalchemy.orm import Session
 
 from alwork.config.load import from_dict, load_toml
 from alwork.errors import AlworkError, ConfigError
@@ -184,10 +185,12 @@ def sync_study(engine: Engine, study: str, cfg: TrackingConfig, report_dir: str 
     if not cfg.backends:
         return []
     _require(cfg)
+    from alwork.pool.db import transaction
     from alwork.study.tables import rounds_table, study_experiments
 
     try:
-        study_experiments(engine, study)
+        with transaction(engine, read_only=True) as s:
+            study_experiments(s, study)
     except AlworkError:
         return []  # nothing of the study in the database yet: nothing to mirror
     written: list[str] = []
@@ -196,9 +199,11 @@ def sync_study(engine: Engine, study: str, cfg: TrackingConfig, report_dir: str 
             if backend == "mlflow":
                 written += _sync(_client(_mlflow_client(), cfg), engine, study, cfg, report_dir)
             else:
-                table, folder = rounds_table(engine, study), logdir(cfg, study)
-                written += [_sync_events(engine, folder, row, table)
-                            for row in study_experiments(engine, study).itertuples(index=False)]
+                folder = logdir(cfg, study)
+                with transaction(engine, read_only=True) as s:
+                    table = rounds_table(s, study)
+                    written += [_sync_events(s, folder, row, table)
+                                for row in study_experiments(s, study).itertuples(index=False)]
         except Exception as exc:  # noqa: BLE001 - any tracker failure: the study's data is safe in the database
             warn(_failed(_target(cfg, backend, study), exc, "the study goes on, and its results are in the database"))
     return written
@@ -227,14 +232,16 @@ def _find_run(client: Any, exp_id: str, tag: str, value: str) -> Any | None:
 
 
 def _sync(client: Any, engine: Engine, study: str, cfg: TrackingConfig, report_dir: str | Path | None) -> list[str]:
+    from alwork.pool.db import transaction
     from alwork.study.tables import rounds_table, study_experiments
 
     exp_id = _experiment_id(client, cfg)
     parent = _find_run(client, exp_id, STUDY_TAG, study) or client.create_run(
         exp_id, run_name=study, tags={STUDY_TAG: study})
-    table = rounds_table(engine, study)
+    with transaction(engine, read_only=True) as s:
+        table, exps = rounds_table(s, study), study_experiments(s, study)
     ids = [_sync_run(client, exp_id, engine, row, table, {"mlflow.parentRunId": parent.info.run_id})
-           for row in study_experiments(engine, study).itertuples(index=False)]
+           for row in exps.itertuples(index=False)]
     if report_dir is not None:
         for name in REPORT_FILES:
             if (Path(report_dir) / name).is_file():
@@ -255,6 +262,7 @@ def _sync_run(client: Any, exp_id: str, engine: Engine, row: Any, table: pd.Data
     the run's id."""
     from mlflow.entities import Metric, RunTag
 
+    from alwork.pool.db import transaction
     from alwork.study.tables import budget_axis, metric_columns, stored_config
 
     name = str(row.experiment)
@@ -265,7 +273,9 @@ def _sync_run(client: Any, exp_id: str, engine: Engine, row: Any, table: pd.Data
             LAST_ROUND_TAG: "-1", **tags})
     run_id = run.info.run_id
     if not run.data.params:  # also a run created by a sync cut short before its parameters
-        for key, value in flat_params(stored_config(engine, name)).items():
+        with transaction(engine, read_only=True) as s:
+            config = stored_config(s, name)
+        for key, value in flat_params(config).items():
             client.log_param(run_id, key, value)
     last = int(client.get_run(run_id).data.tags.get(LAST_ROUND_TAG, "-1"))
     own = table[(table["experiment"] == name) & (table["status"] == "done") & (table["round"] > last)]
@@ -288,7 +298,7 @@ def round_values(values: dict[str, Any], metrics: list[str]) -> dict[str, float]
     return points
 
 
-def _sync_events(engine: Engine, folder: Path, row: Any, table: pd.DataFrame) -> str:
+def _sync_events(s: Session, folder: Path, row: Any, table: pd.DataFrame) -> str:
     """Rewrite the TensorBoard run ``folder/<experiment>`` of one experiment (``row``: a
     row of :func:`~alwork.study.tables.study_experiments`) from the database: its stored
     config as text, then each done round of ``table`` as scalars at the labels acquired
@@ -298,27 +308,25 @@ def _sync_events(engine: Engine, folder: Path, row: Any, table: pd.DataFrame) ->
     from alwork.study.tables import budget_axis, metric_columns, stored_config
 
     name = str(row.experiment)
-    created, finished = _round_times(engine, int(row.experiment_id))
+    created, finished = _round_times(s, int(row.experiment_id))
     own = table[(table["experiment"] == name) & (table["status"] == "done")]
     axis, metrics = budget_axis(table), metric_columns(table)
     steps = [Step(int(v[axis]), finished.get(int(v["round"]), created), round_values(v, metrics))
              for v in own.to_dict("records")]
-    params = pd.DataFrame(list(flat_params(stored_config(engine, name)).items()), columns=["key", "value"])
+    params = pd.DataFrame(list(flat_params(stored_config(s, name)).items()), columns=["key", "value"])
     write_run(folder / name, event_file(created, {CONFIG_TEXT: markdown_table(params)}, steps))
     return str(folder / name)
 
 
-def _round_times(engine: Engine, experiment_id: int) -> tuple[float, dict[int, float]]:
+def _round_times(s: Session, experiment_id: int) -> tuple[float, dict[int, float]]:
     """When the experiment was created and when each of its rounds finished (started,
     for one not finished), in seconds since the epoch: the event files' wall times, read
     from the database so that a rewrite gives the same bytes."""
-    from alwork.pool.db import transaction
     from alwork.pool.schema import Experiment, Round
 
-    with transaction(engine, read_only=True) as s:
-        created = s.execute(select(Experiment.created).where(Experiment.id == experiment_id)).scalar_one()
-        rows = s.execute(select(Round.round_index, Round.finished, Round.started)
-                         .where(Round.experiment_id == experiment_id)).all()
+    created = s.execute(select(Experiment.created).where(Experiment.id == experiment_id)).scalar_one()
+    rows = s.execute(select(Round.round_index, Round.finished, Round.started)
+                     .where(Round.experiment_id == experiment_id)).all()
     return created.timestamp(), {int(r): (done or begun).timestamp() for r, done, begun in rows}
 
 
@@ -335,10 +343,12 @@ def sync_experiment(engine: Engine, experiment: str, cfg: TrackingConfig,
     if not cfg.backends:
         return None
     _require(cfg)
+    from alwork.pool.db import transaction
     from alwork.study.tables import experiment_row, rounds_table
 
-    exps = experiment_row(engine, experiment)
-    table = rounds_table(engine, experiment, exps=exps)
+    with transaction(engine, read_only=True) as s:
+        exps = experiment_row(s, experiment)
+        table = rounds_table(s, experiment, exps=exps)
     row = next(exps.itertuples(index=False))
     written: dict[str, str] = {}
     for backend in cfg.backends:
@@ -347,7 +357,8 @@ def sync_experiment(engine: Engine, experiment: str, cfg: TrackingConfig,
                 client = _client(_mlflow_client(), cfg)
                 written[backend] = _sync_run(client, _experiment_id(client, cfg), engine, row, table, {})
             else:
-                written[backend] = _sync_events(engine, logdir(cfg, experiment), row, table)
+                with transaction(engine, read_only=True) as s:
+                    written[backend] = _sync_events(s, logdir(cfg, experiment), row, table)
         except Exception as exc:  # noqa: BLE001 - any tracker failure: the round is committed in the database
             warn(_failed(_target(cfg, backend, experiment), exc, "the round is done and kept in the database"))
     return written.get("mlflow", written.get("tensorboard"))

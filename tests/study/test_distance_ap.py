@@ -111,7 +111,8 @@ def test_a_studys_rounds_per_range_bin_resumable_and_verified(finished_tiny_stud
     with transaction(engine, read_only=True) as s:
         exp = get_experiment(s, "tiny-mi-s0")
         ckpt, frames = Path(get_round(s, exp, 2).checkpoint_path), frame_refs(s, exp.id, "test_urban")
-    backend = DetectorBackend(experiment_settings(engine, "tiny-mi-s0"), runs_dir("tiny-mi-s0"))
+        settings = experiment_settings(s, "tiny-mi-s0")
+    backend = DetectorBackend(settings, runs_dir("tiny-mi-s0"))
     results = backend.test_results(ckpt, "test_urban", frames)
     again = frame_counts(results, score_threshold=load_detector(ckpt)[0].config.score_threshold)
     stored = _stored_counts(engine, "tiny-mi-s0", 2)

@@ -68,7 +68,8 @@ def test_each_experiment_is_a_run_whose_scalars_are_its_rounds_in_the_database(s
     assert folders == [str(tmp_path / "tb" / n) for n in ("pg-random-s0", "pg-mi-s0", "pg-full-s0")]
     # What `alwork study` prints once it has synced.
     assert describe(cfg, "pg") == [f"tensorboard at {tmp_path / 'tb'} (tensorboard --logdir {tmp_path / 'tb'})"]
-    table = rounds_table(engine, "pg")
+    with transaction(engine, read_only=True) as s:
+        table = rounds_table(s, "pg")
     for name in ("pg-random-s0", "pg-mi-s0", "pg-full-s0"):
         acc = _read(tmp_path / "tb" / name)
         own = table[table["experiment"] == name]
@@ -237,7 +238,8 @@ def test_init_round_and_run_write_each_round_they_commit(tmp_path, monkeypatch, 
     from alwork.pool import open_db
 
     engine = open_db(db)
-    table = rounds_table(engine, "e", exps=experiment_row(engine, "e"))
+    with transaction(engine, read_only=True) as s:
+        table = rounds_table(s, "e", exps=experiment_row(s, "e"))
     assert _series(acc, "labeled_frames") == [(int(r.acquired_frames), float(r.labeled_frames))
                                               for _, r in table.iterrows()]
     engine.dispose()
