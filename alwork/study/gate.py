@@ -7,8 +7,8 @@ random says nothing about active learning; the report says so next to it.
 
 :func:`study_gates` gives every score-ranked rule of a study its gate, the Spearman
 measured on the study's own round-0 models where their scores of the urban test frames are
-known (``gate_scores.csv``, :mod:`alwork.study.gate_scores`, or the database) beside the
-errors the database holds, else read from the estimator table
+known (``gate_scores.csv``, :mod:`alwork.study.gate_scores`: rounds score pool frames
+only, so the database never holds them) beside the errors the database holds, else read from the estimator table
 (``docs/results/uncertainty/estimators.csv``) when the study's settings are the table's;
 both reports print :meth:`Gate.words` after the rule's verdict and :func:`gate_frame` as
 ``gate.csv`` (docs/uncertainty.md, "The gate").
@@ -20,12 +20,12 @@ import math
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, cast
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pandas as pd
-from sqlalchemy import Engine, select
-from sqlalchemy.orm import Session, aliased
+from sqlalchemy import select
+from sqlalchemy.orm import Session
 
 from alwork.errors import AlworkError
 from alwork.study.tables import URBAN_SPLIT
@@ -33,7 +33,7 @@ from alwork.study.tables import URBAN_SPLIT
 if TYPE_CHECKING:
     from alwork.config.settings import Settings
 
-__all__ = ["MIN_SPEARMAN", "NOT_RANKING", "gate_sentence", "Gate", "gated_score", "measured_spearman",
+__all__ = ["MIN_SPEARMAN", "NOT_RANKING", "gate_sentence", "Gate", "gated_score",
            "round0_errors", "scored_spearman",
            "table_spearman", "study_gates", "gate_frame", "read_gates", "GATE_COLUMNS", "MIN_FRAMES", "ESTIMATOR_TABLE"]
 
@@ -58,8 +58,6 @@ ESTIMATOR_TABLE = Path(__file__).resolve().parents[2] / "docs" / "results" / "un
 # is about 1 / sqrt(n - 1): 0.33 at 10 frames).
 MIN_FRAMES = 10
 GATE_COLUMNS = ["strategy", "score", "spearman", "source", "gate"]
-# Round r's scores are the model of round r - 1's: round 1 holds the round-0 model's.
-_SCORED_BY_ROUND0 = 1
 
 
 @dataclass(frozen=True)
@@ -108,35 +106,6 @@ def _pooled(frame: pd.DataFrame) -> tuple[float, int, int]:
     return (float(np.mean(rhos)) if rhos else math.nan, int(used[used >= MIN_FRAMES].sum()), len(rhos))
 
 
-def measured_spearman(engine: Engine, experiment_ids: Sequence[int], column: str) -> tuple[float, int, int]:
-    """``(mean Spearman, frames, seeds)``: per experiment, the frame-level Spearman of the
-    round-0 model's ``column`` score with its errors (FP + FN at 3D IoU 0.5) on the urban
-    test frames that have both, averaged over the experiments with at least
-    :data:`MIN_FRAMES` such frames (NaN and 0 seeds where none has)."""
-    from alwork.pool.db import transaction
-    from alwork.pool.schema import Frame, FrameResult, Round, Score
-
-    r1, r0 = aliased(Round), aliased(Round)
-    with transaction(engine, read_only=True) as s:
-        rows = s.execute(
-            select(Frame.experiment_id, getattr(Score, column), FrameResult.fp + FrameResult.fn)
-            .join(Score, Score.frame_id == Frame.id).join(r1, r1.id == Score.round_id)
-            .join(FrameResult, FrameResult.frame_id == Frame.id).join(r0, r0.id == FrameResult.round_id)
-            .where(Frame.experiment_id.in_([int(i) for i in experiment_ids]), Frame.split == URBAN_SPLIT,
-                   r1.round_index == _SCORED_BY_ROUND0, r0.round_index == 0, FrameResult.iou == 0.5,
-                   getattr(Score, column).is_not(None))
-        ).all()
-    return _pooled(pd.DataFrame(rows, columns=["experiment", "score", "errors"]))
-
-
-def _joined(s: Session) -> Engine:
-    """``s``'s connection, for :func:`measured_spearman` and
-    :func:`~alwork.study.gate_scores.missing_round0`, which take an Engine and open their
-    own read transaction: handed the connection, that transaction joins ``s``'s, so the
-    gates read the report's snapshot and no second transaction begins."""
-    return cast("Engine", s.connection())
-
-
 def round0_errors(s: Session, experiment_ids: Sequence[int]) -> pd.DataFrame:
     """``experiment_id, frame_key, errors``: the round-0 model's FP + FN at 3D IoU 0.5 on
     every urban test frame of the experiments."""
@@ -152,11 +121,12 @@ def round0_errors(s: Session, experiment_ids: Sequence[int]) -> pd.DataFrame:
 
 
 def scored_spearman(s: Session, exps: pd.DataFrame, column: str, scores: pd.DataFrame) -> tuple[float, int, int]:
-    """:func:`measured_spearman` with the scores read from ``scores`` (``gate_scores.csv``,
-    :mod:`alwork.study.gate_scores`: the round-0 model of each seed on its urban test
-    frames) instead of the database: each experiment of ``exps`` (``experiment_id``,
-    ``seed``) pairs its round-0 errors with its seed's ``column`` by frame key; the
-    per-experiment Spearman is averaged as there."""
+    """``(mean Spearman, frames, seeds)`` of ``column``'s scores in ``scores``
+    (``gate_scores.csv``, :mod:`alwork.study.gate_scores`: the round-0 model of each seed
+    on its urban test frames) with the round-0 errors (FP + FN at 3D IoU 0.5) stored for
+    the same frames: each experiment of ``exps`` (``experiment_id``, ``seed``) pairs its
+    errors with its seed's scores by frame key, and the per-experiment Spearman is
+    averaged over the experiments with at least :data:`MIN_FRAMES` such frames."""
     if column not in scores.columns:
         return math.nan, 0, 0
     errors = round0_errors(s, exps["experiment_id"].tolist())
@@ -212,18 +182,15 @@ def _seeds(n: int) -> str:
     return f"{n} seed{'s' if n != 1 else ''}"
 
 
-def _no_scores(s: Session, exps: pd.DataFrame, column: str, scores_csv: Path | None,
-               scores: pd.DataFrame | None) -> str:
-    """Why the round-0 models' own scores of the urban test frames gave no Spearman."""
-    from alwork.study.gate_scores import missing_round0
-
+def _no_scores(column: str, scores_csv: Path | None, scores: pd.DataFrame | None, missing: list[int]) -> str:
+    """Why the round-0 models' own scores of the urban test frames gave no Spearman
+    (``missing``: the seeds without a round-0 checkpoint on disk)."""
     if scores_csv is None:
         return "the study stores no round-0 scores of test frames"
     if scores is not None:
         if column not in scores.columns or scores[column].isna().all():
             return f"{scores_csv.name} has no `{column}` score (the model gives none)"
         return f"{scores_csv.name} has fewer than {MIN_FRAMES} urban test frames with a score and errors per seed"
-    missing = missing_round0(_joined(s), exps)
     if missing:
         return (f"no {scores_csv.name}: no round-0 checkpoint of seed{'s' if len(missing) != 1 else ''} "
                 f"{', '.join(map(str, missing))} is on disk")
@@ -251,15 +218,16 @@ def study_gates(s: Session, exps: pd.DataFrame, table_csv: Path = ESTIMATOR_TABL
     :func:`gated_score`), measured where the round-0 model's scores and errors of common
     urban test frames are known: ``scores_csv`` (``gate_scores.csv``,
     :func:`alwork.study.gate_scores.write_gate_scores`) with the errors in the database
-    (:func:`scored_spearman`), else both in the database (:func:`measured_spearman`);
-    else from the estimator table when the settings match (:func:`table_spearman`), else
+    (:func:`scored_spearman`); else from the estimator table when the settings match (:func:`table_spearman`), else
     not measured. Seeds pool as the mean of the per-seed Spearman.
 
     ``exps``: :func:`alwork.study.tables.study_experiments` of the study."""
-    from alwork.study.gate_scores import read_gate_scores
+    from alwork.study.gate_scores import missing_round0, read_gate_scores
     from alwork.study.tables import strategies_in
 
     scores = read_gate_scores(scores_csv) if scores_csv is not None else None
+    # Runs of one seed share round 0: which seeds lack it is the study's, not a rule's.
+    missing = missing_round0(s, exps) if scores_csv is not None and scores is None else []
     gates = []
     for strategy in strategies_in(exps):
         column = gated_score(strategy)
@@ -269,12 +237,8 @@ def study_gates(s: Session, exps: pd.DataFrame, table_csv: Path = ESTIMATOR_TABL
         rho, frames, seeds = scored_spearman(s, own, column, scores) if scores is not None else (math.nan, 0, 0)
         if seeds:
             source = f"measured on this study's round-0 models: {frames} urban test frames, {_seeds(seeds)}"
-        elif (measured := measured_spearman(_joined(s), own["experiment_id"].tolist(), column))[2]:
-            rho, frames, seeds = measured
-            source = f"measured in this study: {frames} urban test frames, {_seeds(seeds)}"
         else:
-            rho, source = _fallback(s, own, column, table_csv,
-                                    _no_scores(s, own, column, scores_csv, scores))
+            rho, source = _fallback(s, own, column, table_csv, _no_scores(column, scores_csv, scores, missing))
         gates.append(Gate(strategy, column, rho, source, gate_sentence(rho)))
     return gates
 

@@ -24,6 +24,7 @@ from alwork.uncertainty.score_columns import SCORE_COLUMNS
 if TYPE_CHECKING:
     import pandas as pd
     from sqlalchemy import Engine
+    from sqlalchemy.orm import Session
 
 __all__ = ["GATE_SCORES", "GATE_SCORE_KEYS", "round0_models", "missing_round0", "seed_test_scores",
            "write_gate_scores", "read_gate_scores"]
@@ -32,7 +33,7 @@ GATE_SCORES = "gate_scores.csv"
 GATE_SCORE_KEYS = ["seed", "experiment", "frame_key"]
 
 
-def round0_models(engine: Engine, exps: pd.DataFrame) -> dict[int, tuple[str, Path | None]]:
+def round0_models(s: Session, exps: pd.DataFrame) -> dict[int, tuple[str, Path | None]]:
     """seed -> ``(experiment, its round-0 checkpoint)`` for every seed of the study: the
     first experiment (by name, the full-pool reference last) whose round-0 checkpoint is
     on disk, else the first with a round 0 and None. Runs of one seed share round 0, so
@@ -41,12 +42,10 @@ def round0_models(engine: Engine, exps: pd.DataFrame) -> dict[int, tuple[str, Pa
     ``exps``: :func:`alwork.study.tables.study_experiments` of the study."""
     from sqlalchemy import select
 
-    from alwork.pool.db import transaction
     from alwork.pool.schema import Round
 
-    with transaction(engine, read_only=True) as s:
-        paths = dict(s.execute(select(Round.experiment_id, Round.checkpoint_path).where(
-            Round.experiment_id.in_([int(i) for i in exps["experiment_id"]]), Round.round_index == 0)).all())
+    paths = dict(s.execute(select(Round.experiment_id, Round.checkpoint_path).where(
+        Round.experiment_id.in_([int(i) for i in exps["experiment_id"]]), Round.round_index == 0)).all())
     ordered = exps.assign(full=exps["strategy"] == FULL).sort_values(["seed", "full", "experiment"])
     models: dict[int, tuple[str, Path | None]] = {}
     for row in ordered.itertuples(index=False):
@@ -60,9 +59,9 @@ def round0_models(engine: Engine, exps: pd.DataFrame) -> dict[int, tuple[str, Pa
     return models
 
 
-def missing_round0(engine: Engine, exps: pd.DataFrame) -> list[int]:
+def missing_round0(s: Session, exps: pd.DataFrame) -> list[int]:
     """The seeds of the study none of whose runs has its round-0 checkpoint on disk."""
-    return sorted(seed for seed, (_, path) in round0_models(engine, exps).items() if path is None)
+    return sorted(seed for seed, (_, path) in round0_models(s, exps).items() if path is None)
 
 
 def seed_test_scores(engine: Engine, experiment: str, checkpoint: Path, seed: int, device: str | None = None,
@@ -124,7 +123,8 @@ def write_gate_scores(engine: Engine, study: str, out_dir: str | Path, device: s
 
     with transaction(engine, read_only=True) as s:
         exps = study_experiments(s, study)
-    todo = {seed: m for seed, m in round0_models(engine, exps).items() if seed not in done and m[1] is not None}
+        models = round0_models(s, exps)
+    todo = {seed: m for seed, m in models.items() if seed not in done and m[1] is not None}
     if todo:
         with StageProgress() as progress:
             new = [seed_test_scores(engine, name, ckpt, seed, device, progress)

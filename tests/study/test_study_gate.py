@@ -12,7 +12,7 @@ from sqlalchemy import select
 from alwork.config.load import to_dict
 from alwork.config.settings import load_settings
 from alwork.pool import transaction
-from alwork.pool.schema import Experiment, Frame, FrameResult, Round, Score
+from alwork.pool.schema import Experiment
 from alwork.study.gate import (
     ESTIMATOR_TABLE,
     MIN_SPEARMAN,
@@ -106,27 +106,6 @@ def test_a_study_unlike_the_table_is_not_measured_and_says_which_setting_differs
     assert math.isnan(gate.spearman) and gate.sentence == NOT_RANKING
     assert "train.steps: 200 vs 300" in gate.source
     assert "gate: not measured" in gate.words()
-    engine.dispose()
-
-
-def test_a_database_with_round0_scores_of_test_frames_is_measured_from_them(tmp_path):
-    """Twelve more urban test frames whose round-0 MI is i and errors 12 - i: Spearman -1
-    (ranked exactly backwards), measured from the database whatever the table says."""
-    engine = build_study(tmp_path, seeds={"random": (0,), "mi": (0, 1)}, full=False)
-    _set_configs(engine, _estimator_config())
-    with transaction(engine) as s:
-        for exp in s.execute(select(Experiment).where(Experiment.name.like("pg-mi-%"))).scalars():
-            rounds = {r.round_index: r for r in s.execute(select(Round).where(Round.experiment_id == exp.id)).scalars()}
-            for i in range(12):
-                f = Frame(experiment_id=exp.id, key=f"test_urban/x{i:05d}", path=str(tmp_path), source="sim",
-                          domain="urban", split="test_urban", n_boxes=2)
-                s.add(f)
-                s.flush()
-                s.add(Score(round_id=rounds[1].id, frame_id=f.id, mi=float(i), n_detections=1))
-                s.add(FrameResult(round_id=rounds[0].id, frame_id=f.id, iou=0.5, tp=0, fp=12 - i, fn=0))
-    (gate,) = _gates(engine)
-    assert gate.spearman == pytest.approx(-1.0) and gate.sentence == NOT_RANKING
-    assert gate.source == "measured in this study: 24 urban test frames, 2 seeds"
     engine.dispose()
 
 
