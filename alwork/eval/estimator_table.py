@@ -18,9 +18,17 @@ the same drives for every seed, and takes the mean over seeds);
 mean over seeds) and ``spearman_error_rate`` (with errors per counted vehicle, frames
 with at least one), so that a score that only counts crowded frames does not pass; ECE
 and NLL of the fused probability against "matched" (:mod:`alwork.eval.calibration`).
+
+The per-distance view (:func:`distance_aurocs`) splits the detections by their BEV range
+(``range``, metres from the sensor) into :data:`DISTANCE_BINS` and gives each bin's
+false and true positives and the seed-mean AUROC, so a score that misses can be read as
+missing near or far.
 """
 
 from __future__ import annotations
+
+import math
+from collections.abc import Sequence
 
 import numpy as np
 import pandas as pd
@@ -30,9 +38,14 @@ from alwork.eval import calibration as cal
 from alwork.eval.errordet import auroc
 from alwork.seeding import numpy_rng
 
-__all__ = ["spearman", "seed_mean_auroc", "drive_bootstrap_auroc", "estimator_row", "BOOTSTRAP"]
+__all__ = ["spearman", "seed_mean_auroc", "drive_bootstrap_auroc", "estimator_row", "distance_aurocs",
+           "BOOTSTRAP", "DISTANCE_BINS", "DISTANCE_COLUMNS"]
 
 BOOTSTRAP = 1000
+# BEV range bins (m) of the per-distance view: [0, 20), [20, 40), [40, inf); the grid
+# reaches x = 60 m, and its corners a little beyond 60 m of range.
+DISTANCE_BINS: tuple[float, ...] = (0.0, 20.0, 40.0, math.inf)
+DISTANCE_COLUMNS = ["range_m", "n_tp", "n_fp", "fp_share", "auroc_fp_tp"]
 
 
 def spearman(x, y) -> float:
@@ -103,3 +116,26 @@ def estimator_row(dets: pd.DataFrame, frames: pd.DataFrame, n_boot: int = BOOTST
         "nll": cal.binary_nll(cal.logit(prob), correct) if len(prob) else float("nan"),
         "seeds": int(frames["seed"].nunique()),
     }
+
+
+def _bin_name(lo: float, hi: float) -> str:
+    return f"{lo:g}+" if math.isinf(hi) else f"{lo:g}-{hi:g}"
+
+
+def distance_aurocs(dets: pd.DataFrame, edges: Sequence[float] = DISTANCE_BINS) -> pd.DataFrame:
+    """Per BEV range bin ``[edges[k], edges[k+1])`` of ``dets`` (the detection table of
+    the module docstring, with ``range`` in metres): ``range_m`` (the bin, "0-20", "40+"),
+    ``n_tp``, ``n_fp`` and ``fp_share`` over all seeds, and ``auroc_fp_tp``, the
+    :func:`seed_mean_auroc` of the bin's detections (NaN where no seed has both a false
+    and a true positive in it). One row per bin, empty ones included; a range outside the
+    edges (or NaN) is left out."""
+    r = dets["range"].to_numpy(dtype=np.float64) if len(dets) else np.zeros(0)
+    rows = []
+    for lo, hi in zip(edges[:-1], edges[1:]):
+        d = dets[(r >= lo) & (r < hi)]
+        n_tp = int(d["tp"].sum())
+        n = len(d)
+        rows.append({"range_m": _bin_name(lo, hi), "n_tp": n_tp, "n_fp": n - n_tp,
+                     "fp_share": (n - n_tp) / n if n else float("nan"),
+                     "auroc_fp_tp": seed_mean_auroc(d) if n else float("nan")})
+    return pd.DataFrame(rows, columns=DISTANCE_COLUMNS)

@@ -7,7 +7,13 @@ import math
 import pandas as pd
 import pytest
 
-from alwork.eval.estimator_table import drive_bootstrap_auroc, estimator_row, seed_mean_auroc, spearman
+from alwork.eval.estimator_table import (
+    distance_aurocs,
+    drive_bootstrap_auroc,
+    estimator_row,
+    seed_mean_auroc,
+    spearman,
+)
 
 
 def _dets():
@@ -45,3 +51,22 @@ def test_spearman_of_frame_errors_and_their_rate():
     assert row["spearman_frame_errors"] == pytest.approx(1.0)
     assert row["spearman_error_rate"] == pytest.approx(-1.0)
     assert row["seeds"] == 1 and 0 <= row["ece"] <= 1 and row["nll"] > 0
+
+
+def test_distance_aurocs_by_hand():
+    # _dets() at ranges: seed 0's FPs (0.9, 0.8) and TP 0.1 near (5, 15, 10 m), its TP 0.2
+    # at 25 m; seed 1's all four at 50 m.
+    dets = _dets().assign(range=[5.0, 10.0, 15.0, 25.0, 50.0, 50.0, 50.0, 50.0])
+    table = distance_aurocs(dets)
+    assert list(table["range_m"]) == ["0-20", "20-40", "40+"]
+    near, mid, far = (table.iloc[k] for k in range(3))
+    # Near: seed 0's FPs 0.9, 0.8 above its TP 0.1: AUROC 1, 2 FPs of 3.
+    assert (near.n_tp, near.n_fp) == (1, 2) and near.fp_share == pytest.approx(2 / 3)
+    assert near.auroc_fp_tp == pytest.approx(1.0)
+    # 20-40 m: one TP, no FP: no AUROC.
+    assert (mid.n_tp, mid.n_fp) == (1, 0) and math.isnan(mid.auroc_fp_tp)
+    # Far: seed 1 alone, 0.75 as in test_seed_mean_auroc_by_hand.
+    assert (far.n_tp, far.n_fp) == (2, 2) and far.auroc_fp_tp == pytest.approx(0.75)
+    # Bins of one's own; a range beyond the last edge is left out.
+    two = distance_aurocs(dets, edges=(0.0, 20.0, 40.0))
+    assert list(two["range_m"]) == ["0-20", "20-40"] and two["n_tp"].sum() + two["n_fp"].sum() == 4
