@@ -18,12 +18,13 @@ Then, on the urban test drives, for every (estimator, setting, score) it writes 
 of ``estimators.csv`` (columns of :data:`COLUMNS`; measures of
 :func:`alwork.eval.estimator_table.estimator_row`), the per-distance view
 ``estimators_by_distance.csv`` (:func:`alwork.eval.estimator_table.distance_aurocs`) and
-``auroc_cost.png``. Every MC-dropout design runs on ``--design-seeds``, the paper's on
-every seed. Each deep ensemble of ``--deep`` ('0,1,2': its member seeds; default: the
+``auroc_cost.png``. The paper's MC-dropout design runs on every seed, the other
+proposal-aligned designs on ``--design-seeds`` and the cluster-fused ones on
+``--cluster-seeds``. Each deep ensemble of ``--deep`` ('0,1,2': its member seeds; default: the
 first three seeds) is scored on its first member's test frames. ``cost_ratio`` is the
 estimator's scoring time per frame over one deterministic pass of the same seed's base
 detector, both measured in the same process, on this machine. Each part (a seed's main
-rows, its other designs, a multi-head seed, a deep ensemble) is kept under ``--cache``
+rows, its other designs, its cluster designs, a multi-head seed, a deep ensemble) is kept under ``--cache``
 once computed, so a rerun measures only what is missing.
 """
 
@@ -320,7 +321,10 @@ def _parse() -> argparse.Namespace:
     ap.add_argument("--out", default="docs/results/uncertainty")
     ap.add_argument("--seeds", type=int, nargs="*", default=[0, 1, 2])
     ap.add_argument("--design-seeds", type=int, nargs="*", default=None,
-                    help="the seeds that also measure every MC-dropout design besides the paper's "
+                    help="the seeds that also measure the MC-dropout designs besides the paper's, "
+                         "proposal-aligned (default: all --seeds)")
+    ap.add_argument("--cluster-seeds", type=int, nargs="*", default=None,
+                    help="the seeds that also measure the cluster-fused MC-dropout designs "
                          "(default: all --seeds)")
     ap.add_argument("--multihead-seeds", type=int, nargs="*", default=None,
                     help="default: 0, or none with --checkpoint")
@@ -338,8 +342,8 @@ def _parse() -> argparse.Namespace:
         ap.error("--train trains the script's own detectors, not given ones")
     if args.multihead_seeds is None:
         args.multihead_seeds = [] if args.checkpoint else [0]
-    if args.design_seeds is None:
-        args.design_seeds = args.seeds
+    args.design_seeds = args.seeds if args.design_seeds is None else args.design_seeds
+    args.cluster_seeds = args.seeds if args.cluster_seeds is None else args.cluster_seeds
     return args
 
 
@@ -365,8 +369,10 @@ def _measure(col: Collector, inputs: Inputs, args) -> None:
     others = {k: v for k, v in MC_DESIGNS.items() if k != PAPER}
     for m in args.seeds:
         col.part(f"main_s{m}", lambda m=m: seed_part(m, {PAPER: MC_DESIGNS[PAPER]}, {}, True))
-        if m in args.design_seeds:
-            col.part(f"designs_s{m}", lambda m=m: seed_part(m, others, CLUSTER_DESIGNS, False))
+    for m in args.design_seeds:
+        col.part(f"designs_s{m}", lambda m=m: seed_part(m, others, {}, False))
+    for m in args.cluster_seeds:
+        col.part(f"clusters_s{m}", lambda m=m: seed_part(m, {}, CLUSTER_DESIGNS, False))
     for m in args.multihead_seeds:
         col.part(f"multihead{args.heads}_s{m}", lambda m=m: _multihead_rows(
             col, m, RUNS / f"multihead{args.heads}_s{m}.pt", inputs.settings(m), det_time(m)))

@@ -51,7 +51,7 @@ def _run(tmp: Path, cfg: Path, out: str, *extra: str) -> subprocess.CompletedPro
     return subprocess.run(
         [sys.executable, str(SCRIPT), "--config", str(cfg), "--checkpoint", str(tmp / "ck_s{m}.pt"),
          "--test-urban", str(tmp / "data{m}" / "estimators" / "test_urban"), "--seeds", "0", "1",
-         "--design-seeds", "--deep", "0,1", "--cache", str(tmp / "cache"), "--out", str(tmp / out), *extra],
+         "--design-seeds", "--cluster-seeds", "--deep", "0,1", "--cache", str(tmp / "cache"), "--out", str(tmp / out), *extra],
         capture_output=True, text=True, env=env, cwd=tmp)
 
 
@@ -62,7 +62,7 @@ def test_given_detectors_are_scored_on_their_own_frames_and_read_back(given):
     assert not (tmp / "empty").exists()  # nothing simulated
     table = pd.read_csv(tmp / "out" / "estimators.csv")
     rows = {(r.estimator, r.score): r for r in table.itertuples()}
-    # --design-seeds empty: the paper's MC design only, besides the deterministic pass.
+    # --design-seeds and --cluster-seeds empty: the paper's MC design only, besides the deterministic pass.
     assert set(table["setting"]) == {"one pass", "count of fused detections", "fused boxes 0.05 <= p < 0.5",
                                      "paper (p model 0.5, fc1-fc3, 20 passes, frame masks)",
                                      "K = 2, cluster fusion"}
