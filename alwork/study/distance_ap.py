@@ -31,6 +31,7 @@ from alwork.study.tables import URBAN_SPLIT, strategy_key, study_experiments
 if TYPE_CHECKING:
     import pandas as pd
     from sqlalchemy import Engine
+    from sqlalchemy.orm import Session
 
 __all__ = ["DISTANCE_AP_CSV", "DISTANCE_AP_MD", "DISTANCE_AP_CSV_COLUMNS", "LAST", "round_indices",
            "write_distance_ap", "distance_ap_markdown"]
@@ -55,21 +56,21 @@ def round_indices(wanted: Sequence[int | str], finished: Sequence[int]) -> list[
     return sorted(out)
 
 
-def _finished_rounds(engine: Engine, experiment_id: int) -> list[int]:
+def _finished_rounds(s: Session, experiment_id: int) -> list[int]:
     from sqlalchemy import select
 
-    from alwork.pool.db import transaction
     from alwork.pool.schema import Round
 
-    with transaction(engine, read_only=True) as s:
-        return list(s.execute(select(Round.round_index).where(
-            Round.experiment_id == experiment_id, Round.status == "done")).scalars())
+    return list(s.execute(select(Round.round_index).where(
+        Round.experiment_id == experiment_id, Round.status == "done")).scalars())
 
 
 def _round_inputs(engine: Engine, experiment: str, round_index: int):
-    """``(verified checkpoint, its sha256, urban test frames, labeled frames after the round)``."""
+    """``(verified checkpoint, its sha256, urban test frames, labeled frames after the round,
+    the experiment's stored settings)``, read in one transaction."""
     from sqlalchemy import func, select
 
+    from alwork.experiment import experiment_settings
     from alwork.pool import get_experiment
     from alwork.pool.db import transaction
     from alwork.pool.schema import Frame
@@ -82,7 +83,7 @@ def _round_inputs(engine: Engine, experiment: str, round_index: int):
         frames = frame_refs(s, exp.id, URBAN_SPLIT)
         labeled = s.scalar(select(func.count()).select_from(Frame).where(
             Frame.experiment_id == exp.id, Frame.labeled_round.is_not(None), Frame.labeled_round <= round_index))
-        return checkpoint, str(rnd.checkpoint_sha256), frames, int(labeled)
+        return checkpoint, str(rnd.checkpoint_sha256), frames, int(labeled), experiment_settings(s, experiment)
 
 
 def _same_result_key(settings, sha256: str, frames) -> str:
@@ -135,7 +136,6 @@ def write_distance_ap(engine: Engine, study: str, out_dir: str | Path, rounds: S
     import pandas as pd
 
     from alwork.backends.plugins import make_backend
-    from alwork.experiment import experiment_settings
     from alwork.names import runs_dir
     from alwork.pool.db import transaction
     from alwork.progress import StageProgress
@@ -146,17 +146,15 @@ def write_distance_ap(engine: Engine, study: str, out_dir: str | Path, rounds: S
     done = set(map(tuple, table[_KEY].itertuples(index=False, name=None)))
     with transaction(engine, read_only=True) as s:
         exps = study_experiments(s, study)
-    todo = [(row.experiment, row.strategy, int(row.seed), r)
-            for row in exps.itertuples(index=False)
-            for r in round_indices(rounds, _finished_rounds(engine, int(row.experiment_id)))
-            if (row.strategy, int(row.seed), r) not in done]
+        todo = [(row.experiment, row.strategy, int(row.seed), r)
+                for row in exps.itertuples(index=False)
+                for r in round_indices(rounds, _finished_rounds(s, int(row.experiment_id)))
+                if (row.strategy, int(row.seed), r) not in done]
     cache: dict[str, pd.DataFrame] = {}
     with StageProgress() as progress:
         advance = progress("distance AP", len(todo))
         for experiment, strategy, seed, r in todo:
-            checkpoint, sha256, frames, labeled = _round_inputs(engine, experiment, r)
-            with transaction(engine, read_only=True) as s:
-                settings = experiment_settings(s, experiment)
+            checkpoint, sha256, frames, labeled, settings = _round_inputs(engine, experiment, r)
             key = _same_result_key(settings, sha256, frames)
             if key not in cache:
                 backend = make_backend(settings, runs_dir(experiment), device=device,
