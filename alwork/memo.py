@@ -97,6 +97,12 @@ def frame_files(split_dir: str | Path, frame_id: str) -> tuple[Path, Path, Path]
     return d / "velodyne" / f"{frame_id}.bin", d / "label_2" / f"{frame_id}.txt", d / "calib" / f"{frame_id}.txt"
 
 
+def frame_digests(split_dir: str | Path, frame_id: str) -> list[str]:
+    """SHA-256 of a KITTI frame's scan, label and calib files (``"-"`` for a missing one):
+    what a result computed on the frame depends on besides the code and the weights."""
+    return [file_digest(path) for path in frame_files(split_dir, frame_id)]
+
+
 class Memo:
     """A content-addressed store of results under ``root`` (None, or ``$ALWORK_MEMO`` 0
     when a method is called: stores nothing).
@@ -123,7 +129,7 @@ class Memo:
         ident = {
             "kind": kind,
             "checkpoint": file_digest(checkpoint),
-            "frames": [[fid, *map(file_digest, frame_files(d, fid))] for d, fid in frames],
+            "frames": [[fid, *frame_digests(d, fid)] for d, fid in frames],
             "params": params,
             "runtime": {**runtime, "threads": torch.get_num_threads(), "torch": torch.__version__,
                         "cpu": cpu_identity()},

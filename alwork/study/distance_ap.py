@@ -91,9 +91,9 @@ def _same_result_key(settings, sha256: str, frames) -> str:
     labels by their bytes (each run holds its own copy of its seed's data), and the
     settings the evaluation path reads."""
     from alwork.backends.detector import frame_id_of
-    from alwork.memo import file_digest, frame_files
+    from alwork.memo import file_digest, frame_digests
 
-    files = [[f.key, *map(file_digest, frame_files(f.path, frame_id_of(f))),
+    files = [[f.key, *frame_digests(f.path, frame_id_of(f)),
               file_digest(f.label_path) if f.label_path else "-"] for f in frames]
     ident = {"checkpoint": sha256, "frames": files,
              "seed": settings.seed, "scoring": asdict(settings.scoring), "grid": asdict(settings.grid),
