@@ -63,6 +63,13 @@ def plain_value(value: Any) -> Any:
     return value
 
 
+def _shown(v: Any) -> str:
+    """A display cell: a float the Markdown formatter left as a number rounds as its cells do."""
+    from alwork.markdown import cell
+
+    return cell(v) if isinstance(v, (float, np.floating)) else str(v)
+
+
 def table_payload(df: pd.DataFrame, display: pd.DataFrame | None = None) -> dict[str, Any]:
     """A table for the page: ``columns``, ``rows`` (the values as stored, NaN as None) and
     ``display`` (the strings the Markdown report shows, where it formats the table)."""
@@ -72,7 +79,7 @@ def table_payload(df: pd.DataFrame, display: pd.DataFrame | None = None) -> dict
     }
     if display is not None:
         out["display_columns"] = [str(c) for c in display.columns]
-        out["display"] = [[str(v) for v in row] for row in display.itertuples(index=False)]
+        out["display"] = [[_shown(v) for v in row] for row in display.itertuples(index=False)]
     return out
 
 

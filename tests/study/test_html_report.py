@@ -62,6 +62,10 @@ def test_tables_show_the_markdown_reports_strings(page_study):
     for table in ("paired", "labels_saved", "gate"):
         for row in data["tables"][table]["display"]:
             assert "| " + " | ".join(row) + " |" in md, (table, row)
+    # The plan's page table leads with its target; the rest of each row is the Markdown's.
+    assert data["tables"]["plan"]["display"]
+    for row in data["tables"]["plan"]["display"]:
+        assert "| " + " | ".join(row[1:]) + " |" in md, ("plan", row)
 
 
 def test_viewer_queues_are_the_stored_ranks_and_scores(page_study):
