@@ -2,7 +2,9 @@
 
 Simulated experiments write their splits under ``data.root/<name>/<split>`` (KITTI
 layout), each split seeded from ``(seed, "data", split)``, so the same config and seed
-give the same frames; a split already on disk with a matching manifest is reused.
+give the same frames; a split already on disk with a matching manifest is reused, and
+one that another experiment under the same root holds whole (a study's runs of one seed)
+is hard-linked from there instead of simulated again (:mod:`alwork.sim.share`).
 
 With ``data.pool_drives`` > 0 the urban pool and the urban test set are drives
 (``alwork.sim.write_drives``), both from one seed ``(seed, "data", "urban_drives")``:
@@ -111,45 +113,59 @@ def _matches(m: dict[str, Any], spec: SplitSpec, seed: int, drive_cfg: dict[str,
 
 
 def _simulate(settings: Settings, name: str, progress=None) -> list[tuple[SplitSpec, Path]]:
-    from alwork.sim import write_dataset, write_drives
+    """The experiment's simulated splits, each reused where its folder already holds it,
+    else linked from a sibling experiment's identical copy under the same data root
+    (:mod:`alwork.sim.share`), else simulated."""
+    from alwork.sim.share import readable_manifest
 
     base = Path(settings.data.root)
     root = path_under(base, base / check_name(name), "data.root")
-    drive_cfg = settings.drive_config()
-    drive_dict = _as_stored(drive_cfg)
+    drive_dict = _as_stored(settings.drive_config())
     remove_stale_temps(root)  # what a killed init left
     out = []
     for spec in sim_splits(settings):
         folder = root / spec.name
         seed = _split_seed(settings, spec)
-        manifest = folder / "manifest.json"
+
+        def fits(m: dict[str, Any], spec: SplitSpec = spec, seed: int = seed) -> bool:
+            return _matches(m, spec, seed, drive_dict, settings.sim.lidar, settings.sim.domain(spec.domain))
+
         # A damaged manifest (a crash of an older version, a hand edit) is simulated anew.
-        stored = _readable_manifest(manifest)
-        reuse = stored is not None and _matches(stored, spec, seed, drive_dict,
-                                                settings.sim.lidar, settings.sim.domain(spec.domain))
-        if not reuse:
-            adv = progress(f"sim {spec.name}", spec.frames) if progress else None
-            tick = (lambda _n, adv=adv: adv()) if adv else None
-            if spec.drives:
-                write_drives(folder, spec.domain, spec.drives, seed, settings.sim.domain(spec.domain),
-                             drive_cfg, settings.sim.lidar, progress=tick, first_drive=spec.first_drive,
-                             overwrite=True)
-            else:
-                write_dataset(folder, spec.domain, spec.frames, seed, settings.sim.domain(spec.domain),
-                              settings.sim.lidar, progress=tick, overwrite=True)
+        stored = readable_manifest(folder / "manifest.json")
+        if (stored is None or not fits(stored)) and not _link_split(base, folder, spec, fits, progress):
+            _simulate_split(settings, spec, folder, seed, progress)
         out.append((spec, folder))
     return out
 
 
-def _readable_manifest(path: Path) -> dict[str, Any] | None:
-    """The manifest at ``path``, or None where there is none or it cannot be read."""
-    if not path.is_file():
-        return None
-    try:
-        m = read_json(path, "a data set's manifest")
-    except DataError:
-        return None
-    return m if isinstance(m, dict) else None
+def _link_split(base: Path, folder: Path, spec: SplitSpec, fits, progress=None) -> bool:
+    """Make ``folder`` from a sibling experiment's copy of ``spec`` (hard links, or copies
+    where the file system refuses them) and say so in one progress line instead of a
+    simulation bar; False where no sibling holds it whole."""
+    from alwork.sim.share import link_from_sibling
+
+    shared = link_from_sibling(base, folder, fits)
+    if shared is None:
+        return False
+    if progress:
+        how = "linked" if not shared.copied else "copied" if not shared.linked else "linked and copied"
+        progress(f"{how} {spec.name} from {shared.source.parent.name}", spec.frames)(spec.frames)
+    return True
+
+
+def _simulate_split(settings: Settings, spec: SplitSpec, folder: Path, seed: int, progress=None) -> None:
+    """Simulate ``spec`` into ``folder`` (replacing what is there), one progress tick a frame."""
+    from alwork.sim import write_dataset, write_drives
+
+    adv = progress(f"sim {spec.name}", spec.frames) if progress else None
+    tick = (lambda _n, adv=adv: adv()) if adv else None
+    domain_cfg = settings.sim.domain(spec.domain)
+    if spec.drives:
+        write_drives(folder, spec.domain, spec.drives, seed, domain_cfg, settings.drive_config(),
+                     settings.sim.lidar, progress=tick, first_drive=spec.first_drive, overwrite=True)
+    else:
+        write_dataset(folder, spec.domain, spec.frames, seed, domain_cfg, settings.sim.lidar,
+                      progress=tick, overwrite=True)
 
 
 def _kitti_splits(settings: Settings) -> list[tuple[SplitSpec, Path]]:

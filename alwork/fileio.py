@@ -20,6 +20,7 @@ import os
 import re
 import secrets
 import shutil
+import tempfile
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -102,6 +103,12 @@ def temp_dir_prefix(name: str) -> str:
     return f"{name}.tmp-{os.getpid()}-"
 
 
+def is_temp_name(name: str) -> bool:
+    """Whether ``name`` is a temporary file's or folder's name (:func:`atomic_path`, a
+    ``mkdtemp`` with :func:`temp_dir_prefix`): a writer's unfinished work, never data."""
+    return _TEMP.match(name) is not None
+
+
 def _alive(pid: int) -> bool:
     try:
         os.kill(pid, 0)
@@ -132,6 +139,23 @@ def remove_stale_temps(folder: str | Path, stem: str | None = None) -> list[Path
             p.unlink(missing_ok=True)
         removed.append(p)
     return removed
+
+
+def replace_folder(tmp: Path, out: Path) -> None:
+    """Move the finished folder ``tmp`` to ``out`` (same parent), replacing what is there:
+    a reader sees the previous folder or the new one, never a mix. The previous one is
+    moved aside under a temporary name first and removed only once the new one is in place."""
+    if not out.exists():
+        os.rename(tmp, out)
+        return
+    old = Path(tempfile.mkdtemp(prefix=temp_dir_prefix(out.name), dir=out.parent))
+    os.rename(out, old / out.name)
+    try:
+        os.rename(tmp, out)
+    except BaseException:
+        os.rename(old / out.name, out)  # put the previous folder back
+        raise
+    shutil.rmtree(old, ignore_errors=True)
 
 
 @contextmanager

@@ -28,7 +28,6 @@ the end, so a crash or an exception leaves either no ``OUT`` or the previous one
 from __future__ import annotations
 
 import json
-import os
 import shutil
 import tempfile
 from collections import Counter
@@ -42,7 +41,7 @@ import alwork
 from alwork.data import kitti
 from alwork.config.load import to_dict
 from alwork.errors import AlworkError, ConfigError
-from alwork.fileio import remove_stale_temps, temp_dir_prefix, writing
+from alwork.fileio import remove_stale_temps, replace_folder, temp_dir_prefix, writing
 from alwork.sim.classes import VEHICLE_CLASSES
 from alwork.sim.drive import simulate_drive
 from alwork.sim.scenarios import SCENARIOS, DriveConfig, sample_scenario
@@ -51,7 +50,22 @@ from alwork.sim.sensor import LidarConfig
 from alwork.sim.world import SimFrame, simulate_frame
 
 SPLIT = "training"
-FOLDERS = ("velodyne", "label_2", "calib", "sim_gt")
+MANIFEST = "manifest.json"
+# Each frame's files: folder and suffix (what write_frame writes).
+FRAME_FILES = (("velodyne", ".bin"), ("label_2", ".txt"), ("calib", ".txt"), ("sim_gt", ".json"))
+FOLDERS = tuple(folder for folder, _ in FRAME_FILES)
+
+
+def frame_id(index: int) -> str:
+    """The id (and file stem) of a data set's frame ``index``: ``000000``, ``000001`` .."""
+    return f"{index:06d}"
+
+
+def dataset_files(frames: int) -> list[str]:
+    """Every frame file a data set of ``frames`` frames holds, as paths relative to its
+    folder (``training/velodyne/000000.bin`` ..), four a frame: with the manifest, all
+    that the writer writes."""
+    return [f"{SPLIT}/{folder}/{frame_id(i)}{suffix}" for i in range(frames) for folder, suffix in FRAME_FILES]
 
 
 def occlusion_level(occlusion: np.ndarray, unobstructed_rays: np.ndarray,
@@ -80,21 +94,6 @@ def _check_target(out: Path, overwrite: bool) -> None:
         raise AlworkError(f"{out}: exists and is not a folder")
     if out.is_dir() and any(out.iterdir()) and not overwrite:
         raise AlworkError(f"{out}: folder exists and is not empty (use overwrite to replace it)")
-
-
-def _publish(tmp: Path, out: Path) -> None:
-    """Move the finished ``tmp`` to ``out``, replacing what is there."""
-    if not out.exists():
-        os.rename(tmp, out)
-        return
-    old = Path(tempfile.mkdtemp(prefix=temp_dir_prefix(out.name), dir=out.parent))
-    os.rename(out, old / out.name)
-    try:
-        os.rename(tmp, out)
-    except BaseException:
-        os.rename(old / out.name, out)  # put the previous data set back
-        raise
-    shutil.rmtree(old, ignore_errors=True)
 
 
 def _manifest_text(manifest: dict[str, Any]) -> str:
@@ -139,9 +138,9 @@ def _write_into(tmp: Path, out: Path, overwrite: bool, head: dict[str, Any],
         total_points = 0
         frame_info = []
         for i, (frame, info) in enumerate(frames):
-            frame_id = f"{i:06d}"
-            write_frame(split_dir, frame_id, frame, calib, thresholds)
-            frame_info.append({"frame_id": frame_id, **info})
+            fid = frame_id(i)
+            write_frame(split_dir, fid, frame, calib, thresholds)
+            frame_info.append({"frame_id": fid, **info})
             if i == 0:
                 from alwork.crash import crash_point  # tests only: not loaded up front
 
@@ -162,9 +161,9 @@ def _write_into(tmp: Path, out: Path, overwrite: bool, head: dict[str, Any],
         }
         text = _manifest_text(manifest)
         manifest = json.loads(text)  # return exactly what the file says (lists, not tuples)
-        (tmp / "manifest.json").write_text(text)
+        (tmp / MANIFEST).write_text(text)
         _check_target(out, overwrite)  # someone may have filled it meanwhile
-        _publish(tmp, out)
+        replace_folder(tmp, out)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise

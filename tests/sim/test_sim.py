@@ -29,7 +29,7 @@ from alwork.sim import (
 from alwork.sim.classes import CLASS_SIZES, MATERIAL_ID
 from alwork.sim.layout import overlaps_any
 from alwork.sim.sensor import ray_box_hits, ray_grid
-from alwork.sim.writer import occlusion_level
+from alwork.sim.writer import dataset_files, occlusion_level
 
 GROUND_Z = -1.73
 # A coarse sensor for tests that only need some rays (5 x fewer than the default).
@@ -319,6 +319,9 @@ def test_write_dataset_layout_and_manifest(tmp_path: Path):
                            ("sim_gt", "json")):
         files = sorted(p.name for p in (out / "training" / folder).iterdir())
         assert files == [f"000000.{suffix}", f"000001.{suffix}"]
+    # The layout alwork.sim.share links from a sibling is every file but the manifest.
+    written = sorted(str(p.relative_to(out)) for p in out.rglob("*") if p.is_file())
+    assert written == sorted([*dataset_files(2), "manifest.json"])
     on_disk = json.loads((out / "manifest.json").read_text())
     assert on_disk == manifest
     assert manifest["domain"] == "urban" and manifest["seed"] == 4 and manifest["frames"] == 2
