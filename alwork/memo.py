@@ -1,11 +1,12 @@
 """Scores and evaluations shared by the runs that would compute them alike.
 
 A study's runs of one seed start from the same round-0 checkpoint and meet the same pool
-and test frames (each run has its own copy of the simulated data, identical file for
-file). So every run would evaluate round 0 on every test split, and score the whole pool
-at round 1, exactly as its siblings did: about a minute per run of the frame study on
-2 cores, a sixth of a two-round rule's cost. The memo keeps each result under a digest of
-everything it depends on and hands it to the next run that asks:
+and test frames (each run has its own folder of the simulated data, identical file for
+file: hard links to one copy, ``alwork.sim.share``). So every run would evaluate round 0
+on every test split, and score the whole pool at round 1, exactly as its siblings did:
+about a minute per run of the frame study on 2 cores, a sixth of a two-round rule's
+cost. The memo keeps each result under a digest of everything it depends on and hands it
+to the next run that asks:
 
 - the checkpoint's bytes (weights and model config);
 - every frame's files (scan, label, calib) in the order asked, so another order, another
