@@ -128,6 +128,21 @@ def test_a_split_is_reused_only_when_its_drive_settings_match(tmp_path):
     assert manifest.read_text() == before  # reused: the missing key is the default, 0
 
 
+def test_a_siblings_drives_are_linked_only_for_the_same_drives_and_drive_settings(tmp_path):
+    s = _settings(tmp_path, test_urban=0)
+    scan = "pool_urban/training/velodyne/000003.bin"
+    data = tmp_path / "data"
+    for name, settings in [("a", s), ("b", s),
+                           ("iid", replace(s, data=replace(s.data, pool_drives=0, pool_urban=4))),
+                           ("slower", replace(s, sim=replace(s.sim, drives=replace(s.sim.drives,
+                                                                                   frame_interval=1.0))))]:
+        _simulate(settings, name)
+    inode = {name: (data / name / scan).stat().st_ino for name in ("a", "b", "iid", "slower")}
+    assert inode["b"] == inode["a"] and len({inode["a"], inode["iid"], inode["slower"]}) == 3
+    assert ((data / "b" / "pool_urban" / "manifest.json").read_text()
+            == (data / "a" / "pool_urban" / "manifest.json").read_text())
+
+
 def test_iid_experiments_store_no_drive(tmp_path):
     engine = open_db(f"sqlite:///{tmp_path}/a.sqlite", create=True)
     init_experiment(engine, "i", _settings(tmp_path, pool_drives=0, test_urban=1))
