@@ -32,13 +32,14 @@ from __future__ import annotations
 import os
 import shutil
 import tempfile
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from alwork.errors import DataError
 from alwork.fileio import (
+    NO_SPACE,
     is_temp_name,
     read_json,
     remove_stale_temps,
@@ -97,14 +98,13 @@ class Sibling:
 
 
 def sibling_splits(base: Path, own: str, split: str,
-                   accepts: Callable[[dict[str, Any]], bool]) -> list[Sibling]:
+                   accepts: Callable[[dict[str, Any]], bool]) -> Iterator[Sibling]:
     """Whole copies of ``split`` under ``base`` that another experiment than ``own`` holds
-    and whose manifest ``accepts``, by experiment name. A
-    writer's temporary folder (at either level) or a folder without a readable manifest
-    is never one."""
+    and whose manifest ``accepts``, by experiment name (lazily: each is checked file by
+    file only when the one before it was not used). A writer's temporary folder (at either
+    level) or a folder without a readable manifest is never one."""
     if not base.is_dir():
-        return []
-    found = []
+        return
     for exp in sorted(base.iterdir()):
         folder = exp / split
         if exp.name == own or is_temp_name(exp.name) or not exp.is_dir():
@@ -114,14 +114,14 @@ def sibling_splits(base: Path, own: str, split: str,
             continue
         files = complete_files(folder, manifest)
         if files is not None:
-            found.append(Sibling(folder, manifest, files))
-    return found
+            yield Sibling(folder, manifest, files)
 
 
 def link_from_sibling(base: Path, out: Path, accepts: Callable[[dict[str, Any]], bool]) -> Shared | None:
     """Make the data set ``out`` (``base/<experiment>/<split>``) from the first sibling
-    copy of it (:func:`sibling_splits`) that stays unchanged while it is linked, replacing
-    what ``out`` held; None (``out`` untouched) where there is none, so the caller simulates."""
+    copy of it (:func:`sibling_splits`) that stays unchanged and readable while it is
+    linked, replacing what ``out`` held; None (``out`` untouched) where there is none, so
+    the caller simulates."""
     for sibling in sibling_splits(base, out.parent.name, out.name, accepts):
         shared = _build(sibling, out)
         if shared is not None:
@@ -131,8 +131,8 @@ def link_from_sibling(base: Path, out: Path, accepts: Callable[[dict[str, Any]],
 
 def _build(sibling: Sibling, out: Path) -> Shared | None:
     """``out`` from ``sibling``'s manifest and files, built in a temporary folder beside
-    ``out`` and renamed into place; None (nothing kept) where the sibling lost a file or
-    was replaced meanwhile."""
+    ``out`` and renamed into place; None (nothing kept) where the sibling could not be
+    used whole."""
     with writing(f"the data set {out}", out):
         out.parent.mkdir(parents=True, exist_ok=True)
         remove_stale_temps(out.parent, out.name)  # what a killed init left
@@ -150,10 +150,13 @@ def _build(sibling: Sibling, out: Path) -> Shared | None:
 
 def _fill(sibling: Sibling, tmp: Path) -> tuple[int, int] | None:
     """Copy the sibling's manifest and link (or copy) its files into ``tmp``:
-    ``(linked, copied)``, or None where the sibling changed under us. A re-simulated
-    sibling is a new folder (the writer renames a whole data set into place), so the same
-    folder inode before and after, the manifest that was accepted and every file found
-    mean that the files all came from the data set asked for."""
+    ``(linked, copied)``, or None where the sibling changed under us or cannot be read.
+
+    A re-simulated sibling is a new folder (the writer renames a whole data set into
+    place), so the same folder inode before and after, the manifest that was accepted and
+    every file found mean that the files all came from the data set asked for. A full
+    disk is raised (simulating would need the space too); any other error gives the
+    sibling up, and simulating meets the error again if it is this folder's own."""
     src = sibling.folder
     for folder in FOLDERS:
         (tmp / SPLIT / folder).mkdir(parents=True)
@@ -165,19 +168,28 @@ def _fill(sibling: Sibling, tmp: Path) -> tuple[int, int] | None:
         if readable_manifest(tmp / MANIFEST) != sibling.manifest:
             return None
         for rel in sibling.files:
-            if link:
-                try:
-                    os.link(src / rel, tmp / rel)
-                    linked += 1
-                    continue
-                except FileNotFoundError:
-                    raise
-                except OSError:
-                    link = False  # EXDEV, EPERM, ENOTSUP, EMLINK: copy from here on
-            shutil.copy2(src / rel, tmp / rel)
-            copied += 1
+            link = _link_or_copy(src / rel, tmp / rel, link)
+            linked, copied = linked + link, copied + (not link)
         if os.stat(src).st_ino != before:
             return None
-    except FileNotFoundError:
+    except OSError as exc:
+        if exc.errno in NO_SPACE:
+            raise
         return None
     return linked, copied
+
+
+def _link_or_copy(src: Path, dst: Path, link: bool) -> bool:
+    """Hard-link ``src`` at ``dst``, or copy it where ``link`` is False or the file system
+    refuses the link; whether it was linked (once refused, the caller copies the rest:
+    another device or a file system without links refuses every file)."""
+    if link:
+        try:
+            os.link(src, dst)
+            return True
+        except FileNotFoundError:
+            raise  # the sibling lost the file: no copy would find it either
+        except OSError:
+            pass  # EXDEV, EPERM, ENOTSUP, EMLINK
+    shutil.copy2(src, dst)
+    return False

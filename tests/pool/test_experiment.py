@@ -12,7 +12,7 @@ import pytest
 
 from alwork.config.load import to_dict
 from alwork.data.kitti import default_calib, write_labels
-from alwork.errors import AlworkError
+from alwork.errors import AlworkError, NoSpaceError
 from alwork.experiment import _simulate, experiment_settings, init_experiment
 from alwork.pool import create_experiment, open_db, split_counts, transaction
 from alwork.config.settings import Settings
@@ -179,6 +179,26 @@ def test_where_links_are_refused_the_files_are_copied(tmp_path, monkeypatch):
         mine, theirs = tmp_path / "data" / "e2" / split, tmp_path / "data" / "e1" / split
         assert all(p.stat().st_nlink == 1 for p in _files(mine).values())
         _same_bytes(mine, theirs)
+
+
+@pytest.mark.parametrize("code", [errno.EACCES, errno.ENOSPC])
+def test_a_sibling_that_cannot_be_read_is_passed_over_but_a_full_disk_is_said(tmp_path, monkeypatch, code):
+    s = _small(tmp_path)
+    _simulate(s, "e1")
+
+    def fail(*args, **kw):
+        raise OSError(code, os.strerror(code))
+
+    monkeypatch.setattr(os, "link", fail)
+    monkeypatch.setattr(shutil, "copy2", fail)
+    seen = Stages()
+    if code == errno.ENOSPC:
+        with pytest.raises(NoSpaceError, match="while writing the data set .*e2/labeled_highway"):
+            _simulate(s, "e2", seen)
+        assert list((tmp_path / "data" / "e2").iterdir()) == []
+    else:
+        _simulate(s, "e2", seen)
+        assert seen.done == {"sim labeled_highway": 1, "sim pool_urban": 1}
 
 
 def test_linking_stopped_halfway_leaves_no_split_and_a_sibling_replaced_meanwhile_is_given_up(
