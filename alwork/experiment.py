@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import csv
 import json
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -138,7 +139,8 @@ def _simulate(settings: Settings, name: str, progress=None) -> list[tuple[SplitS
     return out
 
 
-def _link_split(base: Path, folder: Path, spec: SplitSpec, fits, progress=None) -> bool:
+def _link_split(base: Path, folder: Path, spec: SplitSpec, fits: Callable[[dict[str, Any]], bool],
+                progress=None) -> bool:
     """Make ``folder`` from a sibling experiment's copy of ``spec`` (hard links, or copies
     where the file system refuses them) and say so in one progress line instead of a
     simulation bar; False where no sibling holds it whole."""
