@@ -15,6 +15,7 @@ from alwork.data.kitti import default_calib, write_labels
 from alwork.errors import AlworkError, NoSpaceError
 from alwork.experiment import _simulate, experiment_settings, init_experiment
 from alwork.pool import create_experiment, open_db, split_counts, transaction
+from alwork.sim import write_dataset
 from alwork.config.settings import Settings
 
 
@@ -232,3 +233,22 @@ def test_linking_stopped_halfway_leaves_no_split_and_a_sibling_replaced_meanwhil
     seen = Stages()
     _simulate(s, "e2", seen)
     assert seen.done == {"sim labeled_highway": 2, "linked pool_urban from e1": 1}
+
+
+def test_a_sibling_re_simulated_after_it_was_chosen_is_given_up(tmp_path, monkeypatch):
+    import alwork.sim.share as share
+
+    s = _small(tmp_path)
+    _simulate(s, "e1")
+    whole = share.complete_files
+
+    def then_resimulated(folder, manifest):
+        files = whole(folder, manifest)
+        if folder.name == "pool_urban":  # another seed's frame, put in place as init would
+            write_dataset(folder, "urban", 1, 99, None, None, overwrite=True)
+        return files
+
+    monkeypatch.setattr(share, "complete_files", then_resimulated)
+    seen = Stages()
+    _simulate(s, "e2", seen)
+    assert seen.done == {"linked labeled_highway from e1": 1, "sim pool_urban": 1}
