@@ -9,7 +9,9 @@ stored sha256, detects the run's urban test frames by the backend's own evaluati
 (``DetectorBackend.test_results``: fused MC detections for epistemic variants, as a
 round evaluates) with the settings stored with the experiment, and appends the rows to
 ``distance_ap.csv`` beside the report (:data:`DISTANCE_AP_CSV_COLUMNS`), plus a Markdown
-summary, ``distance_ap.md``. A (strategy, seed, round) already in the file is kept, so a
+summary, ``distance_ap.md``, whose second table (:func:`paired_by_bin`, also
+``distance_ap_paired.csv``) pairs each rule's AP per bin at the last round with random's
+on the seeds, exploratory. A (strategy, seed, round) already in the file is kept, so a
 killed evaluation resumes where it stopped. Runs of one seed share round 0's weights and
 test frames: a checkpoint already evaluated on the same frames is not evaluated again.
 """
@@ -33,11 +35,12 @@ if TYPE_CHECKING:
     from sqlalchemy import Engine
     from sqlalchemy.orm import Session
 
-__all__ = ["DISTANCE_AP_CSV", "DISTANCE_AP_MD", "DISTANCE_AP_CSV_COLUMNS", "LAST", "round_indices",
-           "write_distance_ap", "distance_ap_markdown"]
+__all__ = ["DISTANCE_AP_CSV", "DISTANCE_AP_MD", "DISTANCE_AP_PAIRED_CSV", "DISTANCE_AP_CSV_COLUMNS", "LAST",
+           "round_indices", "write_distance_ap", "paired_by_bin", "distance_ap_markdown"]
 
 DISTANCE_AP_CSV = "distance_ap.csv"
 DISTANCE_AP_MD = "distance_ap.md"
+DISTANCE_AP_PAIRED_CSV = "distance_ap_paired.csv"
 DISTANCE_AP_CSV_COLUMNS = ["strategy", "seed", "round", "labeled_frames", "bin", "iou", "ap_r40", "n_gt"]
 _KEY = ["strategy", "seed", "round"]
 LAST = "last"  # a run's last finished round
@@ -170,13 +173,46 @@ def write_distance_ap(engine: Engine, study: str, out_dir: str | Path, rounds: S
             atomic_write(path, _ordered(table).to_csv(index=False))  # each round kept as soon as measured
             advance(1, f"{experiment} round {r}")
     if len(table):
-        atomic_write(out_dir / DISTANCE_AP_MD, distance_ap_markdown(_ordered(table)))
+        paired = paired_by_bin(table)
+        if len(paired):
+            atomic_write(out_dir / DISTANCE_AP_PAIRED_CSV, paired.to_csv(index=False))
+        atomic_write(out_dir / DISTANCE_AP_MD, distance_ap_markdown(_ordered(table), paired))
     return path
 
 
-def distance_ap_markdown(table: pd.DataFrame) -> str:
+def paired_by_bin(table: pd.DataFrame, baseline: str = "random") -> pd.DataFrame:
+    """Each rule's AP per (IoU, bin) at the last round every run evaluated, paired with the
+    baseline (pooled with its A/A control) seed by seed (:func:`alwork.study.seed_paired.seed_paired`).
+
+    Returns columns ``iou, bin, round`` and the paired columns (``aubc`` holds the mean AP,
+    ``aubc_diff`` the mean paired AP difference); every rule exploratory, uncorrected (the
+    bins were not pre-registered). Empty without the baseline at that round, or before any
+    run has a round past 0. Bins without a vehicle (nan AP) are left out.
+    """
+    import pandas as pd
+
+    from alwork.study.roles import FULL
+    from alwork.study.seed_paired import seed_paired
+
+    runs = table[(table["strategy"] != FULL) & table["ap_r40"].notna()]
+    if not len(runs):
+        return pd.DataFrame()
+    last = int(runs.groupby(["strategy", "seed"])["round"].max().min())
+    at = runs[runs["round"] == last]
+    if last < 1 or baseline not in set(at["strategy"]):
+        return pd.DataFrame()
+    parts = []
+    for (iou, b), rows in at.groupby(["iou", "bin"], sort=False):
+        paired = seed_paired(rows.rename(columns={"ap_r40": "value"})[["strategy", "seed", "value"]], baseline)
+        parts.append(paired.assign(iou=float(iou), bin=b, round=last))
+    out = pd.concat(parts, ignore_index=True)
+    return out[["iou", "bin", "round", *[c for c in out.columns if c not in ("iou", "bin", "round")]]]
+
+
+def distance_ap_markdown(table: pd.DataFrame, paired: pd.DataFrame | None = None) -> str:
     """A Markdown summary of a ``distance_ap.csv`` table: per strategy and round, the mean
-    AP over its seeds in each (IoU threshold, bin), with the seeds and the bins' GT count."""
+    AP over its seeds in each (IoU threshold, bin), with the seeds and the bins' GT count;
+    then, given ``paired`` (:func:`paired_by_bin`), each rule's paired difference per bin."""
     from alwork.markdown import markdown_table
 
     t = table.assign(column=[f"AP@{float(i):g} {b} m" for i, b in zip(table["iou"], table["bin"])])
@@ -196,4 +232,26 @@ def distance_ap_markdown(table: pd.DataFrame) -> str:
              "counted in its own bin); n/a where a bin holds no vehicle. "
              "Ground truth per bin, all seeds: " + ", ".join(f"{b} m {int(n)}" for b, n in gts.items()) + ".",
              "", markdown_table(summary), ""]
+    if paired is not None and len(paired):
+        lines += _paired_lines(paired)
     return "\n".join(lines)
+
+
+def _paired_lines(paired: pd.DataFrame) -> list[str]:
+    """The paired table per bin: rules down, (IoU, bin) across, each cell the mean paired
+    AP difference with its 95 % t interval."""
+    from alwork.markdown import markdown_table
+
+    rules = paired[paired["role"] != "baseline"]
+    cells = rules.assign(column=[f"AP@{float(i):g} {b} m" for i, b in zip(rules["iou"], rules["bin"])],
+                         cell=[f"{d:+.3f} [{lo:+.3f}, {hi:+.3f}]" for d, lo, hi in
+                               zip(rules["aubc_diff"], rules["t_low"], rules["t_high"])])
+    wide = cells.pivot(index=["strategy", "baseline", "n_seeds"], columns="column", values="cell")
+    wide = wide[list(dict.fromkeys(cells.sort_values("iou", kind="stable")["column"]))].reset_index()
+    wide = wide.assign(_o=wide["strategy"].map(strategy_key)).sort_values("_o", kind="stable").drop(columns="_o")
+    return [f"## Paired with random per bin, round {int(paired['round'].iloc[0])} (exploratory)", "",
+            "Per seed, a rule's AP in the bin minus the mean of random's and the A/A control's "
+            "(the control against random alone); the mean over seeds and its 95 % paired t "
+            "interval, uncorrected: the bins were not pre-registered. `distance_ap_paired.csv` "
+            "holds the p-values and minimum detectable effects.", "",
+            markdown_table(wide), ""]

@@ -12,6 +12,8 @@ here is a pure function of such vectors.
   symmetric about zero": the share of the ``2^n`` sign assignments whose mean is at least
   as far from zero as the observed one. Distribution-free; its smallest p-value is
   ``2 / 2^n`` (0.125 with 4 seeds), so few seeds cannot reject whatever the numbers.
+- :func:`seed_inference`: all of the above for one comparison, the numbers a paired
+  table's row carries.
 - :func:`holm`: Holm's step-down adjustment, which controls the family-wise error rate
   of the pre-registered (primary) comparisons; exploratory comparisons are not in the
   family and stay uncorrected.
@@ -25,8 +27,9 @@ import numpy as np
 from scipy import stats
 
 from alwork.errors import AlworkError
+from alwork.study.power import mde
 
-__all__ = ["EXACT_SIGN_FLIP_MAX", "t_interval", "t_p_value", "sign_flip_p_value", "holm"]
+__all__ = ["EXACT_SIGN_FLIP_MAX", "t_interval", "t_p_value", "sign_flip_p_value", "seed_inference", "holm"]
 
 # Up to this many seeds the sign-flip test enumerates all 2^n assignments (2^16 x 16
 # numbers); beyond it, a seeded Monte Carlo sample of assignments.
@@ -94,6 +97,26 @@ def sign_flip_p_value(d, seed: int = 0) -> float:
     signs = rng.choice(np.array([-1.0, 1.0]), size=(SIGN_FLIP_DRAWS, n))
     hits = int((np.abs((signs * d).mean(axis=1)) >= observed - tol).sum())
     return (hits + 1) / (SIGN_FLIP_DRAWS + 1)
+
+
+def seed_inference(d, level: float = 0.95, m: int = 1, seed: int = 0) -> dict[str, float]:
+    """The seed-level numbers of one paired comparison from its per-seed differences ``d [n]``.
+
+    Returns ``aubc_diff`` (the mean), ``t_low, t_high`` (the t interval at
+    ``1 - (1 - level) / m``: Bonferroni over ``m`` primaries, Holm's first step), ``p_t``,
+    ``p_signflip`` (drawn with ``seed`` beyond the exact range), ``sd_diff`` (nan below two
+    values) and ``mde``, the difference the t test at that level detects with 80 % power
+    from this spread (:func:`alwork.study.power.mde`; nan without a spread).
+    """
+    d = _vector(d)
+    if not len(d):
+        raise AlworkError("no paired differences")
+    alpha = 1.0 - level
+    t_lo, t_hi = t_interval(d, 1.0 - alpha / m)
+    sd = float(d.std(ddof=1)) if len(d) > 1 else float("nan")
+    return dict(aubc_diff=float(d.mean()), t_low=t_lo, t_high=t_hi, p_t=t_p_value(d),
+                p_signflip=sign_flip_p_value(d, seed), sd_diff=sd,
+                mde=mde(sd, len(d), alpha, m=m) if np.isfinite(sd) else float("nan"))
 
 
 def holm(p: Sequence[float]) -> np.ndarray:

@@ -51,8 +51,7 @@ import numpy as np
 import pandas as pd
 
 from alwork.errors import AlworkError
-from alwork.study.inference import holm, sign_flip_p_value, t_interval, t_p_value
-from alwork.study.power import mde
+from alwork.study.inference import holm, seed_inference
 
 __all__ = [
     "COLUMNS",
@@ -273,12 +272,8 @@ def _compare(runs: Runs, strategy: str, members: Sequence[str], n_boot: int, see
     boot = _drive_bootstrap(runs, strategy, members, paired, np.random.default_rng(seed), n_boot)
     alpha = 1.0 - level
     lo, hi = np.quantile(boot, [alpha / 2, 1.0 - alpha / 2])
-    m = n_primary if role == "primary" else 1
-    t_lo, t_hi = t_interval(d, 1.0 - alpha / m)
-    sd = float(d.std(ddof=1)) if len(d) > 1 else float("nan")
-    row.update(aubc_diff=float(d.mean()), ci_low=float(lo), ci_high=float(hi), t_low=t_lo, t_high=t_hi,
-               p_t=t_p_value(d), p_signflip=sign_flip_p_value(d, seed), sd_diff=sd,
-               mde=mde(sd, len(d), alpha, m=m) if np.isfinite(sd) else float("nan"))
+    row.update(ci_low=float(lo), ci_high=float(hi),
+               **seed_inference(d, level, n_primary if role == "primary" else 1, seed))
     return row
 
 

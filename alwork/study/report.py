@@ -65,6 +65,8 @@ from alwork.study.report_sections import (
     final_markdown,
     fractions,
     paired_section,
+    per_box_section,
+    per_box_table,
     saved_markdown,
     training_section,
 )
@@ -164,6 +166,7 @@ class ReportData:
     axis: BudgetAxis = "acquired_frames"
     gates: Sequence[Gate] = ()
     stored_config: Mapping[str, Any] | None = None  # the first experiment's, shown without config_text
+    per_box: pd.DataFrame = field(default_factory=pd.DataFrame)  # alwork.study.per_box, frame budgets only
 
 
 def write_report(
@@ -235,6 +238,9 @@ def _write_report(s: Session, study: str, out: Path, config_text: str | None, mi
     _write_csv(out / "labels_saved.csv", saved)
     paired, span = _paired(s, study, table, axis, primary, notes)
     _write_csv(out / "paired.csv", paired)
+    per_box = per_box_table(table, axis, list(PAIRED_METRICS), notes)
+    if len(per_box):
+        _write_csv(out / "paired_boxes.csv", per_box)
     gates = study_gates(s, exps, scores_csv=out / GATE_SCORES)
     _write_csv(out / "gate.csv", gate_frame(gates))
     _draw_curves(figures, table, axis)
@@ -247,7 +253,7 @@ def _write_report(s: Session, study: str, out: Path, config_text: str | None, mi
     stored = stored_config(s, str(exps["experiment"].iloc[0])) if config_text is None else None
     report = _render(ReportData(study, exps, table, saved, paired, span, figures.drawn, picks, drive_lines(picked),
                                 mi_summary, notes, config_text, source, times, plan_lines, gallery_lines, axis, gates,
-                                stored))
+                                stored, per_box))
     path = out / "report.md"
     atomic_write(path, report)
     if html:
@@ -391,6 +397,7 @@ def _results_lines(d: ReportData) -> list[str]:
     lines: list[str] = []
     if len(d.paired):
         lines += paired_section(d.paired, d.span, axis_unit(d.axis), d.gates)
+    lines += per_box_section(d.per_box, d.gates)
     lines += training_section(d.table)
     if len(d.saved):
         lines += [
@@ -469,6 +476,7 @@ def _closing_lines(d: ReportData) -> list[str]:
         "- `rounds.csv`: every round of every experiment (labels, every metric on every test split)",
         "- `paired.csv`: AUBC per strategy and metric, the paired difference to random, its drive-bootstrap "
         "and seed t intervals, t, sign-flip and Holm p-values, role and minimum detectable effect",
+        "- `paired_boxes.csv`: the same per acquired box, seed-level (a frame-budgeted study only)",
         "- `labels_saved.csv`: the labels-saved table, unrounded",
         "- `gate.csv`: each score-ranked rule's Spearman with the round-0 model's errors, its source and gate",
         "- `gate_scores.csv`: every seed's round-0 model's scores of its urban test frames (what the gate ranks)",

@@ -12,14 +12,16 @@ from collections.abc import Sequence
 
 import pandas as pd
 
+from alwork.errors import AlworkError
 from alwork.markdown import markdown_table
 from alwork.study.budget import MIN_SEEDS, curve_summary
 from alwork.study.gate import MIN_SPEARMAN, Gate, gate_frame
 from alwork.study.paired import common_rounds
+from alwork.study.per_box import per_box_paired
 from alwork.study.verdicts import summary_line, verdict_lines
 from alwork.study.picks import drives_per_round, scenario_shares
 from alwork.study.roles import FULL
-from alwork.study.tables import BudgetAxis, axis_unit, strategies_in
+from alwork.study.tables import TARGET_METRIC, BudgetAxis, axis_unit, strategies_in
 
 
 def saved_markdown(saved: pd.DataFrame) -> pd.DataFrame:
@@ -161,6 +163,44 @@ def paired_section(paired: pd.DataFrame, span: str, unit: str = "frames", gates:
                                                         gates=gate_words(gates))] + [""]
         lines += [summary_line(paired, metric, min_seeds=MIN_SEEDS), ""]
     return lines + gate_section(gates)
+
+
+def per_box_table(table: pd.DataFrame, axis: BudgetAxis, metrics: Sequence[str], notes: list[str]) -> pd.DataFrame:
+    """The per-box paired table of a frame-budgeted study on ``metrics`` (``"f1@0.5"``, ...)
+    (:mod:`alwork.study.per_box`); empty for a box-budgeted one (its paired table is per
+    box already) or, with a note, while there is nothing to pair."""
+    if axis != "acquired_frames" or TARGET_METRIC not in table.columns:
+        return pd.DataFrame()
+    try:
+        return per_box_paired(table, metrics)
+    except AlworkError as exc:
+        notes.append(f"no per-box comparison: {exc}")
+        return pd.DataFrame()
+
+
+def per_box_section(per_box: pd.DataFrame, gates: Sequence[Gate] = ()) -> list[str]:
+    """The per-box paired table (:mod:`alwork.study.per_box`) and its verdicts, each with
+    its rule's gate."""
+    if not len(per_box):
+        return []
+    boxes = float(per_box["boxes"].iloc[0])
+    shown = paired_markdown(per_box).drop(columns=["ci_low", "ci_high", "p_holm"], errors="ignore")
+    lines = [
+        "## Per acquired box (exploratory)", "",
+        "Annotation is paid per box, and a rule that picks crowded frames buys more boxes per "
+        "frame. Here each run's urban curve is read against the boxes its rounds acquired "
+        "(linear between rounds) and averaged over the box range every run of its seed reached "
+        f"by the last round all runs finished ({boxes:,.0f} boxes, mean over seeds), then paired "
+        "with random (+ the A/A control) seed by seed as above. Not pre-registered: every rule "
+        "is **exploratory and uncorrected**; seed-level t and sign-flip tests only (the rounds "
+        "table holds one F1 per round, so no drive bootstrap).", "",
+        markdown_table(shown), "",
+    ]
+    for metric in dict.fromkeys(per_box["metric"]):
+        lines += [f"Per-box verdicts on urban `{metric}`:", ""]
+        lines += [f"- {line}" for line in verdict_lines(per_box, metric, min_seeds=MIN_SEEDS,
+                                                             gates=gate_words(gates))] + [""]
+    return lines
 
 
 def gate_words(gates: Sequence[Gate]) -> dict[str, str]:

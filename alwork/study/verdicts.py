@@ -28,6 +28,10 @@ def _num(v, fmt: str = "+.3f") -> str:
     return format(float(v), fmt) if v is not None and math.isfinite(float(v)) else "n/a"
 
 
+def _finite(v) -> bool:
+    return v is not None and math.isfinite(float(v))
+
+
 def _p(v) -> str:
     if v is None or not math.isfinite(float(v)):
         return "n/a"
@@ -47,7 +51,9 @@ def verdict(row, min_seeds: int = 3, level: float = 0.95, m: int = 1) -> str:
 
     No verdict from fewer than ``min_seeds`` seeds, nor for a strategy sharing no seed
     with the baseline. ``m``: the number of primaries, the level of the sign-flip check
-    of a primary's verdict (``alpha / m``, as Holm's first step).
+    of a primary's verdict (``alpha / m``, as Holm's first step). A row without a drive
+    bootstrap (nan ``ci_low``, ``ci_high``: :mod:`alwork.study.seed_paired`) is read on its
+    seed-level numbers alone.
     """
     alpha = 1.0 - level
     n = int(row["n_seeds"])
@@ -56,9 +62,11 @@ def verdict(row, min_seeds: int = 3, level: float = 0.95, m: int = 1) -> str:
         return f"{row['strategy']}: no seed shared with {base}, no comparison"
     role = str(row["role"])
     t_level = f"{level * 100:g} %" if role != "primary" else "Holm-Bonferroni"
+    boot = (f", drive bootstrap [{_num(row['ci_low'])}, {_num(row['ci_high'])}]"
+            if _finite(row.get("ci_low")) and _finite(row.get("ci_high")) else "")
     head = (f"{row['strategy']} vs {base} ({role}): AUBC {_num(row['aubc_diff'])}, "
-            f"t interval ({t_level}) [{_num(row['t_low'])}, {_num(row['t_high'])}], drive bootstrap "
-            f"[{_num(row['ci_low'])}, {_num(row['ci_high'])}], from {n} seed{'s' if n != 1 else ''}")
+            f"t interval ({t_level}) [{_num(row['t_low'])}, {_num(row['t_high'])}]{boot}, "
+            f"from {n} seed{'s' if n != 1 else ''}")
     pvals = f"t p {_p(row['p_t'])}"
     if role == "primary":
         pvals += f", Holm p {_p(row['p_holm'])}"

@@ -19,6 +19,8 @@ from alwork.study.distance_ap import (
     DISTANCE_AP_CSV_COLUMNS,
     DISTANCE_AP_MD,
     LAST,
+    distance_ap_markdown,
+    paired_by_bin,
     round_indices,
     write_distance_ap,
 )
@@ -160,3 +162,28 @@ def test_a_studys_rounds_per_range_bin_resumable_and_verified(finished_tiny_stud
     calls.clear()
     distance_ap.main([str(config), "--db", db])
     assert not calls and (report / DISTANCE_AP_MD).read_text() == md
+
+
+def test_paired_by_bin_pairs_the_last_round_with_random_and_its_control_seed_by_seed():
+    rows = []
+    # Seed s: random 0.40 + s/100, random_aa 0.42 + s/100, mi 0.45 + s/100 in bin 0-20;
+    # bin 20-40 has no vehicle on seed 1 (nan AP), so it pairs on seed 0 only.
+    for s in (0, 1):
+        for strategy, ap in (("random", 0.40), ("random_aa", 0.42), ("mi", 0.45), ("full", 0.9)):
+            rows.append(dict(strategy=strategy, seed=s, round=0, labeled_frames=10, bin="0-20", iou=0.5,
+                             ap_r40=0.3, n_gt=5))
+            rows.append(dict(strategy=strategy, seed=s, round=2, labeled_frames=14, bin="0-20", iou=0.5,
+                             ap_r40=ap + s / 100, n_gt=5))
+            rows.append(dict(strategy=strategy, seed=s, round=2, labeled_frames=14, bin="20-40", iou=0.5,
+                             ap_r40=float("nan") if s else ap, n_gt=0 if s else 3))
+    paired = paired_by_bin(pd.DataFrame(rows))
+    mi = paired[paired["strategy"] == "mi"].set_index("bin")
+    # mi - (random + random_aa) / 2 = 0.45 - 0.41 on both seeds: +0.04, no spread.
+    assert mi.loc["0-20", "aubc_diff"] == pytest.approx(0.04) and mi.loc["0-20", "n_seeds"] == 2
+    assert mi.loc["20-40", "n_seeds"] == 1 and mi["round"].tolist() == [2, 2]
+    aa = paired[paired["strategy"] == "random_aa"].set_index("bin")
+    assert aa.loc["0-20", "aubc_diff"] == pytest.approx(0.02) and aa.loc["0-20", "baseline"] == "random"
+    assert set(paired["strategy"]) == {"random", "random_aa", "mi"}  # the reference is not a rule
+    text = distance_ap_markdown(pd.DataFrame(rows), paired)
+    assert "## Paired with random per bin, round 2 (exploratory)" in text
+    assert "| mi | random + random_aa | 2 | +0.040 [+0.040, +0.040] |" in text

@@ -478,6 +478,12 @@ def test_write_report_writes_tables_figures_and_markdown(study_db):
     # Two rounds per run cannot fix a three-parameter curve: a note, no plan, no plan.csv.
     assert "no label budget plan: no run of the study has 3 evaluated rounds" in text
     assert "## Label budget plan" not in text and not (out / "plan.csv").exists()
+    # Frame budgets: the per-box reading beside it, every rule exploratory, no bootstrap.
+    boxes = pd.read_csv(out / "paired_boxes.csv")
+    assert boxes[["strategy", "metric"]].values.tolist() == [["random", "f1@0.5"], ["mi", "f1@0.5"],
+                                                             ["random", "f1@0.7"], ["mi", "f1@0.7"]]
+    assert boxes["role"].tolist() == ["baseline", "exploratory"] * 2 and boxes["ci_low"].isna().all()
+    assert "## Per acquired box (exploratory)" in text and "Per-box verdicts on urban `f1@0.5`:" in text
 
 
 def test_a_report_reads_the_database_in_one_read_only_transaction(study_db):
@@ -690,6 +696,8 @@ def test_a_box_studys_report_speaks_of_boxes(box_db):
     # The labels-saved table keeps both units: 90 % of the reference 0.6 = 0.54, which
     # neither run reaches (random's lower bound: its last round, 3 frames and 300 boxes).
     assert "| random | 90% = 0.540 | not reached (> 3.0) | not reached (> 300.0) | n/a | n/a | 0/1 |" in text
+    # Its paired table is per box already: no second, per-box one.
+    assert "Per acquired box" not in text and not (out / "paired_boxes.csv").exists()
 
 
 def test_the_aubc_span_names_the_unit():
