@@ -6,7 +6,9 @@ into and no display backend to pick.
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -16,11 +18,13 @@ from matplotlib.figure import Figure
 from matplotlib.ticker import MaxNLocator
 
 from alwork.errors import AlworkError
+from alwork.fileio import atomic_path
 from alwork.study.budget import CURVE_METRICS, require_metric, curve_summary, reference_values
 from alwork.study.picks import VEHICLE_CLASSES, class_order
 from alwork.study.roles import FULL
 from alwork.study.tables import HIGHWAY_SPLIT, URBAN_SPLIT, strategies_in
 
+FIGURE_DPI = 120
 METRIC_LABELS = {
     "f1@0.5": "F1 @ IoU 0.5",
     "f1@0.7": "F1 @ IoU 0.7",
@@ -205,3 +209,28 @@ def plot_picks(objects: pd.DataFrame) -> Figure:
         ax.grid(alpha=0.3)
     fig.suptitle("What each strategy picked (all seeds pooled)")
     return fig
+
+
+def save_png(fig: Figure, path: Path) -> None:
+    """Write ``fig`` to ``path`` as a PNG at :data:`FIGURE_DPI`, replacing it whole (by rename)."""
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=FIGURE_DPI, format="png")
+
+
+@dataclass
+class Figures:
+    """The figures a report draws into ``out``: file -> caption, and a note for each one
+    that could not be drawn."""
+
+    out: Path
+    notes: list[str]
+    drawn: dict[str, str] = field(default_factory=dict)
+
+    def draw(self, name: str, caption: str, make: Callable[[], Figure]) -> None:
+        try:
+            fig = make()
+        except AlworkError as exc:
+            self.notes.append(f"`{name}` not drawn: {exc}")
+            return
+        save_png(fig, self.out / name)
+        self.drawn[name] = caption

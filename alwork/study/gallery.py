@@ -40,10 +40,10 @@ from sqlalchemy.orm import Session
 
 from alwork.data.bev import BevGrid
 from alwork.errors import AlworkError
-from alwork.fileio import atomic_path
 from alwork.markdown import markdown_table
 from alwork.pool.schema import Frame, FrameScore, Query, Round, unpack_frame_scores
 from alwork.pool.store import verify_checkpoint
+from alwork.study.figures import save_png
 from alwork.study.roles import FULL
 from alwork.study.tables import study_experiments
 
@@ -51,7 +51,6 @@ DEFAULT_STRATEGIES = ("random", "mi", "mi_cap2")
 TABLE_COLUMNS = ["strategy", "rank", "frame_key", "score", "scenario", "drive_id", "n_gt", "n_det", "mean_mi"]
 PICK_COLUMNS = ["strategy", "experiment", "round", "rank", "frame_key", "path", "score", "scenario", "drive_id",
                 "checkpoint_path", "checkpoint_sha256"]
-FIGURE_DPI = 120
 GT_COLOR = "tab:green"
 # plasma without its palest tenth: its top end is nearly invisible on a white background.
 MI_CMAP: Colormap = ListedColormap(colormaps["plasma"](np.linspace(0.0, 0.88, 256)), name="mi_plasma")
@@ -458,7 +457,6 @@ def write_gallery(
     for strategy, ps in panels.items():
         fig = plot_strategy(ps, norm, f"{study}, seed {seed}: {strategy}'s top {len(ps)} of round {round_index}. ")
         path = out / f"gallery_{strategy}.png"
-        with atomic_path(path) as tmp:
-            fig.savefig(tmp, dpi=FIGURE_DPI, format="png")
+        save_png(fig, path)
         paths[strategy] = path
     return GalleryResult(seed, round_index, paths, gallery_table(panels), notes)

@@ -129,8 +129,8 @@ def study_page(
     for metric in dict.fromkeys(paired["metric"]) if len(paired) else ():
         verdicts += [f"{metric}: {line}"
                      for line in verdict_lines(paired, metric, min_seeds=MIN_SEEDS, gates=gate_words(gates))]
-    if len(saved):
-        verdicts.append(goal_verdict(saved, paired, unit=axis_unit(axis)))
+    for _, part in saved.groupby("metric", sort=False) if len(saved) else ():  # F1's goal, then AP's
+        verdicts.append(goal_verdict(part, paired, unit=axis_unit(axis)))
     picked = acquired_frames(s, study, exps=exps)
     own_notes: list[str] = []
     page = {

@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import json
 import platform
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from importlib import metadata
@@ -29,13 +29,12 @@ from pathlib import Path
 from typing import Any
 
 import pandas as pd
-from matplotlib.figure import Figure
 from sqlalchemy import Engine
 from sqlalchemy.orm import Session
 
 import alwork
 from alwork.errors import AlworkError
-from alwork.fileio import atomic_path, atomic_write
+from alwork.fileio import atomic_write
 from alwork.markdown import fence, markdown_table
 from alwork.pool.db import transaction
 from alwork.study.budget import (
@@ -48,6 +47,7 @@ from alwork.study.budget import (
     reference_values,
 )
 from alwork.study.figures import (
+    Figures,
     plot_forgetting,
     plot_learning_curves,
     plot_mi_before,
@@ -97,15 +97,10 @@ __all__ = ["FULL", "TARGET_METRIC", "BASE_COLUMNS", "LABELS_SAVED_COLUMNS", "MIN
            "plot_learning_curves", "plot_forgetting", "plot_mi_before", "plot_picks", "markdown_table",
            "versions", "write_report"]
 
-FIGURE_DPI = 120
 # The metrics of the paired table: name -> 3D IoU of the stored per-frame counts.
 PAIRED_METRICS = {"f1@0.5": 0.5, "f1@0.7": 0.7}
+AP_TARGET = f"{URBAN_SPLIT} ap"  # labels saved are also read on urban AP@0.5
 BOOTSTRAP_REPLICATES = 2000
-
-
-def _save(fig: Figure, path: Path) -> None:
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=FIGURE_DPI, format="png")
 
 
 def _write_csv(path: Path, df: pd.DataFrame) -> None:
@@ -122,25 +117,6 @@ def versions() -> dict[str, str]:
         except metadata.PackageNotFoundError:
             out[dist] = "not installed"
     return out
-
-
-@dataclass
-class _Figures:
-    """The figures a report draws into ``out``: file -> caption, and a note for each one
-    that could not be drawn."""
-
-    out: Path
-    notes: list[str]
-    drawn: dict[str, str] = field(default_factory=dict)
-
-    def draw(self, name: str, caption: str, make: Callable[[], Figure]) -> None:
-        try:
-            fig = make()
-        except AlworkError as exc:
-            self.notes.append(f"`{name}` not drawn: {exc}")
-            return
-        _save(fig, self.out / name)
-        self.drawn[name] = caption
 
 
 @dataclass
@@ -233,7 +209,7 @@ def _write_report(s: Session, study: str, out: Path, config_text: str | None, mi
     notes: list[str] = []
     if not len(table):
         notes.append("no experiment of the study has started a round yet")
-    figures = _Figures(out, notes)
+    figures = Figures(out, notes)
     saved = _labels_saved(table, notes)
     _write_csv(out / "labels_saved.csv", saved)
     paired, span = _paired(s, study, table, axis, primary, notes)
@@ -265,11 +241,14 @@ def _write_report(s: Session, study: str, out: Path, config_text: str | None, mi
 
 
 def _labels_saved(table: pd.DataFrame, notes: list[str]) -> pd.DataFrame:
-    """:func:`labels_saved` of ``table``, empty (with a note) before any round has the target metric."""
+    """:func:`labels_saved` of ``table`` on urban F1@0.5 and then, where the rounds have it, on
+    urban AP@0.5 (:data:`AP_TARGET`); empty (with a note) before any round has the target metric."""
     if TARGET_METRIC not in table.columns:
         notes.append(f"no round has {TARGET_METRIC!r} yet: no labels-saved table, no urban curves")
         return pd.DataFrame(columns=LABELS_SAVED_COLUMNS)
     saved = labels_saved(table)
+    if AP_TARGET in table.columns:  # the same on urban AP@0.5, after the F1 the goal is registered on
+        saved = pd.concat([saved, labels_saved(table, AP_TARGET)], ignore_index=True)
     if not len(reference_values(table, TARGET_METRIC)):
         notes.append("no evaluated full-pool reference run with an urban F1@0.5 above 0: no ceiling, "
                      "so no target to reach")
@@ -295,7 +274,7 @@ def _paired(s: Session, study: str, table: pd.DataFrame, axis: BudgetAxis, prima
     return paired, span
 
 
-def _draw_curves(figures: _Figures, table: pd.DataFrame, axis: BudgetAxis) -> None:
+def _draw_curves(figures: Figures, table: pd.DataFrame, axis: BudgetAxis) -> None:
     """The urban learning curves (when a round has the target metric) and the highway
     forgetting figure (when a round has the highway F1, else a note)."""
     if TARGET_METRIC in table.columns:
@@ -314,7 +293,7 @@ def _draw_curves(figures: _Figures, table: pd.DataFrame, axis: BudgetAxis) -> No
         figures.notes.append(f"no round has {highway!r}: no forgetting figure")
 
 
-def _mi_before(figures: _Figures, mi_path: Path) -> pd.DataFrame | None:
+def _mi_before(figures: Figures, mi_path: Path) -> pd.DataFrame | None:
     """The before-adaptation MI figure from ``mi_path`` and its per-split summary (count,
     mean, median of ``mi`` and ``tv``); None, with a note, when the file is absent or lacks
     the columns."""
@@ -334,7 +313,7 @@ def _mi_before(figures: _Figures, mi_path: Path) -> pd.DataFrame | None:
     return mi_summary.reset_index()
 
 
-def _picks(figures: _Figures, picked: pd.DataFrame) -> pd.DataFrame:
+def _picks(figures: Figures, picked: pd.DataFrame) -> pd.DataFrame:
     """What the strategies picked (``picks.csv`` and ``picks.png`` from the frames' sim_gt
     files); the picks table, empty for data that is not simulated."""
     objects = sim_objects(picked)
@@ -404,7 +383,7 @@ def _results_lines(d: ReportData) -> list[str]:
             "## Labels saved",
             "",
             f"Pool labels needed to reach {fractions(d.saved)} of the full-pool "
-            f"`{d.saved['metric'].iloc[0]}`. "
+            + " and of the full-pool ".join(f"`{m}`" for m in dict.fromkeys(d.saved["metric"])) + ". "
             "Each run is held to its own seed's full-pool value; the frames where its curve, made "
             "monotone by a running maximum, first reaches the threshold are interpolated on log "
             "frames (boxes read off the run's frames-to-boxes line there). A "
@@ -414,9 +393,12 @@ def _results_lines(d: ReportData) -> list[str]:
             "",
             markdown_table(saved_markdown(d.saved)),
             "",
-            goal_verdict(d.saved, d.paired, unit=axis_unit(d.axis)),
-            "",
         ]
+        for metric, part in d.saved.groupby("metric", sort=False):
+            if metric == AP_TARGET:
+                lines += [f"On `{AP_TARGET}` (AP (R40) at 3D IoU 0.5) the paired table has no interval "
+                          "(it pairs F1), so a target reached there reads as not settled:", ""]
+            lines += [goal_verdict(part, d.paired, unit=axis_unit(d.axis)), ""]
     lines += d.plan_lines
     final = final_table(d.table)
     if len(final):

@@ -25,7 +25,8 @@ from alwork.study.tables import TARGET_METRIC, BudgetAxis, axis_unit, strategies
 
 
 def saved_markdown(saved: pd.DataFrame) -> pd.DataFrame:
-    """The labels-saved table as it reads in the report ('not reached', percentages)."""
+    """The labels-saved table as it reads in the report ('not reached', percentages), with
+    a ``metric`` column where it holds more than one target metric."""
     def amount(v: float, least: float) -> str:
         if math.isfinite(v):
             return f"{v:.1f}"
@@ -36,8 +37,10 @@ def saved_markdown(saved: pd.DataFrame) -> pd.DataFrame:
             return f"{v:.0%}"
         return f"< {below:.0%}" if math.isfinite(below) else "n/a"
 
+    metric = {"metric": saved["metric"]} if saved["metric"].nunique() > 1 else {}  # the page shows F1 and AP
     return pd.DataFrame({
         "strategy": saved["strategy"],
+        **metric,
         "target": [f"{f:.0%} = {t:.3f}" if math.isfinite(t) else f"{f:.0%} (no reference)"
                    for f, t in zip(saved["fraction"], saved["threshold"])],
         "frames": [amount(v, b) for v, b in zip(saved["frames"], saved["frames_at_least"])],

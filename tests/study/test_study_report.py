@@ -455,7 +455,9 @@ def test_write_report_writes_tables_figures_and_markdown(study_db):
     times = pd.read_csv(out / "timings.csv")
     assert times["strategy"].tolist() == ["random", "mi", "full", "all"]
     assert "## Where the time went" in path.read_text()
-    saved = pd.read_csv(out / "labels_saved.csv")
+    both = pd.read_csv(out / "labels_saved.csv")
+    assert set(both["metric"]) == {"test_urban f1@0.5", "test_urban ap"}  # AP read beside the goal's F1
+    saved = both[both["metric"] == "test_urban f1@0.5"].reset_index(drop=True)
     assert list(saved["strategy"]) == ["random", "random", "mi", "mi"]
     assert saved["frames"].iloc[2] == pytest.approx(1.55)
     assert len(pd.read_csv(out / "picks.csv")) == 3
@@ -467,10 +469,11 @@ def test_write_report_writes_tables_figures_and_markdown(study_db):
         assert f"]({name})" in text
     # Thresholds are 90 % / 95 % of the mean reference 0.70; random's needs on log frames
     # (test_labels_saved_interpolates_between_rounds): 3.26 frames / 4.51 boxes at 90 %.
-    assert "| mi | 90% = 0.630 | 1.6 | 4.7 | 48% | 103% | 2/2 |" in text
-    assert "| mi | 95% = 0.665 | 1.7 | 5.2 | < 47% | < 95% | 2/2 |" in text
-    assert "| random | 95% = 0.665 | not reached (> 3.7) | not reached (> 5.5) | n/a | n/a | 1/2 |" in text
+    assert "| mi | test_urban f1@0.5 | 90% = 0.630 | 1.6 | 4.7 | 48% | 103% | 2/2 |" in text
+    assert "| mi | test_urban f1@0.5 | 95% = 0.665 | 1.7 | 5.2 | < 47% | < 95% | 2/2 |" in text
+    assert "| random | test_urban f1@0.5 | 95% = 0.665 | not reached (> 3.7) | not reached (> 5.5) | n/a | n/a | 1/2 |" in text
     assert "reach 90% and 95% of the full-pool `test_urban f1@0.5`" in text
+    assert "On `test_urban ap` (AP (R40) at 3D IoU 0.5) the paired table has no interval" in text
     assert "No verdict is possible: 2 seeds per strategy" in text and "Goal met" not in text
     assert config.strip() in text
     assert "| numpy |" in text and "| torch |" in text and "| alwork |" in text
@@ -695,7 +698,7 @@ def test_a_box_studys_report_speaks_of_boxes(box_db):
     assert "| round | boxes | random | mi |" in text  # the by-round table's x
     # The labels-saved table keeps both units: 90 % of the reference 0.6 = 0.54, which
     # neither run reaches (random's lower bound: its last round, 3 frames and 300 boxes).
-    assert "| random | 90% = 0.540 | not reached (> 3.0) | not reached (> 300.0) | n/a | n/a | 0/1 |" in text
+    assert "| random | test_urban f1@0.5 | 90% = 0.540 | not reached (> 3.0) | not reached (> 300.0) | n/a | n/a | 0/1 |" in text
     # Its paired table is per box already: no second, per-box one.
     assert "Per acquired box" not in text and not (out / "paired_boxes.csv").exists()
 
