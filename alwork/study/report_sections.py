@@ -160,12 +160,20 @@ def paired_section(paired: pd.DataFrame, span: str, unit: str = "frames", gates:
         "spread. The A/A row checks the intervals' calibration; it is not a threshold.", "",
         markdown_table(shown), "",
     ]
+    return lines + _verdict_lines(paired, gates, "Verdicts", summary=True) + gate_section(gates)
+
+
+def _verdict_lines(paired: pd.DataFrame, gates: Sequence[Gate], title: str, summary: bool) -> list[str]:
+    """Per metric of a paired table: its verdicts as a list, each with its rule's gate,
+    and with ``summary`` the paragraph of winners, losers and ties."""
+    lines: list[str] = []
     for metric in dict.fromkeys(paired["metric"]):
-        lines += [f"Verdicts on urban `{metric}`:", ""]
+        lines += [f"{title} on urban `{metric}`:", ""]
         lines += [f"- {line}" for line in verdict_lines(paired, metric, min_seeds=MIN_SEEDS,
                                                         gates=gate_words(gates))] + [""]
-        lines += [summary_line(paired, metric, min_seeds=MIN_SEEDS), ""]
-    return lines + gate_section(gates)
+        if summary:
+            lines += [summary_line(paired, metric, min_seeds=MIN_SEEDS), ""]
+    return lines
 
 
 def per_box_table(table: pd.DataFrame, axis: BudgetAxis, metrics: Sequence[str], notes: list[str]) -> pd.DataFrame:
@@ -199,11 +207,7 @@ def per_box_section(per_box: pd.DataFrame, gates: Sequence[Gate] = ()) -> list[s
         "table holds one F1 per round, so no drive bootstrap).", "",
         markdown_table(shown), "",
     ]
-    for metric in dict.fromkeys(per_box["metric"]):
-        lines += [f"Per-box verdicts on urban `{metric}`:", ""]
-        lines += [f"- {line}" for line in verdict_lines(per_box, metric, min_seeds=MIN_SEEDS,
-                                                             gates=gate_words(gates))] + [""]
-    return lines
+    return lines + _verdict_lines(per_box, gates, "Per-box verdicts", summary=False)
 
 
 def gate_words(gates: Sequence[Gate]) -> dict[str, str]:
