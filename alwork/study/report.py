@@ -65,13 +65,16 @@ from alwork.study.report_sections import (
     final_markdown,
     fractions,
     paired_section,
-    per_box_section,
-    per_box_table,
+    AP_TEXT,
+    PER_BOX_TEXT,
+    rounds_paired_section,
+    rounds_paired_table,
     saved_markdown,
     training_section,
 )
 from alwork.study.picks import picks_table, sim_objects
 from alwork.study.roles import FULL
+from alwork.study.rounds_aubc import BOX_AXIS, FRAME_AXIS
 from alwork.study.tables import (
     BASE_COLUMNS,
     HIGHWAY_SPLIT,
@@ -100,6 +103,7 @@ __all__ = ["FULL", "TARGET_METRIC", "BASE_COLUMNS", "LABELS_SAVED_COLUMNS", "MIN
 # The metrics of the paired table: name -> 3D IoU of the stored per-frame counts.
 PAIRED_METRICS = {"f1@0.5": 0.5, "f1@0.7": 0.7}
 AP_TARGET = f"{URBAN_SPLIT} ap"  # labels saved are also read on urban AP@0.5
+AP_METRICS = ("ap", "ap@0.7")  # paired on the rounds table (alwork.study.rounds_aubc)
 BOOTSTRAP_REPLICATES = 2000
 
 
@@ -142,7 +146,8 @@ class ReportData:
     axis: BudgetAxis = "acquired_frames"
     gates: Sequence[Gate] = ()
     stored_config: Mapping[str, Any] | None = None  # the first experiment's, shown without config_text
-    per_box: pd.DataFrame = field(default_factory=pd.DataFrame)  # alwork.study.per_box, frame budgets only
+    per_box: pd.DataFrame = field(default_factory=pd.DataFrame)  # alwork.study.rounds_aubc, frame budgets only
+    on_ap: pd.DataFrame = field(default_factory=pd.DataFrame)  # the same on AP, on the study's axis
 
 
 def write_report(
@@ -214,9 +219,13 @@ def _write_report(s: Session, study: str, out: Path, config_text: str | None, mi
     _write_csv(out / "labels_saved.csv", saved)
     paired, span = _paired(s, study, table, axis, primary, notes)
     _write_csv(out / "paired.csv", paired)
-    per_box = per_box_table(table, axis, list(PAIRED_METRICS), notes)
-    if len(per_box):
-        _write_csv(out / "paired_boxes.csv", per_box)
+    # Per box (a frame-budgeted study; a box-budgeted one is per box already) and on AP.
+    per_box = (rounds_paired_table(table, list(PAIRED_METRICS), BOX_AXIS, notes, "per-box comparison")
+               if axis == FRAME_AXIS else pd.DataFrame())
+    on_ap = rounds_paired_table(table, list(AP_METRICS), axis, notes, "paired AUBC on AP")
+    for name, part in (("paired_boxes.csv", per_box), ("paired_ap.csv", on_ap)):
+        if len(part):
+            _write_csv(out / name, part)
     gates = study_gates(s, exps, scores_csv=out / GATE_SCORES)
     _write_csv(out / "gate.csv", gate_frame(gates))
     _draw_curves(figures, table, axis)
@@ -229,7 +238,7 @@ def _write_report(s: Session, study: str, out: Path, config_text: str | None, mi
     stored = stored_config(s, str(exps["experiment"].iloc[0])) if config_text is None else None
     report = _render(ReportData(study, exps, table, saved, paired, span, figures.drawn, picks, drive_lines(picked),
                                 mi_summary, notes, config_text, source, times, plan_lines, gallery_lines, axis, gates,
-                                stored, per_box))
+                                stored, per_box, on_ap))
     path = out / "report.md"
     atomic_write(path, report)
     if html:
@@ -376,7 +385,8 @@ def _results_lines(d: ReportData) -> list[str]:
     lines: list[str] = []
     if len(d.paired):
         lines += paired_section(d.paired, d.span, axis_unit(d.axis), d.gates)
-    lines += per_box_section(d.per_box, d.gates)
+    lines += rounds_paired_section(d.per_box, "Per acquired box", PER_BOX_TEXT, d.gates)
+    lines += rounds_paired_section(d.on_ap, "AUBC on AP", AP_TEXT.replace("{unit}", axis_unit(d.axis)), d.gates)
     lines += training_section(d.table)
     if len(d.saved):
         lines += [
@@ -459,6 +469,7 @@ def _closing_lines(d: ReportData) -> list[str]:
         "- `paired.csv`: AUBC per strategy and metric, the paired difference to random, its drive-bootstrap "
         "and seed t intervals, t, sign-flip and Holm p-values, role and minimum detectable effect",
         "- `paired_boxes.csv`: the same per acquired box, seed-level (a frame-budgeted study only)",
+        "- `paired_ap.csv`: the paired AUBC of urban AP@0.5 and AP@0.7, seed-level",
         "- `labels_saved.csv`: the labels-saved table, unrounded",
         "- `gate.csv`: each score-ranked rule's Spearman with the round-0 model's errors, its source and gate",
         "- `gate_scores.csv`: every seed's round-0 model's scores of its urban test frames (what the gate ranks)",

@@ -17,11 +17,11 @@ from alwork.markdown import markdown_table
 from alwork.study.budget import MIN_SEEDS, curve_summary
 from alwork.study.gate import MIN_SPEARMAN, Gate, gate_frame
 from alwork.study.paired import common_rounds
-from alwork.study.per_box import per_box_paired
+from alwork.study.rounds_aubc import rounds_paired
 from alwork.study.verdicts import summary_line, verdict_lines
 from alwork.study.picks import drives_per_round, scenario_shares
 from alwork.study.roles import FULL
-from alwork.study.tables import TARGET_METRIC, BudgetAxis, axis_unit, strategies_in
+from alwork.study.tables import TARGET_METRIC, URBAN_SPLIT, BudgetAxis, axis_unit, strategies_in
 
 
 def saved_markdown(saved: pd.DataFrame) -> pd.DataFrame:
@@ -176,38 +176,47 @@ def _verdict_lines(paired: pd.DataFrame, gates: Sequence[Gate], title: str, summ
     return lines
 
 
-def per_box_table(table: pd.DataFrame, axis: BudgetAxis, metrics: Sequence[str], notes: list[str]) -> pd.DataFrame:
-    """The per-box paired table of a frame-budgeted study on ``metrics`` (``"f1@0.5"``, ...)
-    (:mod:`alwork.study.per_box`); empty for a box-budgeted one (its paired table is per
-    box already) or, with a note, while there is nothing to pair."""
-    if axis != "acquired_frames" or TARGET_METRIC not in table.columns:
+def rounds_paired_table(table: pd.DataFrame, metrics: Sequence[str], axis: str, notes: list[str],
+                        what: str) -> pd.DataFrame:
+    """:func:`alwork.study.rounds_aubc.rounds_paired` of ``metrics`` (``"f1@0.5"``, ...) on
+    ``axis``, those the rounds have; empty, with a note naming ``what``, while there is
+    nothing to pair."""
+    metrics = [m for m in metrics if f"{URBAN_SPLIT} {m}" in table.columns]
+    if TARGET_METRIC not in table.columns or not metrics:
         return pd.DataFrame()
     try:
-        return per_box_paired(table, metrics)
+        return rounds_paired(table, metrics, axis)
     except AlworkError as exc:
-        notes.append(f"no per-box comparison: {exc}")
+        notes.append(f"no {what}: {exc}")
         return pd.DataFrame()
 
 
-def per_box_section(per_box: pd.DataFrame, gates: Sequence[Gate] = ()) -> list[str]:
-    """The per-box paired table (:mod:`alwork.study.per_box`) and its verdicts, each with
-    its rule's gate."""
-    if not len(per_box):
+PER_BOX_TEXT = (
+    "Annotation is paid per box, and a rule that picks crowded frames buys more boxes per "
+    "frame. Here each run's urban curve is read against the boxes its rounds acquired "
+    "(linear between rounds) and averaged over the box range every run of its seed reached "
+    "by the last round all runs finished ({upto:,.0f} boxes, mean over seeds), then paired "
+    "with random (+ the A/A control) seed by seed as above.")
+AP_TEXT = (
+    "AUBC of the urban AP (R40) at 3D IoU 0.5 (`ap`) and 0.7 (`ap@0.7`) against acquired "
+    "{unit}, paired with random (+ the A/A control) seed by seed as above. AP is not a sum over "
+    "frames, so it has no drive bootstrap.")
+
+
+def rounds_paired_section(paired: pd.DataFrame, title: str, text: str, gates: Sequence[Gate] = ()) -> list[str]:
+    """A section of a :func:`rounds_paired_table`: ``title``, ``text`` (formatted with the
+    mean range ``upto``), the table and its verdicts, each with its rule's gate."""
+    if not len(paired):
         return []
-    boxes = float(per_box["boxes"].iloc[0])
-    shown = paired_markdown(per_box).drop(columns=["ci_low", "ci_high", "p_holm"], errors="ignore")
+    shown = paired_markdown(paired).drop(columns=["ci_low", "ci_high", "p_holm"], errors="ignore")
     lines = [
-        "## Per acquired box (exploratory)", "",
-        "Annotation is paid per box, and a rule that picks crowded frames buys more boxes per "
-        "frame. Here each run's urban curve is read against the boxes its rounds acquired "
-        "(linear between rounds) and averaged over the box range every run of its seed reached "
-        f"by the last round all runs finished ({boxes:,.0f} boxes, mean over seeds), then paired "
-        "with random (+ the A/A control) seed by seed as above. Not pre-registered: every rule "
-        "is **exploratory and uncorrected**; seed-level t and sign-flip tests only (the rounds "
-        "table holds one F1 per round, so no drive bootstrap).", "",
+        f"## {title} (exploratory)", "",
+        text.format(upto=float(paired["upto"].iloc[0])) + " Not pre-registered: every rule is "
+        "**exploratory and uncorrected**; seed-level t and sign-flip tests only (the rounds table "
+        "holds one value per round).", "",
         markdown_table(shown), "",
     ]
-    return lines + _verdict_lines(per_box, gates, "Per-box verdicts", summary=False)
+    return lines + _verdict_lines(paired, gates, f"{title} verdicts", summary=False)
 
 
 def gate_words(gates: Sequence[Gate]) -> dict[str, str]:

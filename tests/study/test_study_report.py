@@ -486,7 +486,9 @@ def test_write_report_writes_tables_figures_and_markdown(study_db):
     assert boxes[["strategy", "metric"]].values.tolist() == [["random", "f1@0.5"], ["mi", "f1@0.5"],
                                                              ["random", "f1@0.7"], ["mi", "f1@0.7"]]
     assert boxes["role"].tolist() == ["baseline", "exploratory"] * 2 and boxes["ci_low"].isna().all()
-    assert "## Per acquired box (exploratory)" in text and "Per-box verdicts on urban `f1@0.5`:" in text
+    assert "## Per acquired box (exploratory)" in text and "Per acquired box verdicts on urban `f1@0.5`:" in text
+    on_ap = pd.read_csv(out / "paired_ap.csv")  # AP has no per-frame counts: paired on the rounds table
+    assert on_ap["metric"].unique().tolist() == ["ap"] and "## AUBC on AP (exploratory)" in text
 
 
 def test_a_report_reads_the_database_in_one_read_only_transaction(study_db):

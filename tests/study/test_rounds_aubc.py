@@ -1,10 +1,10 @@
-"""The per-box reading of a frame-budgeted study, and the seed-level paired table under it."""
+"""Paired AUBCs off the rounds table (per acquired box, on AP), and the seed-level paired table under them."""
 
 import pandas as pd
 import pytest
 
 from alwork.errors import AlworkError
-from alwork.study.per_box import per_box_paired, per_box_values, truncated_mean
+from alwork.study.rounds_aubc import FRAME_AXIS, rounds_paired, run_aubcs, truncated_mean
 from alwork.study.seed_paired import seed_paired
 from alwork.study.verdicts import verdict
 
@@ -34,7 +34,7 @@ def test_a_rule_buying_more_boxes_per_frame_can_win_per_frame_and_tie_per_box():
     table = _rounds({("random", 0): [(0, 0.3), (100, 0.4), (200, 0.5)],
                      ("mi", 0): [(0, 0.3), (150, 0.45), (300, 0.6)],
                      ("full", 0): [(0, 0.3), (900, 0.9)]})  # the reference is not a run to pair
-    values = per_box_values(table, "test_urban f1@0.5").set_index("strategy")
+    values = run_aubcs(table, "test_urban f1@0.5").set_index("strategy")
     assert values["upto"].tolist() == [200, 200]
     # random: (0.35 * 100 + 0.45 * 100) / 200; mi: 0..150 (0.375 * 150) and 150..200 at
     # 0.45 -> 0.5 (0.475 * 50), over 200.
@@ -45,12 +45,12 @@ def test_a_rule_buying_more_boxes_per_frame_can_win_per_frame_and_tie_per_box():
 def test_the_box_range_stops_at_the_last_round_every_run_finished():
     table = _rounds({("random", 0): [(0, 0.3), (100, 0.4), (200, 0.5)],
                      ("mi", 0): [(0, 0.3), (150, 0.45)]})  # mi finished round 1 only
-    values = per_box_values(table, "test_urban f1@0.5").set_index("strategy")
+    values = run_aubcs(table, "test_urban f1@0.5").set_index("strategy")
     assert values["upto"].tolist() == [100, 100]
     assert values.loc["random", "value"] == pytest.approx(0.35)
     assert values.loc["mi", "value"] == pytest.approx((0.3 + 0.4) / 2)  # mi at 100 boxes: 0.4
     with pytest.raises(AlworkError, match="an AL round evaluated by every run"):
-        per_box_values(_rounds({("random", 0): [(0, 0.3)], ("mi", 0): [(0, 0.3), (10, 0.4)]}),
+        run_aubcs(_rounds({("random", 0): [(0, 0.3)], ("mi", 0): [(0, 0.3), (10, 0.4)]}),
                        "test_urban f1@0.5")
 
 
@@ -89,8 +89,21 @@ def test_seed_paired_holm_corrects_the_primaries_only():
 def test_a_seed_level_verdict_names_no_bootstrap_it_does_not_have():
     table = _rounds({(st, s): [(0, 0.3), (100, 0.4 + g + 0.001 * s), (200, 0.5 + g + 0.001 * s)]
                      for st, g in (("random", 0.0), ("mi", 0.0)) for s in range(4)})
-    paired = per_box_paired(table, ["f1@0.5"])
-    assert paired["boxes"].tolist() == [200, 200]
+    paired = rounds_paired(table, ["f1@0.5"])
+    assert paired["upto"].tolist() == [200, 200]
     text = verdict(paired.iloc[1])
     assert text.startswith("mi vs random (exploratory): AUBC +0.000, t interval (95 %) [") and "bootstrap" not in text
 
+
+
+def test_on_the_frame_axis_it_is_the_plain_aubc_of_the_round_values():
+    rows = [dict(strategy=st, seed=0, round=r, acquired_frames=10 * r, acquired_boxes=b,
+                 **{"test_urban ap": ap}) for st, points in
+            (("random", [(0, 0.2), (300, 0.3), (700, 0.4)]), ("mi", [(0, 0.2), (500, 0.4), (900, 0.4)]))
+            for r, (b, ap) in enumerate(points)]
+    table = rounds_paired(pd.DataFrame(rows), ["ap"], FRAME_AXIS).set_index("strategy")
+    # random: (0.25 * 10 + 0.35 * 10) / 20 = 0.30; mi: (0.3 * 10 + 0.4 * 10) / 20 = 0.35.
+    assert table.loc["random", "aubc"] == pytest.approx(0.30) and table.loc["mi", "aubc"] == pytest.approx(0.35)
+    assert table.loc["mi", "aubc_diff"] == pytest.approx(0.05) and table["upto"].tolist() == [20, 20]
+    with pytest.raises(AlworkError, match="axis must be"):
+        run_aubcs(pd.DataFrame(rows), "test_urban ap", "acquired_hours")
