@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import html
 import json
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from datetime import datetime, timezone
 from importlib import resources
 from pathlib import Path
@@ -114,13 +114,22 @@ def study_page(
     detect_top: int = DETECT_TOP,
     exps: pd.DataFrame | None = None,
     gates: Sequence[Gate] = (),
+    seed_level: Mapping[str, pd.DataFrame] | None = None,
 ) -> dict[str, Any]:
     """The page's data for ``study``: ``table`` its :func:`rounds_table`, ``paired`` and
-    ``saved`` the paired and labels-saved tables the Markdown report wrote; ``notes``
+    ``saved`` the paired and labels-saved tables the Markdown report wrote, ``seed_level``
+    its seed-level tables by name (``paired_boxes``, ``paired_ap``: shown with their
+    verdicts after the paired table's); ``notes``
     gathers what could not be shown. ``exps`` restricts the page to those experiments
     (one experiment's page). ``gates``: the score-ranked rules' gates
     (:func:`alwork.study.gate.study_gates`), beside their verdicts and as a table."""
-    from alwork.study.report_sections import gate_markdown, gate_words, paired_markdown, saved_markdown
+    from alwork.study.report_sections import (
+        gate_markdown,
+        gate_words,
+        paired_markdown,
+        saved_markdown,
+        seed_level_markdown,
+    )
     from alwork.study.tables import study_experiments
 
     exps = study_experiments(s, study) if exps is None else exps
@@ -129,6 +138,11 @@ def study_page(
     for metric in dict.fromkeys(paired["metric"]) if len(paired) else ():
         verdicts += [f"{metric}: {line}"
                      for line in verdict_lines(paired, metric, min_seeds=MIN_SEEDS, gates=gate_words(gates))]
+    seed_level = {name: t for name, t in (seed_level or {}).items() if len(t)}
+    for name, t in seed_level.items():
+        for metric in dict.fromkeys(t["metric"]):
+            verdicts += [f"{name} {metric}: {line}" for line in
+                         verdict_lines(t, metric, min_seeds=MIN_SEEDS, gates=gate_words(gates))]
     for _, part in saved.groupby("metric", sort=False) if len(saved) else ():  # F1's goal, then AP's
         verdicts.append(goal_verdict(part, paired, unit=axis_unit(axis)))
     picked = acquired_frames(s, study, exps=exps)
@@ -144,6 +158,7 @@ def study_page(
             "paired": hd.table_payload(paired, paired_markdown(paired) if len(paired) else None),
             "labels_saved": hd.table_payload(saved, saved_markdown(saved) if len(saved) else None),
             "gate": hd.table_payload(gate_frame(gates), gate_markdown(gates) if gates else None),
+            **{name: hd.table_payload(t, seed_level_markdown(t)) for name, t in seed_level.items()},
         },
         "curves": _curves(table),
         **_viewer(s, exps, picked, detect_top, own_notes),

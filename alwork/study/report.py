@@ -245,7 +245,8 @@ def _write_report(s: Session, study: str, out: Path, config_text: str | None, mi
         from alwork.study.html_report import DETECT_TOP, study_page, write_html
 
         top = DETECT_TOP if detect_top is None else detect_top
-        write_html(study_page(s, study, table, paired, saved, list(notes), top, exps=exps, gates=gates), out)
+        write_html(study_page(s, study, table, paired, saved, list(notes), top, exps=exps, gates=gates,
+                              seed_level={"paired_boxes": per_box, "paired_ap": on_ap}), out)
     return path
 
 

@@ -203,12 +203,18 @@ AP_TEXT = (
     "frames, so it has no drive bootstrap.")
 
 
+def seed_level_markdown(paired: pd.DataFrame) -> pd.DataFrame:
+    """A :func:`rounds_paired_table` as both reports show it: :func:`paired_markdown`
+    without the bootstrap and Holm columns it does not have."""
+    return paired_markdown(paired).drop(columns=["ci_low", "ci_high", "p_holm"], errors="ignore")
+
+
 def rounds_paired_section(paired: pd.DataFrame, title: str, text: str, gates: Sequence[Gate] = ()) -> list[str]:
     """A section of a :func:`rounds_paired_table`: ``title``, ``text`` (formatted with the
     mean range ``upto``), the table and its verdicts, each with its rule's gate."""
     if not len(paired):
         return []
-    shown = paired_markdown(paired).drop(columns=["ci_low", "ci_high", "p_holm"], errors="ignore")
+    shown = seed_level_markdown(paired)
     lines = [
         f"## {title} (exploratory)", "",
         text.format(upto=float(paired["upto"].iloc[0])) + " Not pre-registered: every rule is "

@@ -137,7 +137,7 @@ def _page_table(browser, name: str) -> pd.DataFrame:
     return pd.DataFrame(rows, columns=columns, dtype=object)  # None stays None, not NaN
 
 
-@pytest.mark.parametrize("name", ["paired", "labels_saved"])
+@pytest.mark.parametrize("name", ["paired", "labels_saved", "paired_boxes", "paired_ap"])
 def test_the_pages_tables_equal_the_csv_files(page, name):
     browser, out = page
     shown, csv = _page_table(browser, name), pd.read_csv(out / f"{name}.csv")

@@ -44,7 +44,7 @@ def page_study(tmp_path_factory):
 
 def test_embedded_tables_equal_the_csv_files(page_study):
     _, out, data = page_study
-    for name in ("paired", "labels_saved", "gate"):
+    for name in ("paired", "labels_saved", "gate", "paired_boxes", "paired_ap"):
         csv = pd.read_csv(out / f"{name}.csv")
         assert len(csv), name
         _equal_table(data["tables"][name], csv)
@@ -59,9 +59,12 @@ def test_embedded_tables_equal_the_csv_files(page_study):
 def test_tables_show_the_markdown_reports_strings(page_study):
     _, out, data = page_study
     md = (out / "report.md").read_text()
-    for table in ("paired", "labels_saved", "gate"):
+    for table in ("paired", "labels_saved", "gate", "paired_boxes", "paired_ap"):
         for row in data["tables"][table]["display"]:
             assert "| " + " | ".join(row) + " |" in md, (table, row)
+    # The seed-level tables' verdicts are the Markdown's sentences, named by their table.
+    per_box = [v for v in data["verdicts"] if v.startswith("paired_boxes f1@0.5: ")]
+    assert per_box and all(f"- {v.split(': ', 1)[1]}" in md for v in per_box)
     # The plan's page table leads with its target; the rest of each row is the Markdown's.
     assert data["tables"]["plan"]["display"]
     for row in data["tables"]["plan"]["display"]:
