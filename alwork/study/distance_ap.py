@@ -192,12 +192,13 @@ def paired_by_bin(table: pd.DataFrame, baseline: str = "random") -> pd.DataFrame
     import pandas as pd
 
     from alwork.study.roles import FULL
+    from alwork.study.rounds_aubc import last_common_round
     from alwork.study.seed_paired import seed_paired
 
     runs = table[(table["strategy"] != FULL) & table["ap_r40"].notna()]
     if not len(runs):
         return pd.DataFrame()
-    last = int(runs.groupby(["strategy", "seed"])["round"].max().min())
+    last = last_common_round(runs)
     at = runs[runs["round"] == last]
     if last < 1 or baseline not in set(at["strategy"]):
         return pd.DataFrame()

@@ -59,14 +59,14 @@ from alwork.study.paired import paired_table
 from alwork.study.gallery import write_gallery
 from alwork.study.plan_report import plan_section
 from alwork.study.report_sections import (
+    AP_TEXT,
+    PER_BOX_TEXT,
     aubc_span,
     curve_markdown,
     drive_lines,
     final_markdown,
     fractions,
     paired_section,
-    AP_TEXT,
-    PER_BOX_TEXT,
     rounds_paired_section,
     rounds_paired_table,
     saved_markdown,
@@ -387,7 +387,7 @@ def _results_lines(d: ReportData) -> list[str]:
     if len(d.paired):
         lines += paired_section(d.paired, d.span, axis_unit(d.axis), d.gates)
     lines += rounds_paired_section(d.per_box, "Per acquired box", PER_BOX_TEXT, d.gates)
-    lines += rounds_paired_section(d.on_ap, "AUBC on AP", AP_TEXT.replace("{unit}", axis_unit(d.axis)), d.gates)
+    lines += rounds_paired_section(d.on_ap, "AUBC on AP", AP_TEXT, d.gates, axis_unit(d.axis))
     lines += training_section(d.table)
     if len(d.saved):
         lines += [

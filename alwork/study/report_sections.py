@@ -209,15 +209,17 @@ def seed_level_markdown(paired: pd.DataFrame) -> pd.DataFrame:
     return paired_markdown(paired).drop(columns=["ci_low", "ci_high", "p_holm"], errors="ignore")
 
 
-def rounds_paired_section(paired: pd.DataFrame, title: str, text: str, gates: Sequence[Gate] = ()) -> list[str]:
+def rounds_paired_section(paired: pd.DataFrame, title: str, text: str, gates: Sequence[Gate] = (),
+                          unit: str = "frames") -> list[str]:
     """A section of a :func:`rounds_paired_table`: ``title``, ``text`` (formatted with the
-    mean range ``upto``), the table and its verdicts, each with its rule's gate."""
+    mean range ``upto`` and the budget ``unit``), the table and its verdicts, each with its
+    rule's gate."""
     if not len(paired):
         return []
     shown = seed_level_markdown(paired)
     lines = [
         f"## {title} (exploratory)", "",
-        text.format(upto=float(paired["upto"].iloc[0])) + " Not pre-registered: every rule is "
+        text.format(upto=float(paired["upto"].iloc[0]), unit=unit) + " Not pre-registered: every rule is "
         "**exploratory and uncorrected**; seed-level t and sign-flip tests only (the rounds table "
         "holds one value per round).", "",
         markdown_table(shown), "",

@@ -34,7 +34,7 @@ from alwork.study.roles import FULL
 from alwork.study.seed_paired import seed_paired
 from alwork.study.tables import URBAN_SPLIT
 
-__all__ = ["truncated_mean", "run_aubcs", "rounds_paired", "BOX_AXIS", "FRAME_AXIS"]
+__all__ = ["truncated_mean", "last_common_round", "run_aubcs", "rounds_paired", "BOX_AXIS", "FRAME_AXIS"]
 
 BOX_AXIS = "acquired_boxes"
 FRAME_AXIS = "acquired_frames"
@@ -61,6 +61,12 @@ def truncated_mean(x, y, upto: float) -> float:
     return float(((ys[1:] + ys[:-1]) * 0.5 * np.diff(xs)).sum() / (upto - x[0]))
 
 
+def last_common_round(runs: pd.DataFrame) -> int:
+    """The last round every run (strategy, seed) of ``runs`` reached: the smallest of the
+    runs' largest ``round``. ``runs`` must hold at least one row."""
+    return int(runs.groupby(["strategy", "seed"])["round"].max().min())
+
+
 def _curves(table: pd.DataFrame, metric: str) -> pd.DataFrame:
     """The evaluated rounds of the non-reference runs, up to the last round all finished."""
     if metric not in table.columns:
@@ -68,7 +74,7 @@ def _curves(table: pd.DataFrame, metric: str) -> pd.DataFrame:
     runs = table[(table["strategy"] != FULL) & table[metric].notna()]
     if not len(runs):
         raise AlworkError(f"no run has evaluated {metric!r}")
-    last = int(runs.groupby(["strategy", "seed"])["round"].max().min())
+    last = last_common_round(runs)
     if last < 1:
         raise AlworkError("an AUBC needs round 0 and an AL round evaluated by every run")
     return runs[runs["round"] <= last]
