@@ -40,9 +40,8 @@ import alwork
 from alwork.errors import AlworkError
 from alwork.fileio import atomic_write
 from alwork.study import html_data as hd
-from alwork.study.budget import MIN_SEEDS, goal_verdict
+from alwork.study.budget import goal_verdict
 from alwork.study.gate import Gate, gate_frame
-from alwork.study.verdicts import verdict_lines
 from alwork.study.picks import sim_objects
 from alwork.study.tables import (
     BudgetAxis,
@@ -125,7 +124,7 @@ def study_page(
     (:func:`alwork.study.gate.study_gates`), beside their verdicts and as a table."""
     from alwork.study.report_sections import (
         gate_markdown,
-        gate_words,
+        metric_verdicts,
         paired_markdown,
         saved_markdown,
         seed_level_markdown,
@@ -134,15 +133,12 @@ def study_page(
 
     exps = study_experiments(s, study) if exps is None else exps
     axis: BudgetAxis = budget_axis(table)
-    verdicts = []
-    for metric in dict.fromkeys(paired["metric"]) if len(paired) else ():
-        verdicts += [f"{metric}: {line}"
-                     for line in verdict_lines(paired, metric, min_seeds=MIN_SEEDS, gates=gate_words(gates))]
     seed_level = {name: t for name, t in (seed_level or {}).items() if len(t)}
+    verdicts = [f"{metric}: {line}" for metric, lines in metric_verdicts(paired, gates).items()
+                for line in lines]
     for name, t in seed_level.items():
-        for metric in dict.fromkeys(t["metric"]):
-            verdicts += [f"{name} {metric}: {line}" for line in
-                         verdict_lines(t, metric, min_seeds=MIN_SEEDS, gates=gate_words(gates))]
+        verdicts += [f"{name} {metric}: {line}" for metric, lines in metric_verdicts(t, gates).items()
+                     for line in lines]
     for _, part in saved.groupby("metric", sort=False) if len(saved) else ():  # F1's goal, then AP's
         verdicts.append(goal_verdict(part, paired, unit=axis_unit(axis)))
     picked = acquired_frames(s, study, exps=exps)

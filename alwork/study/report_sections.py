@@ -167,13 +167,21 @@ def _verdict_lines(paired: pd.DataFrame, gates: Sequence[Gate], title: str, summ
     """Per metric of a paired table: its verdicts as a list, each with its rule's gate,
     and with ``summary`` the paragraph of winners, losers and ties."""
     lines: list[str] = []
-    for metric in dict.fromkeys(paired["metric"]):
+    for metric, verdicts in metric_verdicts(paired, gates).items():
         lines += [f"{title} on urban `{metric}`:", ""]
-        lines += [f"- {line}" for line in verdict_lines(paired, metric, min_seeds=MIN_SEEDS,
-                                                        gates=gate_words(gates))] + [""]
+        lines += [f"- {line}" for line in verdicts] + [""]
         if summary:
             lines += [summary_line(paired, metric, min_seeds=MIN_SEEDS), ""]
     return lines
+
+
+def metric_verdicts(paired: pd.DataFrame, gates: Sequence[Gate] = ()) -> dict[str, list[str]]:
+    """The generated verdicts of a paired table by metric, in the table's order, each with
+    its rule's gate: what both reports print."""
+    if not len(paired):
+        return {}
+    return {str(metric): verdict_lines(paired, metric, min_seeds=MIN_SEEDS, gates=gate_words(gates))
+            for metric in dict.fromkeys(paired["metric"])}
 
 
 def rounds_paired_table(table: pd.DataFrame, metrics: Sequence[str], axis: str, notes: list[str],
