@@ -4,7 +4,7 @@ back up the layers, functions over 80 lines.
     python scripts/structure.py [--layers]
 
 Layers, lowest first (a module may import its own layer and those below): the foundation
-(errors, fileio, seeding, geometry, markdown, progress, names, stopping, crash, config,
+(errors, fileio, seeding, geometry, markdown, progress, names, stopping, crash, config, versions,
 process_setup), data, sim, model,
 uncertainty, eval, acquire, pool (beside it the settings tree, which composes every
 section), the orchestration (backends, experiment, memo, api, footprint), study,
@@ -22,7 +22,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1] / "alwork"
 LAYERS = [
     {"errors", "fileio", "seeding", "geometry", "geometry_torch", "markdown", "progress", "runtime", "config",
-     "names", "stopping", "crash", "entry_points", "ranks", "process_setup", "__init__"},
+     "names", "stopping", "crash", "entry_points", "ranks", "process_setup", "versions", "__init__"},
     {"data"},
     {"sim"},
     {"model"},

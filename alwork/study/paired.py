@@ -52,8 +52,10 @@ import pandas as pd
 
 from alwork.errors import AlworkError
 from alwork.study.inference import holm, seed_inference
+from alwork.study.roles import COUNT_RULE
 
 __all__ = [
+    "versus_count",
     "COLUMNS",
     "f1_of_counts",
     "aubc",
@@ -422,3 +424,24 @@ def paired_table(
     if not parts:
         return pd.DataFrame(columns=PAIRED_CSV_COLUMNS)
     return pd.concat(parts, ignore_index=True)[PAIRED_CSV_COLUMNS]
+
+
+def versus_count(
+    counts_by_metric: dict[str, pd.DataFrame],
+    primary: Sequence[str],
+    count: str = COUNT_RULE,
+    **kwargs,
+) -> pd.DataFrame:
+    """Each primary against the count rule (``count``), as :func:`paired_table` pairs
+    against random: a summed uncertainty must beat plain counting, since crowded frames
+    carry both more boxes and more summed uncertainty. The count rule is the baseline
+    (no A/A control pooled with it); Holm corrects over the primaries on the headline
+    metric, a family of its own beside the comparison with random. Empty when the counts
+    have no count run or no primary.
+    """
+    keep = {count, *primary}
+    kept = {metric: c[c["strategy"].isin(keep)] for metric, c in counts_by_metric.items()}
+    if not any((c["strategy"] == count).any() and c["strategy"].isin(set(primary)).any() for c in kept.values()):
+        return pd.DataFrame(columns=PAIRED_CSV_COLUMNS)
+    return paired_table(kept, primary=primary, baseline=count, control=None, **kwargs)
+

@@ -20,11 +20,9 @@ working for every public name of the study's outputs.
 from __future__ import annotations
 
 import json
-import platform
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
-from importlib import metadata
 from pathlib import Path
 from typing import Any
 
@@ -55,13 +53,14 @@ from alwork.study.figures import (
 )
 from alwork.study.gate import Gate, gate_frame, study_gates
 from alwork.study.gate_scores import GATE_SCORES
-from alwork.study.paired import paired_table
+from alwork.study.paired import paired_table, versus_count
 from alwork.study.gallery import write_gallery
 from alwork.study.plan_report import plan_section
 from alwork.study.report_sections import (
     AP_TEXT,
     PER_BOX_TEXT,
     aubc_span,
+    count_section,
     curve_markdown,
     drive_lines,
     final_markdown,
@@ -93,6 +92,7 @@ from alwork.study.tables import (
     study_experiments,
     time_summary,
 )
+from alwork.versions import versions
 
 __all__ = ["FULL", "TARGET_METRIC", "BASE_COLUMNS", "LABELS_SAVED_COLUMNS", "MIN_SEEDS", "study_experiments",
            "rounds_table", "budget_axis", "metric_columns", "reference_values", "labels_saved",
@@ -109,18 +109,6 @@ BOOTSTRAP_REPLICATES = 2000
 
 def _write_csv(path: Path, df: pd.DataFrame) -> None:
     atomic_write(path, df.to_csv(index=False))
-
-
-def versions() -> dict[str, str]:
-    """Versions of alwork, python and the libraries the results depend on. Read from the
-    installed package metadata, so torch is not imported just to name its version."""
-    out = {"alwork": alwork.__version__, "python": platform.python_version()}
-    for dist in ("torch", "numpy", "pandas", "matplotlib", "sqlalchemy"):
-        try:
-            out[dist] = metadata.version(dist)
-        except metadata.PackageNotFoundError:
-            out[dist] = "not installed"
-    return out
 
 
 @dataclass
@@ -148,6 +136,7 @@ class ReportData:
     stored_config: Mapping[str, Any] | None = None  # the first experiment's, shown without config_text
     per_box: pd.DataFrame = field(default_factory=pd.DataFrame)  # alwork.study.rounds_aubc, frame budgets only
     on_ap: pd.DataFrame = field(default_factory=pd.DataFrame)  # the same on AP, on the study's axis
+    vs_count: pd.DataFrame = field(default_factory=pd.DataFrame)  # each primary against count
 
 
 def write_report(
@@ -217,13 +206,13 @@ def _write_report(s: Session, study: str, out: Path, config_text: str | None, mi
     figures = Figures(out, notes)
     saved = _labels_saved(table, notes)
     _write_csv(out / "labels_saved.csv", saved)
-    paired, span = _paired(s, study, table, axis, primary, notes)
+    paired, span, vs_count = _paired(s, study, table, axis, primary, notes)
     _write_csv(out / "paired.csv", paired)
     # Per box (a frame-budgeted study; a box-budgeted one is per box already) and on AP.
     per_box = (rounds_paired_table(table, list(PAIRED_METRICS), BOX_AXIS, notes, "per-box comparison")
                if axis == FRAME_AXIS else pd.DataFrame())
     on_ap = rounds_paired_table(table, list(AP_METRICS), axis, notes, "paired AUBC on AP")
-    for name, part in (("paired_boxes.csv", per_box), ("paired_ap.csv", on_ap)):
+    for name, part in (("paired_boxes.csv", per_box), ("paired_ap.csv", on_ap), ("paired_count.csv", vs_count)):
         if len(part):
             _write_csv(out / name, part)
     gates = study_gates(s, exps, scores_csv=out / GATE_SCORES)
@@ -238,7 +227,7 @@ def _write_report(s: Session, study: str, out: Path, config_text: str | None, mi
     stored = stored_config(s, str(exps["experiment"].iloc[0])) if config_text is None else None
     report = _render(ReportData(study, exps, table, saved, paired, span, figures.drawn, picks, drive_lines(picked),
                                 mi_summary, notes, config_text, source, times, plan_lines, gallery_lines, axis, gates,
-                                stored, per_box, on_ap))
+                                stored, per_box, on_ap, vs_count))
     path = out / "report.md"
     atomic_write(path, report)
     if html:
@@ -246,7 +235,8 @@ def _write_report(s: Session, study: str, out: Path, config_text: str | None, mi
 
         top = DETECT_TOP if detect_top is None else detect_top
         write_html(study_page(s, study, table, paired, saved, list(notes), top, exps=exps, gates=gates,
-                              seed_level={"paired_boxes": per_box, "paired_ap": on_ap}), out)
+                              seed_level={"paired_count": vs_count, "paired_boxes": per_box, "paired_ap": on_ap}),
+                   out)
     return path
 
 
@@ -266,9 +256,10 @@ def _labels_saved(table: pd.DataFrame, notes: list[str]) -> pd.DataFrame:
 
 
 def _paired(s: Session, study: str, table: pd.DataFrame, axis: BudgetAxis, primary: Sequence[str],
-            notes: list[str]) -> tuple[pd.DataFrame, str]:
+            notes: list[str]) -> tuple[pd.DataFrame, str, pd.DataFrame]:
     """The paired AUBC table of :data:`PAIRED_METRICS` on the urban test split over
-    ``axis``, and the AUBC's label span; empty (with a note) when there is nothing to pair."""
+    ``axis``, the AUBC's label span and the primaries against count; empty (with a note)
+    when there is nothing to pair."""
     counts = {}
     for metric, iou in PAIRED_METRICS.items():
         c = frame_counts(s, study, URBAN_SPLIT, iou, axis)
@@ -281,7 +272,12 @@ def _paired(s: Session, study: str, table: pd.DataFrame, axis: BudgetAxis, prima
         notes.append(f"no paired comparison: {exc}")
     if not len(paired) and len(table):
         notes.append("no per-frame test results stored (rounds migrated without them?): no paired table")
-    return paired, span
+    try:
+        vs_count = versus_count(counts, primary, n_boot=BOOTSTRAP_REPLICATES, seed=0)
+    except AlworkError as exc:
+        vs_count = pd.DataFrame()
+        notes.append(f"no comparison with count: {exc}")
+    return paired, span, vs_count
 
 
 def _draw_curves(figures: Figures, table: pd.DataFrame, axis: BudgetAxis) -> None:
@@ -386,6 +382,7 @@ def _results_lines(d: ReportData) -> list[str]:
     lines: list[str] = []
     if len(d.paired):
         lines += paired_section(d.paired, d.span, axis_unit(d.axis), d.gates)
+    lines += count_section(d.vs_count, d.gates)
     lines += rounds_paired_section(d.per_box, "Per acquired box", PER_BOX_TEXT, d.gates)
     lines += rounds_paired_section(d.on_ap, "AUBC on AP", AP_TEXT, d.gates, axis_unit(d.axis))
     lines += training_section(d.table)
@@ -469,6 +466,7 @@ def _closing_lines(d: ReportData) -> list[str]:
         "- `rounds.csv`: every round of every experiment (labels, every metric on every test split)",
         "- `paired.csv`: AUBC per strategy and metric, the paired difference to random, its drive-bootstrap "
         "and seed t intervals, t, sign-flip and Holm p-values, role and minimum detectable effect",
+        "- `paired_count.csv`: the same with the count rule as the baseline, for the primaries",
         "- `paired_boxes.csv`: the same per acquired box, seed-level (a frame-budgeted study only)",
         "- `paired_ap.csv`: the paired AUBC of urban AP@0.5 and AP@0.7, seed-level",
         "- `labels_saved.csv`: the labels-saved table, unrounded",

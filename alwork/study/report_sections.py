@@ -180,7 +180,10 @@ def metric_verdicts(paired: pd.DataFrame, gates: Sequence[Gate] = ()) -> dict[st
     its rule's gate: what both reports print."""
     if not len(paired):
         return {}
-    return {str(metric): verdict_lines(paired, metric, min_seeds=MIN_SEEDS, gates=gate_words(gates))
+    base = paired.loc[paired["role"] == "baseline", "strategy"]
+    baseline = str(base.iloc[0]) if len(base) else "random"
+    return {str(metric): verdict_lines(paired, metric, baseline=baseline, min_seeds=MIN_SEEDS,
+                                       gates=gate_words(gates))
             for metric in dict.fromkeys(paired["metric"])}
 
 
@@ -211,10 +214,32 @@ AP_TEXT = (
     "frames, so it has no drive bootstrap.")
 
 
+COUNT_TEXT = (
+    "The pre-registration compares each primary with random and with the count rule (the "
+    "frames with the most detections above the floor): crowded frames carry both more boxes "
+    "and more summed uncertainty, so a summed uncertainty must beat plain counting. Paired "
+    "seed by seed with `count` as the baseline (no A/A draw pooled with it), over the same "
+    "rounds and with the same intervals and tests as the comparison with random; `p_holm` "
+    "corrects over the primaries on the headline metric, a family of its own beside the "
+    "comparison with random, whose correction it leaves as registered.")
+
+
+def count_section(paired: pd.DataFrame, gates: Sequence[Gate] = ()) -> list[str]:
+    """The section of :func:`alwork.study.paired.versus_count`'s table: its text, the
+    table and its verdicts; nothing without a primary compared."""
+    if not len(paired) or not (paired["role"] == "primary").any():
+        return []
+    return ["## Against counting (pre-registered)", "", COUNT_TEXT, "",
+            markdown_table(seed_level_markdown(paired)), "",
+            *_verdict_lines(paired, gates, "Against counting", summary=True)]
+
+
 def seed_level_markdown(paired: pd.DataFrame) -> pd.DataFrame:
-    """A :func:`rounds_paired_table` as both reports show it: :func:`paired_markdown`
-    without the bootstrap and Holm columns it does not have."""
-    return paired_markdown(paired).drop(columns=["ci_low", "ci_high", "p_holm"], errors="ignore")
+    """A paired table beside the main one as both reports show it: :func:`paired_markdown`
+    without the bootstrap and Holm columns it leaves empty (a :func:`rounds_paired_table`
+    has neither)."""
+    empty = [c for c in ("ci_low", "ci_high", "p_holm") if c in paired.columns and paired[c].isna().all()]
+    return paired_markdown(paired).drop(columns=empty, errors="ignore")
 
 
 def rounds_paired_section(paired: pd.DataFrame, title: str, text: str, gates: Sequence[Gate] = (),

@@ -20,7 +20,8 @@ if TYPE_CHECKING:
     from alwork.study.design import StudyConfig
 
 FULL = "full"  # the strategy name of the full-pool reference run
-CONFIRMATORY_BASELINES = ("random", "random_aa", "count")
+COUNT_RULE = "count"  # the plain-counting baseline every primary is also compared with
+CONFIRMATORY_BASELINES = ("random", "random_aa", COUNT_RULE)
 MAX_PRIMARY = 3
 
 

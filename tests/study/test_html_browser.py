@@ -58,9 +58,9 @@ def browser():
 def page(browser, tmp_path_factory):
     """The page of a 3-seed study, loaded once: (browser, report folder)."""
     tmp = tmp_path_factory.mktemp("browser")
-    engine = build_study(tmp, seeds={"random": (0, 1, 2), "mi": (0, 1, 2)}, rounds=3)
+    engine = build_study(tmp, seeds={"random": (0, 1, 2), "count": (0, 1, 2), "mi": (0, 1, 2)}, rounds=3)
     out = tmp / "out"
-    write_report(engine, "pg", out, html=True, detect_top=0)
+    write_report(engine, "pg", out, primary=("mi",), html=True, detect_top=0)
     engine.dispose()
     browser.get((out / "report.html").as_uri())
     return browser, out
@@ -137,7 +137,7 @@ def _page_table(browser, name: str) -> pd.DataFrame:
     return pd.DataFrame(rows, columns=columns, dtype=object)  # None stays None, not NaN
 
 
-@pytest.mark.parametrize("name", ["paired", "labels_saved", "paired_boxes", "paired_ap"])
+@pytest.mark.parametrize("name", ["paired", "labels_saved", "paired_count", "paired_boxes", "paired_ap"])
 def test_the_pages_tables_equal_the_csv_files(page, name):
     browser, out = page
     shown, csv = _page_table(browser, name), pd.read_csv(out / f"{name}.csv")

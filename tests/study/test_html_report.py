@@ -35,16 +35,16 @@ def _equal_table(payload: dict, csv: pd.DataFrame) -> None:
 @pytest.fixture(scope="module")
 def page_study(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("page")
-    engine = build_study(tmp, seeds={"random": (0, 1, 2), "mi": (0, 1, 2)}, rounds=3)
+    engine = build_study(tmp, seeds={"random": (0, 1, 2), "count": (0, 1, 2), "mi": (0, 1, 2)}, rounds=3)
     out = tmp / "out"
-    write_report(engine, "pg", out, html=True)
+    write_report(engine, "pg", out, primary=("mi",), html=True)
     yield engine, out, read_page_data((out / "report.html").read_text())
     engine.dispose()
 
 
 def test_embedded_tables_equal_the_csv_files(page_study):
     _, out, data = page_study
-    for name in ("paired", "labels_saved", "gate", "paired_boxes", "paired_ap"):
+    for name in ("paired", "labels_saved", "gate", "paired_count", "paired_boxes", "paired_ap"):
         csv = pd.read_csv(out / f"{name}.csv")
         assert len(csv), name
         _equal_table(data["tables"][name], csv)
@@ -59,12 +59,16 @@ def test_embedded_tables_equal_the_csv_files(page_study):
 def test_tables_show_the_markdown_reports_strings(page_study):
     _, out, data = page_study
     md = (out / "report.md").read_text()
-    for table in ("paired", "labels_saved", "gate", "paired_boxes", "paired_ap"):
+    for table in ("paired", "labels_saved", "gate", "paired_count", "paired_boxes", "paired_ap"):
         for row in data["tables"][table]["display"]:
             assert "| " + " | ".join(row) + " |" in md, (table, row)
     # The seed-level tables' verdicts are the Markdown's sentences, named by their table.
     per_box = [v for v in data["verdicts"] if v.startswith("paired_boxes f1@0.5: ")]
     assert per_box and all(f"- {v.split(': ', 1)[1]}" in md for v in per_box)
+    # Against counting: the primary paired with count alone, its verdict on the page as in the Markdown.
+    counted = [v for v in data["verdicts"] if v.startswith("paired_count f1@0.5: ")]
+    assert [v.split(": ", 1)[1].split(":")[0] for v in counted] == ["mi vs count (primary)"]
+    assert f"- {counted[0].split(': ', 1)[1]}" in md and "## Against counting (pre-registered)" in md
     # The plan's page table leads with its target; the rest of each row is the Markdown's.
     assert data["tables"]["plan"]["display"]
     for row in data["tables"]["plan"]["display"]:
@@ -109,7 +113,7 @@ def test_coverage_and_mix_against_the_pool(page_study):
     mi1 = next(r for r in cov["runs"] if (r["strategy"], r["seed"], r["round"]) == ("mi", 0, 1))
     assert mi1["drives"] == {"d0": 1, "d1": 1, "d2": 1}  # frames 11, 10, 9: drives 2, 1, 0
     rows = {r["strategy"]: r for r in data["mix"]["rows"]}
-    assert list(rows) == ["pool", "random", "mi"]
+    assert list(rows) == ["pool", "random", "count", "mi"]
     assert rows["pool"]["class_share"] == [1.0] and rows["pool"]["vehicles"] == 36
     # mi's picks in 3 rounds: frames 3..11, their cars at 13..21 m: 7 in 10-20 m, 2 in 20-30 m.
     assert rows["mi"]["distance_share"] == pytest.approx([0, 7 / 9, 2 / 9, 0, 0, 0, 0, 0])

@@ -22,7 +22,7 @@ from alwork.study.paired import (
     f1_of_counts,
     labels_needed,
     paired_aubc,
-
+    versus_count,
 )
 
 F0, F25, F50, F75, F100 = (0, 1, 0), (1, 6, 0), (1, 2, 0), (3, 2, 0), (1, 0, 0)
@@ -315,4 +315,29 @@ def test_full_size_is_fast():
     assert time.perf_counter() - start < 3.0
     assert len(out) == 5 and out["n_seeds"].tolist() == [3] * 5
 
+
+def test_versus_count_pairs_each_primary_with_count_alone():
+    runs = []
+    mi = {0: [F25, F100], 1: [F25, (2, 0, 1)], 2: [F50, F100]}  # AUBC 0.625, 0.525, 0.75
+    for seed in range(3):
+        runs.append(rows("random", seed, [0, 10], [F0, F25]))
+        runs.append(rows("random_aa", seed, [0, 10], [F0, F0]))
+        runs.append(rows("count", seed, [0, 10], [F25, F75]))  # AUBC 0.5 on every seed
+        runs.append(rows("mi", seed, [0, 10], mi[seed]))
+        runs.append(rows("entropy", seed, [0, 10], [F25, F25]))  # exploratory: left out
+    out = versus_count({"f1@0.5": table(*runs)}, primary=["mi"], n_boot=200).set_index("strategy")
+    assert out.index.tolist() == ["count", "mi"]  # neither random draw, nor a non-primary
+    assert out["role"].tolist() == ["baseline", "primary"]
+    assert out.loc["mi", "baseline"] == "count"  # not pooled with the A/A draw
+    assert out.loc["count", "aubc"] == pytest.approx(0.5)
+    assert out.loc["mi", "aubc_diff"] == pytest.approx((0.125 + 0.025 + 0.25) / 3)
+    assert out.loc["mi", "p_holm"] == pytest.approx(out.loc["mi", "p_t"])  # one primary: Holm is p
+
+
+def test_versus_count_is_empty_without_count_or_a_primary():
+    runs = [rows("random", 0, [0, 10], [F0, F25]), rows("mi", 0, [0, 10], [F25, F50])]
+    assert versus_count({"f1@0.5": table(*runs)}, primary=["mi"]).empty
+    runs.append(rows("count", 0, [0, 10], [F25, F50]))
+    assert versus_count({"f1@0.5": table(*runs)}, primary=[]).empty
+    assert versus_count({"f1@0.5": table(*runs)}, primary=["softmax_entropy"]).empty
 

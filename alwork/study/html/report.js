@@ -63,6 +63,7 @@
   }
   dataTable("paired", "Which rule saves labels: AUBC paired with random", D.tables.paired);
   dataTable("gate", "The gate: does each score rank the round-0 model's errors?", D.tables.gate);
+  dataTable("paired_count", "Against counting (pre-registered): each primary paired with count", D.tables.paired_count);
   dataTable("paired_boxes", "Per acquired box (exploratory, seed-level)", D.tables.paired_boxes);
   dataTable("paired_ap", "AUBC on AP (exploratory, seed-level)", D.tables.paired_ap);
   dataTable("labels_saved", "Labels saved", D.tables.labels_saved);
