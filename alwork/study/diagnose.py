@@ -6,11 +6,14 @@
 2. **Redundancy**: are a round's picks alike? Mean pairwise distance of the picks' pooled
    backbone features over that of the whole scored pool: 1 for a random draw, below 1
    for a clustered batch.
-3. **Cold start**: how far the round-0 (highway) model starts below the full-pool ceiling
+3. **Domain**: in a pool that mixes domains (a fleet's logs), does a frame score pick the
+   new domain out? AUROC of each round-1 frame score for a frame being of that domain:
+   0.5 is blind to it, 1 ranks every such frame first.
+4. **Cold start**: how far the round-0 (highway) model starts below the full-pool ceiling
    on the urban test split is in the report's last-round table; not repeated here.
 
-The maths are pure functions; :func:`signal_table` and :func:`redundancy_table` read the
-database (and, for errors, run the round-0 checkpoint once over the pool).
+The maths are pure functions; :func:`signal_table`, :func:`redundancy_table` and
+:func:`domain_table` read the database (and, for errors, run the round-0 checkpoint once over the pool).
 """
 
 from __future__ import annotations
@@ -23,6 +26,7 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from alwork.eval.analysis import spearman
+from alwork.eval.errordet import auroc
 from alwork.eval.metrics import FrameResult
 from alwork.eval.run import frame_counts
 from alwork.pool.schema import Acquisition, Frame, Round, Score
@@ -147,3 +151,36 @@ def signal_table(s: Session, study: str, seed: int) -> pd.DataFrame:
     out = score_correlations(scores.merge(errors, on="frame_key"))
     out.insert(0, "seed", seed)
     return out
+
+
+def domain_separation(scores: pd.DataFrame, domains: Sequence[str], target: str,
+                      heuristics: Sequence[str] = ("n_detections", *SCORE_COLUMNS)) -> pd.DataFrame:
+    """AUROC of each heuristic's frame score (the columns of ``scores``, one row per
+    frame, in the order of ``domains``) for the frame being of domain ``target``: one row
+    per heuristic the table has values of (a score the model does not give, all NaN, is
+    left out; so is each frame a score gives nothing for). NaN when every frame or none
+    is of ``target``."""
+    if len(domains) != len(scores):
+        raise ValueError(f"{len(domains)} domains for {len(scores)} scored frames")
+    positive = np.asarray([d == target for d in domains], dtype=bool)
+    rows = []
+    for h in heuristics:
+        if h not in scores.columns:
+            continue
+        x = scores[h].to_numpy(dtype=np.float64)
+        kept = np.isfinite(x)  # a frame the score gives nothing for is left out of its AUROC
+        if kept.any():
+            rows.append({"heuristic": h, "auroc": auroc(x[kept], positive[kept])})
+    return pd.DataFrame(rows, columns=["heuristic", "auroc"])
+
+
+def domain_table(s: Session, study: str, seed: int, target: str = "urban") -> pd.DataFrame:
+    """:func:`domain_separation` of the round-0 model's round-1 scores of ``seed``'s pool
+    (its scored candidates), with the seed and ``target``'s share of those frames."""
+    scores, refs, _ = round1_scores(s, study, seed)
+    domains = [r.domain for r in refs]
+    out = domain_separation(scores, domains, target)
+    out.insert(0, "seed", seed)
+    out["share"] = float(np.mean([d == target for d in domains])) if domains else float("nan")
+    return out
+

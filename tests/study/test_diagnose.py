@@ -9,7 +9,15 @@ from sqlalchemy import select
 from alwork.eval.metrics import FrameResult
 from alwork.pool import add_frames, create_experiment, open_db, transaction
 from alwork.pool.schema import SCORE_COLUMNS, Acquisition, Feature, Frame, Round, Score, utcnow
-from alwork.study.diagnose import frame_errors, redundancy_table, round1_scores, score_correlations, spread_ratio
+from alwork.study.diagnose import (
+    domain_separation,
+    domain_table,
+    frame_errors,
+    redundancy_table,
+    round1_scores,
+    score_correlations,
+    spread_ratio,
+)
 
 CAR = [3.9, 1.6, 1.56, 0.0]  # l, w, h, yaw
 
@@ -201,3 +209,23 @@ def test_round1_scores_are_the_pool_of_round_one_of_the_seeds_first_experiment(s
     assert name == "d-random-s1" and other["mi"].tolist() == [101.0, 102.0, 103.0, 104.0, 106.0]
     with pytest.raises(ValueError, match="study 'd' has no acquisition experiment for seed 5"):
         round1_scores(study_session, "d", 5)
+
+
+def test_domain_separation_is_the_auroc_of_each_score_for_the_new_domain():
+    scores = pd.DataFrame({"mi": [1.0, 2.0, 3.0, 4.0], "n_detections": [1, 1, 2, 2],
+                           "tv": [np.nan] * 4, "se": [5.0, np.nan, 1.0, 2.0]})
+    domains = ["highway", "urban", "highway", "urban"]
+    out = domain_separation(scores, domains, "urban", heuristics=("n_detections", "mi", "tv", "se", "absent"))
+    got = dict(zip(out["heuristic"], out["auroc"]))
+    # mi: urban ranks 2 and 4, (6 - 3) / (2 x 2); counts tied in pairs: ranks 1.5 and 3.5, (5 - 3) / 4;
+    # se gives nothing for frame 2: urban frame 4 (rank 2 of 3) against two highway frames, 1 / 2.
+    assert got == {"n_detections": 0.5, "mi": 0.75, "se": 0.5}  # tv (all NaN) and absent left out
+    with pytest.raises(ValueError, match="3 domains for 4 scored frames"):
+        domain_separation(scores, domains[:3], "urban")
+
+
+def test_domain_table_of_a_one_domain_pool_says_so(study_session):
+    table = domain_table(study_session, "d", 0)
+    assert table["seed"].tolist() == [0] * len(table) and (table["share"] == 1.0).all()
+    assert {"mi", "n_detections"} <= set(table["heuristic"]) and table["auroc"].isna().all()
+
