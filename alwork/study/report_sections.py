@@ -218,8 +218,9 @@ COUNT_TEXT = (
     "The pre-registration compares each primary with random and with the count rule (the "
     "frames with the most detections above the floor): crowded frames carry both more boxes "
     "and more summed uncertainty, so a summed uncertainty must beat plain counting. Paired "
-    "seed by seed with `count` as the baseline (no A/A draw pooled with it), over the same "
-    "rounds and with the same intervals and tests as the comparison with random; `p_holm` "
+    "seed by seed with `count` as the baseline (no A/A draw pooled with it), over the rounds "
+    "every run compared here has finished, with the same intervals and tests as the "
+    "comparison with random; `p_holm` "
     "corrects over the primaries on the headline metric, a family of its own beside the "
     "comparison with random, whose correction it leaves as registered.")
 
