@@ -113,12 +113,12 @@ def study_page(
     detect_top: int = DETECT_TOP,
     exps: pd.DataFrame | None = None,
     gates: Sequence[Gate] = (),
-    seed_level: Mapping[str, pd.DataFrame] | None = None,
+    extra_paired: Mapping[str, pd.DataFrame] | None = None,
 ) -> dict[str, Any]:
     """The page's data for ``study``: ``table`` its :func:`rounds_table`, ``paired`` and
-    ``saved`` the paired and labels-saved tables the Markdown report wrote, ``seed_level``
-    its seed-level tables by name (``paired_boxes``, ``paired_ap``: shown with their
-    verdicts after the paired table's); ``notes``
+    ``saved`` the paired and labels-saved tables the Markdown report wrote, ``extra_paired``
+    its other paired tables by name (``paired_count``, ``paired_boxes``, ``paired_ap``: shown
+    with their verdicts after the paired table's); ``notes``
     gathers what could not be shown. ``exps`` restricts the page to those experiments
     (one experiment's page). ``gates``: the score-ranked rules' gates
     (:func:`alwork.study.gate.study_gates`), beside their verdicts and as a table."""
@@ -127,16 +127,16 @@ def study_page(
         metric_verdicts,
         paired_markdown,
         saved_markdown,
-        seed_level_markdown,
+        extra_paired_markdown,
     )
     from alwork.study.tables import study_experiments
 
     exps = study_experiments(s, study) if exps is None else exps
     axis: BudgetAxis = budget_axis(table)
-    seed_level = {name: t for name, t in (seed_level or {}).items() if len(t)}
+    extra_paired = {name: t for name, t in (extra_paired or {}).items() if len(t)}
     verdicts = [f"{metric}: {line}" for metric, lines in metric_verdicts(paired, gates).items()
                 for line in lines]
-    for name, t in seed_level.items():
+    for name, t in extra_paired.items():
         verdicts += [f"{name} {metric}: {line}" for metric, lines in metric_verdicts(t, gates).items()
                      for line in lines]
     for _, part in saved.groupby("metric", sort=False) if len(saved) else ():  # F1's goal, then AP's
@@ -154,7 +154,7 @@ def study_page(
             "paired": hd.table_payload(paired, paired_markdown(paired) if len(paired) else None),
             "labels_saved": hd.table_payload(saved, saved_markdown(saved) if len(saved) else None),
             "gate": hd.table_payload(gate_frame(gates), gate_markdown(gates) if gates else None),
-            **{name: hd.table_payload(t, seed_level_markdown(t)) for name, t in seed_level.items()},
+            **{name: hd.table_payload(t, extra_paired_markdown(t)) for name, t in extra_paired.items()},
         },
         "curves": _curves(table),
         **_viewer(s, exps, picked, detect_top, own_notes),

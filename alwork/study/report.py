@@ -235,7 +235,7 @@ def _write_report(s: Session, study: str, out: Path, config_text: str | None, mi
 
         top = DETECT_TOP if detect_top is None else detect_top
         write_html(study_page(s, study, table, paired, saved, list(notes), top, exps=exps, gates=gates,
-                              seed_level={"paired_count": vs_count, "paired_boxes": per_box, "paired_ap": on_ap}),
+                              extra_paired={"paired_count": vs_count, "paired_boxes": per_box, "paired_ap": on_ap}),
                    out)
     return path
 
@@ -272,11 +272,12 @@ def _paired(s: Session, study: str, table: pd.DataFrame, axis: BudgetAxis, prima
         notes.append(f"no paired comparison: {exc}")
     if not len(paired) and len(table):
         notes.append("no per-frame test results stored (rounds migrated without them?): no paired table")
-    try:
-        vs_count = versus_count(counts, primary, n_boot=BOOTSTRAP_REPLICATES, seed=0)
-    except AlworkError as exc:
-        vs_count = pd.DataFrame()
-        notes.append(f"no comparison with count: {exc}")
+    vs_count = pd.DataFrame()
+    if len(paired):  # the same counts: where they gave no paired table, they would fail again
+        try:
+            vs_count = versus_count(counts, primary, n_boot=BOOTSTRAP_REPLICATES, seed=0)
+        except AlworkError as exc:
+            notes.append(f"no comparison with count: {exc}")
     return paired, span, vs_count
 
 

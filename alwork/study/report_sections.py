@@ -231,11 +231,11 @@ def count_section(paired: pd.DataFrame, gates: Sequence[Gate] = ()) -> list[str]
     if not len(paired) or not (paired["role"] == "primary").any():
         return []
     return ["## Against counting (pre-registered)", "", COUNT_TEXT, "",
-            markdown_table(seed_level_markdown(paired)), "",
+            markdown_table(extra_paired_markdown(paired)), "",
             *_verdict_lines(paired, gates, "Against counting", summary=True)]
 
 
-def seed_level_markdown(paired: pd.DataFrame) -> pd.DataFrame:
+def extra_paired_markdown(paired: pd.DataFrame) -> pd.DataFrame:
     """A paired table beside the main one as both reports show it: :func:`paired_markdown`
     without the bootstrap and Holm columns it leaves empty (a :func:`rounds_paired_table`
     has neither)."""
@@ -250,7 +250,7 @@ def rounds_paired_section(paired: pd.DataFrame, title: str, text: str, gates: Se
     rule's gate."""
     if not len(paired):
         return []
-    shown = seed_level_markdown(paired)
+    shown = extra_paired_markdown(paired)
     lines = [
         f"## {title} (exploratory)", "",
         text.format(upto=float(paired["upto"].iloc[0]), unit=unit) + " Not pre-registered: every rule is "
